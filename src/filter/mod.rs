@@ -1,0 +1,760 @@
+//! The particle filter of Sect. 4.3 (Algorithm 1) and the methods that go
+//! beyond it, generic over a motion model, a measurement model and a seeded
+//! RNG.
+//!
+//! A tick is assimilated in three calls that the offline twin and the
+//! streaming daemon both make, in this order:
+//!
+//! 1. [`Filter::advance_to`] applies the motion model when time advances;
+//! 2. [`Filter::assimilate`] adds one sample's log-likelihood, in any order;
+//! 3. [`Filter::end_tick`] weights, resamples by the method's policy and
+//!    returns the [`Estimate`].
+//!
+//! The filter does no I/O and reads no clock: its whole state (particles,
+//! weights, RNG, time, history) is [`FilterState`], which serialises.
+//!
+//! Methods (`filter.method`):
+//! - `paper`: Algorithm 1 exactly: random walk (Eq. 6), weight (Eq. 8),
+//!   normalise, resample every step, estimate from the resampled cloud.
+//! - `sir`: bootstrap filter, ESS-triggered resampling, weighted estimate.
+//! - `liu_west`: static emitter; at each resampling a kernel-shrinkage
+//!   jitter (Liu & West 2001) keeps the cloud diverse without inflating it.
+//! - `resample_move`: static emitter; each tick's data enter through
+//!   adaptive tempering (an exponent raised from 0 to 1 in stages that keep
+//!   ESS >= threshold), each stage followed by resampling and random-walk
+//!   Metropolis moves whose target is the posterior of all data so far
+//!   (IBIS, Chopin 2002; SMC samplers, Del Moral et al. 2006). The cost of a
+//!   move is bounded by a window of raw samples plus a second-order Taylor
+//!   summary of older ones ([`history`]).
+
+pub mod history;
+pub mod particles;
+pub mod resample;
+
+use rand::{Rng, RngCore, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::{Deserialize, Serialize};
+
+use crate::measurement::MeasurementModel;
+use crate::motion::MotionModel;
+use crate::scenario::{MethodKind, ResamplingKind, Scenario};
+use history::History;
+pub use particles::Particles;
+
+/// Particles per chunk of work: the unit of parallelism and of RNG
+/// streams, so results do not depend on the number of threads.
+pub const CHUNK: usize = 4096;
+
+/// Most tempering stages per tick; the last one takes what is left.
+const MAX_TEMPER_STAGES: usize = 64;
+
+/// The uniform prior of the initial particles (Fig. 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Prior {
+    pub min_m: [f64; 3],
+    pub max_m: [f64; 3],
+    /// Velocity box for constant-velocity motion.
+    pub velocity_mps: Option<([f64; 3], [f64; 3])>,
+    /// ln |s| range when the amplitude is estimated.
+    pub log_amp: Option<[f64; 2]>,
+}
+
+impl Prior {
+    /// Bounds of each state column (x, y, z, [v], [ln|s|]).
+    pub fn bounds(&self) -> Vec<(f64, f64)> {
+        let mut b: Vec<(f64, f64)> = (0..3).map(|a| (self.min_m[a], self.max_m[a])).collect();
+        if let Some((lo, hi)) = self.velocity_mps {
+            b.extend((0..3).map(|a| (lo[a], hi[a])));
+        }
+        if let Some([lo, hi]) = self.log_amp {
+            b.push((lo, hi));
+        }
+        b
+    }
+}
+
+/// What the filter is set up with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FilterConfig {
+    pub method: MethodKind,
+    pub particles: usize,
+    pub resampling: ResamplingKind,
+    pub ess_threshold: f64,
+    pub mcmc_moves: u32,
+    pub history_window: usize,
+    pub prior: Prior,
+}
+
+impl FilterConfig {
+    pub fn from_scenario(s: &Scenario) -> Self {
+        let f = &s.filter;
+        let has_vel = s.motion() == crate::scenario::MotionKind::ConstantVelocity;
+        Self {
+            method: s.method(),
+            particles: f.particles,
+            resampling: f.resampling,
+            ess_threshold: f.ess_threshold,
+            mcmc_moves: f.mcmc_moves,
+            history_window: f.history_window,
+            prior: Prior {
+                min_m: f.prior_min_m,
+                max_m: f.prior_max_m,
+                velocity_mps: has_vel.then_some((f.prior_velocity_min_mps, f.prior_velocity_max_mps)),
+                log_amp: f
+                    .estimate_amplitude
+                    .then(|| [f.amplitude_prior[0].ln(), f.amplitude_prior[1].ln()]),
+            },
+        }
+    }
+}
+
+/// How a tick ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FilterStatus {
+    /// A sound update.
+    Ok,
+    /// ESS before resampling was below 2: the weights sat on one or two
+    /// particles (the literal complex likelihood does this).
+    Collapsed,
+    /// No particle had a finite likelihood: the tick's data were not applied
+    /// and the previous cloud stands.
+    Degenerate,
+    /// No data this tick (motion only).
+    NoData,
+}
+
+/// The filter's output for one tick (Sect. 4.3: mean and covariance).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    pub step: u64,
+    pub t_s: f64,
+    /// Weighted mean position, m.
+    pub mean_m: [f64; 3],
+    /// Full 3x3 covariance, m^2, unbiased (the N-1 form for equal weights).
+    pub cov_m2: [[f64; 3]; 3],
+    pub velocity_mps: Option<[f64; 3]>,
+    pub velocity_cov: Option<[[f64; 3]; 3]>,
+    /// Mean and standard deviation of |s| when it is estimated.
+    pub amplitude: Option<[f64; 2]>,
+    /// ESS of the weights after this tick's data, before any resampling.
+    pub ess: f64,
+    pub particles: usize,
+    /// Samples assimilated this tick.
+    pub samples: u32,
+    pub status: FilterStatus,
+    /// ln p(this tick's data | past data), the filter's own estimate; a
+    /// lost filter shows it far below its usual value.
+    pub log_evidence: f64,
+    pub resampled: bool,
+}
+
+/// Counters kept in the state (they survive a checkpoint).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FilterCounters {
+    pub ticks: u64,
+    pub samples: u64,
+    pub resamples: u64,
+    pub temper_stages: u64,
+    pub mcmc_proposals: u64,
+    pub mcmc_accepts: u64,
+    pub degenerate_ticks: u64,
+    pub folded_samples: u64,
+}
+
+/// The filter's whole mutable state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(bound(
+    serialize = "P: Serialize, R: Serialize",
+    deserialize = "P: serde::de::DeserializeOwned, R: serde::de::DeserializeOwned"
+))]
+pub struct FilterState<P, R = Xoshiro256PlusPlus> {
+    pub particles: Particles,
+    pub rng: R,
+    /// Time of the last [`Filter::advance_to`], s.
+    pub t_s: f64,
+    /// Ticks completed.
+    pub step: u64,
+    /// Log-likelihood of the data of the open tick, per particle.
+    pub pending: Vec<f64>,
+    pub pending_samples: u32,
+    /// `resample_move`: log-likelihood of all completed ticks, per particle.
+    pub ll_past: Vec<f64>,
+    /// `resample_move`: raw samples and the summary of older ones.
+    pub history: History<P>,
+    /// `resample_move`: random-walk scale, adapted to the acceptance rate.
+    pub mcmc_scale: f64,
+    pub counters: FilterCounters,
+}
+
+/// A particle filter over motion `M`, measurement `L` and RNG `R`.
+pub struct Filter<M, L: MeasurementModel, R = Xoshiro256PlusPlus> {
+    pub config: FilterConfig,
+    pub motion: M,
+    pub model: L,
+    pub state: FilterState<L::Prepared, R>,
+    weights: Vec<f64>,
+    ancestors: Vec<u32>,
+    scratch: Vec<f64>,
+}
+
+/// Weighted mean and unbiased covariance of `k` columns (reliability
+/// weights: divided by 1 - sum w^2; equal weights give the N-1 form).
+fn weighted_moments<const K: usize>(cols: [&[f64]; K], w: &[f64]) -> ([f64; K], [[f64; K]; K]) {
+    let mut mean = [0.0; K];
+    for a in 0..K {
+        mean[a] = cols[a].iter().zip(w).map(|(x, wi)| x * wi).sum();
+    }
+    let mut cov = [[0.0; K]; K];
+    let s2: f64 = w.iter().map(|x| x * x).sum();
+    let denom = 1.0 - s2;
+    if denom <= 1e-12 {
+        return (mean, cov);
+    }
+    for a in 0..K {
+        for b in a..K {
+            let c: f64 = cols[a]
+                .iter()
+                .zip(cols[b])
+                .zip(w)
+                .map(|((x, y), wi)| wi * (x - mean[a]) * (y - mean[b]))
+                .sum::<f64>()
+                / denom;
+            cov[a][b] = c;
+            cov[b][a] = c;
+        }
+    }
+    (mean, cov)
+}
+
+/// One independent RNG stream per chunk, derived from the master RNG.
+fn chunk_rngs<R: RngCore>(master: &mut R, n: usize) -> Vec<Xoshiro256PlusPlus> {
+    let base = master.next_u64();
+    (0..n.div_ceil(CHUNK).max(1))
+        .map(|c| Xoshiro256PlusPlus::seed_from_u64(base ^ (c as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)))
+        .collect()
+}
+
+impl<M, L, R> Filter<M, L, R>
+where
+    M: MotionModel,
+    L: MeasurementModel,
+    L::Prepared: Serialize,
+    R: RngCore + Clone,
+{
+    /// Draw the initial particles from the prior (Algorithm 1, lines 1-5).
+    pub fn new(config: FilterConfig, motion: M, model: L, mut rng: R) -> Self {
+        let n = config.particles;
+        let uni = |rng: &mut R, lo: f64, hi: f64| -> Vec<f64> {
+            (0..n)
+                .map(|_| {
+                    if hi > lo {
+                        lo + (hi - lo) * rng.random::<f64>()
+                    } else {
+                        lo
+                    }
+                })
+                .collect()
+        };
+        let pos = [
+            uni(&mut rng, config.prior.min_m[0], config.prior.max_m[0]),
+            uni(&mut rng, config.prior.min_m[1], config.prior.max_m[1]),
+            uni(&mut rng, config.prior.min_m[2], config.prior.max_m[2]),
+        ];
+        let vel = if motion.has_velocity() {
+            let (lo, hi) = config.prior.velocity_mps.unwrap_or(([0.0; 3], [0.0; 3]));
+            Some([
+                uni(&mut rng, lo[0], hi[0]),
+                uni(&mut rng, lo[1], hi[1]),
+                uni(&mut rng, lo[2], hi[2]),
+            ])
+        } else {
+            None
+        };
+        let log_amp = config.prior.log_amp.map(|[lo, hi]| uni(&mut rng, lo, hi));
+        let logw = vec![-(n as f64).ln(); n];
+        let method = config.method;
+        let state = FilterState {
+            particles: Particles {
+                pos,
+                vel,
+                log_amp,
+                logw,
+            },
+            rng,
+            t_s: 0.0,
+            step: 0,
+            pending: vec![0.0; n],
+            pending_samples: 0,
+            ll_past: if method == MethodKind::ResampleMove {
+                vec![0.0; n]
+            } else {
+                Vec::new()
+            },
+            history: History::default(),
+            mcmc_scale: 2.38 / (config.prior.bounds().iter().filter(|(l, h)| h > l).count().max(1) as f64).sqrt(),
+            counters: FilterCounters::default(),
+        };
+        Self::from_state(config, motion, model, state)
+    }
+
+    /// Rebuild a filter around a saved state.
+    pub fn from_state(config: FilterConfig, motion: M, model: L, state: FilterState<L::Prepared, R>) -> Self {
+        Self {
+            config,
+            motion,
+            model,
+            state,
+            weights: Vec::new(),
+            ancestors: Vec::new(),
+            scratch: Vec::new(),
+        }
+    }
+
+    pub fn particles(&self) -> &Particles {
+        &self.state.particles
+    }
+
+    /// Apply the motion model from the filter's time to `t_s`. Earlier or
+    /// equal times do nothing (a static emitter takes old data as they are).
+    pub fn advance_to(&mut self, t_s: f64) {
+        let dt = t_s - self.state.t_s;
+        if dt > 0.0 {
+            if !self.motion.is_static() {
+                let mut rngs = chunk_rngs(&mut self.state.rng, self.state.particles.len());
+                self.motion.predict(&mut self.state.particles, dt, &mut rngs[0]);
+            }
+            self.state.t_s = t_s;
+        }
+    }
+
+    /// Add one sample's log-likelihood to the open tick (Eq. 8). Samples of
+    /// a tick may come in any order.
+    pub fn assimilate(&mut self, obs: &L::Obs) {
+        let prepared = self.model.prepare(obs);
+        let p = &self.state.particles;
+        self.model.add_log_likelihood(
+            &prepared,
+            &p.pos[0],
+            &p.pos[1],
+            &p.pos[2],
+            p.log_amp.as_deref(),
+            &mut self.state.pending,
+        );
+        self.state.pending_samples += 1;
+        self.state.counters.samples += 1;
+        if self.config.method == MethodKind::ResampleMove {
+            self.state.history.push_pending(prepared);
+        }
+    }
+
+    /// Close the open tick: weight, resample by the method's policy, and
+    /// estimate (Algorithm 1, lines 10-17).
+    pub fn end_tick(&mut self) -> Estimate {
+        let samples = self.state.pending_samples;
+        self.state.pending_samples = 0;
+        self.state.step += 1;
+        self.state.counters.ticks += 1;
+        if samples == 0 {
+            let ess = resample::ess_of_log_weights(&self.state.particles.logw);
+            return self.estimate(ess, samples, FilterStatus::NoData, 0.0, false);
+        }
+        // Degenerate data: no particle has a finite likelihood.
+        let any_finite = self.state.pending.iter().any(|l| l.is_finite());
+        if !any_finite {
+            self.state.pending.iter_mut().for_each(|l| *l = 0.0);
+            self.state.history.drop_pending();
+            self.state.counters.degenerate_ticks += 1;
+            let ess = resample::ess_of_log_weights(&self.state.particles.logw);
+            return self.estimate(ess, samples, FilterStatus::Degenerate, f64::NEG_INFINITY, false);
+        }
+        let (ess, log_evidence, resampled) = match self.config.method {
+            MethodKind::ResampleMove => self.end_tick_resample_move(),
+            method => self.end_tick_reweight(method),
+        };
+        self.state.pending.iter_mut().for_each(|l| *l = 0.0);
+        let status = if ess < 2.0 {
+            FilterStatus::Collapsed
+        } else {
+            FilterStatus::Ok
+        };
+        self.estimate(ess, samples, status, log_evidence, resampled)
+    }
+
+    /// `paper`, `sir` and `liu_west`: w_k = w_{k-1} p(d | m).
+    fn end_tick_reweight(&mut self, method: MethodKind) -> (f64, f64, bool) {
+        let p = &mut self.state.particles;
+        for (lw, l) in p.logw.iter_mut().zip(&self.state.pending) {
+            *lw += if l.is_nan() { f64::NEG_INFINITY } else { *l };
+        }
+        let log_evidence = resample::log_sum_exp(&p.logw);
+        p.logw.iter_mut().for_each(|lw| *lw -= log_evidence);
+        let ess = resample::normalised_weights(&p.logw, &mut self.weights).unwrap_or(0.0);
+        let must = match method {
+            MethodKind::Paper => true,
+            _ => ess < self.config.ess_threshold * p.len() as f64,
+        };
+        if must {
+            self.resample();
+            if method == MethodKind::LiuWest {
+                self.liu_west_jitter();
+            }
+        }
+        (ess, log_evidence, must)
+    }
+
+    /// Resample the cloud from `self.weights` (already normalised).
+    fn resample(&mut self) {
+        let n = self.config.particles;
+        resample::resample(
+            self.config.resampling,
+            &self.weights,
+            n,
+            &mut self.state.rng,
+            &mut self.ancestors,
+        );
+        self.state.particles.gather(&self.ancestors, &mut self.scratch);
+        if !self.state.ll_past.is_empty() {
+            for col in [&mut self.state.ll_past, &mut self.state.pending] {
+                self.scratch.resize(n, 0.0);
+                for (s, &a) in self.scratch.iter_mut().zip(&self.ancestors) {
+                    *s = col[a as usize];
+                }
+                std::mem::swap(col, &mut self.scratch);
+            }
+        }
+        self.state.counters.resamples += 1;
+    }
+
+    /// Liu-West shrinkage: theta <- a theta + (1 - a) mean + h N(0, cov),
+    /// a = (3 delta - 1) / (2 delta), h^2 = 1 - a^2, delta = 0.98. Mean and
+    /// covariance of the cloud are kept; only the active columns move.
+    fn liu_west_jitter(&mut self) {
+        let delta: f64 = 0.98;
+        let a = (3.0 * delta - 1.0) / (2.0 * delta);
+        let h = (1.0 - a * a).sqrt();
+        let (mean, chol, active) = self.cloud_gaussian();
+        let n = self.state.particles.len();
+        let mut rngs = chunk_rngs(&mut self.state.rng, n);
+        let k = active.len();
+        let mut z = vec![0.0; k];
+        let mut cols = self.state.particles.columns_mut();
+        for i in 0..n {
+            let rng = &mut rngs[i / CHUNK];
+            for v in z.iter_mut() {
+                *v = StandardNormal.sample(rng);
+            }
+            for (r, &c) in active.iter().enumerate() {
+                let noise: f64 = (0..=r).map(|s| chol[r][s] * z[s]).sum();
+                let x = &mut cols[c][i];
+                *x = a * *x + (1.0 - a) * mean[r] + h * noise;
+            }
+        }
+    }
+
+    /// Mean and Cholesky factor of the (uniformly weighted) cloud over its
+    /// active columns (those whose prior has width), and those columns.
+    fn cloud_gaussian(&self) -> (Vec<f64>, Vec<Vec<f64>>, Vec<usize>) {
+        let bounds = self.config.prior.bounds();
+        let active: Vec<usize> = bounds
+            .iter()
+            .enumerate()
+            .filter(|(_, (l, h))| h > l)
+            .map(|(i, _)| i)
+            .collect();
+        let cols = self.state.particles.columns();
+        let n = self.state.particles.len() as f64;
+        let k = active.len();
+        let mean: Vec<f64> = active.iter().map(|&c| cols[c].iter().sum::<f64>() / n).collect();
+        let mut cov = vec![vec![0.0; k]; k];
+        for r in 0..k {
+            for s in 0..=r {
+                let v = cols[active[r]]
+                    .iter()
+                    .zip(cols[active[s]].iter())
+                    .map(|(x, y)| (x - mean[r]) * (y - mean[s]))
+                    .sum::<f64>()
+                    / (n - 1.0).max(1.0);
+                cov[r][s] = v;
+                cov[s][r] = v;
+            }
+        }
+        (mean, cholesky_jittered(&cov, &bounds, &active), active)
+    }
+
+    /// `resample_move`: adaptive tempering of the open tick's likelihood,
+    /// each stage followed by resampling and MCMC moves.
+    fn end_tick_resample_move(&mut self) -> (f64, f64, bool) {
+        let n = self.config.particles;
+        let target_ess = self.config.ess_threshold * n as f64;
+        let mut phi = 0.0f64;
+        let mut log_evidence = 0.0;
+        let mut ess_first = f64::NAN;
+        let mut resampled = false;
+        for stage in 0..MAX_TEMPER_STAGES {
+            let remaining = 1.0 - phi;
+            let logw = &self.state.particles.logw;
+            let pending = &self.state.pending;
+            let ess_at = |delta: f64| {
+                let lw: Vec<f64> = logw
+                    .iter()
+                    .zip(pending)
+                    .map(|(w, l)| w + delta * nan_to_neg_inf(*l))
+                    .collect();
+                resample::ess_of_log_weights(&lw)
+            };
+            let full = ess_at(remaining);
+            if ess_first.is_nan() {
+                ess_first = full;
+            }
+            let delta = if full >= target_ess || stage + 1 == MAX_TEMPER_STAGES {
+                remaining
+            } else {
+                // bisection for ESS(delta) = target
+                let (mut lo, mut hi) = (0.0, remaining);
+                for _ in 0..50 {
+                    let mid = 0.5 * (lo + hi);
+                    if ess_at(mid) >= target_ess {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                lo.max(remaining * 1e-9)
+            };
+            let p = &mut self.state.particles;
+            for (lw, l) in p.logw.iter_mut().zip(&self.state.pending) {
+                *lw += delta * nan_to_neg_inf(*l);
+            }
+            let lse = resample::log_sum_exp(&p.logw);
+            log_evidence += lse;
+            p.logw.iter_mut().for_each(|lw| *lw -= lse);
+            phi += delta;
+            self.state.counters.temper_stages += 1;
+            let ess = resample::normalised_weights(&p.logw, &mut self.weights).unwrap_or(0.0);
+            if ess < target_ess || phi < 1.0 {
+                self.resample();
+                resampled = true;
+                self.mcmc_moves(phi);
+            }
+            if phi >= 1.0 {
+                break;
+            }
+        }
+        for (past, cur) in self.state.ll_past.iter_mut().zip(&self.state.pending) {
+            *past += nan_to_neg_inf(*cur);
+        }
+        self.state.history.commit_pending();
+        self.fold_history();
+        (ess_first, log_evidence, resampled)
+    }
+
+    /// Random-walk Metropolis sweeps targeting prior x exp(ll_past + phi
+    /// ll_open_tick), with a proposal from the cloud's covariance.
+    fn mcmc_moves(&mut self, phi: f64) {
+        let sweeps = self.config.mcmc_moves;
+        if sweeps == 0 {
+            return;
+        }
+        let bounds = self.config.prior.bounds();
+        let n = self.state.particles.len();
+        for _ in 0..sweeps {
+            let (_, chol, active) = self.cloud_gaussian();
+            let scale = self.state.mcmc_scale;
+            let mut rngs = chunk_rngs(&mut self.state.rng, n);
+            let mut accepted = 0u64;
+            let dim = self.state.particles.dim();
+            let mut theta = vec![0.0; dim];
+            let mut z = vec![0.0; active.len()];
+            for i in 0..n {
+                let rng = &mut rngs[i / CHUNK];
+                {
+                    let cols = self.state.particles.columns();
+                    for (c, t) in theta.iter_mut().enumerate() {
+                        *t = cols[c][i];
+                    }
+                }
+                for v in z.iter_mut() {
+                    *v = StandardNormal.sample(rng);
+                }
+                let mut inside = true;
+                for (r, &c) in active.iter().enumerate() {
+                    let step: f64 = (0..=r).map(|s| chol[r][s] * z[s]).sum();
+                    theta[c] += scale * step;
+                    let (lo, hi) = bounds[c];
+                    inside &= theta[c] >= lo && theta[c] <= hi;
+                }
+                let u: f64 = rng.random();
+                if !inside {
+                    continue;
+                }
+                let pos = [theta[0], theta[1], theta[2]];
+                let la = self.state.particles.log_amp.as_ref().map(|_| theta[dim - 1]);
+                let (past, cur) = self.state.history.log_likelihood(&self.model, pos, la);
+                let old = self.state.ll_past[i] + phi * nan_to_neg_inf(self.state.pending[i]);
+                let new = past + phi * cur;
+                if new.is_finite() && u.ln() < new - old {
+                    let mut cols = self.state.particles.columns_mut();
+                    for (c, t) in theta.iter().enumerate() {
+                        cols[c][i] = *t;
+                    }
+                    self.state.ll_past[i] = past;
+                    self.state.pending[i] = cur;
+                    accepted += 1;
+                }
+            }
+            let rate = accepted as f64 / n as f64;
+            self.state.counters.mcmc_proposals += n as u64;
+            self.state.counters.mcmc_accepts += accepted;
+            // keep the acceptance rate near 0.2-0.45
+            if rate < 0.15 {
+                self.state.mcmc_scale *= 0.7;
+            } else if rate > 0.45 {
+                self.state.mcmc_scale = (self.state.mcmc_scale * 1.3).min(3.0);
+            }
+        }
+    }
+
+    /// Fold raw samples beyond the window into the Taylor summary once the
+    /// cloud is concentrated (see [`history`]).
+    fn fold_history(&mut self) {
+        let window = self.config.history_window;
+        if self.state.history.raw_len() <= window {
+            return;
+        }
+        let w = vec![1.0 / self.state.particles.len() as f64; self.state.particles.len()];
+        let pos = &self.state.particles.pos;
+        let (mean, cov) = weighted_moments([&pos[0][..], &pos[1][..], &pos[2][..]], &self.weights_or(&w));
+        let spread = (cov[0][0] + cov[1][1] + cov[2][2]).max(0.0).sqrt();
+        let mut theta0 = mean.to_vec();
+        if let Some(la) = &self.state.particles.log_amp {
+            let ww = self.weights_or(&w);
+            theta0.push(la.iter().zip(ww.iter()).map(|(a, b)| a * b).sum());
+        }
+        let folded = self.state.history.fold(&self.model, window, &theta0, spread);
+        if folded > 0 {
+            self.state.counters.folded_samples += folded as u64;
+            // the summary replaces raw terms: the cached ll_past is refreshed
+            // so that moves compare like with like
+            self.refresh_ll_past();
+        }
+    }
+
+    fn weights_or(&self, fallback: &[f64]) -> Vec<f64> {
+        let mut w = Vec::new();
+        match resample::normalised_weights(&self.state.particles.logw, &mut w) {
+            Some(_) => w,
+            None => fallback.to_vec(),
+        }
+    }
+
+    fn refresh_ll_past(&mut self) {
+        let n = self.state.particles.len();
+        let dim = self.state.particles.dim();
+        for i in 0..n {
+            let theta: Vec<f64> = self.state.particles.state(i);
+            let pos = [theta[0], theta[1], theta[2]];
+            let la = self.state.particles.log_amp.as_ref().map(|_| theta[dim - 1]);
+            let (past, _) = self.state.history.log_likelihood(&self.model, pos, la);
+            self.state.ll_past[i] = past;
+        }
+    }
+
+    fn estimate(
+        &mut self,
+        ess: f64,
+        samples: u32,
+        status: FilterStatus,
+        log_evidence: f64,
+        resampled: bool,
+    ) -> Estimate {
+        let p = &self.state.particles;
+        if resample::normalised_weights(&p.logw, &mut self.weights).is_none() {
+            self.weights = vec![1.0 / p.len() as f64; p.len()];
+        }
+        let w = &self.weights;
+        let (mean, cov) = weighted_moments([&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]], w);
+        let (velocity_mps, velocity_cov) = match &p.vel {
+            Some(v) => {
+                let (m, c) = weighted_moments([&v[0][..], &v[1][..], &v[2][..]], w);
+                (Some(m), Some(c))
+            }
+            None => (None, None),
+        };
+        let amplitude = p.log_amp.as_ref().map(|la| {
+            let ([m], [[v]]) = weighted_moments([&la.iter().map(|x| x.exp()).collect::<Vec<_>>()[..]], w);
+            [m, v.max(0.0).sqrt()]
+        });
+        let status = if status == FilterStatus::Ok && ess < 2.0 {
+            FilterStatus::Collapsed
+        } else {
+            status
+        };
+        Estimate {
+            step: self.state.step,
+            t_s: self.state.t_s,
+            mean_m: mean,
+            cov_m2: cov,
+            velocity_mps,
+            velocity_cov,
+            amplitude,
+            ess: if ess.is_finite() { ess } else { 0.0 },
+            particles: p.len(),
+            samples,
+            status,
+            log_evidence,
+            resampled,
+        }
+    }
+
+    /// One whole tick: advance, assimilate every sample, end the tick.
+    pub fn step(&mut self, t_s: f64, samples: &[L::Obs]) -> Estimate {
+        self.advance_to(t_s);
+        for s in samples {
+            self.assimilate(s);
+        }
+        self.end_tick()
+    }
+}
+
+#[inline]
+fn nan_to_neg_inf(x: f64) -> f64 {
+    if x.is_nan() {
+        f64::NEG_INFINITY
+    } else {
+        x
+    }
+}
+
+/// Cholesky factor of `cov` (lower, row-major), with a floor on the
+/// diagonal (1e-6 of the prior width, squared) so a collapsed cloud still
+/// gets a proposal, and a growing ridge if round-off leaves it indefinite.
+fn cholesky_jittered(cov: &[Vec<f64>], bounds: &[(f64, f64)], active: &[usize]) -> Vec<Vec<f64>> {
+    let k = cov.len();
+    let mut c = nalgebra::DMatrix::from_fn(k, k, |r, s| cov[r][s]);
+    for r in 0..k {
+        let (lo, hi) = bounds[active[r]];
+        let floor = (1e-6 * (hi - lo)).powi(2);
+        if c[(r, r)].is_nan() || c[(r, r)] < floor {
+            c[(r, r)] = floor;
+        }
+    }
+    for attempt in 0..8 {
+        if let Some(ch) = c.clone().cholesky() {
+            let l = ch.l();
+            return (0..k).map(|r| (0..k).map(|s| l[(r, s)]).collect()).collect();
+        }
+        for r in 0..k {
+            c[(r, r)] *= 1.0 + 1e-9 * 10f64.powi(attempt);
+        }
+    }
+    // last resort: the diagonal alone
+    (0..k)
+        .map(|r| {
+            (0..k)
+                .map(|s| if r == s { c[(r, r)].max(0.0).sqrt() } else { 0.0 })
+                .collect()
+        })
+        .collect()
+}

@@ -1,0 +1,78 @@
+//! Particles as a struct of arrays: one `Vec<f64>` per state component, so
+//! the per-particle loops stream through memory and vectorise.
+
+use serde::{Deserialize, Serialize};
+
+/// The particle cloud. Optional components are `None` when the model does
+/// not carry them (a static emitter has no velocity): memory stays at the
+/// few columns that are used.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Particles {
+    /// Emitter position, m: x, y, z columns.
+    pub pos: [Vec<f64>; 3],
+    /// Emitter velocity, m/s (constant-velocity motion only).
+    pub vel: Option<[Vec<f64>; 3]>,
+    /// ln |s| (when the emitter strength is estimated).
+    pub log_amp: Option<Vec<f64>>,
+    /// Log-weights, normalised (log-sum-exp = 0) after each tick.
+    pub logw: Vec<f64>,
+}
+
+impl Particles {
+    pub fn len(&self) -> usize {
+        self.logw.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.logw.is_empty()
+    }
+
+    /// Every state column, in a fixed order: x, y, z, [vx, vy, vz], [ln|s|].
+    pub fn columns(&self) -> Vec<&Vec<f64>> {
+        let mut c: Vec<&Vec<f64>> = self.pos.iter().collect();
+        if let Some(v) = &self.vel {
+            c.extend(v.iter());
+        }
+        if let Some(a) = &self.log_amp {
+            c.push(a);
+        }
+        c
+    }
+
+    pub fn columns_mut(&mut self) -> Vec<&mut Vec<f64>> {
+        let mut c: Vec<&mut Vec<f64>> = self.pos.iter_mut().collect();
+        if let Some(v) = &mut self.vel {
+            c.extend(v.iter_mut());
+        }
+        if let Some(a) = &mut self.log_amp {
+            c.push(a);
+        }
+        c
+    }
+
+    /// State dimension (number of columns).
+    pub fn dim(&self) -> usize {
+        3 + if self.vel.is_some() { 3 } else { 0 } + usize::from(self.log_amp.is_some())
+    }
+
+    /// The state of particle i as a vector in column order.
+    pub fn state(&self, i: usize) -> Vec<f64> {
+        self.columns().iter().map(|c| c[i]).collect()
+    }
+
+    /// Replace every column by its values at `ancestors` and reset the
+    /// weights to uniform. `scratch` is reused between calls (one column of
+    /// extra memory, not a second cloud).
+    pub fn gather(&mut self, ancestors: &[u32], scratch: &mut Vec<f64>) {
+        scratch.resize(ancestors.len(), 0.0);
+        for col in self.columns_mut() {
+            for (s, &a) in scratch.iter_mut().zip(ancestors) {
+                *s = col[a as usize];
+            }
+            std::mem::swap(col, scratch);
+        }
+        let uniform = -(ancestors.len() as f64).ln();
+        self.logw.clear();
+        self.logw.resize(ancestors.len(), uniform);
+    }
+}

@@ -1,0 +1,240 @@
+//! Weights in log space and the four O(N) resampling schemes.
+//!
+//! All schemes take normalised weights and write N ancestor indices in
+//! non-decreasing order. The cumulative sum is never trusted to reach 1:
+//! the walk stops at the last index whatever round-off left in the sum
+//! (the filterpy bug, its PR #186).
+
+use rand::Rng;
+use rand_distr::{Distribution, Exp1};
+
+use crate::scenario::ResamplingKind;
+
+/// log(sum(exp(v))), robust to -inf entries; `-inf` when every entry is
+/// -inf or the slice is empty, NaN never (NaN entries are ignored).
+pub fn log_sum_exp(v: &[f64]) -> f64 {
+    let max = v
+        .iter()
+        .copied()
+        .filter(|x| !x.is_nan())
+        .fold(f64::NEG_INFINITY, f64::max);
+    if max == f64::NEG_INFINITY || max.is_nan() {
+        return f64::NEG_INFINITY;
+    }
+    if max == f64::INFINITY {
+        return f64::INFINITY;
+    }
+    let s: f64 = v.iter().filter(|x| !x.is_nan()).map(|x| (x - max).exp()).sum();
+    max + s.ln()
+}
+
+/// Normalised linear weights from log-weights into `w`; returns the
+/// effective sample size 1 / sum(w^2). NaN log-weights count as zero
+/// weight. Returns `None` when no weight is finite.
+pub fn normalised_weights(logw: &[f64], w: &mut Vec<f64>) -> Option<f64> {
+    let lse = log_sum_exp(logw);
+    if !lse.is_finite() {
+        return None;
+    }
+    w.clear();
+    w.extend(logw.iter().map(|l| if l.is_nan() { 0.0 } else { (l - lse).exp() }));
+    let s2: f64 = w.iter().map(|x| x * x).sum();
+    Some(1.0 / s2)
+}
+
+/// Effective sample size of log-weights (0 when degenerate).
+pub fn ess_of_log_weights(logw: &[f64]) -> f64 {
+    let lse = log_sum_exp(logw);
+    if !lse.is_finite() {
+        return 0.0;
+    }
+    let s2: f64 = logw
+        .iter()
+        .filter(|l| !l.is_nan())
+        .map(|l| (2.0 * (l - lse)).exp())
+        .sum();
+    1.0 / s2
+}
+
+/// Walk the cumulative weights once, assigning each sorted point u in
+/// [0, 1) the first index whose cumulative weight exceeds it. O(N + M).
+fn walk(w: &[f64], sorted_points: impl Iterator<Item = f64>, out: &mut Vec<u32>) {
+    let last = w.len() - 1;
+    let mut i = 0usize;
+    let mut cum = w[0];
+    for u in sorted_points {
+        while u >= cum && i < last {
+            i += 1;
+            cum += w[i];
+        }
+        out.push(i as u32);
+    }
+}
+
+/// Draw `n` ancestor indices from normalised weights `w` with `kind`.
+///
+/// # Panics
+/// If `w` is empty.
+pub fn resample<R: Rng + ?Sized>(kind: ResamplingKind, w: &[f64], n: usize, rng: &mut R, out: &mut Vec<u32>) {
+    assert!(!w.is_empty(), "resampling needs at least one weight");
+    out.clear();
+    out.reserve(n);
+    let nf = n as f64;
+    match kind {
+        ResamplingKind::Systematic => {
+            let u0: f64 = rng.random::<f64>() / nf;
+            walk(w, (0..n).map(|k| u0 + k as f64 / nf), out);
+        }
+        ResamplingKind::Stratified => {
+            let pts: Vec<f64> = (0..n).map(|k| (k as f64 + rng.random::<f64>()) / nf).collect();
+            walk(w, pts.into_iter(), out);
+        }
+        ResamplingKind::Multinomial => multinomial(w, n, rng, out),
+        ResamplingKind::Residual => {
+            let mut residual = Vec::with_capacity(w.len());
+            for (i, &wi) in w.iter().enumerate() {
+                let copies = (wi * nf).floor();
+                for _ in 0..copies as usize {
+                    out.push(i as u32);
+                }
+                residual.push(wi * nf - copies);
+            }
+            let rest = n - out.len().min(n);
+            out.truncate(n);
+            if rest > 0 {
+                let total: f64 = residual.iter().sum();
+                if total > 0.0 {
+                    residual.iter_mut().for_each(|r| *r /= total);
+                    let mut extra = Vec::with_capacity(rest);
+                    multinomial(&residual, rest, rng, &mut extra);
+                    out.extend(extra);
+                } else {
+                    let mut extra = Vec::with_capacity(rest);
+                    multinomial(w, rest, rng, &mut extra);
+                    out.extend(extra);
+                }
+                out.sort_unstable();
+            }
+        }
+    }
+}
+
+/// N independent draws in O(N): sorted uniforms from normalised
+/// exponential spacings, then one walk.
+fn multinomial<R: Rng + ?Sized>(w: &[f64], n: usize, rng: &mut R, out: &mut Vec<u32>) {
+    let mut spacings: Vec<f64> = (0..=n).map(|_| Exp1.sample(rng)).collect();
+    let total: f64 = spacings.iter().sum();
+    let mut acc = 0.0;
+    for s in spacings.iter_mut().take(n) {
+        acc += *s;
+        *s = acc / total;
+    }
+    spacings.truncate(n);
+    walk(w, spacings.into_iter(), out);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use rand::SeedableRng;
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    const KINDS: [ResamplingKind; 4] = [
+        ResamplingKind::Multinomial,
+        ResamplingKind::Systematic,
+        ResamplingKind::Stratified,
+        ResamplingKind::Residual,
+    ];
+
+    #[test]
+    fn lse_is_stable_and_never_nan() {
+        approx::assert_relative_eq!(log_sum_exp(&[1000.0, 1000.0]), 1000.0 + 2f64.ln());
+        assert_eq!(log_sum_exp(&[f64::NEG_INFINITY; 3]), f64::NEG_INFINITY);
+        assert_eq!(log_sum_exp(&[]), f64::NEG_INFINITY);
+        approx::assert_relative_eq!(log_sum_exp(&[f64::NAN, 0.0]), 0.0);
+    }
+
+    #[test]
+    fn round_off_in_the_last_cumulative_weight_is_harmless() {
+        // weights whose float sum is below 1: the walk must not run off the end
+        let w = vec![0.1; 10];
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        let mut out = Vec::new();
+        for kind in KINDS {
+            for _ in 0..200 {
+                resample(kind, &w, 10, &mut rng, &mut out);
+                assert!(out.iter().all(|&i| i < 10));
+            }
+        }
+        // a single non-zero weight at the end
+        let mut w = vec![0.0; 5];
+        w[4] = 1.0 - 1e-16;
+        resample(ResamplingKind::Systematic, &w, 5, &mut rng, &mut out);
+        assert_eq!(out, vec![4; 5]);
+    }
+
+    proptest! {
+        #[test]
+        fn weights_normalise(logw in prop::collection::vec(-700.0f64..700.0, 1..200)) {
+            let mut w = Vec::new();
+            let ess = normalised_weights(&logw, &mut w).unwrap();
+            let s: f64 = w.iter().sum();
+            prop_assert!((s - 1.0).abs() < 1e-12);
+            prop_assert!(ess >= 1.0 - 1e-9 && ess <= logw.len() as f64 + 1e-9);
+        }
+
+        #[test]
+        fn resampling_keeps_n_and_indices_valid(
+            raw in prop::collection::vec(0.0f64..1.0, 1..100),
+            n in 1usize..300,
+            seed in any::<u64>(),
+        ) {
+            let total: f64 = raw.iter().sum();
+            prop_assume!(total > 1e-9);
+            let w: Vec<f64> = raw.iter().map(|x| x / total).collect();
+            let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+            let mut out = Vec::new();
+            for kind in KINDS {
+                resample(kind, &w, n, &mut rng, &mut out);
+                prop_assert_eq!(out.len(), n);
+                prop_assert!(out.iter().all(|&i| (i as usize) < w.len()));
+                prop_assert!(out.iter().all(|&i| w[i as usize] > 0.0), "{:?} picked a zero weight", kind);
+            }
+        }
+    }
+
+    /// Unbiasedness: the mean number of copies of each particle over many
+    /// resamplings equals N w_i, within 5 standard errors.
+    #[test]
+    fn resampling_is_unbiased() {
+        let w = [0.05, 0.3, 0.01, 0.14, 0.5];
+        let n = 50;
+        let reps = 4000;
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(11);
+        let mut out = Vec::new();
+        for kind in KINDS {
+            let mut counts = [0.0f64; 5];
+            let mut sq = [0.0f64; 5];
+            for _ in 0..reps {
+                resample(kind, &w, n, &mut rng, &mut out);
+                let mut c = [0.0f64; 5];
+                out.iter().for_each(|&i| c[i as usize] += 1.0);
+                for k in 0..5 {
+                    counts[k] += c[k];
+                    sq[k] += c[k] * c[k];
+                }
+            }
+            for k in 0..5 {
+                let mean = counts[k] / reps as f64;
+                let var = (sq[k] / reps as f64 - mean * mean).max(1e-4);
+                let se = (var / reps as f64).sqrt();
+                let want = n as f64 * w[k];
+                assert!(
+                    (mean - want).abs() < 5.0 * se + 1e-9,
+                    "{kind:?} index {k}: {mean} vs {want} (se {se})"
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,26 @@
+//! emloc: find a still (or moving) radio emitter from the complex samples
+//! that moving receivers record, with a particle filter, offline or as a
+//! streaming service over zenoh.
+//!
+//! The crate follows the paper (`../shared/paper.md`); data flow one way:
+//!
+//! | module | what it holds | paper |
+//! |---|---|---|
+//! | [`scenario`] | the TOML schema, validation, one-line errors | Tables 1-2, Sect. 5.1 |
+//! | [`propagation`] | emitter, receiver tracks, the received sample | Eq. 1-5 |
+//! | [`measurement`] | the measurement model and its log-likelihoods | Eq. 7-8 |
+//! | [`motion`] | still, random walk, constant velocity | Eq. 6 |
+//! | [`filter`] | particles (struct of arrays), resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
+//! | [`twin`] | the identical-twin experiment and its scores | Sect. 5, Eq. 9 |
+//!
+//! The filter is a pure function of its inputs: no I/O, no clock, an
+//! injected seeded RNG, and a state that serialises whole.
+
+#![allow(clippy::needless_range_loop)] // numeric code indexes several arrays at once
+
+pub mod filter;
+pub mod measurement;
+pub mod motion;
+pub mod propagation;
+pub mod scenario;
+pub mod twin;

@@ -1,0 +1,131 @@
+//! Motion models of the emitter: still, the paper's random walk (Eq. 6)
+//! and a nearly-constant-velocity model for a moving emitter.
+
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::filter::particles::Particles;
+use crate::scenario::{MotionKind, Scenario};
+
+/// A motion model moves every particle from t to t + dt. The filter is
+/// generic over it.
+pub trait MotionModel: Sync {
+    /// Whether particles carry a velocity.
+    fn has_velocity(&self) -> bool;
+    /// Whether the state does not change with time (old data stays exact).
+    fn is_static(&self) -> bool;
+    /// Propagate every particle by `dt_s` (> 0).
+    fn predict<R: Rng + ?Sized>(&self, p: &mut Particles, dt_s: f64, rng: &mut R);
+}
+
+/// The three motion models of `filter.motion`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Motion {
+    Static,
+    /// Eq. 6: s_k = s_{k-1} + nu, nu ~ N(0, diag(sigma^2)), per step
+    /// (the paper's sigma is per step of dt; it is not scaled with dt).
+    RandomWalk {
+        sigma_m: [f64; 3],
+    },
+    /// Position and velocity; white acceleration with spectral sigma q
+    /// (m/s^2) per axis: the discrete NCV model.
+    ConstantVelocity {
+        q_mps2: [f64; 3],
+    },
+}
+
+impl Motion {
+    pub fn from_scenario(s: &Scenario) -> Self {
+        match s.motion() {
+            MotionKind::Static => Motion::Static,
+            MotionKind::RandomWalk => Motion::RandomWalk {
+                sigma_m: s.filter.process_noise_m,
+            },
+            MotionKind::ConstantVelocity => Motion::ConstantVelocity {
+                q_mps2: s.filter.process_noise_mps2,
+            },
+        }
+    }
+}
+
+impl MotionModel for Motion {
+    fn has_velocity(&self) -> bool {
+        matches!(self, Motion::ConstantVelocity { .. })
+    }
+
+    fn is_static(&self) -> bool {
+        matches!(self, Motion::Static)
+    }
+
+    fn predict<R: Rng + ?Sized>(&self, p: &mut Particles, dt_s: f64, rng: &mut R) {
+        match *self {
+            Motion::Static => {}
+            Motion::RandomWalk { sigma_m } => {
+                for (col, &s) in p.pos.iter_mut().zip(&sigma_m) {
+                    if s > 0.0 {
+                        for x in col.iter_mut() {
+                            let n: f64 = StandardNormal.sample(rng);
+                            *x += s * n;
+                        }
+                    }
+                }
+            }
+            Motion::ConstantVelocity { q_mps2 } => {
+                let vel = p.vel.as_mut().expect("constant-velocity particles carry a velocity");
+                for a in 0..3 {
+                    let q = q_mps2[a];
+                    // Q = q^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]]; Cholesky factor L.
+                    let l11 = q * (dt_s.powi(3) / 3.0).sqrt();
+                    let l21 = if q > 0.0 { q * q * dt_s.powi(2) / 2.0 / l11 } else { 0.0 };
+                    let l22 = (q * q * dt_s - l21 * l21).max(0.0).sqrt();
+                    let (pc, vc) = (&mut p.pos[a], &mut vel[a]);
+                    for (x, v) in pc.iter_mut().zip(vc.iter_mut()) {
+                        *x += *v * dt_s;
+                        if q > 0.0 {
+                            let n1: f64 = StandardNormal.sample(rng);
+                            let n2: f64 = StandardNormal.sample(rng);
+                            *x += l11 * n1;
+                            *v += l21 * n1 + l22 * n2;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    #[test]
+    fn ncv_noise_has_the_model_covariance() {
+        let n = 200_000;
+        let mut p = Particles {
+            pos: [vec![0.0; n], vec![0.0; n], vec![0.0; n]],
+            vel: Some([vec![1.0; n], vec![0.0; n], vec![0.0; n]]),
+            log_amp: None,
+            logw: vec![0.0; n],
+        };
+        let m = Motion::ConstantVelocity {
+            q_mps2: [2.0, 0.0, 0.0],
+        };
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+        m.predict(&mut p, 3.0, &mut rng);
+        let x = &p.pos[0];
+        let v = &p.vel.as_ref().unwrap()[0];
+        let mx = x.iter().sum::<f64>() / n as f64;
+        let mv = v.iter().sum::<f64>() / n as f64;
+        let vxx = x.iter().map(|a| (a - mx).powi(2)).sum::<f64>() / n as f64;
+        let vvv = v.iter().map(|a| (a - mv).powi(2)).sum::<f64>() / n as f64;
+        let cxv = x.iter().zip(v).map(|(a, b)| (a - mx) * (b - mv)).sum::<f64>() / n as f64;
+        approx::assert_relative_eq!(mx, 3.0, epsilon = 0.05);
+        approx::assert_relative_eq!(vxx, 4.0 * 27.0 / 3.0, max_relative = 0.02);
+        approx::assert_relative_eq!(vvv, 4.0 * 3.0, max_relative = 0.02);
+        approx::assert_relative_eq!(cxv, 4.0 * 9.0 / 2.0, max_relative = 0.02);
+        assert!(p.pos[1].iter().all(|&y| y == 0.0));
+    }
+}

@@ -1,0 +1,295 @@
+//! The identical-twin experiment of Sect. 5: simulate the truth, add the
+//! noise of Sect. 5.1, run the filter, score it with Eq. 9.
+//!
+//! Seeds: run r uses `seed + r`. The data of receiver `id` come from their
+//! own stream, [`noise_seed`]`(seed + r, id)`, so a receiver process that
+//! knows only its id and the seed publishes exactly the samples the twin
+//! uses; the filter draws from [`filter_seed`]`(seed + r)`, a separate stream,
+//! so two filters can be compared on the same data.
+
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::filter::{Estimate, Filter, FilterConfig, FilterStatus};
+use crate::measurement::{EmitterModel, Observation};
+use crate::motion::Motion;
+use crate::propagation::Truth;
+use crate::scenario::Scenario;
+
+/// The filter the scenario describes.
+pub type EmitterFilter = Filter<Motion, EmitterModel, Xoshiro256PlusPlus>;
+
+/// FNV-1a, a stable hash of a receiver id for its noise stream.
+fn fnv1a(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// Seed of receiver `id`'s noise in the run seeded `run_seed`.
+pub fn noise_seed(run_seed: u64, receiver_id: &str) -> u64 {
+    run_seed ^ fnv1a(receiver_id)
+}
+
+/// Seed of the filter's RNG in the run seeded `run_seed`.
+pub fn filter_seed(run_seed: u64) -> u64 {
+    run_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x5EED_F117_E200_0000
+}
+
+/// Build the scenario's filter with its own seeded RNG.
+pub fn build_filter(s: &Scenario, run_seed: u64) -> EmitterFilter {
+    Filter::new(
+        FilterConfig::from_scenario(s),
+        Motion::from_scenario(s),
+        EmitterModel::from_scenario(s),
+        Xoshiro256PlusPlus::seed_from_u64(filter_seed(run_seed)),
+    )
+}
+
+/// One simulated receiver: its track, its noise stream, its sequence.
+#[derive(Debug, Clone)]
+pub struct SimulatedReceiver {
+    index: usize,
+    truth: Truth,
+    relative_sigma: f64,
+    rng: Xoshiro256PlusPlus,
+}
+
+impl SimulatedReceiver {
+    /// Receiver `index` of scenario `s` in the run seeded `run_seed`.
+    pub fn new(s: &Scenario, index: usize, run_seed: u64) -> Self {
+        let truth = Truth::from_scenario(s);
+        let id = &truth.receivers[index].id;
+        let rng = Xoshiro256PlusPlus::seed_from_u64(noise_seed(run_seed, id));
+        Self {
+            index,
+            truth,
+            relative_sigma: s.noise.relative_sigma,
+            rng,
+        }
+    }
+
+    pub fn id(&self) -> &str {
+        &self.truth.receivers[self.index].id
+    }
+
+    /// The noisy sample of step k (t = k dt): Eq. 5 plus complex Gaussian
+    /// noise with sigma = relative_sigma x true amplitude per component.
+    /// Steps must be drawn in order 1, 2, ... (one noise stream).
+    pub fn sample(&mut self, k: u32) -> Observation {
+        let t = self.truth.time_of_step(k);
+        let (rx, r) = self.truth.received(self.index, t);
+        let sigma = self.relative_sigma * r.amplitude;
+        let n = Normal::new(0.0, sigma).expect("sigma is finite and positive");
+        let (nr, ni) = (n.sample(&mut self.rng), n.sample(&mut self.rng));
+        let mut value = r.complex();
+        value.re += nr;
+        value.im += ni;
+        Observation {
+            receiver: self.id().to_string(),
+            seq: u64::from(k),
+            t_s: t,
+            rx,
+            value,
+        }
+    }
+}
+
+/// Every receiver's data for every step of one run: `data[k-1][i]`.
+pub fn simulate(s: &Scenario, run_seed: u64) -> Vec<Vec<Observation>> {
+    let mut rxs: Vec<SimulatedReceiver> = (0..s.receivers.len())
+        .map(|i| SimulatedReceiver::new(s, i, run_seed))
+        .collect();
+    (1..=s.steps)
+        .map(|k| rxs.iter_mut().map(|r| r.sample(k)).collect())
+        .collect()
+}
+
+/// Scores of one run (Eq. 9 and more).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunResult {
+    pub seed: u64,
+    pub rmse_x_m: f64,
+    pub rmse_y_m: f64,
+    pub rmse_x_m_last50: f64,
+    pub rmse_y_m_last50: f64,
+    pub final_error_x_m: f64,
+    pub final_error_y_m: f64,
+    /// For a moving emitter: velocity RMSE over steps, m/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rmse_velocity_mps: Option<f64>,
+    pub ess_mean: f64,
+    pub collapsed_steps: u32,
+    pub degenerate_steps: u32,
+    /// Per-step errors (x, y), m.
+    #[serde(skip)]
+    pub errors: Vec<[f64; 2]>,
+    #[serde(skip)]
+    pub estimates: Vec<Estimate>,
+}
+
+/// Eq. 9 over a slice of errors.
+pub fn rmse(e: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = e.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        (s / n as f64).sqrt()
+    }
+}
+
+/// Score a sequence of estimates against the truth of scenario `s`.
+pub fn score(s: &Scenario, seed: u64, estimates: Vec<Estimate>) -> RunResult {
+    let truth = Truth::from_scenario(s);
+    let errors: Vec<[f64; 2]> = estimates
+        .iter()
+        .map(|e| {
+            let g = truth.emitter.position_at(e.t_s);
+            [e.mean_m[0] - g[0], e.mean_m[1] - g[1]]
+        })
+        .collect();
+    let n = errors.len();
+    let half = n / 2;
+    let vel_err = estimates
+        .iter()
+        .filter_map(|e| e.velocity_mps)
+        .map(|v| {
+            let t = truth.emitter.velocity_mps;
+            ((v[0] - t[0]).powi(2) + (v[1] - t[1]).powi(2)).sqrt()
+        })
+        .collect::<Vec<_>>();
+    let last = errors.last().copied().unwrap_or([0.0, 0.0]);
+    RunResult {
+        seed,
+        rmse_x_m: rmse(errors.iter().map(|e| e[0])),
+        rmse_y_m: rmse(errors.iter().map(|e| e[1])),
+        rmse_x_m_last50: rmse(errors[half..].iter().map(|e| e[0])),
+        rmse_y_m_last50: rmse(errors[half..].iter().map(|e| e[1])),
+        final_error_x_m: last[0],
+        final_error_y_m: last[1],
+        rmse_velocity_mps: (!vel_err.is_empty()).then(|| rmse(vel_err.into_iter())),
+        ess_mean: estimates.iter().map(|e| e.ess).sum::<f64>() / n.max(1) as f64,
+        collapsed_steps: estimates.iter().filter(|e| e.status == FilterStatus::Collapsed).count() as u32,
+        degenerate_steps: estimates
+            .iter()
+            .filter(|e| e.status == FilterStatus::Degenerate)
+            .count() as u32,
+        errors,
+        estimates,
+    }
+}
+
+/// Run the filter of `s` on the data of run seed `run_seed`.
+pub fn run_once(s: &Scenario, run_seed: u64) -> RunResult {
+    let data = simulate(s, run_seed);
+    run_on_data(s, run_seed, &data)
+}
+
+/// Run the filter of `s` on given data.
+pub fn run_on_data(s: &Scenario, run_seed: u64, data: &[Vec<Observation>]) -> RunResult {
+    let mut filter = build_filter(s, run_seed);
+    let estimates: Vec<Estimate> = data
+        .iter()
+        .enumerate()
+        .map(|(k, obs)| filter.step(s.dt_s * (k + 1) as f64, obs))
+        .collect();
+    score(s, run_seed, estimates)
+}
+
+/// The summary over runs, as `emloc twin --json` prints it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TwinReport {
+    pub scenario: String,
+    pub method: String,
+    pub motion: String,
+    pub likelihood: String,
+    pub particles: usize,
+    pub steps: u32,
+    pub runs: usize,
+    /// Eq. 9 over all steps, mean over runs.
+    pub rmse_x_m: f64,
+    pub rmse_y_m: f64,
+    pub rmse_x_m_std: f64,
+    pub rmse_y_m_std: f64,
+    /// Eq. 9 over the second half of the steps (51-100), mean over runs.
+    pub rmse_x_m_last50: f64,
+    pub rmse_y_m_last50: f64,
+    /// RMS over runs of the error at the last step.
+    pub final_error_x_m: f64,
+    pub final_error_y_m: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rmse_velocity_mps: Option<f64>,
+    pub ess_mean: f64,
+    pub collapsed_steps_mean: f64,
+    pub seconds: f64,
+    pub per_run: Vec<RunResult>,
+}
+
+/// The name a value has in scenario files (`"resample_move"`).
+pub fn serde_name<T: Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(s)) => s,
+        other => format!("{other:?}"),
+    }
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (m, var.sqrt())
+}
+
+/// Run `runs` seeds (in parallel over runs) and summarise. `progress` is
+/// called after each run with the number done.
+pub fn run_twin(s: &Scenario, runs: usize, progress: &(dyn Fn(usize) + Sync)) -> TwinReport {
+    let start = std::time::Instant::now();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let per_run: Vec<RunResult> = (0..runs as u64)
+        .into_par_iter()
+        .map(|r| {
+            let res = run_once(s, s.seed.wrapping_add(r));
+            progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
+            res
+        })
+        .collect();
+    summarise(s, per_run, start.elapsed().as_secs_f64())
+}
+
+/// Summarise per-run results.
+pub fn summarise(s: &Scenario, per_run: Vec<RunResult>, seconds: f64) -> TwinReport {
+    let col = |f: fn(&RunResult) -> f64| per_run.iter().map(f).collect::<Vec<f64>>();
+    let (rx, rxs) = mean_std(&col(|r| r.rmse_x_m));
+    let (ry, rys) = mean_std(&col(|r| r.rmse_y_m));
+    let rms = |v: Vec<f64>| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    let vel: Vec<f64> = per_run.iter().filter_map(|r| r.rmse_velocity_mps).collect();
+    TwinReport {
+        scenario: s.name.clone(),
+        method: serde_name(&s.method()),
+        motion: serde_name(&s.motion()),
+        likelihood: serde_name(&s.filter.likelihood),
+        particles: s.filter.particles,
+        steps: s.steps,
+        runs: per_run.len(),
+        rmse_x_m: rx,
+        rmse_y_m: ry,
+        rmse_x_m_std: rxs,
+        rmse_y_m_std: rys,
+        rmse_x_m_last50: mean_std(&col(|r| r.rmse_x_m_last50)).0,
+        rmse_y_m_last50: mean_std(&col(|r| r.rmse_y_m_last50)).0,
+        final_error_x_m: rms(col(|r| r.final_error_x_m)),
+        final_error_y_m: rms(col(|r| r.final_error_y_m)),
+        rmse_velocity_mps: (!vel.is_empty()).then(|| mean_std(&vel).0),
+        ess_mean: mean_std(&col(|r| r.ess_mean)).0,
+        collapsed_steps_mean: mean_std(&col(|r| f64::from(r.collapsed_steps))).0,
+        seconds,
+        per_run,
+    }
+}

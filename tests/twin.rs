@@ -1,0 +1,196 @@
+//! The identical-twin experiment end to end: reduced runs whose errors a
+//! broken filter would miss, determinism, and the CLI's handling of bad
+//! scenario files.
+
+use std::process::Command;
+
+use emloc::filter::FilterStatus;
+use emloc::scenario::{LikelihoodKind, MethodKind, Scenario};
+use emloc::twin;
+
+fn paper_with(method: Option<MethodKind>, particles: usize) -> Scenario {
+    let mut s = Scenario::paper();
+    s.filter.particles = particles;
+    if method != Some(MethodKind::Paper) {
+        s.filter.method = method;
+        s.filter.motion = None;
+    }
+    Scenario::from_toml_str(&s.to_toml_string(), "test").unwrap()
+}
+
+/// Algorithm 1 on the paper scenario, 5 seeds: RMSE in the band of the
+/// paper's own single run (987.76 m, 6476 m), which a filter that does not
+/// converge (tens of km) or one without the random walk would miss.
+#[test]
+fn reduced_paper_twin_lands_in_the_papers_band() {
+    let s = paper_with(Some(MethodKind::Paper), 1000);
+    let r = twin::run_twin(&s, 5, &|_| {});
+    assert!(r.rmse_x_m > 300.0 && r.rmse_x_m < 1500.0, "rmse_x {}", r.rmse_x_m);
+    assert!(r.rmse_y_m > 2500.0 && r.rmse_y_m < 9700.0, "rmse_y {}", r.rmse_y_m);
+    assert!(r
+        .per_run
+        .iter()
+        .all(|p| p.rmse_x_m.is_finite() && p.rmse_y_m.is_finite()));
+}
+
+/// The static resample-move filter beats Algorithm 1 by a wide margin.
+#[test]
+fn reduced_resample_move_twin_is_near_the_bound() {
+    let s = paper_with(None, 500);
+    assert_eq!(s.method(), MethodKind::ResampleMove);
+    let r = twin::run_twin(&s, 4, &|_| {});
+    // bound after 100 steps ~ 219 m / 1091 m; a broken method is far off
+    assert!(r.final_error_x_m < 600.0, "final x {}", r.final_error_x_m);
+    assert!(r.final_error_y_m < 3000.0, "final y {}", r.final_error_y_m);
+    assert!(r.rmse_y_m < 3000.0, "rmse y {}", r.rmse_y_m);
+}
+
+/// Eq. 8 taken literally collapses: ESS ~ 1, errors of kilometres, no NaN.
+#[test]
+fn complex_likelihood_collapses_without_nan() {
+    let mut s = paper_with(Some(MethodKind::Paper), 1000);
+    s.filter.likelihood = LikelihoodKind::Complex;
+    s.steps = 30;
+    let r = twin::run_once(&s, 7);
+    assert!(r.ess_mean < 3.0, "ess {}", r.ess_mean);
+    assert!(r.collapsed_steps > 20);
+    assert!(r.rmse_x_m.is_finite() && r.rmse_y_m.is_finite());
+    assert!(r.rmse_x_m.hypot(r.rmse_y_m) > 1500.0);
+    for e in &r.estimates {
+        assert!(e.mean_m.iter().all(|v| v.is_finite()));
+        assert!(e.cov_m2.iter().flatten().all(|v| v.is_finite()));
+    }
+}
+
+/// Same seed, same output, bit for bit; another seed, another output.
+#[test]
+fn twin_is_deterministic() {
+    for method in [Some(MethodKind::Paper), None, Some(MethodKind::LiuWest)] {
+        let mut s = paper_with(method, 300);
+        s.steps = 25;
+        let a = twin::run_once(&s, 3);
+        let b = twin::run_once(&s, 3);
+        let c = twin::run_once(&s, 4);
+        let bits = |r: &twin::RunResult| -> Vec<u64> {
+            r.estimates
+                .iter()
+                .flat_map(|e| {
+                    e.mean_m
+                        .iter()
+                        .chain(e.cov_m2.iter().flatten())
+                        .map(|v| v.to_bits())
+                        .collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        assert_eq!(bits(&a), bits(&b), "{method:?}");
+        assert_ne!(bits(&a), bits(&c), "{method:?}");
+    }
+}
+
+/// Covariance symmetric positive semi-definite at every step, every method.
+#[test]
+fn covariance_is_symmetric_psd() {
+    for method in [
+        Some(MethodKind::Paper),
+        None,
+        Some(MethodKind::LiuWest),
+        Some(MethodKind::Sir),
+    ] {
+        let mut s = paper_with(method, 300);
+        s.steps = 40;
+        let r = twin::run_once(&s, 11);
+        for e in &r.estimates {
+            let c = nalgebra::Matrix3::from_fn(|i, j| e.cov_m2[i][j]);
+            assert_eq!(c, c.transpose(), "{method:?} step {}", e.step);
+            let eig = c.symmetric_eigenvalues();
+            let scale = c.abs().max().max(1.0);
+            assert!(
+                eig.iter().all(|l| *l >= -1e-9 * scale),
+                "{method:?} step {}: {eig:?}",
+                e.step
+            );
+            assert_ne!(e.status, FilterStatus::Degenerate);
+        }
+    }
+}
+
+fn emloc() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_emloc"))
+}
+
+#[test]
+fn cli_twin_json_has_the_contract_fields() {
+    let out = emloc()
+        .args(["twin", "--runs", "2", "--particles", "200", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("exactly one JSON object");
+    for key in [
+        "runs",
+        "rmse_x_m",
+        "rmse_y_m",
+        "rmse_x_m_std",
+        "rmse_y_m_std",
+        "rmse_x_m_last50",
+        "rmse_y_m_last50",
+        "final_error_x_m",
+        "final_error_y_m",
+        "ess_mean",
+        "seconds",
+        "per_run",
+    ] {
+        assert!(v.get(key).is_some(), "missing {key}");
+    }
+    assert_eq!(v["runs"], 2);
+    assert_eq!(v["per_run"].as_array().unwrap().len(), 2);
+    assert!(v["per_run"][1]["seed"] == 2);
+}
+
+/// A bad scenario file gets one line naming the problem and a non-zero
+/// exit, never a panic.
+#[test]
+fn cli_rejects_bad_scenarios_in_one_line() {
+    let dir = std::env::temp_dir().join(format!("emloc-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let paper = emloc::scenario::PAPER_TOML;
+    let no_receivers = {
+        let cut = paper.find("[[receivers]]").unwrap();
+        let noise = paper.find("[noise]").unwrap();
+        format!("{}{}", &paper[..cut], &paper[noise..])
+    };
+    let cases = [
+        ("unknown", paper.replace("[noise]", "[noise]\nfoo = 1"), "foo"),
+        ("missing", paper.replace("dt_s = 1.0", ""), "dt_s"),
+        (
+            "negative",
+            paper.replace("particles = 1000", "particles = -3"),
+            "filter.particles",
+        ),
+        ("zero_rx", no_receivers, "receivers"),
+        (
+            "nan",
+            paper.replace("amplitude = 200.0", "amplitude = nan"),
+            "emitter.amplitude",
+        ),
+        ("syntax", "name = \"x\"\n[emitter\n".to_string(), "t.toml"),
+    ];
+    for (name, text, needle) in cases {
+        let path = dir.join(format!("{name}.toml"));
+        std::fs::write(&path, text).unwrap();
+        let out = emloc().args(["twin", "--config"]).arg(&path).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{name}: {err}");
+        assert!(!err.contains("panicked"), "{name}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{name}: {err}");
+        let needle = if needle == "t.toml" { name } else { needle };
+        assert!(err.contains(needle), "{name}: {err}");
+    }
+    let out = emloc()
+        .args(["twin", "--config", "/nonexistent/x.toml"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    std::fs::remove_dir_all(&dir).ok();
+}
