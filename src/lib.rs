@@ -12,6 +12,9 @@
 //! | [`motion`] | still, random walk, constant velocity | Eq. 6 |
 //! | [`filter`] | particles (struct of arrays), resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
 //! | [`twin`] | the identical-twin experiment and its scores | Sect. 5, Eq. 9 |
+//! | [`wire`] | sample, estimate and truth messages; bincode and JSON (docs/WIRE.md) | Eq. 5 samples, Sect. 4.3 estimates |
+//! | [`keys`] | every zenoh key expression, in one place | |
+//! | [`transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
 //!
 //! The filter is a pure function of its inputs: no I/O, no clock, an
 //! injected seeded RNG, and a state that serialises whole.
@@ -19,8 +22,11 @@
 #![allow(clippy::needless_range_loop)] // numeric code indexes several arrays at once
 
 pub mod filter;
+pub mod keys;
 pub mod measurement;
 pub mod motion;
 pub mod propagation;
 pub mod scenario;
+pub mod transport;
 pub mod twin;
+pub mod wire;

@@ -1,0 +1,174 @@
+//! Every zenoh key expression of emloc, in one place.
+//!
+//! ```text
+//! emloc/v1/<scenario>/rx/<receiver>/sample   one receiver's samples (SampleMsg)
+//! emloc/v1/<scenario>/estimate               the daemon's estimates (EstimateMsg)
+//! emloc/v1/<scenario>/truth                  simulated truth, for scoring only (TruthMsg)
+//! emloc/v1/<scenario>/health                 reserved: daemon health (issue 5)
+//! ```
+//!
+//! `v1` is the version of this key space, independent of the message
+//! version inside the payloads (`wire::WIRE_VERSION`). A scenario name and
+//! a receiver id are each one chunk (`[A-Za-z0-9_-]{1,64}`, the rule of
+//! [`crate::scenario::check_key_chunk`]), so no name can smuggle a `/`, a
+//! wildcard or a `$` into a key.
+
+use crate::scenario::check_key_chunk;
+
+/// First chunk of every key.
+pub const ROOT: &str = "emloc";
+/// Version chunk of the key space.
+pub const KEY_VERSION: &str = "v1";
+
+/// A scenario name or receiver id that cannot be a key chunk.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{what} {name:?} cannot be a key chunk: {reason}")]
+pub struct KeyError {
+    pub what: &'static str,
+    pub name: String,
+    pub reason: String,
+}
+
+fn chunk(what: &'static str, name: &str) -> Result<(), KeyError> {
+    check_key_chunk(name).map_err(|reason| KeyError {
+        what,
+        name: name.to_string(),
+        reason,
+    })
+}
+
+/// The keys of one scenario.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Topics {
+    scenario: String,
+}
+
+impl Topics {
+    /// # Errors
+    /// [`KeyError`] when `scenario` is not one key chunk.
+    pub fn new(scenario: &str) -> Result<Self, KeyError> {
+        chunk("scenario", scenario)?;
+        Ok(Self {
+            scenario: scenario.to_string(),
+        })
+    }
+
+    pub fn scenario(&self) -> &str {
+        &self.scenario
+    }
+
+    /// `emloc/v1/<scenario>/rx/<receiver>/sample`.
+    ///
+    /// # Errors
+    /// [`KeyError`] when `receiver` is not one key chunk.
+    pub fn sample(&self, receiver: &str) -> Result<String, KeyError> {
+        chunk("receiver", receiver)?;
+        Ok(format!("{ROOT}/{KEY_VERSION}/{}/rx/{receiver}/sample", self.scenario))
+    }
+
+    /// `emloc/v1/<scenario>/rx/*/sample`: every receiver of the scenario.
+    pub fn all_samples(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/rx/*/sample", self.scenario)
+    }
+
+    /// `emloc/v1/<scenario>/estimate`.
+    pub fn estimate(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/estimate", self.scenario)
+    }
+
+    /// `emloc/v1/<scenario>/truth`.
+    pub fn truth(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/truth", self.scenario)
+    }
+
+    /// `emloc/v1/<scenario>/health` (reserved for issue 5).
+    pub fn health(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/health", self.scenario)
+    }
+}
+
+/// `emloc/v1/*/estimate`: the estimates of every scenario.
+pub fn all_estimates() -> String {
+    format!("{ROOT}/{KEY_VERSION}/*/estimate")
+}
+
+/// `emloc/v1/*/truth`: the truth of every scenario.
+pub fn all_truths() -> String {
+    format!("{ROOT}/{KEY_VERSION}/*/truth")
+}
+
+/// A concrete key of the emloc key space, parsed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Topic {
+    Sample { scenario: String, receiver: String },
+    Estimate { scenario: String },
+    Truth { scenario: String },
+    Health { scenario: String },
+}
+
+/// Parse a concrete key (as received with a sample); `None` for anything
+/// outside the emloc v1 key space or with an invalid chunk.
+pub fn parse(key: &str) -> Option<Topic> {
+    let parts: Vec<&str> = key.split('/').collect();
+    let ok = |s: &str| check_key_chunk(s).is_ok();
+    match parts.as_slice() {
+        [ROOT, KEY_VERSION, s, "rx", r, "sample"] if ok(s) && ok(r) => Some(Topic::Sample {
+            scenario: (*s).to_string(),
+            receiver: (*r).to_string(),
+        }),
+        [ROOT, KEY_VERSION, s, "estimate"] if ok(s) => Some(Topic::Estimate {
+            scenario: (*s).to_string(),
+        }),
+        [ROOT, KEY_VERSION, s, "truth"] if ok(s) => Some(Topic::Truth {
+            scenario: (*s).to_string(),
+        }),
+        [ROOT, KEY_VERSION, s, "health"] if ok(s) => Some(Topic::Health {
+            scenario: (*s).to_string(),
+        }),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_have_the_documented_shape() {
+        let t = Topics::new("paper").unwrap();
+        assert_eq!(t.sample("drone1").unwrap(), "emloc/v1/paper/rx/drone1/sample");
+        assert_eq!(t.all_samples(), "emloc/v1/paper/rx/*/sample");
+        assert_eq!(t.estimate(), "emloc/v1/paper/estimate");
+        assert_eq!(t.truth(), "emloc/v1/paper/truth");
+        assert_eq!(t.health(), "emloc/v1/paper/health");
+        assert_eq!(all_estimates(), "emloc/v1/*/estimate");
+    }
+
+    #[test]
+    fn bad_chunks_are_refused() {
+        assert!(Topics::new("a/b").is_err());
+        assert!(Topics::new("*").is_err());
+        assert!(Topics::new("").is_err());
+        let t = Topics::new("paper").unwrap();
+        let e = t.sample("**").unwrap_err();
+        assert_eq!(e.what, "receiver");
+    }
+
+    #[test]
+    fn parse_inverts_the_builders() {
+        let t = Topics::new("s-1").unwrap();
+        assert_eq!(
+            parse(&t.sample("rx_9").unwrap()),
+            Some(Topic::Sample {
+                scenario: "s-1".into(),
+                receiver: "rx_9".into()
+            })
+        );
+        assert_eq!(parse(&t.estimate()), Some(Topic::Estimate { scenario: "s-1".into() }));
+        assert_eq!(parse(&t.truth()), Some(Topic::Truth { scenario: "s-1".into() }));
+        assert_eq!(parse(&t.health()), Some(Topic::Health { scenario: "s-1".into() }));
+        assert_eq!(parse("emloc/v2/s/estimate"), None);
+        assert_eq!(parse("emloc/v1/s/rx/a/b/sample"), None);
+        assert_eq!(parse("emloc/v1/s/rx/$*/sample"), None);
+    }
+}

@@ -1,0 +1,740 @@
+//! Wire messages and their two encodings. No zenoh here: bytes in, bytes
+//! out; [`crate::transport`] carries them.
+//!
+//! Three messages, each a plain serde struct whose first field is
+//! `version: u16` ([`WIRE_VERSION`]):
+//!
+//! - [`SampleMsg`]: one receiver's complex sample r_i(t) (Eq. 1/5) with the
+//!   receiver's own reported state (a drone reports its GPS track; the
+//!   daemon knows no trajectories);
+//! - [`EstimateMsg`]: the filter's estimate after a tick (Sect. 4.3: mean
+//!   and full covariance), with its health;
+//! - [`TruthMsg`]: the simulated emitter position, for scoring only.
+//!
+//! Encodings ([`Format`]): bincode 2 through serde with
+//! `config::standard().with_fixed_int_encoding()` (little-endian,
+//! fixed-width integers; strings and sequences are a u64 length then the
+//! bytes; `Option` a u8 tag; enums a u32 variant index; fixed arrays have no
+//! length), or JSON. `docs/WIRE.md` writes the byte layouts out so a client
+//! in another language can decode them.
+//!
+//! Decoding never panics: every failure is a [`WireError`]. A decoded
+//! message has the expected version and finite numbers; an encoded one too
+//! (JSON cannot carry NaN, and the daemon must never publish it).
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::filter::{Estimate, FilterStatus};
+use crate::measurement::Observation;
+use crate::propagation::ReceiverState;
+
+/// The message version this build writes and reads.
+pub const WIRE_VERSION: u16 = 1;
+
+/// Largest message the bincode decoder accepts, bytes; a length prefix
+/// beyond it fails instead of allocating.
+pub const MAX_MESSAGE_BYTES: usize = 1 << 20;
+
+/// The zenoh encoding string of bincode payloads: MIME type and schema.
+pub const BINCODE_ENCODING: &str = "application/octet-stream;emloc-v1-bincode";
+/// The zenoh encoding string of JSON payloads.
+pub const JSON_ENCODING: &str = "application/json";
+
+fn bincode_config() -> impl bincode::config::Config {
+    bincode::config::standard()
+        .with_little_endian()
+        .with_fixed_int_encoding()
+        .with_limit::<MAX_MESSAGE_BYTES>()
+}
+
+/// Why bytes are not a message, or a message cannot be sent.
+#[derive(Debug, thiserror::Error)]
+pub enum WireError {
+    #[error("unsupported wire version {got} (this build reads version {want})")]
+    Version { got: u16, want: u16 },
+    #[error("{0} bytes are too short for a message")]
+    Truncated(usize),
+    #[error("bincode: {0}")]
+    Bincode(#[from] bincode::error::DecodeError),
+    #[error("bincode: {0}")]
+    BincodeEncode(#[from] bincode::error::EncodeError),
+    #[error("{0} bytes left after the message")]
+    TrailingBytes(usize),
+    #[error("json: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("unsupported encoding {0:?} (expected {BINCODE_ENCODING:?} or {JSON_ENCODING:?})")]
+    UnknownEncoding(String),
+    #[error("field {0} is not finite")]
+    NonFinite(&'static str),
+}
+
+/// A payload encoding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Format {
+    /// bincode 2, fixed-width little-endian integers (docs/WIRE.md).
+    #[default]
+    Bincode,
+    /// One JSON object, UTF-8.
+    Json,
+}
+
+impl Format {
+    /// The zenoh encoding string to put with a payload of this format.
+    pub fn encoding(self) -> &'static str {
+        match self {
+            Format::Bincode => BINCODE_ENCODING,
+            Format::Json => JSON_ENCODING,
+        }
+    }
+
+    /// The format of a received payload from its zenoh encoding string
+    /// (`mime[;schema]`). `application/json` and `text/json` are JSON;
+    /// `application/octet-stream` without a schema or with ours, and
+    /// `zenoh/bytes`, are bincode.
+    ///
+    /// # Errors
+    /// [`WireError::UnknownEncoding`] for anything else.
+    pub fn from_encoding(encoding: &str) -> Result<Self, WireError> {
+        let (mime, schema) = match encoding.split_once(';') {
+            Some((m, s)) => (m, Some(s)),
+            None => (encoding, None),
+        };
+        match (mime, schema) {
+            ("application/json" | "text/json", _) => Ok(Format::Json),
+            ("application/octet-stream", None | Some("emloc-v1-bincode")) | ("zenoh/bytes", None) => {
+                Ok(Format::Bincode)
+            }
+            _ => Err(WireError::UnknownEncoding(encoding.to_string())),
+        }
+    }
+}
+
+impl std::str::FromStr for Format {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "bincode" => Ok(Format::Bincode),
+            "json" => Ok(Format::Json),
+            _ => Err(format!("unknown encoding {s:?} (bincode or json)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Format {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Format::Bincode => "bincode",
+            Format::Json => "json",
+        })
+    }
+}
+
+/// A wire message: versioned, with finite numbers.
+pub trait Message: Serialize + DeserializeOwned {
+    /// The message's version field.
+    fn version(&self) -> u16;
+    /// Every number finite.
+    ///
+    /// # Errors
+    /// [`WireError::NonFinite`] naming the first bad field.
+    fn check_finite(&self) -> Result<(), WireError>;
+}
+
+fn finite(name: &'static str, values: &[f64]) -> Result<(), WireError> {
+    if values.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(WireError::NonFinite(name))
+    }
+}
+
+/// Encode a message.
+///
+/// # Errors
+/// [`WireError::NonFinite`] when a number is NaN or infinite;
+/// [`WireError::Version`] when the message's version is not
+/// [`WIRE_VERSION`].
+pub fn encode<M: Message>(msg: &M, format: Format) -> Result<Vec<u8>, WireError> {
+    if msg.version() != WIRE_VERSION {
+        return Err(WireError::Version {
+            got: msg.version(),
+            want: WIRE_VERSION,
+        });
+    }
+    msg.check_finite()?;
+    match format {
+        Format::Bincode => Ok(bincode::serde::encode_to_vec(msg, bincode_config())?),
+        Format::Json => Ok(serde_json::to_vec(msg)?),
+    }
+}
+
+/// Decode a message of the expected type. The version is checked first,
+/// so a message of another version fails as such, not as garbage.
+///
+/// # Errors
+/// Any [`WireError`]; never panics, whatever the bytes.
+pub fn decode<M: Message>(bytes: &[u8], format: Format) -> Result<M, WireError> {
+    let msg: M = match format {
+        Format::Bincode => {
+            let head: [u8; 2] = bytes
+                .get(..2)
+                .and_then(|h| h.try_into().ok())
+                .ok_or(WireError::Truncated(bytes.len()))?;
+            check_version(u16::from_le_bytes(head))?;
+            let (msg, used) = bincode::serde::decode_from_slice(bytes, bincode_config())?;
+            if used != bytes.len() {
+                return Err(WireError::TrailingBytes(bytes.len() - used));
+            }
+            msg
+        }
+        Format::Json => {
+            #[derive(Deserialize)]
+            struct Head {
+                version: u16,
+            }
+            let head: Head = serde_json::from_slice(bytes)?;
+            check_version(head.version)?;
+            serde_json::from_slice(bytes)?
+        }
+    };
+    msg.check_finite()?;
+    Ok(msg)
+}
+
+fn check_version(got: u16) -> Result<(), WireError> {
+    if got == WIRE_VERSION {
+        Ok(())
+    } else {
+        Err(WireError::Version {
+            got,
+            want: WIRE_VERSION,
+        })
+    }
+}
+
+/// A complex value, real and imaginary parts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Iq {
+    pub re: f64,
+    pub im: f64,
+}
+
+/// One receiver's sample at one time: `emloc/v1/<scenario>/rx/<receiver>/sample`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SampleMsg {
+    pub version: u16,
+    pub scenario: String,
+    pub receiver: String,
+    /// Step number k (the tick); the sample is taken at t = k dt.
+    pub seq: u64,
+    /// Sample time, s.
+    pub t_s: f64,
+    /// The receiver's own position at `t_s`, m.
+    pub position_m: [f64; 3],
+    /// The receiver's own velocity at `t_s`, m/s.
+    pub velocity_mps: [f64; 3],
+    /// Receiver centre frequency f_r, Hz (Eq. 3).
+    pub center_frequency_hz: f64,
+    /// LNA magnification, dB (Eq. 3).
+    pub lna_gain_db: f64,
+    /// The complex sample r_i(t) (Eq. 5 plus noise).
+    pub value: Iq,
+}
+
+impl SampleMsg {
+    /// The message carrying `obs` of scenario `scenario`.
+    pub fn from_observation(scenario: &str, obs: &Observation) -> Self {
+        Self {
+            version: WIRE_VERSION,
+            scenario: scenario.to_string(),
+            receiver: obs.receiver.clone(),
+            seq: obs.seq,
+            t_s: obs.t_s,
+            position_m: obs.rx.position_m,
+            velocity_mps: obs.rx.velocity_mps,
+            center_frequency_hz: obs.rx.center_frequency_hz,
+            lna_gain_db: obs.rx.lna_gain_db,
+            value: Iq {
+                re: obs.value.re,
+                im: obs.value.im,
+            },
+        }
+    }
+
+    /// The observation the filter assimilates.
+    pub fn to_observation(&self) -> Observation {
+        Observation {
+            receiver: self.receiver.clone(),
+            seq: self.seq,
+            t_s: self.t_s,
+            rx: ReceiverState {
+                position_m: self.position_m,
+                velocity_mps: self.velocity_mps,
+                lna_gain_db: self.lna_gain_db,
+                center_frequency_hz: self.center_frequency_hz,
+            },
+            value: num_complex::Complex64::new(self.value.re, self.value.im),
+        }
+    }
+}
+
+impl Message for SampleMsg {
+    fn version(&self) -> u16 {
+        self.version
+    }
+    fn check_finite(&self) -> Result<(), WireError> {
+        finite("t_s", &[self.t_s])?;
+        finite("position_m", &self.position_m)?;
+        finite("velocity_mps", &self.velocity_mps)?;
+        finite("center_frequency_hz", &[self.center_frequency_hz])?;
+        finite("lna_gain_db", &[self.lna_gain_db])?;
+        finite("value", &[self.value.re, self.value.im])
+    }
+}
+
+/// The health of an estimate. The bincode form is the variant index (u32),
+/// the JSON form the snake-case name; new variants are only ever appended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EstimateStatus {
+    /// 0: a sound update with every expected receiver.
+    Ok,
+    /// 1: a sound update, but some expected receivers did not deliver this
+    /// tick (see `receivers`).
+    Degraded,
+    /// 2: the daemon considers itself lost: no usable data for a long time,
+    /// or the filter diverged (set by the health logic of issue 5).
+    Lost,
+    /// 3: the weights sat on one or two particles before resampling (ESS < 2).
+    Collapsed,
+    /// 4: no particle explained the tick's data; they were not applied and
+    /// the previous cloud stands.
+    Degenerate,
+    /// 5: no data this tick; the estimate is the motion model's prediction.
+    NoData,
+}
+
+impl EstimateStatus {
+    /// Combine the filter's view of a tick with whether every expected
+    /// receiver contributed. A filter problem outranks a missing receiver.
+    pub fn from_filter(status: FilterStatus, all_receivers: bool) -> Self {
+        match status {
+            FilterStatus::Degenerate => EstimateStatus::Degenerate,
+            FilterStatus::Collapsed => EstimateStatus::Collapsed,
+            FilterStatus::NoData => EstimateStatus::NoData,
+            FilterStatus::Ok if all_receivers => EstimateStatus::Ok,
+            FilterStatus::Ok => EstimateStatus::Degraded,
+        }
+    }
+
+    /// The filter status this corresponds to (`degraded` and `lost` are
+    /// the daemon's, not the filter's: they map to `ok`).
+    pub fn to_filter(self) -> FilterStatus {
+        match self {
+            EstimateStatus::Ok | EstimateStatus::Degraded | EstimateStatus::Lost => FilterStatus::Ok,
+            EstimateStatus::Collapsed => FilterStatus::Collapsed,
+            EstimateStatus::Degenerate => FilterStatus::Degenerate,
+            EstimateStatus::NoData => FilterStatus::NoData,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EstimateStatus::Ok => "ok",
+            EstimateStatus::Degraded => "degraded",
+            EstimateStatus::Lost => "lost",
+            EstimateStatus::Collapsed => "collapsed",
+            EstimateStatus::Degenerate => "degenerate",
+            EstimateStatus::NoData => "no_data",
+        }
+    }
+}
+
+impl std::fmt::Display for EstimateStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Mean and standard deviation of the emitter strength |s|.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AmplitudeEstimate {
+    pub mean: f64,
+    pub std: f64,
+}
+
+/// The estimate after one tick: `emloc/v1/<scenario>/estimate`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimateMsg {
+    pub version: u16,
+    pub scenario: String,
+    /// The tick: the step number k of the samples it assimilated.
+    pub seq: u64,
+    /// The filter's time, s (t = k dt).
+    pub t_s: f64,
+    /// Posterior mean position, m.
+    pub mean_m: [f64; 3],
+    /// Full 3x3 posterior covariance, m^2, row-major.
+    pub cov_m2: [[f64; 3]; 3],
+    /// Effective sample size after this tick's data, before resampling.
+    pub ess: f64,
+    /// Number of particles N_p.
+    pub particles: u64,
+    /// Samples assimilated in this tick.
+    pub samples_tick: u32,
+    /// Samples assimilated since the daemon started.
+    pub samples_total: u64,
+    /// Receivers whose samples this tick assimilated, sorted.
+    pub receivers: Vec<String>,
+    pub status: EstimateStatus,
+    /// Whether the cloud was resampled this tick.
+    pub resampled: bool,
+    /// ln p(this tick's data | past data), when finite.
+    pub log_evidence: Option<f64>,
+    /// Posterior mean velocity, m/s (constant-velocity motion only).
+    pub velocity_mps: Option<[f64; 3]>,
+    /// Velocity covariance, (m/s)^2.
+    pub velocity_cov_m2ps2: Option<[[f64; 3]; 3]>,
+    /// Emitter strength |s| when it is estimated.
+    pub amplitude: Option<AmplitudeEstimate>,
+}
+
+impl EstimateMsg {
+    /// The message for the filter's `estimate` of tick `seq`. Non-finite
+    /// log-evidence (a degenerate tick) becomes `None`.
+    pub fn from_estimate(
+        scenario: &str,
+        seq: u64,
+        estimate: &Estimate,
+        samples_total: u64,
+        receivers: Vec<String>,
+        status: EstimateStatus,
+    ) -> Self {
+        Self {
+            version: WIRE_VERSION,
+            scenario: scenario.to_string(),
+            seq,
+            t_s: estimate.t_s,
+            mean_m: estimate.mean_m,
+            cov_m2: estimate.cov_m2,
+            ess: estimate.ess,
+            particles: estimate.particles as u64,
+            samples_tick: estimate.samples,
+            samples_total,
+            receivers,
+            status,
+            resampled: estimate.resampled,
+            log_evidence: estimate.log_evidence.is_finite().then_some(estimate.log_evidence),
+            velocity_mps: estimate.velocity_mps,
+            velocity_cov_m2ps2: estimate.velocity_cov,
+            amplitude: estimate.amplitude.map(|[mean, std]| AmplitudeEstimate { mean, std }),
+        }
+    }
+
+    /// The filter estimate this message carries (`step` is the tick).
+    pub fn to_estimate(&self) -> Estimate {
+        Estimate {
+            step: self.seq,
+            t_s: self.t_s,
+            mean_m: self.mean_m,
+            cov_m2: self.cov_m2,
+            velocity_mps: self.velocity_mps,
+            velocity_cov: self.velocity_cov_m2ps2,
+            amplitude: self.amplitude.map(|a| [a.mean, a.std]),
+            ess: self.ess,
+            particles: self.particles as usize,
+            samples: self.samples_tick,
+            status: self.status.to_filter(),
+            log_evidence: self.log_evidence.unwrap_or(f64::NEG_INFINITY),
+            resampled: self.resampled,
+        }
+    }
+}
+
+impl Message for EstimateMsg {
+    fn version(&self) -> u16 {
+        self.version
+    }
+    fn check_finite(&self) -> Result<(), WireError> {
+        finite("t_s", &[self.t_s])?;
+        finite("mean_m", &self.mean_m)?;
+        finite("cov_m2", self.cov_m2.as_flattened())?;
+        finite("ess", &[self.ess])?;
+        finite("log_evidence", self.log_evidence.as_slice())?;
+        finite("velocity_mps", self.velocity_mps.as_ref().map_or(&[][..], |v| &v[..]))?;
+        finite(
+            "velocity_cov_m2ps2",
+            self.velocity_cov_m2ps2.as_ref().map_or(&[][..], |c| c.as_flattened()),
+        )?;
+        finite("amplitude", &self.amplitude.map_or(Vec::new(), |a| vec![a.mean, a.std]))
+    }
+}
+
+/// The simulated truth at one step: `emloc/v1/<scenario>/truth`. For
+/// scoring only; the daemon never subscribes to it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TruthMsg {
+    pub version: u16,
+    pub scenario: String,
+    /// Step number k.
+    pub seq: u64,
+    /// t = k dt, s.
+    pub t_s: f64,
+    /// Emitter position at `t_s`, m.
+    pub position_m: [f64; 3],
+    /// Emitter velocity, m/s.
+    pub velocity_mps: [f64; 3],
+}
+
+impl TruthMsg {
+    /// The truth of `emitter` at step `seq`, time `t_s`.
+    pub fn new(scenario: &str, seq: u64, t_s: f64, emitter: &crate::propagation::Emitter) -> Self {
+        Self {
+            version: WIRE_VERSION,
+            scenario: scenario.to_string(),
+            seq,
+            t_s,
+            position_m: emitter.position_at(t_s),
+            velocity_mps: emitter.velocity_mps,
+        }
+    }
+}
+
+impl Message for TruthMsg {
+    fn version(&self) -> u16 {
+        self.version
+    }
+    fn check_finite(&self) -> Result<(), WireError> {
+        finite("t_s", &[self.t_s])?;
+        finite("position_m", &self.position_m)?;
+        finite("velocity_mps", &self.velocity_mps)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn sample() -> SampleMsg {
+        SampleMsg {
+            version: WIRE_VERSION,
+            scenario: "paper".into(),
+            receiver: "drone1".into(),
+            seq: 7,
+            t_s: 7.0,
+            position_m: [-1.5, 2.25, 12000.0],
+            velocity_mps: [69.0, 72.4, 0.0],
+            center_frequency_hz: 315.425e6,
+            lna_gain_db: 160.0,
+            value: Iq { re: 1.0e5, im: -2.5e4 },
+        }
+    }
+
+    fn estimate() -> EstimateMsg {
+        EstimateMsg {
+            version: WIRE_VERSION,
+            scenario: "paper".into(),
+            seq: 3,
+            t_s: 3.0,
+            mean_m: [-9960.3, 123686.0, 0.0],
+            cov_m2: [[4.0, 1.0, 0.0], [1.0, 9.0, 0.0], [0.0, 0.0, 0.0]],
+            ess: 512.5,
+            particles: 1000,
+            samples_tick: 4,
+            samples_total: 12,
+            receivers: vec!["drone1".into(), "drone2".into()],
+            status: EstimateStatus::Degraded,
+            resampled: true,
+            log_evidence: Some(-12.5),
+            velocity_mps: None,
+            velocity_cov_m2ps2: None,
+            amplitude: Some(AmplitudeEstimate { mean: 200.0, std: 3.0 }),
+        }
+    }
+
+    #[test]
+    fn sample_bincode_layout_is_fixed_width_little_endian() {
+        let b = encode(&sample(), Format::Bincode).unwrap();
+        // version, then "paper" as u64 length + bytes
+        assert_eq!(&b[..2], &1u16.to_le_bytes());
+        assert_eq!(&b[2..10], &5u64.to_le_bytes());
+        assert_eq!(&b[10..15], b"paper");
+        assert_eq!(&b[15..23], &6u64.to_le_bytes());
+        assert_eq!(&b[23..29], b"drone1");
+        assert_eq!(&b[29..37], &7u64.to_le_bytes());
+        assert_eq!(&b[37..45], &7.0f64.to_le_bytes());
+        // 2 + (8+5) + (8+6) + 8 + 8 + 3*8 + 3*8 + 8 + 8 + 2*8
+        assert_eq!(b.len(), 2 + 13 + 14 + 8 + 8 + 24 + 24 + 8 + 8 + 16);
+    }
+
+    #[test]
+    fn status_is_a_u32_index_and_option_a_u8_tag() {
+        let mut e = estimate();
+        e.velocity_mps = Some([1.0, 2.0, 3.0]);
+        let b = encode(&e, Format::Bincode).unwrap();
+        let back: EstimateMsg = decode(&b, Format::Bincode).unwrap();
+        assert_eq!(back, e);
+        let json = String::from_utf8(encode(&e, Format::Json).unwrap()).unwrap();
+        assert!(json.contains("\"status\":\"degraded\""), "{json}");
+    }
+
+    #[test]
+    fn bad_bytes_are_errors_not_panics() {
+        let b = encode(&sample(), Format::Bincode).unwrap();
+        for cut in 0..b.len() {
+            assert!(decode::<SampleMsg>(&b[..cut], Format::Bincode).is_err(), "cut {cut}");
+        }
+        let mut long = b.clone();
+        long.push(0);
+        assert!(matches!(
+            decode::<SampleMsg>(&long, Format::Bincode),
+            Err(WireError::TrailingBytes(1))
+        ));
+        let mut v2 = b.clone();
+        v2[0] = 2;
+        assert!(matches!(
+            decode::<SampleMsg>(&v2, Format::Bincode),
+            Err(WireError::Version { got: 2, want: 1 })
+        ));
+        // a huge string length fails on the limit, without allocating
+        let mut huge = b.clone();
+        huge[2..10].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(decode::<SampleMsg>(&huge, Format::Bincode).is_err());
+        assert!(decode::<SampleMsg>(b"{\"version\":2}", Format::Json).is_err());
+        assert!(decode::<SampleMsg>(b"not json", Format::Json).is_err());
+    }
+
+    #[test]
+    fn non_finite_numbers_are_refused_both_ways() {
+        let mut s = sample();
+        s.value.re = f64::NAN;
+        assert!(matches!(encode(&s, Format::Json), Err(WireError::NonFinite("value"))));
+        // a NaN smuggled into bincode bytes is refused on decode
+        let good = encode(&sample(), Format::Bincode).unwrap();
+        let mut bad = good.clone();
+        let at = good.len() - 16;
+        bad[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+        assert!(matches!(
+            decode::<SampleMsg>(&bad, Format::Bincode),
+            Err(WireError::NonFinite("value"))
+        ));
+    }
+
+    #[test]
+    fn encodings_map_to_formats() {
+        assert_eq!(Format::from_encoding(BINCODE_ENCODING).unwrap(), Format::Bincode);
+        assert_eq!(
+            Format::from_encoding("application/octet-stream").unwrap(),
+            Format::Bincode
+        );
+        assert_eq!(Format::from_encoding("zenoh/bytes").unwrap(), Format::Bincode);
+        assert_eq!(Format::from_encoding(JSON_ENCODING).unwrap(), Format::Json);
+        assert_eq!(Format::from_encoding("text/json;x").unwrap(), Format::Json);
+        assert!(Format::from_encoding("application/cbor").is_err());
+        assert!(Format::from_encoding("application/octet-stream;other").is_err());
+    }
+
+    #[test]
+    fn observation_and_estimate_convert_both_ways() {
+        let s = sample();
+        assert_eq!(SampleMsg::from_observation("paper", &s.to_observation()), s);
+        let e = estimate();
+        let back = EstimateMsg::from_estimate(
+            "paper",
+            e.seq,
+            &e.to_estimate(),
+            e.samples_total,
+            e.receivers.clone(),
+            e.status,
+        );
+        assert_eq!(back, e);
+    }
+
+    fn finite_f64() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            -1e12..1e12f64,
+            Just(0.0),
+            Just(-0.0),
+            Just(f64::MAX),
+            Just(f64::MIN_POSITIVE)
+        ]
+    }
+
+    fn name() -> impl Strategy<Value = String> {
+        "[A-Za-z0-9_-]{1,16}"
+    }
+
+    prop_compose! {
+        fn any_sample()(scenario in name(), receiver in name(), seq in any::<u64>(),
+                        v in prop::array::uniform10(finite_f64()), re in finite_f64(), im in finite_f64()) -> SampleMsg {
+            SampleMsg {
+                version: WIRE_VERSION, scenario, receiver, seq, t_s: v[0],
+                position_m: [v[1], v[2], v[3]], velocity_mps: [v[4], v[5], v[6]],
+                center_frequency_hz: v[7], lna_gain_db: v[8], value: Iq { re, im },
+            }
+        }
+    }
+
+    prop_compose! {
+        fn any_estimate()(scenario in name(), seq in any::<u64>(), v in prop::array::uniform16(finite_f64()),
+                          counts in (any::<u64>(), any::<u32>(), any::<u64>()),
+                          receivers in prop::collection::vec(name(), 0..6), status in 0usize..6,
+                          resampled in any::<bool>(), le in prop::option::of(finite_f64()),
+                          vel in prop::option::of(prop::array::uniform3(finite_f64())),
+                          amp in prop::option::of((finite_f64(), finite_f64()))) -> EstimateMsg {
+            let statuses = [EstimateStatus::Ok, EstimateStatus::Degraded, EstimateStatus::Lost,
+                            EstimateStatus::Collapsed, EstimateStatus::Degenerate, EstimateStatus::NoData];
+            EstimateMsg {
+                version: WIRE_VERSION, scenario, seq, t_s: v[0], mean_m: [v[1], v[2], v[3]],
+                cov_m2: [[v[4], v[5], v[6]], [v[7], v[8], v[9]], [v[10], v[11], v[12]]],
+                ess: v[13], particles: counts.0, samples_tick: counts.1, samples_total: counts.2,
+                receivers, status: statuses[status], resampled, log_evidence: le,
+                velocity_mps: vel, velocity_cov_m2ps2: vel.map(|x| [x, x, x]),
+                amplitude: amp.map(|(mean, std)| AmplitudeEstimate { mean, std }),
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn sample_round_trips(m in any_sample()) {
+            for f in [Format::Bincode, Format::Json] {
+                let back: SampleMsg = decode(&encode(&m, f).unwrap(), f).unwrap();
+                prop_assert_eq!(&back, &m);
+            }
+        }
+
+        #[test]
+        fn estimate_round_trips(m in any_estimate()) {
+            for f in [Format::Bincode, Format::Json] {
+                let back: EstimateMsg = decode(&encode(&m, f).unwrap(), f).unwrap();
+                prop_assert_eq!(&back, &m);
+            }
+        }
+
+        #[test]
+        fn truth_round_trips(seq in any::<u64>(), v in prop::array::uniform7(finite_f64())) {
+            let m = TruthMsg { version: WIRE_VERSION, scenario: "s".into(), seq, t_s: v[0],
+                               position_m: [v[1], v[2], v[3]], velocity_mps: [v[4], v[5], v[6]] };
+            for f in [Format::Bincode, Format::Json] {
+                let back: TruthMsg = decode(&encode(&m, f).unwrap(), f).unwrap();
+                prop_assert_eq!(&back, &m);
+            }
+        }
+
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..300)) {
+            let _ = decode::<SampleMsg>(&bytes, Format::Bincode);
+            let _ = decode::<EstimateMsg>(&bytes, Format::Bincode);
+            let _ = decode::<TruthMsg>(&bytes, Format::Json);
+        }
+    }
+}
