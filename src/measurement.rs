@@ -36,6 +36,7 @@ pub struct Observation {
 /// particle.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PreparedSample {
+    pub t_s: f64,
     pub p: Vec3,
     pub v: Vec3,
     pub has_speed: bool,
@@ -83,6 +84,10 @@ pub trait MeasurementModel: Sync {
     /// unless `amplitude_is_state`.
     fn taylor(&self, _s: &Self::Prepared, _theta: &[f64; 4], _amplitude_is_state: bool) -> Option<Taylor> {
         None
+    }
+    /// The time of a prepared sample, s.
+    fn sample_time(&self, _s: &Self::Prepared) -> f64 {
+        0.0
     }
     /// The receiver position of a prepared sample, if the model has one.
     fn receiver_position(&self, _s: &Self::Prepared) -> Option<Vec3> {
@@ -156,6 +161,7 @@ impl MeasurementModel for EmitterModel {
     fn prepare(&self, obs: &Observation) -> PreparedSample {
         let f = self.frequency_hz;
         PreparedSample {
+            t_s: obs.t_s,
             p: obs.rx.position_m,
             v: obs.rx.velocity_mps,
             has_speed: norm(obs.rx.velocity_mps) > 0.0,
@@ -207,6 +213,10 @@ impl MeasurementModel for EmitterModel {
             }
         }
         Some((l, g, h))
+    }
+
+    fn sample_time(&self, s: &PreparedSample) -> f64 {
+        s.t_s
     }
 
     fn receiver_position(&self, s: &PreparedSample) -> Option<Vec3> {

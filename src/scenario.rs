@@ -144,8 +144,8 @@ pub struct FilterSpec {
     pub prior_min_m: [f64; 3],
     /// Upper corner of the uniform prior box, m.
     pub prior_max_m: [f64; 3],
-    /// Assimilation method; default: the best static method (`resample_move`)
-    /// for a static emitter, `sir` for a moving one.
+    /// Assimilation method; default: `resample_move` (static or
+    /// constant-velocity motion), `sir` for a random walk.
     #[serde(default)]
     pub method: Option<MethodKind>,
     /// Motion model; default: `random_walk` for `paper`, `static` otherwise.
@@ -354,8 +354,8 @@ impl Scenario {
     /// The assimilation method in force (explicit or default).
     pub fn method(&self) -> MethodKind {
         self.filter.method.unwrap_or_else(|| match self.motion() {
-            MotionKind::Static => MethodKind::ResampleMove,
-            _ => MethodKind::Sir,
+            MotionKind::RandomWalk => MethodKind::Sir,
+            _ => MethodKind::ResampleMove,
         })
     }
 
@@ -477,10 +477,16 @@ impl Scenario {
                 "method \"paper\" is Algorithm 1 with the random walk of Eq. 6; use motion = \"random_walk\"".into(),
             ));
         }
-        if matches!(method, MethodKind::ResampleMove | MethodKind::LiuWest) && motion != MotionKind::Static {
+        if method == MethodKind::LiuWest && motion != MotionKind::Static {
             return Err(bad(
                 "filter.method",
-                format!("{method:?} assumes a static emitter; use motion = \"static\" or method = \"sir\""),
+                "liu_west assumes a static emitter; use motion = \"static\" or another method".into(),
+            ));
+        }
+        if method == MethodKind::ResampleMove && motion == MotionKind::RandomWalk {
+            return Err(bad(
+                "filter.method",
+                "resample_move needs motion \"static\" or \"constant_velocity\"; the random walk has no fixed posterior".into(),
             ));
         }
         if fl.estimate_amplitude && method == MethodKind::Paper {

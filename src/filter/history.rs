@@ -89,25 +89,47 @@ impl<P: Copy> History<P> {
     }
 
     /// (log-likelihood of completed ticks, of the open tick) at one point.
+    /// With `track = Some((velocity, t_now))` the emitter is taken to move
+    /// at that constant velocity: a sample of time t_j sees it at
+    /// pos - v (t_now - t_j).
     pub fn log_likelihood<L: MeasurementModel<Prepared = P>>(
         &self,
         model: &L,
         pos: Vec3,
         log_amp: Option<f64>,
+        track: Option<(Vec3, f64)>,
     ) -> (f64, f64) {
-        let mut past: f64 = self.raw.iter().map(|s| model.log_likelihood_one(s, pos, log_amp)).sum();
+        let at = |s: &P| -> f64 {
+            match track {
+                None => model.log_likelihood_one(s, pos, log_amp),
+                Some((v, t_now)) => {
+                    let back = t_now - model.sample_time(s);
+                    let p = [pos[0] - v[0] * back, pos[1] - v[1] * back, pos[2] - v[2] * back];
+                    model.log_likelihood_one(s, p, log_amp)
+                }
+            }
+        };
+        let mut past: f64 = self.raw.iter().map(at).sum();
         if let Some(sum) = &self.summary {
             let mut t = [0.0; SUMMARY_DIM];
             t[..3].copy_from_slice(&pos);
             t[3] = log_amp.unwrap_or(0.0);
             past += sum.eval(&t);
         }
-        let cur = self
-            .pending
-            .iter()
-            .map(|s| model.log_likelihood_one(s, pos, log_amp))
-            .sum();
+        let cur = self.pending.iter().map(at).sum();
         (past, cur)
+    }
+
+    /// Keep at most `window` raw samples, dropping the oldest (models whose
+    /// state moves: the moves then target the posterior of the window).
+    pub fn drop_beyond(&mut self, window: usize) -> usize {
+        let mut n = 0;
+        while self.raw.len() > window {
+            self.raw.pop_front();
+            self.dropped += 1;
+            n += 1;
+        }
+        n
     }
 
     /// Fold raw samples beyond `window` into the summary around `theta0`

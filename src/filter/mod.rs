@@ -559,6 +559,12 @@ where
         }
         let bounds = self.config.prior.bounds();
         let n = self.state.particles.len();
+        let t_now = self.state.t_s;
+        if self.state.particles.vel.is_some() {
+            // process noise moved the particles off the tracks their cached
+            // log-likelihood was computed on
+            self.refresh_ll_past();
+        }
         for _ in 0..sweeps {
             let (_, chol, active) = self.cloud_gaussian();
             let scale = self.state.mcmc_scale;
@@ -591,7 +597,13 @@ where
                 }
                 let pos = [theta[0], theta[1], theta[2]];
                 let la = self.state.particles.log_amp.as_ref().map(|_| theta[dim - 1]);
-                let (past, cur) = self.state.history.log_likelihood(&self.model, pos, la);
+                let track = self
+                    .state
+                    .particles
+                    .vel
+                    .as_ref()
+                    .map(|_| ([theta[3], theta[4], theta[5]], t_now));
+                let (past, cur) = self.state.history.log_likelihood(&self.model, pos, la, track);
                 let old = self.state.ll_past[i] + phi * nan_to_neg_inf(self.state.pending[i]);
                 let new = past + phi * cur;
                 if new.is_finite() && u.ln() < new - old {
@@ -623,6 +635,13 @@ where
         if self.state.history.raw_len() <= window {
             return;
         }
+        if self.state.particles.vel.is_some() {
+            // a moving state has no fixed-point expansion: keep a window
+            let dropped = self.state.history.drop_beyond(window);
+            self.state.counters.folded_samples += dropped as u64;
+            self.refresh_ll_past();
+            return;
+        }
         let w = vec![1.0 / self.state.particles.len() as f64; self.state.particles.len()];
         let pos = &self.state.particles.pos;
         let (mean, cov) = weighted_moments([&pos[0][..], &pos[1][..], &pos[2][..]], &self.weights_or(&w));
@@ -650,13 +669,20 @@ where
     }
 
     fn refresh_ll_past(&mut self) {
+        let t_now = self.state.t_s;
         let n = self.state.particles.len();
         let dim = self.state.particles.dim();
         for i in 0..n {
             let theta: Vec<f64> = self.state.particles.state(i);
             let pos = [theta[0], theta[1], theta[2]];
             let la = self.state.particles.log_amp.as_ref().map(|_| theta[dim - 1]);
-            let (past, _) = self.state.history.log_likelihood(&self.model, pos, la);
+            let track = self
+                .state
+                .particles
+                .vel
+                .as_ref()
+                .map(|_| ([theta[3], theta[4], theta[5]], t_now));
+            let (past, _) = self.state.history.log_likelihood(&self.model, pos, la, track);
             self.state.ll_past[i] = past;
         }
     }
