@@ -1,0 +1,818 @@
+//! The Cramér-Rao lower bound (CRLB) on the emitter position for a
+//! scenario's geometry: how closely any unbiased estimator can locate the
+//! emitter from the data of Sect. 5.1, with z known (x, y estimated).
+//!
+//! **The information of one sample.** Write u = ln a for the log of the
+//! predicted amplitude a = k|s| / |P - G| (Eq. 3) and psi for the predicted
+//! phase in radians (Eq. 5). With the noise of Sect. 5.1, sigma = r a on the
+//! real and imaginary part each (r = `noise.relative_sigma`), the Fisher
+//! information of one sample about theta is `w_u du du' + w_psi dpsi dpsi'`
+//! with du = d u / d theta, dpsi = d psi / d theta and
+//!
+//! | likelihood | model of the sample | w_u | w_psi |
+//! |---|---|---|---|
+//! | `amplitude` | N(\|d\|; a, (r a)^2) | 1/r^2 + 2 | 0 |
+//! | `complex` | CN(d; a e^{j psi}, (r a)^2 per part) | 1/r^2 + 4 | 1/r^2 |
+//!
+//! The 1/r^2 terms are the information in the mean, (da)^2 / sigma^2; the
+//! +2 (+4) is the information in the variance's dependence on G, because
+//! sigma = r a(G) moves with the hypothesis: for a Gaussian,
+//! (1/2) tr(S^-1 dS S^-1 dS) = 2 du^2 per real dimension. That is the
+//! likelihood the filter uses ([`crate::measurement`]), so it is the
+//! default ([`FisherForm::Likelihood`]); [`FisherForm::MeanOnly`] keeps the
+//! mean term only. At r = 0.05 the two differ by 0.5 % in information,
+//! 0.25 % in the bound. On the paper scenario after 100 steps:
+//!
+//! | form | x, m | y, m |
+//! |---|---|---|
+//! | `Likelihood` (1/r^2 + 2, the default) | 218.6 | 1087.9 |
+//! | `MeanOnly` (1/r^2) | 219.2 | 1090.6 |
+//!
+//! Issue 4's reference, 219 m / 1091 m, is the mean-only form; the default
+//! is 0.2-0.3 % below it. (The twin's data are complex Gaussian, so |d| is
+//! Rician, whose exact information about u at r = 0.05 is 1/r^2 + 3.5, a
+//! further 0.2 % lower; the filter does not use that density.)
+//!
+//! **Nuisance parameters** are marginalised by a Schur complement of the
+//! information matrix: ln|s| when `filter.estimate_amplitude` is set (du /
+//! dln|s| = 1), and, for the `complex` model, an unknown constant phase per
+//! receiver (dpsi / dphi_i = 1). The per-receiver phase leaves, of that
+//! receiver's phase information, the scatter of its phase gradients about
+//! their mean: the change of direction to the emitter as the receiver flies
+//! (a synthetic aperture at wavelength c/f = 3 m), computed with Welford
+//! updates so the large common part cancels exactly. Even so the complex
+//! bound is decimetres, three orders below the amplitude bound: the phase
+//! carries range-rate information that the amplitude does not. Paper
+//! scenario, 100 steps: `complex` 0.24 m / 0.06 m; `amplitude` with ln|s|
+//! unknown 221.2 m / 1143.2 m (and ln|s| to 0.0026).
+//!
+//! **A moving emitter** ([`moving_bound`]): the posterior CRLB of Tichavsky,
+//! Muravchik & Nehorai (1998) for the state (x, y, vx, vy) under the
+//! nearly-constant-velocity model with white acceleration q per axis
+//! (Q = q^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]]), prior information from the
+//! uniform prior boxes (variance width^2/12), and the measurement
+//! information evaluated along the true trajectory (not averaged over the
+//! prior: the bound of that one trajectory). For linear-Gaussian
+//! dynamics the recursion J_k = (Q + F J_{k-1}^-1 F')^-1 + J_z(k) is the
+//! information form of a Kalman filter; it is run in covariance form (no
+//! inverse of a singular Q or of a zero-width velocity prior is needed),
+//! one scalar information channel at a time. The static nuisance
+//! parameters (ln|s|, the phases) have no prior (as in the static bound)
+//! and are handled exactly by Friedland's two-stage (bias) decomposition:
+//! P = P_bias_free + V M^-1 V', M the information about them.
+//!
+//! The bound at a step is `f64::INFINITY` on an axis while the data do not
+//! yet identify the parameters (an information matrix that is not positive
+//! definite); serde_json writes that as `null`.
+
+use std::ops::AddAssign;
+
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix4, Matrix4xX, Vector2, Vector3, Vector4};
+use serde::{Deserialize, Serialize};
+
+use crate::measurement::{EmitterModel, MeasurementModel, Observation, PreparedSample};
+use crate::propagation::{dot, sub, Truth, Vec3};
+use crate::scenario::{LikelihoodKind, MotionKind, Scenario};
+
+/// The bound on the estimation error: square roots of the diagonal of the
+/// inverse Fisher (or posterior) information, m, m/s.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Bound {
+    /// Bound on the x error after the last step, m.
+    pub x_m: f64,
+    /// Bound on the y error after the last step, m.
+    pub y_m: f64,
+    /// (x, y) bound after each step k = 1..N, m.
+    pub per_step: Vec<[f64; 2]>,
+    /// Bound on the error of ln|s| (about the relative error of |s|) after
+    /// the last step, when the amplitude is estimated.
+    pub amplitude_rel: Option<f64>,
+    /// Bound on the (vx, vy) error after the last step, m/s, for a moving
+    /// emitter.
+    pub velocity_mps: Option<[f64; 2]>,
+}
+
+/// Which Fisher information to use for a sample (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FisherForm {
+    /// The information of the likelihood the filter uses: the mean and the
+    /// variance sigma = r a(G) both depend on the position.
+    Likelihood,
+    /// Only the mean's dependence, (da)^2 / sigma^2 (for comparison).
+    MeanOnly,
+}
+
+/// Weights of the two information channels of one sample (module docs):
+/// the information is `ln_amplitude du du' + phase dpsi dpsi'`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InformationWeights {
+    /// Weight of du du', u = ln a.
+    pub ln_amplitude: f64,
+    /// Weight of dpsi dpsi', psi the phase in radians (0 for `amplitude`).
+    pub phase: f64,
+}
+
+/// The information weights of a sample for likelihood `kind` with relative
+/// noise `relative_sigma` (r).
+pub fn information_weights(kind: LikelihoodKind, relative_sigma: f64, form: FisherForm) -> InformationWeights {
+    let mean = 1.0 / (relative_sigma * relative_sigma);
+    let variance = match form {
+        FisherForm::MeanOnly => 0.0,
+        // (1/2) tr(S^-1 dS S^-1 dS) with S = sigma^2 I_n, dS / S = 2 du:
+        // 2 du^2 per real dimension of the sample.
+        FisherForm::Likelihood => match kind {
+            LikelihoodKind::Amplitude => 2.0,
+            LikelihoodKind::Complex => 4.0,
+        },
+    };
+    InformationWeights {
+        ln_amplitude: mean + variance,
+        phase: match kind {
+            LikelihoodKind::Amplitude => 0.0,
+            LikelihoodKind::Complex => mean,
+        },
+    }
+}
+
+/// Gradients of the model's mean functions with respect to the emitter
+/// position G (3-D), for one prepared sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gradients {
+    /// d ln a / dG = -(G - P) / |G - P|^2, 1/m.
+    pub ln_amplitude: Vec3,
+    /// d psi / dG, rad/m: the delay term -2 pi (f/c) (G - P)/d and the
+    /// Doppler term 2 pi D dvcos/dG, with vcos = -(G - P).v / d and D the
+    /// model's Doppler factor.
+    pub phase_rad: Vec3,
+}
+
+/// The gradients of ln a and of the phase at emitter position `g` for a
+/// sample prepared by [`EmitterModel::prepare`].
+pub fn gradients(s: &PreparedSample, g: Vec3) -> Gradients {
+    let rel = sub(g, s.p);
+    let d2 = dot(rel, rel);
+    let d = d2.sqrt();
+    let rv = dot(rel, s.v);
+    let tau = std::f64::consts::TAU;
+    let mut ln_amplitude = [0.0; 3];
+    let mut phase_rad = [0.0; 3];
+    for a in 0..3 {
+        ln_amplitude[a] = -rel[a] / d2;
+        let dvcos = if s.has_speed {
+            -s.v[a] / d + rv * rel[a] / (d2 * d)
+        } else {
+            0.0
+        };
+        phase_rad[a] = tau * (-s.f_over_c * rel[a] / d + s.doppler_factor * dvcos);
+    }
+    Gradients {
+        ln_amplitude,
+        phase_rad,
+    }
+}
+
+/// The noise-free samples of the scenario along the true trajectory,
+/// prepared as the filter prepares them: `[k-1][i]` = (sample, emitter
+/// position at t = k dt).
+fn truth_samples(s: &Scenario) -> Vec<Vec<(PreparedSample, Vec3)>> {
+    let truth = Truth::from_scenario(s);
+    let model = EmitterModel::from_scenario(s);
+    (1..=s.steps)
+        .map(|k| {
+            let t = truth.time_of_step(k);
+            (0..truth.receivers.len())
+                .map(|i| {
+                    let (rx, r) = truth.received(i, t);
+                    let obs = Observation {
+                        receiver: truth.receivers[i].id.clone(),
+                        seq: u64::from(k),
+                        t_s: t,
+                        rx,
+                        value: r.complex(),
+                    };
+                    (model.prepare(&obs), truth.emitter.position_at(t))
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Running mean and scatter matrix of one receiver's (x, y) phase
+/// gradients (Welford): what is left of its phase information once its
+/// unknown constant phase is marginalised.
+#[derive(Debug, Clone, Copy, Default)]
+struct Scatter {
+    n: f64,
+    mean: Vector2<f64>,
+    m2: Matrix2<f64>,
+}
+
+impl Scatter {
+    fn push(&mut self, g: Vector2<f64>) {
+        self.n += 1.0;
+        let before = g - self.mean;
+        self.mean += before / self.n;
+        self.m2 += before * (g - self.mean).transpose();
+    }
+}
+
+/// Square roots of the diagonal of the inverse of a symmetric information
+/// matrix; `INFINITY` everywhere if it is not positive definite.
+fn sqrt_diag_of_inverse<const D: usize>(j: nalgebra::SMatrix<f64, D, D>) -> [f64; D] {
+    let sym = (j + j.transpose()) * 0.5;
+    match sym.cholesky() {
+        Some(c) => {
+            let inv = c.inverse();
+            std::array::from_fn(|a| {
+                if inv[(a, a)] > 0.0 {
+                    inv[(a, a)].sqrt()
+                } else {
+                    f64::INFINITY
+                }
+            })
+        }
+        None => [f64::INFINITY; D],
+    }
+}
+
+/// The CRLB of a still emitter at the scenario's true position, with the
+/// information of the likelihood the filter uses ([`FisherForm::Likelihood`]).
+///
+/// The Fisher information about (x, y) is summed over all receivers and
+/// steps t = k dt, k = 1..N, at the true emitter position (z known, no
+/// prior). With `estimate_amplitude`, ln|s| is a nuisance parameter; with
+/// [`LikelihoodKind::Complex`], so is a constant phase per receiver.
+pub fn static_bound(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool) -> Bound {
+    static_bound_with(s, kind, estimate_amplitude, FisherForm::Likelihood)
+}
+
+/// [`static_bound`] with a chosen [`FisherForm`].
+pub fn static_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool, form: FisherForm) -> Bound {
+    let w = information_weights(kind, s.noise.relative_sigma, form);
+    let mut amp = Matrix3::<f64>::zeros(); // over (x, y, ln|s|)
+    let mut phase = vec![Scatter::default(); s.receivers.len()];
+    let mut per_step = Vec::with_capacity(s.steps as usize);
+    let mut amplitude_rel = None;
+    for step in truth_samples(s) {
+        for (i, (p, g)) in step.iter().enumerate() {
+            let gr = gradients(p, *g);
+            let hu = Vector3::new(gr.ln_amplitude[0], gr.ln_amplitude[1], 1.0);
+            amp += w.ln_amplitude * hu * hu.transpose();
+            if w.phase > 0.0 {
+                phase[i].push(Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
+            }
+        }
+        let mut j = amp;
+        let scatter: Matrix2<f64> = phase.iter().map(|p| p.m2).sum();
+        j.fixed_view_mut::<2, 2>(0, 0).add_assign(scatter * w.phase);
+        if estimate_amplitude {
+            let b = sqrt_diag_of_inverse(j);
+            per_step.push([b[0], b[1]]);
+            amplitude_rel = Some(b[2]);
+        } else {
+            let b = sqrt_diag_of_inverse(j.fixed_view::<2, 2>(0, 0).into_owned());
+            per_step.push(b);
+        }
+    }
+    finish(per_step, amplitude_rel, None)
+}
+
+fn finish(per_step: Vec<[f64; 2]>, amplitude_rel: Option<f64>, velocity_mps: Option<[f64; 2]>) -> Bound {
+    let last = per_step.last().copied().unwrap_or([f64::INFINITY; 2]);
+    Bound {
+        x_m: last[0],
+        y_m: last[1],
+        per_step,
+        amplitude_rel,
+        velocity_mps,
+    }
+}
+
+/// Prior variance of a uniform distribution on [lo, hi].
+fn uniform_variance(lo: f64, hi: f64) -> f64 {
+    (hi - lo).powi(2) / 12.0
+}
+
+/// The posterior CRLB of a moving emitter under the nearly-constant-velocity
+/// model of `filter.process_noise_mps2`, with the scenario's likelihood and
+/// `estimate_amplitude` (module docs). The state is (x, y, vx, vy) with z
+/// known; the prior is the uniform position and velocity boxes at t = 0;
+/// each step first predicts over dt, then takes the step's samples.
+pub fn moving_bound(s: &Scenario) -> Bound {
+    moving_bound_with(
+        s,
+        s.filter.likelihood,
+        s.filter.estimate_amplitude,
+        FisherForm::Likelihood,
+    )
+}
+
+/// [`moving_bound`] with the likelihood, the amplitude option and the
+/// [`FisherForm`] chosen.
+pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool, form: FisherForm) -> Bound {
+    let w = information_weights(kind, s.noise.relative_sigma, form);
+    let dt = s.dt_s;
+    let f = &s.filter;
+    let n_rx = s.receivers.len();
+    // Static nuisance parameters c: [ln|s|], then [phase of receiver i].
+    let amp_col = estimate_amplitude.then_some(0);
+    let phase0 = usize::from(estimate_amplitude);
+    let m = phase0 + if w.phase > 0.0 { n_rx } else { 0 };
+
+    // Transition of (x, y, vx, vy) and its process noise.
+    let mut tr = Matrix4::<f64>::identity();
+    tr[(0, 2)] = dt;
+    tr[(1, 3)] = dt;
+    let mut q = Matrix4::<f64>::zeros();
+    for a in 0..2 {
+        let q2 = f.process_noise_mps2[a].powi(2);
+        q[(a, a)] = q2 * dt.powi(3) / 3.0;
+        q[(a, a + 2)] = q2 * dt.powi(2) / 2.0;
+        q[(a + 2, a)] = q2 * dt.powi(2) / 2.0;
+        q[(a + 2, a + 2)] = q2 * dt;
+    }
+    let mut p = Matrix4::<f64>::from_diagonal(&Vector4::new(
+        uniform_variance(f.prior_min_m[0], f.prior_max_m[0]),
+        uniform_variance(f.prior_min_m[1], f.prior_max_m[1]),
+        uniform_variance(f.prior_velocity_min_mps[0], f.prior_velocity_max_mps[0]),
+        uniform_variance(f.prior_velocity_min_mps[1], f.prior_velocity_max_mps[1]),
+    ));
+    let mut v = Matrix4xX::<f64>::zeros(m); // sensitivity of the state to c
+    let mut info_c = DMatrix::<f64>::zeros(m, m); // information about c
+
+    let mut per_step = Vec::with_capacity(s.steps as usize);
+    let mut amplitude_rel = None;
+    let mut velocity = [f64::INFINITY; 2];
+    for step in truth_samples(s) {
+        p = tr * p * tr.transpose() + q;
+        v = tr * &v;
+        for (i, (sample, g)) in step.iter().enumerate() {
+            let gr = gradients(sample, *g);
+            let mut channels: Vec<(Vector4<f64>, Option<usize>, f64)> = Vec::with_capacity(2);
+            channels.push((
+                Vector4::new(gr.ln_amplitude[0], gr.ln_amplitude[1], 0.0, 0.0),
+                amp_col,
+                w.ln_amplitude,
+            ));
+            if w.phase > 0.0 {
+                channels.push((
+                    Vector4::new(gr.phase_rad[0], gr.phase_rad[1], 0.0, 0.0),
+                    Some(phase0 + i),
+                    w.phase,
+                ));
+            }
+            for (h, col, weight) in channels {
+                // One scalar measurement h'x + c_col + e with var(e) = 1/weight.
+                let ph = p * h;
+                let innov = h.dot(&ph) + 1.0 / weight;
+                let gain = ph / innov;
+                let mut u = DVector::<f64>::zeros(m); // innovation sensitivity to c
+                for c in 0..m {
+                    u[c] = h.dot(&v.column(c));
+                }
+                if let Some(c) = col {
+                    u[c] += 1.0;
+                }
+                // Joseph form keeps P symmetric positive semi-definite.
+                let ikh = Matrix4::<f64>::identity() - gain * h.transpose();
+                p = ikh * p * ikh.transpose() + gain * gain.transpose() / weight;
+                v -= gain * u.transpose();
+                info_c += &u * u.transpose() / innov;
+            }
+        }
+        // P_total = P + V M^-1 V'; M^-1 is the covariance of c.
+        let (total, cov_c) = if m == 0 {
+            (Some(p), None)
+        } else {
+            let sym = (&info_c + info_c.transpose()) * 0.5;
+            match sym.cholesky() {
+                Some(ch) => {
+                    let cov_c = ch.inverse();
+                    let extra = &v * &cov_c * v.transpose();
+                    (Some(p + extra), Some(cov_c))
+                }
+                None => (None, None),
+            }
+        };
+        let sd = |a: usize| match total {
+            Some(t) if t[(a, a)] >= 0.0 => t[(a, a)].sqrt(),
+            _ => f64::INFINITY,
+        };
+        per_step.push([sd(0), sd(1)]);
+        velocity = [sd(2), sd(3)];
+        amplitude_rel = amp_col.map(|c| match &cov_c {
+            Some(cc) if cc[(c, c)] >= 0.0 => cc[(c, c)].sqrt(),
+            _ => f64::INFINITY,
+        });
+    }
+    finish(per_step, amplitude_rel, Some(velocity))
+}
+
+/// The bound that fits the scenario: [`moving_bound`] for
+/// `filter.motion = "constant_velocity"`, else [`static_bound`] with the
+/// scenario's likelihood and `estimate_amplitude` (the truth is still, the
+/// paper's random walk being a modelling choice of the filter).
+pub fn bound(s: &Scenario) -> Bound {
+    match s.motion() {
+        MotionKind::ConstantVelocity => moving_bound(s),
+        MotionKind::Static | MotionKind::RandomWalk => {
+            static_bound(s, s.filter.likelihood, s.filter.estimate_amplitude)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::MethodKind;
+    use approx::assert_relative_eq;
+
+    fn short(steps: u32) -> Scenario {
+        let mut s = Scenario::paper();
+        s.steps = steps;
+        s
+    }
+
+    /// Frobenius norm of a - b over that of a.
+    fn rel_diff<const D: usize>(a: &[[f64; D]; D], b: &[[f64; D]; D]) -> f64 {
+        let (mut num, mut den) = (0.0, 0.0);
+        for i in 0..D {
+            for j in 0..D {
+                num += (a[i][j] - b[i][j]).powi(2);
+                den += a[i][j].powi(2);
+            }
+        }
+        (num / den).sqrt()
+    }
+
+    /// -Hessian by central differences of f over (x, y[, ln|s|]) with
+    /// steps h.
+    fn minus_hessian<const D: usize>(f: impl Fn([f64; D]) -> f64, at: [f64; D], h: [f64; D]) -> [[f64; D]; D] {
+        let mut out = [[0.0; D]; D];
+        for i in 0..D {
+            for j in 0..D {
+                let e = |si: f64, sj: f64| {
+                    let mut x = at;
+                    x[i] += si * h[i];
+                    x[j] += sj * h[j];
+                    f(x)
+                };
+                out[i][j] = -(e(1.0, 1.0) - e(1.0, -1.0) - e(-1.0, 1.0) + e(-1.0, -1.0)) / (4.0 * h[i] * h[j]);
+            }
+        }
+        out
+    }
+
+    fn outer_sum<const D: usize>(terms: &[(f64, [f64; D])]) -> [[f64; D]; D] {
+        let mut out = [[0.0; D]; D];
+        for (w, g) in terms {
+            for i in 0..D {
+                for j in 0..D {
+                    out[i][j] += w * g[i] * g[j];
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn gradients_match_finite_differences_of_the_model() {
+        for doppler in [
+            crate::scenario::DopplerReading::Eq5,
+            crate::scenario::DopplerReading::Eq1,
+        ] {
+            let mut s = short(40);
+            s.model.doppler = doppler;
+            let model = EmitterModel::from_scenario(&s);
+            let samples = truth_samples(&s);
+            for k in [0, 17, 39] {
+                for (p, g) in &samples[k] {
+                    let gr = gradients(p, *g);
+                    let h = 1e-3;
+                    for a in 0..3 {
+                        let (mut gp, mut gm) = (*g, *g);
+                        gp[a] += h;
+                        gm[a] -= h;
+                        let (ap, tp) = model.predict(p, gp, None);
+                        let (am, tm) = model.predict(p, gm, None);
+                        let du = (ap.ln() - am.ln()) / (2.0 * h);
+                        // unwrap the phase difference (a few hundredths of a turn)
+                        let mut dt = tp - tm;
+                        dt -= dt.round();
+                        let dpsi = std::f64::consts::TAU * dt / (2.0 * h);
+                        assert_relative_eq!(gr.ln_amplitude[a], du, max_relative = 1e-5, epsilon = 1e-14);
+                        assert_relative_eq!(gr.phase_rad[a], dpsi, max_relative = 1e-5, epsilon = 1e-9);
+                    }
+                }
+            }
+        }
+    }
+
+    /// For the amplitude likelihood, log p is quadratic in |d|, so its
+    /// expectation over |d| ~ N(a, (r a)^2) is exact with the two-point
+    /// Gauss-Hermite rule |d| = a (1 +- r). Minus the finite-difference
+    /// Hessian of that expectation is the Fisher information: it has the +2
+    /// variance term (the mean-only form is 0.5 % off, far outside the
+    /// differencing error).
+    #[test]
+    fn amplitude_fisher_is_minus_expected_hessian_of_the_likelihood() {
+        let s = short(60);
+        let model = EmitterModel::from_scenario(&s);
+        assert_eq!(model.kind, LikelihoodKind::Amplitude);
+        let r = s.noise.relative_sigma;
+        let full = information_weights(LikelihoodKind::Amplitude, r, FisherForm::Likelihood);
+        let mean_only = information_weights(LikelihoodKind::Amplitude, r, FisherForm::MeanOnly);
+        let ln_s = s.emitter.amplitude.ln();
+        for k in [0, 29, 59] {
+            for (p, g) in &truth_samples(&s)[k] {
+                let a = model.predict(p, *g, None).0;
+                let expected_ll = |x: [f64; 3]| {
+                    [1.0 + r, 1.0 - r]
+                        .iter()
+                        .map(|q| {
+                            let mut pq = *p;
+                            pq.modulus = a * q;
+                            0.5 * model.log_likelihood_one(&pq, [x[0], x[1], g[2]], Some(x[2]))
+                        })
+                        .sum::<f64>()
+                };
+                let hess = minus_hessian(expected_ll, [g[0], g[1], ln_s], [50.0, 50.0, 1e-3]);
+                let gr = gradients(p, *g);
+                let du = [gr.ln_amplitude[0], gr.ln_amplitude[1], 1.0];
+                let fisher = outer_sum(&[(full.ln_amplitude, du)]);
+                let fisher_mean = outer_sum(&[(mean_only.ln_amplitude, du)]);
+                let e = rel_diff(&fisher, &hess);
+                assert!(
+                    e < 2e-4,
+                    "step {k}: Fisher vs -E[Hessian] differ by {e}: {fisher:?} {hess:?}"
+                );
+                assert!(
+                    rel_diff(&fisher_mean, &hess) > 3e-3,
+                    "mean-only form should be distinguishable"
+                );
+            }
+        }
+    }
+
+    /// The complex likelihood is quadratic in (re, im): a four-point rule
+    /// (mean +- sigma on each part) gives its expectation exactly. Minus the
+    /// Hessian of that is w_u du du' + w_psi dpsi dpsi' (phase known).
+    #[test]
+    fn complex_fisher_is_minus_expected_hessian_of_the_likelihood() {
+        let mut s = short(60);
+        s.filter.likelihood = LikelihoodKind::Complex;
+        let model = EmitterModel::from_scenario(&s);
+        let r = s.noise.relative_sigma;
+        let w = information_weights(LikelihoodKind::Complex, r, FisherForm::Likelihood);
+        for k in [0, 59] {
+            for (p, g) in &truth_samples(&s)[k] {
+                let sigma = r * model.predict(p, *g, None).0;
+                let expected_ll = |x: [f64; 2]| {
+                    let mut sum = 0.0;
+                    for (dr, di) in [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)] {
+                        let mut pq = *p;
+                        pq.re += dr * sigma;
+                        pq.im += di * sigma;
+                        sum += 0.25 * model.log_likelihood_one(&pq, [x[0], x[1], g[2]], None);
+                    }
+                    sum
+                };
+                let hess = minus_hessian(expected_ll, [g[0], g[1]], [2e-3, 2e-3]);
+                let gr = gradients(p, *g);
+                let du = [gr.ln_amplitude[0], gr.ln_amplitude[1]];
+                let dpsi = [gr.phase_rad[0], gr.phase_rad[1]];
+                let fisher = outer_sum(&[(w.ln_amplitude, du), (w.phase, dpsi)]);
+                let e = rel_diff(&fisher, &hess);
+                assert!(e < 1e-4, "step {k}: {e}: {fisher:?} {hess:?}");
+            }
+        }
+    }
+
+    /// On the twin's own noisy data (complex Gaussian noise, so |d| is
+    /// Rician), the observed information of the amplitude likelihood summed
+    /// over a run matches the Fisher information to the Monte-Carlo error.
+    #[test]
+    fn observed_information_on_simulated_data_matches() {
+        let s = Scenario::paper();
+        let model = EmitterModel::from_scenario(&s);
+        let g = s.emitter.position_m;
+        let mut fisher = [[0.0; 2]; 2];
+        let mut observed = [[0.0; 2]; 2];
+        let w = information_weights(
+            LikelihoodKind::Amplitude,
+            s.noise.relative_sigma,
+            FisherForm::Likelihood,
+        );
+        for seed in 0..8 {
+            let data = crate::twin::simulate(&s, 100 + seed);
+            let prepared: Vec<PreparedSample> = data.iter().flatten().map(|o| model.prepare(o)).collect();
+            let ll = |x: [f64; 2]| {
+                prepared
+                    .iter()
+                    .map(|p| model.log_likelihood_one(p, [x[0], x[1], g[2]], None))
+                    .sum::<f64>()
+            };
+            let h = minus_hessian(ll, [g[0], g[1]], [50.0, 50.0]);
+            let terms: Vec<(f64, [f64; 2])> = prepared
+                .iter()
+                .map(|p| {
+                    let gr = gradients(p, g);
+                    (w.ln_amplitude, [gr.ln_amplitude[0], gr.ln_amplitude[1]])
+                })
+                .collect();
+            let f = outer_sum(&terms);
+            for i in 0..2 {
+                for j in 0..2 {
+                    fisher[i][j] += f[i][j];
+                    observed[i][j] += h[i][j];
+                }
+            }
+        }
+        let e = rel_diff(&fisher, &observed);
+        assert!(e < 0.03, "observed vs Fisher information: {e}: {fisher:?} {observed:?}");
+    }
+
+    /// Issue 4's reference, 219 m (x) and 1091 m (y) after 100 steps, is
+    /// reproduced within 0.5 %; the mean-only form matches it within 0.1 %,
+    /// the variance term lowers it by 0.25 %.
+    #[test]
+    fn paper_bound_matches_the_reference() {
+        let s = Scenario::paper();
+        let b = static_bound(&s, LikelihoodKind::Amplitude, false);
+        assert_eq!(b.per_step.len(), 100);
+        assert_relative_eq!(b.x_m, 219.0, max_relative = 0.005);
+        assert_relative_eq!(b.y_m, 1091.0, max_relative = 0.005);
+        let m = static_bound_with(&s, LikelihoodKind::Amplitude, false, FisherForm::MeanOnly);
+        assert_relative_eq!(m.x_m, 219.0, max_relative = 0.001);
+        assert_relative_eq!(m.y_m, 1091.0, max_relative = 0.001);
+        assert_relative_eq!(b.x_m / m.x_m, (400.0f64 / 402.0).sqrt(), max_relative = 1e-9);
+        assert!(b.amplitude_rel.is_none() && b.velocity_mps.is_none());
+        // bound() picks the static amplitude bound for the paper scenario
+        assert_eq!(bound(&s), b);
+    }
+
+    #[test]
+    fn bound_decreases_with_steps() {
+        let s = Scenario::paper();
+        for kind in [LikelihoodKind::Amplitude, LikelihoodKind::Complex] {
+            for est in [false, true] {
+                let b = static_bound(&s, kind, est);
+                for w in b.per_step.windows(2) {
+                    for a in 0..2 {
+                        assert!(
+                            w[1][a] <= w[0][a] * (1.0 + 1e-9),
+                            "{kind:?} {est}: {:?} -> {:?}",
+                            w[0],
+                            w[1]
+                        );
+                    }
+                }
+                // about 1/sqrt(k): sqrt(5/100) = 0.22
+                assert!(b.per_step[99][0] < 0.3 * b.per_step[4][0]);
+            }
+        }
+    }
+
+    #[test]
+    fn unknown_amplitude_bound_is_not_below_the_known_one() {
+        let s = Scenario::paper();
+        for kind in [LikelihoodKind::Amplitude, LikelihoodKind::Complex] {
+            let known = static_bound(&s, kind, false);
+            let unknown = static_bound(&s, kind, true);
+            for (k, u) in known.per_step.iter().zip(&unknown.per_step) {
+                assert!(
+                    u[0] >= k[0] * (1.0 - 1e-9) && u[1] >= k[1] * (1.0 - 1e-9),
+                    "{kind:?}: {u:?} < {k:?}"
+                );
+            }
+            let rel = unknown.amplitude_rel.unwrap();
+            assert!(rel > 0.0 && rel < 0.01, "{rel}");
+        }
+        // the amplitude nuisance costs a few per cent in y on the paper geometry
+        let (k, u) = (
+            static_bound(&s, LikelihoodKind::Amplitude, false),
+            static_bound(&s, LikelihoodKind::Amplitude, true),
+        );
+        assert!(u.y_m > 1.02 * k.y_m, "{} vs {}", u.y_m, k.y_m);
+    }
+
+    /// The per-receiver phase marginalisation (Welford scatter) equals the
+    /// Schur complement of the full Fisher matrix over (x, y, ln|s|,
+    /// phi_1..phi_n), inverted whole.
+    #[test]
+    fn phase_marginalisation_equals_the_full_schur_complement() {
+        let mut s = short(12);
+        s.filter.likelihood = LikelihoodKind::Complex;
+        let w = information_weights(LikelihoodKind::Complex, s.noise.relative_sigma, FisherForm::Likelihood);
+        let n = s.receivers.len();
+        let dim = 3 + n;
+        let mut j = DMatrix::<f64>::zeros(dim, dim);
+        for step in truth_samples(&s) {
+            for (i, (p, g)) in step.iter().enumerate() {
+                let gr = gradients(p, *g);
+                let mut hu = DVector::<f64>::zeros(dim);
+                hu[0] = gr.ln_amplitude[0];
+                hu[1] = gr.ln_amplitude[1];
+                hu[2] = 1.0;
+                let mut hp = DVector::<f64>::zeros(dim);
+                hp[0] = gr.phase_rad[0];
+                hp[1] = gr.phase_rad[1];
+                hp[3 + i] = 1.0;
+                j += w.ln_amplitude * &hu * hu.transpose() + w.phase * &hp * hp.transpose();
+            }
+        }
+        let inv = j.try_inverse().unwrap();
+        let b = static_bound(&s, LikelihoodKind::Complex, true);
+        assert_relative_eq!(b.x_m, inv[(0, 0)].sqrt(), max_relative = 1e-5);
+        assert_relative_eq!(b.y_m, inv[(1, 1)].sqrt(), max_relative = 1e-5);
+        assert_relative_eq!(b.amplitude_rel.unwrap(), inv[(2, 2)].sqrt(), max_relative = 1e-5);
+    }
+
+    /// The complex bound (phase per receiver unknown) is far tighter than the
+    /// amplitude bound: the phase carries range-rate information.
+    #[test]
+    fn complex_bound_is_far_tighter() {
+        let s = Scenario::paper();
+        let a = static_bound(&s, LikelihoodKind::Amplitude, false);
+        let c = static_bound(&s, LikelihoodKind::Complex, false);
+        assert!(c.x_m < 0.01 * a.x_m && c.y_m < 0.01 * a.y_m, "{c:?}");
+        assert!(c.x_m > 0.0 && c.y_m > 0.0);
+    }
+
+    fn constant_velocity(s: &mut Scenario, q: f64, v_prior: f64) {
+        s.filter.method = Some(MethodKind::Sir);
+        s.filter.motion = Some(MotionKind::ConstantVelocity);
+        s.filter.process_noise_mps2 = [q, q, 0.0];
+        s.filter.prior_velocity_min_mps = [-v_prior, -v_prior, 0.0];
+        s.filter.prior_velocity_max_mps = [v_prior, v_prior, 0.0];
+    }
+
+    /// A still emitter with a known zero velocity and no process noise: the
+    /// moving bound (a Kalman recursion with Friedland's bias stage) equals
+    /// the static bound, but for the prior box's (tiny) information.
+    #[test]
+    fn moving_bound_reduces_to_the_static_one_when_velocity_is_known() {
+        for kind in [LikelihoodKind::Amplitude, LikelihoodKind::Complex] {
+            for est in [false, true] {
+                let mut s = Scenario::paper();
+                s.filter.likelihood = kind;
+                s.filter.estimate_amplitude = est;
+                constant_velocity(&mut s, 0.0, 0.0);
+                let m = moving_bound(&s);
+                let st = static_bound(&s, kind, est);
+                // the prior box (sd 72 km, 43 km) tightens the bound by
+                // (bound / prior sd)^2 / 2: 0.2 % in y at step 20
+                for (k, tol) in [(19, 5e-3), (49, 2e-3), (99, 1e-3)] {
+                    for a in 0..2 {
+                        assert!(m.per_step[k][a] <= st.per_step[k][a] * (1.0 + 1e-6));
+                        assert_relative_eq!(m.per_step[k][a], st.per_step[k][a], max_relative = tol);
+                    }
+                }
+                assert_eq!(m.amplitude_rel.is_some(), est);
+                if est {
+                    assert_relative_eq!(m.amplitude_rel.unwrap(), st.amplitude_rel.unwrap(), max_relative = 2e-3);
+                }
+                let v = m.velocity_mps.unwrap();
+                assert!(v[0] < 1e-6 && v[1] < 1e-6, "known velocity: {v:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn moving_bound_tracks_a_moving_emitter() {
+        let mut s = Scenario::paper();
+        s.emitter.velocity_mps = [8.0, -5.0, 0.0];
+        constant_velocity(&mut s, 0.05, 30.0);
+        let b = bound(&s);
+        assert_eq!(b, moving_bound(&s));
+        assert!(b
+            .per_step
+            .iter()
+            .all(|p| p[0].is_finite() && p[1].is_finite() && p[0] > 0.0));
+        assert!(b.y_m < 0.5 * b.per_step[9][1], "{:?}", b.per_step);
+        let v = b.velocity_mps.unwrap();
+        // below the prior's sd (60 m/s wide box) plus the process noise
+        let prior_sd = (60f64.powi(2) / 12.0 + 0.05f64.powi(2) * 100.0).sqrt();
+        assert!(v[0] > 0.0 && v[0] < prior_sd && v[1] < prior_sd, "{v:?}");
+        // more process noise, a looser bound; an unknown velocity costs
+        // against the static bound
+        let mut noisier = s.clone();
+        noisier.filter.process_noise_mps2 = [0.5, 0.5, 0.0];
+        let bn = moving_bound(&noisier);
+        assert!(bn.x_m > b.x_m && bn.y_m > b.y_m);
+        let st = static_bound(&Scenario::paper(), LikelihoodKind::Amplitude, false);
+        assert!(b.x_m > st.x_m && b.y_m > st.y_m);
+    }
+
+    #[test]
+    fn unidentifiable_steps_are_infinite_and_serialise_as_null() {
+        // One receiver, one step, amplitude only: two unknowns, one sample.
+        let mut s = short(1);
+        s.receivers.truncate(1);
+        let b = static_bound(&s, LikelihoodKind::Amplitude, false);
+        assert!(b.x_m.is_infinite() || b.y_m.is_infinite() || b.x_m > 1e6, "{b:?}");
+        let json = serde_json::to_string(&static_bound(&s, LikelihoodKind::Amplitude, true)).unwrap();
+        assert!(json.contains("null"), "{json}");
+    }
+}
