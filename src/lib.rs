@@ -11,6 +11,7 @@
 //! | [`measurement`] | the measurement model and its log-likelihoods | Eq. 7-8 |
 //! | [`motion`] | still, random walk, constant velocity | Eq. 6 |
 //! | [`filter`] | particles (struct of arrays), resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
+//! | [`baselines`] | classical RSS baselines: least squares (snapshot, stacked), ML grid | Sect. 1, Eq. 9 |
 //! | [`crlb`] | the Cramér-Rao bound of a scenario's geometry (static, moving) | Sect. 5.1 noise |
 //! | [`twin`] | the identical-twin experiment and its scores | Sect. 5, Eq. 9 |
 //! | [`wire`] | sample, estimate and truth messages; bincode and JSON (docs/WIRE.md) | Eq. 5 samples, Sect. 4.3 estimates |
@@ -22,6 +23,7 @@
 
 #![allow(clippy::needless_range_loop)] // numeric code indexes several arrays at once
 
+pub mod baselines;
 pub mod crlb;
 pub mod filter;
 pub mod keys;
