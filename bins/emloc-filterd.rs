@@ -1,1 +1,61 @@
-fn main() {}
+//! `emloc-filterd`: the filter daemon. Subscribes to every receiver of the
+//! scenario, assimilates each sample as it arrives and publishes an
+//! estimate per tick on `emloc/v1/<scenario>/estimate`, until SIGINT/SIGTERM.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+
+use emloc::cli::{self, EncodingArg, ZenohArgs};
+use emloc::daemon::{self, DaemonConfig};
+use emloc::transport::{self, Role};
+
+#[derive(Parser)]
+#[command(
+    name = "emloc-filterd",
+    version,
+    about = "The particle-filter daemon: receiver samples in, position estimates out, over zenoh",
+    long_about = "The particle-filter daemon: receiver samples in, position estimates out, over zenoh.\n\n\
+        A tick (step k) closes, and its estimate is published, when every receiver of the scenario \
+        has delivered it, when the missing ones have moved on to later steps, or daemon.tick_timeout_s \
+        after its first sample. Runs until SIGINT or SIGTERM."
+)]
+struct Args {
+    /// Scenario file (TOML); default: the built-in paper scenario.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Run seed of the filter (the twin's run r uses the scenario seed + r); default the scenario's.
+    #[arg(long, value_name = "S")]
+    seed: Option<u64>,
+    /// Encoding of the published estimates (samples are decoded by their own).
+    #[arg(long, value_enum, default_value_t = EncodingArg::Bincode)]
+    encoding: EncodingArg,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+async fn run(a: Args) -> Result<()> {
+    let scenario = cli::load_scenario(a.config.as_deref())?;
+    let mut cfg = DaemonConfig::new(scenario);
+    cfg.seed = a.seed.unwrap_or(cfg.seed);
+    cfg.format = a.encoding.into();
+    let token = cli::shutdown_token().context("installing the signal handlers")?;
+    let session = transport::open(&(&a.zenoh).into(), Role::Listener)
+        .await
+        .context("opening the zenoh session")?;
+    daemon::run(session, cfg, token).await?;
+    Ok(())
+}
+
+fn main() {
+    let args = Args::parse();
+    cli::init_tracing("info");
+    let result = cli::runtime()
+        .context("starting the runtime")
+        .and_then(|rt| rt.block_on(run(args)));
+    if let Err(e) = result {
+        eprintln!("emloc-filterd: error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -28,6 +28,20 @@ enum Command {
     /// the filter and prints RMSE over all steps, over the second half, and
     /// the final error (mean / RMS over runs). Run r uses seed + r.
     Twin(TwinArgs),
+    /// Print live estimates published by emloc-filterd.
+    ///
+    /// Subscribes to emloc/v1/<scenario>/estimate (every scenario by default)
+    /// and prints one line per estimate, with the error against the truth
+    /// topic when a receiver publishes it; --json prints each estimate
+    /// message as one JSON object per line (fields: docs/WIRE.md).
+    Watch(WatchArgs),
+    /// Run the streaming service on loopback and score it.
+    ///
+    /// Launches one emloc-filterd and one emloc-rx per receiver (the paper
+    /// scenario: four) as child processes, shows the live estimates and ends
+    /// with the error against the truth next to the offline twin's for the
+    /// same seed. About 30 s with the defaults; Ctrl-C stops the children.
+    Demo(DemoArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -161,10 +175,98 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
     Ok(())
 }
 
+#[derive(Args)]
+struct WatchArgs {
+    /// Scenario to watch; default: every scenario.
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Print each estimate as one JSON object per line (docs/WIRE.md).
+    #[arg(long)]
+    json: bool,
+    /// Exit after N estimates.
+    #[arg(long, value_name = "N")]
+    count: Option<u64>,
+    /// Exit after T seconds; an error if --count was given and not reached.
+    #[arg(long, value_name = "T")]
+    timeout_s: Option<f64>,
+    #[command(flatten)]
+    zenoh: emloc::cli::ZenohArgs,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Scenario file (TOML); default: the built-in paper scenario.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Steps each receiver publishes; default: the scenario's (paper: 100).
+    #[arg(long, value_name = "N")]
+    steps: Option<u32>,
+    /// Samples per second per receiver (the paper's tick is 1 s).
+    #[arg(long, value_name = "HZ", default_value_t = 4.0)]
+    rate: f64,
+    /// Run seed; default: the scenario's.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Encoding of every message.
+    #[arg(long, value_enum, default_value_t = emloc::cli::EncodingArg::Bincode)]
+    encoding: emloc::cli::EncodingArg,
+    /// Print only the summary, not a line per estimate.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn watch_cmd(a: WatchArgs) -> Result<()> {
+    emloc::cli::init_tracing("warn");
+    let timeout = a
+        .timeout_s
+        .map(std::time::Duration::try_from_secs_f64)
+        .transpose()
+        .context("--timeout-s must be a number of seconds >= 0")?;
+    let cfg = emloc::watch::WatchConfig {
+        scenario: a.scenario,
+        json: a.json,
+        count: a.count,
+        timeout,
+    };
+    emloc::cli::runtime().context("starting the runtime")?.block_on(async {
+        let token = emloc::cli::shutdown_token().context("installing the signal handlers")?;
+        let opts = (&a.zenoh).into();
+        let session = emloc::transport::open(&opts, emloc::transport::Role::Connector)
+            .await
+            .context("opening the zenoh session")?;
+        emloc::watch::run(session, cfg, token, &mut std::io::stdout()).await?;
+        Ok(())
+    })
+}
+
+fn demo_cmd(a: DemoArgs) -> Result<()> {
+    emloc::cli::init_tracing("warn");
+    let scenario = load_scenario(a.config.as_ref())?;
+    let exe = std::env::current_exe().context("locating the emloc binary")?;
+    let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
+    let cfg = emloc::demo::DemoConfig {
+        bin_dir,
+        scenario_file: a.config,
+        steps: a.steps.unwrap_or(scenario.steps),
+        seed: a.seed.unwrap_or(scenario.seed),
+        scenario,
+        rate_hz: a.rate,
+        format: a.encoding.into(),
+        live: !a.quiet,
+    };
+    emloc::cli::runtime().context("starting the runtime")?.block_on(async {
+        let token = emloc::cli::shutdown_token().context("installing the signal handlers")?;
+        emloc::demo::run(cfg, token, &mut std::io::stdout()).await?;
+        Ok(())
+    })
+}
+
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Twin(a) => twin_cmd(a),
+        Command::Watch(a) => watch_cmd(a),
+        Command::Demo(a) => demo_cmd(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -17,6 +17,11 @@
 //! | [`wire`] | sample, estimate and truth messages; bincode and JSON (docs/WIRE.md) | Eq. 5 samples, Sect. 4.3 estimates |
 //! | [`keys`] | every zenoh key expression, in one place | |
 //! | [`transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
+//! | [`receiver`] | a simulated drone receiver task: `run(session, cfg, token)` | Eq. 5 + noise, Sect. 5.1 |
+//! | [`daemon`] | the filter daemon: tick policy, validation, `run(session, cfg, token)` | Algorithm 1, streaming |
+//! | [`watch`] | printing live estimates (`emloc watch`) | |
+//! | [`demo`] | the five-process loopback demo (`emloc demo`) | Sect. 5, streamed |
+//! | [`cli`] | what the binaries share: flags, tracing, runtime, signals | |
 //!
 //! The filter is a pure function of its inputs: no I/O, no clock, an
 //! injected seeded RNG, and a state that serialises whole.
@@ -24,13 +29,18 @@
 #![allow(clippy::needless_range_loop)] // numeric code indexes several arrays at once
 
 pub mod baselines;
+pub mod cli;
 pub mod crlb;
+pub mod daemon;
+pub mod demo;
 pub mod filter;
 pub mod keys;
 pub mod measurement;
 pub mod motion;
 pub mod propagation;
+pub mod receiver;
 pub mod scenario;
 pub mod transport;
 pub mod twin;
+pub mod watch;
 pub mod wire;

@@ -256,6 +256,28 @@ pub async fn close(session: Session) {
     }
 }
 
+/// Wait until the session is connected to at least one peer or router (at
+/// most `timeout`), then a little longer for declarations to travel, so
+/// that what is published next reaches this session's subscribers.
+/// Returns whether a peer was found.
+pub async fn wait_for_peer(session: &Session, timeout: Duration, token: &CancellationToken) -> bool {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        let peers = session.info().peers_zid().await.count() + session.info().routers_zid().await.count();
+        if peers > 0 {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            return true;
+        }
+        if tokio::time::Instant::now() >= deadline || token.is_cancelled() {
+            return false;
+        }
+        tokio::select! {
+            _ = token.cancelled() => return false,
+            _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+        }
+    }
+}
+
 /// A publisher of one key, one wire format.
 pub struct Publisher {
     inner: zenoh::pubsub::Publisher<'static>,

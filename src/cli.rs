@@ -1,0 +1,150 @@
+//! What the binaries share: the zenoh and encoding flags, scenario loading,
+//! tracing from `RUST_LOG`, a multi-thread runtime, and SIGINT/SIGTERM as a
+//! cancellation token. Kept here so `emloc-rx`, `emloc-filterd` and `emloc`
+//! stay a few lines around one library call.
+
+use std::path::{Path, PathBuf};
+
+use tokio_util::sync::CancellationToken;
+
+use crate::scenario::{Scenario, ScenarioError};
+use crate::transport::{Mode, ZenohOptions};
+use crate::wire::Format;
+
+/// The zenoh flags of every networked command.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ZenohArgs {
+    /// zenoh mode: peer (default) or client (through a zenohd router).
+    #[arg(long, value_name = "MODE")]
+    pub mode: Option<Mode>,
+    /// Endpoint to connect to, e.g. tcp/127.0.0.1:7448 (repeatable).
+    /// Default for receivers and watchers: tcp/127.0.0.1:7448.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoint to listen on (repeatable). Default for the daemon:
+    /// tcp/127.0.0.1:7448; for the others an ephemeral loopback port.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// zenoh JSON5 configuration that replaces the loopback defaults
+    /// (see config/zenoh/); --mode/--connect/--listen still override it.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl From<&ZenohArgs> for ZenohOptions {
+    fn from(a: &ZenohArgs) -> Self {
+        Self {
+            mode: a.mode,
+            connect: a.connect.clone(),
+            listen: a.listen.clone(),
+            config_file: a.zenoh_config.clone(),
+        }
+    }
+}
+
+/// `--encoding bincode|json`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum EncodingArg {
+    /// bincode 2, fixed-width little-endian (docs/WIRE.md).
+    #[default]
+    Bincode,
+    /// One JSON object per message.
+    Json,
+}
+
+impl From<EncodingArg> for Format {
+    fn from(e: EncodingArg) -> Self {
+        match e {
+            EncodingArg::Bincode => Format::Bincode,
+            EncodingArg::Json => Format::Json,
+        }
+    }
+}
+
+/// The scenario file, or the built-in paper scenario.
+///
+/// # Errors
+/// [`ScenarioError`] naming the file and field.
+pub fn load_scenario(path: Option<&Path>) -> Result<Scenario, ScenarioError> {
+    match path {
+        Some(p) => Scenario::from_file(p),
+        None => Ok(Scenario::paper()),
+    }
+}
+
+/// Directives added to the default log filter: zenoh's connection
+/// orchestrator warns on every retry of a peer that starts before its
+/// daemon, which is expected here (emloc says so itself, once).
+pub const QUIET_ZENOH: &str = "zenoh::net::runtime::orchestrator=error";
+
+/// Log to stderr, filtered by `RUST_LOG` (default: `default_filter` plus
+/// [`QUIET_ZENOH`]).
+pub fn init_tracing(default_filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("{default_filter},{QUIET_ZENOH}")));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// The multi-thread tokio runtime zenoh needs.
+///
+/// # Errors
+/// The runtime's I/O error.
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build()
+}
+
+/// A token cancelled on the first SIGINT or SIGTERM (call inside the
+/// runtime). Library loops select on it, close their session and return,
+/// so nothing of zenoh runs while the process exits.
+///
+/// # Errors
+/// The I/O error of installing a signal handler.
+pub fn shutdown_token() -> std::io::Result<CancellationToken> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let token = CancellationToken::new();
+    let mut int = signal(SignalKind::interrupt())?;
+    let mut term = signal(SignalKind::terminate())?;
+    let t = token.clone();
+    tokio::spawn(async move {
+        let name = tokio::select! {
+            _ = int.recv() => "SIGINT",
+            _ = term.recv() => "SIGTERM",
+        };
+        tracing::info!(signal = name, "shutting down");
+        t.cancel();
+    });
+    Ok(token)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct T {
+        #[command(flatten)]
+        z: ZenohArgs,
+    }
+
+    #[test]
+    fn zenoh_flags_parse_into_options() {
+        let t = T::try_parse_from(["t", "--mode", "client", "--connect", "tcp/a:1", "--connect", "tcp/b:2"]).unwrap();
+        let o = ZenohOptions::from(&t.z);
+        assert_eq!(o.mode, Some(Mode::Client));
+        assert_eq!(o.connect, vec!["tcp/a:1", "tcp/b:2"]);
+        assert!(T::try_parse_from(["t", "--mode", "bogus"]).is_err());
+    }
+
+    #[test]
+    fn default_scenario_is_the_paper() {
+        assert_eq!(load_scenario(None).unwrap().name, "paper");
+        let e = load_scenario(Some(Path::new("/nonexistent.toml")))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("/nonexistent.toml"), "{e}");
+    }
+}

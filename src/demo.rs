@@ -1,0 +1,357 @@
+//! `emloc demo`: the streaming service end to end on loopback. Launches one
+//! `emloc-filterd` and one `emloc-rx` per receiver of the scenario as child
+//! processes (the binaries next to the running one), watches the live
+//! estimates, and ends with the error against the truth, next to the
+//! offline twin's for the same seed (they are the same filter on the same
+//! data, so they agree to rounding).
+//!
+//! Children get SIGTERM when the last estimate is in, on Ctrl-C, or on any
+//! error, and SIGKILL if they have not exited 5 s later.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use tokio::process::{Child, Command};
+use tokio_util::sync::CancellationToken;
+
+use crate::keys::Topics;
+use crate::propagation::Truth;
+use crate::scenario::Scenario;
+use crate::transport::{self, Role, TransportError, ZenohOptions};
+use crate::twin;
+use crate::watch::format_estimate;
+use crate::wire::{EstimateMsg, Format};
+
+/// What the demo runs.
+#[derive(Debug, Clone)]
+pub struct DemoConfig {
+    /// Where `emloc-rx` and `emloc-filterd` are.
+    pub bin_dir: PathBuf,
+    /// The scenario file the children read; `None`: the built-in paper
+    /// scenario (then `scenario` must be it).
+    pub scenario_file: Option<PathBuf>,
+    pub scenario: Scenario,
+    /// Steps each receiver publishes.
+    pub steps: u32,
+    /// Samples per second per receiver.
+    pub rate_hz: f64,
+    pub seed: u64,
+    pub format: Format,
+    /// Print one line per estimate.
+    pub live: bool,
+}
+
+/// How the demo failed.
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    #[error("cannot find {0}; build every binary first (cargo build --release)")]
+    MissingBinary(String),
+    #[error("cannot start {name}: {source}")]
+    Spawn { name: String, source: std::io::Error },
+    #[error("{name} exited early ({status})")]
+    ChildFailed { name: String, status: ExitStatus },
+    #[error("the daemon did not come up on {0} within 15 s")]
+    NoDaemon(String),
+    #[error("timed out after {seconds:.0} s with {got} of {want} estimates")]
+    Timeout { seconds: f64, got: usize, want: u32 },
+    #[error("interrupted; children stopped")]
+    Interrupted,
+    #[error("--rate must be finite and > 0, got {0}")]
+    BadRate(f64),
+    #[error("no free loopback port: {0}")]
+    Port(std::io::Error),
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error("writing the output: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// The demo's result.
+#[derive(Debug, Clone)]
+pub struct DemoReport {
+    pub estimates: Vec<EstimateMsg>,
+    pub seconds: f64,
+    /// The streamed run scored against the truth (Eq. 9).
+    pub streamed: twin::RunResult,
+    /// The offline twin, same scenario and seed.
+    pub twin: twin::RunResult,
+    /// Largest relative difference of mean and covariance between the two.
+    pub max_relative_difference: f64,
+}
+
+fn free_port() -> Result<u16, DemoError> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(DemoError::Port)?;
+    Ok(l.local_addr().map_err(DemoError::Port)?.port())
+}
+
+struct Children {
+    list: Vec<(String, Child)>,
+}
+
+impl Children {
+    fn spawn(&mut self, name: String, program: &Path, args: &[String]) -> Result<(), DemoError> {
+        let mut cmd = Command::new(program);
+        cmd.args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .kill_on_drop(true);
+        if std::env::var_os("RUST_LOG").is_none() {
+            cmd.env("RUST_LOG", format!("warn,{}", crate::cli::QUIET_ZENOH));
+        }
+        let child = cmd.spawn().map_err(|source| DemoError::Spawn {
+            name: name.clone(),
+            source,
+        })?;
+        self.list.push((name, child));
+        Ok(())
+    }
+
+    /// A child that exited with a failure, if any.
+    fn failed(&mut self) -> Option<DemoError> {
+        for (name, child) in &mut self.list {
+            if let Ok(Some(status)) = child.try_wait() {
+                if !status.success() {
+                    return Some(DemoError::ChildFailed {
+                        name: name.clone(),
+                        status,
+                    });
+                }
+            }
+        }
+        None
+    }
+
+    /// SIGTERM every child still running, wait up to 5 s, then SIGKILL.
+    async fn stop(&mut self) {
+        for (_, child) in &mut self.list {
+            if let (Ok(None), Some(pid)) = (child.try_wait(), child.id()) {
+                terminate(pid);
+            }
+        }
+        for (name, child) in &mut self.list {
+            match tokio::time::timeout(Duration::from_secs(5), child.wait()).await {
+                Ok(_) => {}
+                Err(_) => {
+                    tracing::warn!(child = %name, "no exit 5 s after SIGTERM; killing");
+                    let _ = child.kill().await;
+                }
+            }
+        }
+    }
+}
+
+/// Send SIGTERM to a child process.
+fn terminate(pid: u32) {
+    let Ok(pid) = libc::pid_t::try_from(pid) else {
+        return;
+    };
+    // SAFETY: kill(2) takes plain integers; the pid is our own child's,
+    // not yet reaped (try_wait said it is running).
+    unsafe {
+        libc::kill(pid, libc::SIGTERM);
+    }
+}
+
+fn binary(dir: &Path, name: &str) -> Result<PathBuf, DemoError> {
+    let p = dir.join(name);
+    if p.is_file() {
+        Ok(p)
+    } else {
+        Err(DemoError::MissingBinary(p.display().to_string()))
+    }
+}
+
+/// Run the demo; see the module docs. Writes the live lines and the
+/// summary to `out`.
+///
+/// # Errors
+/// [`DemoError`]; the children are stopped in every case.
+pub async fn run(
+    cfg: DemoConfig,
+    token: CancellationToken,
+    out: &mut (dyn Write + Send),
+) -> Result<DemoReport, DemoError> {
+    if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
+        return Err(DemoError::BadRate(cfg.rate_hz));
+    }
+    let rx_bin = binary(&cfg.bin_dir, "emloc-rx")?;
+    let daemon_bin = binary(&cfg.bin_dir, "emloc-filterd")?;
+    let endpoint = transport::loopback_endpoint(free_port()?);
+    let mut children = Children { list: Vec::new() };
+    let result = demo(&cfg, &token, out, &endpoint, &rx_bin, &daemon_bin, &mut children).await;
+    children.stop().await;
+    result
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn demo(
+    cfg: &DemoConfig,
+    token: &CancellationToken,
+    out: &mut (dyn Write + Send),
+    endpoint: &str,
+    rx_bin: &Path,
+    daemon_bin: &Path,
+    children: &mut Children,
+) -> Result<DemoReport, DemoError> {
+    let s = &cfg.scenario;
+    let mut common = vec![
+        "--seed".to_string(),
+        cfg.seed.to_string(),
+        "--encoding".into(),
+        cfg.format.to_string(),
+    ];
+    if let Some(f) = &cfg.scenario_file {
+        common.extend(["--config".to_string(), f.display().to_string()]);
+    }
+    let mut args = vec!["--listen".to_string(), endpoint.to_string()];
+    args.extend(common.iter().cloned());
+    children.spawn("emloc-filterd".into(), daemon_bin, &args)?;
+
+    let session = transport::open(&ZenohOptions::loopback(endpoint), Role::Connector).await?;
+    let watched = watch(cfg, token, out, endpoint, rx_bin, children, &session, &common).await;
+    transport::close(session).await;
+    let (estimates, seconds) = watched?;
+
+    let mut s_n = s.clone();
+    s_n.steps = cfg.steps;
+    let streamed = twin::score(&s_n, cfg.seed, estimates.iter().map(EstimateMsg::to_estimate).collect());
+    let offline = twin::run_once(&s_n, cfg.seed);
+    let mut max_rel: f64 = 0.0;
+    for e in &estimates {
+        if let Some(w) = offline.estimates.get((e.seq as usize).wrapping_sub(1)) {
+            let scale = w.mean_m.iter().map(|v| v.abs()).fold(1.0, f64::max);
+            for a in 0..3 {
+                max_rel = max_rel.max((e.mean_m[a] - w.mean_m[a]).abs() / scale);
+                let cscale = w.cov_m2[a][a].abs().max(1e-300);
+                for b in 0..3 {
+                    max_rel = max_rel.max((e.cov_m2[a][b] - w.cov_m2[a][b]).abs() / cscale);
+                }
+            }
+        }
+    }
+    let last = |r: &twin::RunResult| {
+        (
+            r.final_error_x_m,
+            r.final_error_y_m,
+            r.final_error_x_m.hypot(r.final_error_y_m),
+        )
+    };
+    let (sx, sy, sd) = last(&streamed);
+    let (tx, ty, td) = last(&offline);
+    writeln!(
+        out,
+        "\ndemo: {} estimates in {:.1} s ({} receivers at {} Hz, seed {}, method {:?}, {} particles)",
+        estimates.len(),
+        seconds,
+        s.receivers.len(),
+        cfg.rate_hz,
+        cfg.seed,
+        s.method(),
+        s.filter.particles
+    )?;
+    writeln!(
+        out,
+        "final error vs truth:        x {sx:>9.1} m  y {sy:>9.1} m  distance {sd:>9.1} m"
+    )?;
+    writeln!(
+        out,
+        "RMSE (Eq. 9), all steps:     x {:>9.1} m  y {:>9.1} m",
+        streamed.rmse_x_m, streamed.rmse_y_m
+    )?;
+    writeln!(
+        out,
+        "offline twin, same seed:     x {tx:>9.1} m  y {ty:>9.1} m  distance {td:>9.1} m"
+    )?;
+    writeln!(
+        out,
+        "streamed vs twin estimates:  max relative difference {max_rel:.1e}"
+    )?;
+    Ok(DemoReport {
+        estimates,
+        seconds,
+        streamed,
+        twin: offline,
+        max_relative_difference: max_rel,
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn watch(
+    cfg: &DemoConfig,
+    token: &CancellationToken,
+    out: &mut (dyn Write + Send),
+    endpoint: &str,
+    rx_bin: &Path,
+    children: &mut Children,
+    session: &transport::Session,
+    common: &[String],
+) -> Result<(Vec<EstimateMsg>, f64), DemoError> {
+    let s = &cfg.scenario;
+    let topics = Topics::new(&s.name).map_err(TransportError::from)?;
+    let sub = transport::subscribe(session, topics.estimate()).await?;
+    if !transport::wait_for_peer(session, Duration::from_secs(15), token).await {
+        if token.is_cancelled() {
+            return Err(DemoError::Interrupted);
+        }
+        return Err(children
+            .failed()
+            .unwrap_or_else(|| DemoError::NoDaemon(endpoint.to_string())));
+    }
+    let start = Instant::now();
+    for r in &s.receivers {
+        let mut args = vec![
+            "--receiver".to_string(),
+            r.id.clone(),
+            "--connect".into(),
+            endpoint.to_string(),
+            "--rate".into(),
+            cfg.rate_hz.to_string(),
+            "--steps".into(),
+            cfg.steps.to_string(),
+        ];
+        args.extend(common.iter().cloned());
+        children.spawn(format!("emloc-rx {}", r.id), rx_bin, &args)?;
+    }
+    let truth = Truth::from_scenario(s);
+    let budget = Duration::from_secs_f64(f64::from(cfg.steps) / cfg.rate_hz + 20.0);
+    let deadline = tokio::time::Instant::now() + budget;
+    let mut check = tokio::time::interval(Duration::from_millis(250));
+    let mut estimates: Vec<EstimateMsg> = Vec::new();
+    loop {
+        tokio::select! {
+            biased;
+            _ = token.cancelled() => return Err(DemoError::Interrupted),
+            _ = tokio::time::sleep_until(deadline) => {
+                return Err(DemoError::Timeout { seconds: budget.as_secs_f64(), got: estimates.len(), want: cfg.steps });
+            }
+            _ = check.tick() => {
+                if let Some(e) = children.failed() {
+                    return Err(e);
+                }
+            }
+            r = sub.recv() => {
+                let Some(r) = r else { break };
+                let e: EstimateMsg = match r.decode() {
+                    Ok(e) => e,
+                    Err(err) => {
+                        tracing::warn!(reason = %err, "undecodable estimate");
+                        continue;
+                    }
+                };
+                if cfg.live {
+                    writeln!(out, "{}", format_estimate(&e, Some(truth.emitter.position_at(e.t_s))))?;
+                    out.flush()?;
+                }
+                let done = e.seq >= u64::from(cfg.steps);
+                estimates.push(e);
+                if done {
+                    break;
+                }
+            }
+        }
+    }
+    Ok((estimates, start.elapsed().as_secs_f64()))
+}

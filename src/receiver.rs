@@ -1,0 +1,190 @@
+//! A simulated drone receiver as a streaming task: each tick it computes
+//! its own position on its track and the noisy sample of Eq. 5 (the truth
+//! comes from the scenario) and publishes both on
+//! `emloc/v1/<scenario>/rx/<receiver>/sample`.
+//!
+//! The samples are [`twin::SimulatedReceiver`]'s: the noise stream of
+//! receiver `id` in run seed `seed` is the one `emloc twin` uses, so the
+//! daemon fed by these processes sees exactly the twin's data.
+//!
+//! Truth: the emitter's position at each step is published on
+//! `emloc/v1/<scenario>/truth` for scoring, by one receiver only (by default
+//! the scenario's first: [`TruthPolicy::Auto`]), since every receiver would
+//! publish the same thing. The daemon never subscribes to it.
+//!
+//! Timing: step k (k = 1, 2, ...) is published at `start + (k - 1) / rate`
+//! on the wall clock, where `start` is when a subscriber (the daemon) was
+//! found; the default rate is real time, 1 / `dt_s`.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tokio_util::sync::CancellationToken;
+use tracing::{debug, info, warn};
+
+use crate::keys::Topics;
+use crate::propagation::Truth;
+use crate::scenario::Scenario;
+use crate::transport::{self, Session, TransportError};
+use crate::twin::SimulatedReceiver;
+use crate::wire::{Format, SampleMsg, TruthMsg};
+
+/// Who publishes the truth topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TruthPolicy {
+    /// Only the scenario's first receiver.
+    #[default]
+    Auto,
+    Always,
+    Never,
+}
+
+impl std::str::FromStr for TruthPolicy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "always" => Ok(Self::Always),
+            "never" => Ok(Self::Never),
+            _ => Err(format!("unknown truth policy {s:?} (auto, always or never)")),
+        }
+    }
+}
+
+/// What one receiver task does.
+#[derive(Debug, Clone)]
+pub struct ReceiverConfig {
+    pub scenario: Scenario,
+    /// The receiver's id in the scenario.
+    pub receiver: String,
+    /// Run seed (the twin's run r uses `scenario.seed + r`).
+    pub seed: u64,
+    /// Samples per second of wall clock; `None`: real time (1 / `dt_s`).
+    pub rate_hz: Option<f64>,
+    /// Steps to publish; `None`: the scenario's `steps`.
+    pub steps: Option<u32>,
+    pub format: Format,
+    pub truth: TruthPolicy,
+    /// How long to wait for a subscriber before publishing anyway.
+    pub wait_for_subscriber: Duration,
+}
+
+impl ReceiverConfig {
+    /// Receiver `receiver` of `scenario`, seeded with the scenario's seed,
+    /// real time, every step, bincode.
+    pub fn new(scenario: Scenario, receiver: &str) -> Self {
+        Self {
+            seed: scenario.seed,
+            scenario,
+            receiver: receiver.to_string(),
+            rate_hz: None,
+            steps: None,
+            format: Format::Bincode,
+            truth: TruthPolicy::Auto,
+            wait_for_subscriber: Duration::from_secs(30),
+        }
+    }
+}
+
+/// A receiver task that cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum ReceiverError {
+    #[error("receiver {0:?} is not in the scenario (its receivers: {1})")]
+    UnknownReceiver(String, String),
+    #[error("--rate must be finite and > 0, got {0}")]
+    BadRate(f64),
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+}
+
+/// What a receiver task did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ReceiverReport {
+    /// Samples published.
+    pub published: u32,
+    /// Whether the task stopped on cancellation before its last step.
+    pub cancelled: bool,
+}
+
+/// Publish the receiver's samples (and, by policy, the truth) step by step
+/// until the last step or `token` is cancelled; then close `session`.
+///
+/// # Errors
+/// [`ReceiverError`] for an unknown receiver, a bad rate, or a transport
+/// failure (the session is closed in every case).
+pub async fn run(
+    session: Session,
+    cfg: ReceiverConfig,
+    token: CancellationToken,
+) -> Result<ReceiverReport, ReceiverError> {
+    let result = publish(&session, &cfg, &token).await;
+    transport::close(session).await;
+    result
+}
+
+async fn publish(
+    session: &Session,
+    cfg: &ReceiverConfig,
+    token: &CancellationToken,
+) -> Result<ReceiverReport, ReceiverError> {
+    let s = &cfg.scenario;
+    let index = s.receivers.iter().position(|r| r.id == cfg.receiver).ok_or_else(|| {
+        let ids: Vec<&str> = s.receivers.iter().map(|r| r.id.as_str()).collect();
+        ReceiverError::UnknownReceiver(cfg.receiver.clone(), ids.join(", "))
+    })?;
+    let rate = cfg.rate_hz.unwrap_or(1.0 / s.dt_s);
+    if !(rate.is_finite() && rate > 0.0) {
+        return Err(ReceiverError::BadRate(rate));
+    }
+    let period = Duration::from_secs_f64(1.0 / rate);
+    let steps = cfg.steps.unwrap_or(s.steps);
+    let topics = Topics::new(&s.name).map_err(TransportError::from)?;
+    let samples = transport::publisher(
+        session,
+        topics.sample(&cfg.receiver).map_err(TransportError::from)?,
+        cfg.format,
+    )
+    .await?;
+    let publish_truth = match cfg.truth {
+        TruthPolicy::Auto => index == 0,
+        TruthPolicy::Always => true,
+        TruthPolicy::Never => false,
+    };
+    let truth_pub = match publish_truth {
+        true => Some(transport::publisher(session, topics.truth(), cfg.format).await?),
+        false => None,
+    };
+    let emitter = Truth::from_scenario(s).emitter;
+    let mut sim = SimulatedReceiver::new(s, index, cfg.seed);
+
+    if !samples.wait_for_subscribers(cfg.wait_for_subscriber, token).await? && !token.is_cancelled() {
+        warn!(receiver = %cfg.receiver, waited_s = cfg.wait_for_subscriber.as_secs_f64(), "no subscriber yet; publishing anyway");
+    }
+    info!(receiver = %cfg.receiver, key = samples.key(), steps, rate_hz = rate, seed = cfg.seed, "publishing");
+    let start = tokio::time::Instant::now();
+    let mut published = 0;
+    for k in 1..=steps {
+        let due = start + period * (k - 1);
+        tokio::select! {
+            biased;
+            _ = token.cancelled() => {
+                info!(receiver = %cfg.receiver, published, "cancelled");
+                return Ok(ReceiverReport { published, cancelled: true });
+            }
+            _ = tokio::time::sleep_until(due) => {}
+        }
+        let obs = sim.sample(k);
+        if let Some(p) = &truth_pub {
+            p.put(&TruthMsg::new(&s.name, obs.seq, obs.t_s, &emitter)).await?;
+        }
+        samples.put(&SampleMsg::from_observation(&s.name, &obs)).await?;
+        published += 1;
+        debug!(receiver = %cfg.receiver, seq = obs.seq, t_s = obs.t_s, "sample published");
+    }
+    info!(receiver = %cfg.receiver, published, "done");
+    Ok(ReceiverReport {
+        published,
+        cancelled: false,
+    })
+}

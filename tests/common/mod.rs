@@ -1,0 +1,108 @@
+//! Helpers of the streaming integration tests: a free loopback port per
+//! test, a timeout around every await, and the whole pipeline (daemon,
+//! receivers, a watcher) as tasks with in-process zenoh sessions.
+#![allow(dead_code)]
+
+use std::future::Future;
+use std::time::Duration;
+
+use emloc::daemon::{self, DaemonConfig, DaemonReport};
+use emloc::keys::Topics;
+use emloc::receiver::{self, ReceiverConfig};
+use emloc::scenario::Scenario;
+use emloc::transport::{self, Received, Role, ZenohOptions};
+use emloc::wire::{EstimateMsg, Format};
+use tokio_util::sync::CancellationToken;
+
+/// `tcp/127.0.0.1:<port>` with a port the OS just handed out.
+pub fn free_endpoint() -> String {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind port 0");
+    transport::loopback_endpoint(l.local_addr().expect("local addr").port())
+}
+
+/// Await `f`, failing the test after `secs`.
+pub async fn within<T>(secs: u64, what: &str, f: impl Future<Output = T>) -> T {
+    tokio::time::timeout(Duration::from_secs(secs), f)
+        .await
+        .unwrap_or_else(|_| panic!("timed out after {secs} s: {what}"))
+}
+
+pub struct Pipeline {
+    /// Every estimate the watcher received, decoded, with its raw payload.
+    pub estimates: Vec<(EstimateMsg, Received)>,
+    pub daemon: DaemonReport,
+}
+
+/// Run a daemon and one receiver task per receiver of `s` on loopback,
+/// at `rate_hz`, and collect `s.steps` estimates with a watcher session.
+pub async fn run_pipeline(s: &Scenario, seed: u64, format: Format, rate_hz: f64) -> Pipeline {
+    let endpoint = free_endpoint();
+    let opts = ZenohOptions::loopback(&endpoint);
+    let token = CancellationToken::new();
+    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
+        .await
+        .expect("daemon session");
+    let mut cfg = DaemonConfig::new(s.clone());
+    cfg.seed = seed;
+    cfg.format = format;
+    let daemon = tokio::spawn(daemon::run(session, cfg, token.clone()));
+
+    let watcher = within(10, "watcher session", transport::open(&opts, Role::Connector))
+        .await
+        .expect("watcher session");
+    let topics = Topics::new(&s.name).unwrap();
+    let sub = within(10, "subscribe", transport::subscribe(&watcher, topics.estimate()))
+        .await
+        .expect("subscribe");
+    assert!(
+        within(
+            15,
+            "watcher connects",
+            transport::wait_for_peer(&watcher, Duration::from_secs(10), &token)
+        )
+        .await,
+        "the watcher found no peer"
+    );
+
+    let mut receivers = Vec::new();
+    for r in &s.receivers {
+        let session = within(10, "receiver session", transport::open(&opts, Role::Connector))
+            .await
+            .expect("receiver session");
+        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
+        cfg.seed = seed;
+        cfg.rate_hz = Some(rate_hz);
+        cfg.format = format;
+        cfg.wait_for_subscriber = Duration::from_secs(10);
+        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+    }
+
+    let mut estimates = Vec::new();
+    while estimates.len() < s.steps as usize {
+        let r = within(20, "next estimate", sub.recv())
+            .await
+            .expect("watcher session closed");
+        let e: EstimateMsg = r.decode().expect("an estimate decodes");
+        estimates.push((e, r));
+    }
+    for task in receivers {
+        let report = within(10, "receiver ends", task)
+            .await
+            .expect("receiver task")
+            .expect("receiver run");
+        assert_eq!(report.published, s.steps);
+        assert!(!report.cancelled);
+    }
+    token.cancel();
+    let daemon = within(10, "daemon stops", daemon)
+        .await
+        .expect("daemon task")
+        .expect("daemon run");
+    within(10, "watcher closes", transport::close(watcher)).await;
+    Pipeline { estimates, daemon }
+}
+
+/// |a - b| <= tol * max(|a|, |b|, floor).
+pub fn close_rel(a: f64, b: f64, tol: f64, floor: f64) -> bool {
+    (a - b).abs() <= tol * a.abs().max(b.abs()).max(floor)
+}

@@ -1,0 +1,126 @@
+//! The streaming service end to end, in-process: four receiver tasks and
+//! the daemon task, each with its own zenoh session on loopback, run
+//! faster than real time; a watcher session reads the estimates.
+
+mod common;
+
+use common::{close_rel, run_pipeline, Pipeline};
+use emloc::scenario::Scenario;
+use emloc::twin;
+use emloc::wire::{EstimateStatus, Format, JSON_ENCODING};
+use nalgebra::Matrix3;
+
+/// Checks every streamed run must pass, and the comparison with the
+/// offline twin for the same scenario and seed (one code path).
+fn check_against_twin(s: &Scenario, seed: u64, run: &Pipeline) -> twin::RunResult {
+    let n = s.steps as usize;
+    let offline = twin::run_once(s, seed);
+    assert_eq!(run.estimates.len(), n);
+    for (k, (e, _)) in run.estimates.iter().enumerate() {
+        // one estimate per tick, in order, from all four receivers
+        assert_eq!(e.seq, k as u64 + 1, "estimates arrive each tick, in order");
+        assert_eq!(e.scenario, s.name);
+        assert_eq!(e.samples_tick, 4);
+        assert_eq!(e.samples_total, 4 * (k as u64 + 1));
+        assert_eq!(e.receivers, vec!["drone1", "drone2", "drone3", "drone4"]);
+        assert_ne!(e.status, EstimateStatus::Degraded);
+        assert_eq!(e.particles, s.filter.particles as u64);
+        // the covariance is symmetric positive semi-definite
+        let c = Matrix3::from_fn(|i, j| e.cov_m2[i][j]);
+        assert_eq!(c, c.transpose(), "tick {}: covariance not symmetric", e.seq);
+        let eig = c.symmetric_eigen().eigenvalues;
+        let tol = 1e-9 * c.trace().abs().max(1.0);
+        assert!(eig.iter().all(|&l| l >= -tol), "tick {}: eigenvalues {eig:?}", e.seq);
+        // the same estimate as the offline twin
+        let w = &offline.estimates[k];
+        assert_eq!(w.step, e.seq);
+        assert_eq!(w.t_s, e.t_s);
+        for a in 0..3 {
+            assert!(
+                close_rel(e.mean_m[a], w.mean_m[a], 1e-9, 1.0),
+                "tick {} mean {a}: {:?} vs {:?}",
+                e.seq,
+                e.mean_m,
+                w.mean_m
+            );
+            for b in 0..3 {
+                let floor = w.cov_m2[a][a].abs().max(w.cov_m2[b][b].abs()).max(1e-12);
+                assert!(
+                    close_rel(e.cov_m2[a][b], w.cov_m2[a][b], 1e-9, floor),
+                    "tick {} cov {a}{b}: {} vs {}",
+                    e.seq,
+                    e.cov_m2[a][b],
+                    w.cov_m2[a][b]
+                );
+            }
+        }
+        assert!(
+            close_rel(e.ess, w.ess, 1e-9, 1.0),
+            "tick {} ess {} vs {}",
+            e.seq,
+            e.ess,
+            w.ess
+        );
+        assert_eq!(EstimateStatus::from_filter(w.status, true), e.status);
+    }
+    let c = &run.daemon.counters;
+    assert_eq!(c.assimilated, 4 * n as u64);
+    assert_eq!(c.rejected_total(), 0, "{c:?}");
+    assert_eq!(run.daemon.estimates, n as u64);
+    let streamed: Vec<_> = run.estimates.iter().map(|(e, _)| e.to_estimate()).collect();
+    twin::score(s, seed, streamed)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn four_receivers_and_the_daemon_stream_the_twin_estimates() {
+    let s = Scenario::paper();
+    let run = run_pipeline(&s, 1, Format::Bincode, 200.0).await;
+    let score = check_against_twin(&s, 1, &run);
+    for (e, raw) in &run.estimates {
+        assert_eq!(raw.encoding, emloc::wire::BINCODE_ENCODING, "tick {}", e.seq);
+    }
+    // Bounds a broken pipeline would miss. With no data the filter stays at
+    // the prior: mean 15 km off in x, sd ~70 km; Algorithm 1 with these
+    // data ends within ~1 km in x (seed 1: 883 m) and a few km in y.
+    let last = &run.estimates.last().unwrap().0;
+    assert!(
+        score.final_error_x_m.abs() < 2_000.0,
+        "final x error {}",
+        score.final_error_x_m
+    );
+    assert!(
+        score.final_error_y_m.abs() < 8_000.0,
+        "final y error {}",
+        score.final_error_y_m
+    );
+    assert!(
+        score.rmse_x_m_last50 < 2_000.0,
+        "RMSE x, second half {}",
+        score.rmse_x_m_last50
+    );
+    assert!(
+        last.cov_m2[0][0].sqrt() < 5_000.0,
+        "posterior sd x {}",
+        last.cov_m2[0][0].sqrt()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn json_samples_and_a_static_filter_stream_the_twin_estimates() {
+    // the paper's geometry with the default static method (resample_move)
+    let text = emloc::scenario::PAPER_TOML
+        .replace("method = \"paper\"", "")
+        .replace("steps = 100", "steps = 40");
+    let s = Scenario::from_toml_str(&text, "static paper").unwrap();
+    assert_eq!(s.motion(), emloc::scenario::MotionKind::Static);
+    let run = run_pipeline(&s, 7, Format::Json, 200.0).await;
+    let score = check_against_twin(&s, 7, &run);
+    for (e, raw) in &run.estimates {
+        assert_eq!(raw.encoding, JSON_ENCODING, "tick {}", e.seq);
+        assert_eq!(raw.payload.first(), Some(&b'{'));
+    }
+    assert!(
+        score.final_error_x_m.hypot(score.final_error_y_m) < 5_000.0,
+        "{score:?}"
+    );
+}
