@@ -28,6 +28,13 @@ enum Command {
     /// the filter and prints RMSE over all steps, over the second half, and
     /// the final error (mean / RMS over runs). Run r uses seed + r.
     Twin(TwinArgs),
+    /// Benchmark the filter's inner loop against a scalar reference.
+    ///
+    /// Prints, for 1e3..1e6 particles, 4 receivers, the complex and the
+    /// amplitude likelihood and 1 and 2 threads, the median time of the
+    /// likelihood pass, of a whole step of Algorithm 1, and of a plain scalar
+    /// loop (libm sin_cos) measured in the same run.
+    Bench(BenchArgs),
     /// Print live estimates published by emloc-filterd.
     ///
     /// Subscribes to emloc/v1/<scenario>/estimate (every scenario by default)
@@ -56,6 +63,22 @@ enum MethodArg {
     Sir,
     LiuWest,
     ResampleMove,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Shorter measurements (under a minute in all).
+    #[arg(long)]
+    quick: bool,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    json: bool,
+    /// Particle counts to measure (comma-separated); default 1e3,1e4,1e5,1e6.
+    #[arg(long, value_delimiter = ',')]
+    sizes: Option<Vec<usize>>,
+    /// Also write the report as Markdown to this file (docs/PERFORMANCE.md).
+    #[arg(long)]
+    write_doc: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -175,6 +198,60 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
     Ok(())
 }
 
+fn bench_cmd(a: BenchArgs) -> Result<()> {
+    let mut opts = if a.quick {
+        emloc::bench::BenchOptions::quick()
+    } else {
+        emloc::bench::BenchOptions::full()
+    };
+    if let Some(sizes) = a.sizes {
+        anyhow::ensure!(
+            sizes.iter().all(|&n| (2..=50_000_000).contains(&n)),
+            "--sizes must be in 2..=50000000"
+        );
+        opts.sizes = sizes;
+    }
+    let json = a.json;
+    if !json {
+        println!(
+            "{:>9} {:>10} {:>3} {:>10} {:>10} {:>12} {:>12} {:>9}",
+            "particles", "likelihood", "thr", "pass_ms", "step_ms", "scalar_ms", "evals/s", "scalar/step"
+        );
+    }
+    let report = emloc::bench::run(&opts, &|r| {
+        let line = format!(
+            "{:>9} {:>10} {:>3} {:>10.3} {:>10.3} {:>12.3} {:>12.3e} {:>9.1}x",
+            r.particles,
+            r.likelihood,
+            r.threads,
+            r.pass_ms,
+            r.step_ms,
+            r.scalar_pass_ms,
+            r.evals_per_s,
+            r.step_speedup_vs_scalar_pass
+        );
+        if json {
+            eprintln!("{line}")
+        } else {
+            println!("{line}")
+        }
+    });
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "machine: {} ({} cores, kernels: {})",
+            report.machine.cpu, report.machine.cores, report.machine.simd
+        );
+        println!("1 and 2 threads give identical estimates: {}", report.threads_identical);
+    }
+    if let Some(path) = a.write_doc {
+        std::fs::write(&path, emloc::bench::markdown(&report))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 #[derive(Args)]
 struct WatchArgs {
     /// Scenario to watch; default: every scenario.
@@ -265,6 +342,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Twin(a) => twin_cmd(a),
+        Command::Bench(a) => bench_cmd(a),
         Command::Watch(a) => watch_cmd(a),
         Command::Demo(a) => demo_cmd(a),
     };

@@ -13,6 +13,8 @@
 //! | [`filter`] | particles (struct of arrays), resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
 //! | [`baselines`] | classical RSS baselines: least squares (snapshot, stacked), ML grid | Sect. 1, Eq. 9 |
 //! | [`crlb`] | the Cramér-Rao bound of a scenario's geometry (static, moving) | Sect. 5.1 noise |
+//! | [`kernel`] | the vectorised likelihood pass and log-sum-exp (runtime SIMD dispatch) | Eq. 8 |
+//! | [`bench`] | `emloc bench`: fast pass vs scalar reference, threads, latency, memory | |
 //! | [`twin`] | the identical-twin experiment and its scores | Sect. 5, Eq. 9 |
 //! | [`wire`] | sample, estimate and truth messages; bincode and JSON (docs/WIRE.md) | Eq. 5 samples, Sect. 4.3 estimates |
 //! | [`keys`] | every zenoh key expression, in one place | |
@@ -29,11 +31,13 @@
 #![allow(clippy::needless_range_loop)] // numeric code indexes several arrays at once
 
 pub mod baselines;
+pub mod bench;
 pub mod cli;
 pub mod crlb;
 pub mod daemon;
 pub mod demo;
 pub mod filter;
+pub mod kernel;
 pub mod keys;
 pub mod measurement;
 pub mod motion;

@@ -215,6 +215,32 @@ impl MeasurementModel for EmitterModel {
         Some((l, g, h))
     }
 
+    /// The vectorised kernels of [`crate::kernel`] for a known emitter
+    /// strength; the per-particle reference otherwise.
+    fn add_log_likelihood(
+        &self,
+        s: &PreparedSample,
+        x: &[f64],
+        y: &[f64],
+        z: &[f64],
+        log_amp: Option<&[f64]>,
+        out: &mut [f64],
+    ) {
+        match (log_amp, self.kind) {
+            (None, LikelihoodKind::Amplitude) => {
+                crate::kernel::add_amplitude(s, s.gain * self.amplitude, self.relative_sigma, x, y, z, out)
+            }
+            (None, LikelihoodKind::Complex) => {
+                crate::kernel::add_complex(s, s.gain * self.amplitude, self.relative_sigma, x, y, z, out)
+            }
+            (Some(la), _) => {
+                for i in 0..out.len() {
+                    out[i] += self.log_likelihood_one(s, [x[i], y[i], z[i]], Some(la[i]));
+                }
+            }
+        }
+    }
+
     fn sample_time(&self, s: &PreparedSample) -> f64 {
         s.t_s
     }

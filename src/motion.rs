@@ -1,11 +1,11 @@
 //! Motion models of the emitter: still, the paper's random walk (Eq. 6)
 //! and a nearly-constant-velocity model for a moving emitter.
 
-use rand::Rng;
+use rand::{Rng, RngCore};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::filter::particles::Particles;
+use crate::filter::particles::StateChunk;
 use crate::scenario::{MotionKind, Scenario};
 
 /// A motion model moves every particle from t to t + dt. The filter is
@@ -15,8 +15,8 @@ pub trait MotionModel: Sync {
     fn has_velocity(&self) -> bool;
     /// Whether the state does not change with time (old data stays exact).
     fn is_static(&self) -> bool;
-    /// Propagate every particle by `dt_s` (> 0).
-    fn predict<R: Rng + ?Sized>(&self, p: &mut Particles, dt_s: f64, rng: &mut R);
+    /// Propagate every particle of a chunk by `dt_s` (> 0).
+    fn predict<R: Rng + RngCore + ?Sized>(&self, p: StateChunk<'_>, dt_s: f64, rng: &mut R);
 }
 
 /// The three motion models of `filter.motion`.
@@ -58,28 +58,32 @@ impl MotionModel for Motion {
         matches!(self, Motion::Static)
     }
 
-    fn predict<R: Rng + ?Sized>(&self, p: &mut Particles, dt_s: f64, rng: &mut R) {
+    fn predict<R: Rng + RngCore + ?Sized>(&self, p: StateChunk<'_>, dt_s: f64, rng: &mut R) {
+        let StateChunk { pos, vel } = p;
         match *self {
             Motion::Static => {}
             Motion::RandomWalk { sigma_m } => {
-                for (col, &s) in p.pos.iter_mut().zip(&sigma_m) {
+                let mut buf = [0.0f64; 256];
+                for (col, &s) in pos.into_iter().zip(&sigma_m) {
                     if s > 0.0 {
-                        for x in col.iter_mut() {
-                            let n: f64 = StandardNormal.sample(rng);
-                            *x += s * n;
+                        for block in col.chunks_mut(buf.len()) {
+                            let noise = &mut buf[..block.len()];
+                            crate::kernel::fill_normals(rng, noise);
+                            block.iter_mut().zip(noise.iter()).for_each(|(x, n)| *x += s * n);
                         }
                     }
                 }
             }
             Motion::ConstantVelocity { q_mps2 } => {
-                let vel = p.vel.as_mut().expect("constant-velocity particles carry a velocity");
-                for a in 0..3 {
+                let Some(vel) = vel else {
+                    return; // no velocity columns: nothing moves
+                };
+                for (a, (pc, vc)) in pos.into_iter().zip(vel).enumerate() {
                     let q = q_mps2[a];
                     // Q = q^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]]; Cholesky factor L.
                     let l11 = q * (dt_s.powi(3) / 3.0).sqrt();
                     let l21 = if q > 0.0 { q * q * dt_s.powi(2) / 2.0 / l11 } else { 0.0 };
                     let l22 = (q * q * dt_s - l21 * l21).max(0.0).sqrt();
-                    let (pc, vc) = (&mut p.pos[a], &mut vel[a]);
                     for (x, v) in pc.iter_mut().zip(vc.iter_mut()) {
                         *x += *v * dt_s;
                         if q > 0.0 {
@@ -98,6 +102,7 @@ impl MotionModel for Motion {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::particles::Particles;
     use rand::SeedableRng;
     use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -114,7 +119,9 @@ mod tests {
             q_mps2: [2.0, 0.0, 0.0],
         };
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
-        m.predict(&mut p, 3.0, &mut rng);
+        for chunk in p.state_chunks(1 << 30) {
+            m.predict(chunk, 3.0, &mut rng);
+        }
         let x = &p.pos[0];
         let v = &p.vel.as_ref().unwrap()[0];
         let mx = x.iter().sum::<f64>() / n as f64;

@@ -34,6 +34,7 @@ pub mod resample;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::measurement::MeasurementModel;
@@ -45,6 +46,10 @@ pub use particles::Particles;
 /// Particles per chunk of work: the unit of parallelism and of RNG
 /// streams, so results do not depend on the number of threads.
 pub const CHUNK: usize = 4096;
+
+/// Below this many particles every loop runs on the calling thread: the
+/// work is smaller than the cost of waking a pool.
+pub const PAR_MIN: usize = 3 * CHUNK;
 
 /// Most tempering stages per tick; the last one takes what is left.
 const MAX_TEMPER_STAGES: usize = 64;
@@ -194,38 +199,208 @@ pub struct Filter<M, L: MeasurementModel, R = Xoshiro256PlusPlus> {
     pub motion: M,
     pub model: L,
     pub state: FilterState<L::Prepared, R>,
+    /// Normalised linear weights, valid when `weights_valid`.
     weights: Vec<f64>,
+    weights_valid: bool,
     ancestors: Vec<u32>,
     scratch: Vec<f64>,
 }
 
 /// Weighted mean and unbiased covariance of `k` columns (reliability
 /// weights: divided by 1 - sum w^2; equal weights give the N-1 form).
+/// Sums run per chunk and combine in chunk order, so the result does not
+/// depend on the number of threads.
 fn weighted_moments<const K: usize>(cols: [&[f64]; K], w: &[f64]) -> ([f64; K], [[f64; K]; K]) {
+    let n = w.len();
+    if K == 3 && n > 0 {
+        return moments_one_pass([cols[0], cols[1], cols[2]], w)
+            .map(|(m, c)| {
+                let mut mm = [0.0; K];
+                let mut cc = [[0.0; K]; K];
+                for a in 0..K {
+                    mm[a] = m[a];
+                    for b in 0..K {
+                        cc[a][b] = c[a][b];
+                    }
+                }
+                (mm, cc)
+            })
+            .expect("n > 0");
+    }
+    let chunks = n.div_ceil(CHUNK);
+    let first = |c: usize| {
+        let r = c * CHUNK..((c + 1) * CHUNK).min(n);
+        let mut m = [0.0; K];
+        for a in 0..K {
+            m[a] = crate::kernel::weighted_sum(&cols[a][r.clone()], &w[r.clone()]);
+        }
+        let s2 = crate::kernel::weighted_sum(&w[r.clone()], &w[r]);
+        (m, s2)
+    };
+    let parts: Vec<([f64; K], f64)> = if n >= PAR_MIN {
+        (0..chunks).into_par_iter().map(first).collect()
+    } else {
+        (0..chunks).map(first).collect()
+    };
     let mut mean = [0.0; K];
-    for a in 0..K {
-        mean[a] = cols[a].iter().zip(w).map(|(x, wi)| x * wi).sum();
+    let mut s2 = 0.0;
+    for (m, q) in &parts {
+        for a in 0..K {
+            mean[a] += m[a];
+        }
+        s2 += q;
     }
     let mut cov = [[0.0; K]; K];
-    let s2: f64 = w.iter().map(|x| x * x).sum();
     let denom = 1.0 - s2;
     if denom <= 1e-12 {
         return (mean, cov);
     }
+    let second = |c: usize| {
+        let r = c * CHUNK..((c + 1) * CHUNK).min(n);
+        let mut cc = [[0.0; K]; K];
+        for a in 0..K {
+            for b in a..K {
+                cc[a][b] = crate::kernel::weighted_cross(
+                    &cols[a][r.clone()],
+                    mean[a],
+                    &cols[b][r.clone()],
+                    mean[b],
+                    &w[r.clone()],
+                );
+            }
+        }
+        cc
+    };
+    let parts: Vec<[[f64; K]; K]> = if n >= PAR_MIN {
+        (0..chunks).into_par_iter().map(second).collect()
+    } else {
+        (0..chunks).map(second).collect()
+    };
+    for cc in &parts {
+        for a in 0..K {
+            for b in a..K {
+                cov[a][b] += cc[a][b];
+            }
+        }
+    }
     for a in 0..K {
         for b in a..K {
-            let c: f64 = cols[a]
-                .iter()
-                .zip(cols[b])
-                .zip(w)
-                .map(|((x, y), wi)| wi * (x - mean[a]) * (y - mean[b]))
-                .sum::<f64>()
-                / denom;
-            cov[a][b] = c;
-            cov[b][a] = c;
+            cov[a][b] /= denom;
+            cov[b][a] = cov[a][b];
         }
     }
     (mean, cov)
+}
+
+/// [`weighted_moments`] for three columns in one pass (shifted sums per
+/// chunk, combined in chunk order): a third of the memory traffic.
+fn moments_one_pass(cols: [&[f64]; 3], w: &[f64]) -> Option<([f64; 3], [[f64; 3]; 3])> {
+    let n = w.len();
+    if n == 0 {
+        return None;
+    }
+    // The shift should lie inside the weighted cloud, or the shifted sums
+    // cancel. Particle 0 usually does; if the mean lands far from it
+    // relative to the spread, a second pass around the mean fixes it.
+    let mut shift = [cols[0][0], cols[1][0], cols[2][0]];
+    for _ in 0..2 {
+        let (mean, cov) = shifted_moments(cols, w, shift);
+        let far: f64 = (0..3).map(|a| (mean[a] - shift[a]).powi(2)).sum();
+        let spread: f64 = cov[0][0] + cov[1][1] + cov[2][2];
+        if far <= 1e4 * spread || far < 1e-6 {
+            return Some((mean, cov));
+        }
+        shift = mean;
+    }
+    Some(shifted_moments(cols, w, shift))
+}
+
+fn shifted_moments(cols: [&[f64]; 3], w: &[f64], shift: [f64; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let n = w.len();
+    let chunks = n.div_ceil(CHUNK);
+    let part = |c: usize| {
+        let r = c * CHUNK..((c + 1) * CHUNK).min(n);
+        crate::kernel::moments3(
+            &cols[0][r.clone()],
+            &cols[1][r.clone()],
+            &cols[2][r.clone()],
+            &w[r],
+            shift,
+        )
+    };
+    let parts: Vec<[f64; 10]> = if n >= PAR_MIN {
+        (0..chunks).into_par_iter().map(part).collect()
+    } else {
+        (0..chunks).map(part).collect()
+    };
+    let mut t = [0.0; 10];
+    for p in &parts {
+        for k in 0..10 {
+            t[k] += p[k];
+        }
+    }
+    let s1 = [t[1], t[2], t[3]];
+    let mean = [shift[0] + s1[0], shift[1] + s1[1], shift[2] + s1[2]];
+    let mut cov = [[0.0; 3]; 3];
+    let denom = 1.0 - t[0];
+    if denom > 1e-12 {
+        let idx = [[4, 5, 6], [5, 7, 8], [6, 8, 9]];
+        for a in 0..3 {
+            for b in a..3 {
+                // sum w (x - m)(y - m) = S_ab - S_a S_b for normalised w
+                cov[a][b] = (t[idx[a][b]] - s1[a] * s1[b]) / denom;
+                cov[b][a] = cov[a][b];
+            }
+            cov[a][a] = cov[a][a].max(0.0);
+        }
+    }
+    (mean, cov)
+}
+
+/// Normalise log-weights in place (log-sum-exp = 0) and write the linear
+/// weights; returns (the log-sum-exp before, ESS), or `None` when no weight
+/// is finite. Chunked and combined in a fixed order.
+pub fn normalise(logw: &mut [f64], w: &mut Vec<f64>) -> Option<(f64, f64)> {
+    use crate::kernel::{exp_shifted, max_of, rescale};
+    let n = logw.len();
+    w.resize(n, 0.0);
+    let par = n >= PAR_MIN;
+    let maxes: Vec<f64> = if par {
+        logw.par_chunks(CHUNK).map(max_of).collect()
+    } else {
+        logw.chunks(CHUNK).map(max_of).collect()
+    };
+    let max = maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return None;
+    }
+    let sums: Vec<f64> = if par {
+        logw.par_chunks(CHUNK)
+            .zip(w.par_chunks_mut(CHUNK))
+            .map(|(l, w)| exp_shifted(l, w, max))
+            .collect()
+    } else {
+        logw.chunks(CHUNK)
+            .zip(w.chunks_mut(CHUNK))
+            .map(|(l, w)| exp_shifted(l, w, max))
+            .collect()
+    };
+    let sum: f64 = sums.iter().sum();
+    let lse = max + sum.ln();
+    let scale = 1.0 / sum;
+    let sq: Vec<f64> = if par {
+        logw.par_chunks_mut(CHUNK)
+            .zip(w.par_chunks_mut(CHUNK))
+            .map(|(l, w)| rescale(l, w, lse, scale))
+            .collect()
+    } else {
+        logw.chunks_mut(CHUNK)
+            .zip(w.chunks_mut(CHUNK))
+            .map(|(l, w)| rescale(l, w, lse, scale))
+            .collect()
+    };
+    let s2: f64 = sq.iter().sum();
+    Some((lse, 1.0 / s2))
 }
 
 /// One independent RNG stream per chunk, derived from the master RNG.
@@ -307,6 +482,7 @@ where
             model,
             state,
             weights: Vec::new(),
+            weights_valid: false,
             ancestors: Vec::new(),
             scratch: Vec::new(),
         }
@@ -322,8 +498,21 @@ where
         let dt = t_s - self.state.t_s;
         if dt > 0.0 {
             if !self.motion.is_static() {
-                let mut rngs = chunk_rngs(&mut self.state.rng, self.state.particles.len());
-                self.motion.predict(&mut self.state.particles, dt, &mut rngs[0]);
+                let n = self.state.particles.len();
+                let rngs = chunk_rngs(&mut self.state.rng, n);
+                let motion = &self.motion;
+                let chunks = self.state.particles.state_chunks(CHUNK);
+                if n >= PAR_MIN {
+                    chunks
+                        .into_par_iter()
+                        .zip(rngs)
+                        .for_each(|(c, mut rng)| motion.predict(c, dt, &mut rng));
+                } else {
+                    chunks
+                        .into_iter()
+                        .zip(rngs)
+                        .for_each(|(c, mut rng)| motion.predict(c, dt, &mut rng));
+                }
             }
             self.state.t_s = t_s;
         }
@@ -334,14 +523,24 @@ where
     pub fn assimilate(&mut self, obs: &L::Obs) {
         let prepared = self.model.prepare(obs);
         let p = &self.state.particles;
-        self.model.add_log_likelihood(
-            &prepared,
-            &p.pos[0],
-            &p.pos[1],
-            &p.pos[2],
-            p.log_amp.as_deref(),
-            &mut self.state.pending,
-        );
+        let model = &self.model;
+        let run = |(c, out): (usize, &mut [f64])| {
+            let r = c * CHUNK..c * CHUNK + out.len();
+            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
+            model.add_log_likelihood(
+                &prepared,
+                &p.pos[0][r.clone()],
+                &p.pos[1][r.clone()],
+                &p.pos[2][r],
+                la,
+                out,
+            );
+        };
+        if p.len() >= PAR_MIN {
+            self.state.pending.par_chunks_mut(CHUNK).enumerate().for_each(run);
+        } else {
+            self.state.pending.chunks_mut(CHUNK).enumerate().for_each(run);
+        }
         self.state.pending_samples += 1;
         self.state.counters.samples += 1;
         if self.config.method == MethodKind::ResampleMove {
@@ -385,12 +584,15 @@ where
     /// `paper`, `sir` and `liu_west`: w_k = w_{k-1} p(d | m).
     fn end_tick_reweight(&mut self, method: MethodKind) -> (f64, f64, bool) {
         let p = &mut self.state.particles;
-        for (lw, l) in p.logw.iter_mut().zip(&self.state.pending) {
-            *lw += if l.is_nan() { f64::NEG_INFINITY } else { *l };
+        let add = |(lw, l): (&mut f64, &f64)| *lw += nan_to_neg_inf(*l);
+        if p.len() >= PAR_MIN {
+            p.logw.par_iter_mut().zip(&self.state.pending).for_each(add);
+        } else {
+            p.logw.iter_mut().zip(&self.state.pending).for_each(add);
         }
-        let log_evidence = resample::log_sum_exp(&p.logw);
-        p.logw.iter_mut().for_each(|lw| *lw -= log_evidence);
-        let ess = resample::normalised_weights(&p.logw, &mut self.weights).unwrap_or(0.0);
+        let norm = normalise(&mut p.logw, &mut self.weights);
+        self.weights_valid = norm.is_some();
+        let (log_evidence, ess) = norm.unwrap_or((f64::NEG_INFINITY, 0.0));
         let must = match method {
             MethodKind::Paper => true,
             _ => ess < self.config.ess_threshold * p.len() as f64,
@@ -415,6 +617,10 @@ where
             &mut self.ancestors,
         );
         self.state.particles.gather(&self.ancestors, &mut self.scratch);
+        // uniform after resampling
+        self.weights.clear();
+        self.weights.resize(n, 1.0 / n as f64);
+        self.weights_valid = true;
         if !self.state.ll_past.is_empty() {
             for col in [&mut self.state.ll_past, &mut self.state.pending] {
                 self.scratch.resize(n, 0.0);
@@ -527,12 +733,12 @@ where
             for (lw, l) in p.logw.iter_mut().zip(&self.state.pending) {
                 *lw += delta * nan_to_neg_inf(*l);
             }
-            let lse = resample::log_sum_exp(&p.logw);
+            let norm = normalise(&mut p.logw, &mut self.weights);
+            self.weights_valid = norm.is_some();
+            let (lse, ess) = norm.unwrap_or((f64::NEG_INFINITY, 0.0));
             log_evidence += lse;
-            p.logw.iter_mut().for_each(|lw| *lw -= lse);
             phi += delta;
             self.state.counters.temper_stages += 1;
-            let ess = resample::normalised_weights(&p.logw, &mut self.weights).unwrap_or(0.0);
             if ess < target_ess || phi < 1.0 {
                 self.resample();
                 resampled = true;
@@ -662,7 +868,8 @@ where
 
     fn weights_or(&self, fallback: &[f64]) -> Vec<f64> {
         let mut w = Vec::new();
-        match resample::normalised_weights(&self.state.particles.logw, &mut w) {
+        let mut lw = self.state.particles.logw.clone();
+        match normalise(&mut lw, &mut w) {
             Some(_) => w,
             None => fallback.to_vec(),
         }
@@ -695,10 +902,12 @@ where
         log_evidence: f64,
         resampled: bool,
     ) -> Estimate {
-        let p = &self.state.particles;
-        if resample::normalised_weights(&p.logw, &mut self.weights).is_none() {
+        let p = &mut self.state.particles;
+        if !self.weights_valid && normalise(&mut p.logw, &mut self.weights).is_none() {
             self.weights = vec![1.0 / p.len() as f64; p.len()];
         }
+        self.weights_valid = true;
+        let p = &self.state.particles;
         let w = &self.weights;
         let (mean, cov) = weighted_moments([&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]], w);
         let (velocity_mps, velocity_cov) = match &p.vel {
@@ -734,12 +943,45 @@ where
         }
     }
 
+    /// [`Self::assimilate`] for several samples at once, chunk by chunk, so
+    /// each chunk of particles is read from memory once for all of them.
+    /// The result is the same as assimilating them one by one in order.
+    pub fn assimilate_batch(&mut self, obs: &[L::Obs]) {
+        let prepared: Vec<L::Prepared> = obs.iter().map(|o| self.model.prepare(o)).collect();
+        let p = &self.state.particles;
+        let model = &self.model;
+        let run = |(c, out): (usize, &mut [f64])| {
+            let r = c * CHUNK..c * CHUNK + out.len();
+            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
+            for s in &prepared {
+                model.add_log_likelihood(
+                    s,
+                    &p.pos[0][r.clone()],
+                    &p.pos[1][r.clone()],
+                    &p.pos[2][r.clone()],
+                    la,
+                    out,
+                );
+            }
+        };
+        if p.len() >= PAR_MIN {
+            self.state.pending.par_chunks_mut(CHUNK).enumerate().for_each(run);
+        } else {
+            self.state.pending.chunks_mut(CHUNK).enumerate().for_each(run);
+        }
+        self.state.pending_samples += prepared.len() as u32;
+        self.state.counters.samples += prepared.len() as u64;
+        if self.config.method == MethodKind::ResampleMove {
+            for s in prepared {
+                self.state.history.push_pending(s);
+            }
+        }
+    }
+
     /// One whole tick: advance, assimilate every sample, end the tick.
     pub fn step(&mut self, t_s: f64, samples: &[L::Obs]) -> Estimate {
         self.advance_to(t_s);
-        for s in samples {
-            self.assimilate(s);
-        }
+        self.assimilate_batch(samples);
         self.end_tick()
     }
 }

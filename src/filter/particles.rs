@@ -18,7 +18,32 @@ pub struct Particles {
     pub logw: Vec<f64>,
 }
 
+/// Mutable views of one chunk of the state columns (for the motion model).
+pub struct StateChunk<'a> {
+    pub pos: [&'a mut [f64]; 3],
+    pub vel: Option<[&'a mut [f64]; 3]>,
+}
+
 impl Particles {
+    /// The state columns cut into chunks of `size` particles (the last may
+    /// be shorter), so chunks can be moved in parallel.
+    pub fn state_chunks(&mut self, size: usize) -> Vec<StateChunk<'_>> {
+        let [x, y, z] = &mut self.pos;
+        let (mut xs, mut ys, mut zs) = (x.chunks_mut(size), y.chunks_mut(size), z.chunks_mut(size));
+        let mut vs = self
+            .vel
+            .as_mut()
+            .map(|[a, b, c]| (a.chunks_mut(size), b.chunks_mut(size), c.chunks_mut(size)));
+        let mut out = Vec::new();
+        while let (Some(a), Some(b), Some(c)) = (xs.next(), ys.next(), zs.next()) {
+            let vel = vs
+                .as_mut()
+                .and_then(|(va, vb, vc)| Some([va.next()?, vb.next()?, vc.next()?]));
+            out.push(StateChunk { pos: [a, b, c], vel });
+        }
+        out
+    }
+
     pub fn len(&self) -> usize {
         self.logw.len()
     }

@@ -1,0 +1,304 @@
+//! `emloc bench`: the speed of the filter's inner loop, measured against a
+//! plain scalar reference in the same run.
+//!
+//! For each particle count, likelihood and thread count it times (medians):
+//! - the likelihood pass alone (4 receivers, [`crate::filter::Filter::assimilate_batch`]);
+//! - a whole filter step of Algorithm 1 (predict, weight 4 receivers,
+//!   normalise, ESS, systematic resampling, estimate);
+//! - the scalar reference: the straightforward per-particle loop over
+//!   [`EmitterModel::log_likelihood_one`] (libm `sin_cos`, `ln`), one thread.
+//!
+//! End-to-end latency and the daemon's memory are measured over real
+//! processes by [`crate::loadtest`] and folded into the same report.
+
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::measurement::{EmitterModel, MeasurementModel, Observation};
+use crate::scenario::{LikelihoodKind, MethodKind, ResamplingKind, Scenario};
+use crate::twin::{self, SimulatedReceiver};
+
+/// One row of the table.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Row {
+    pub particles: usize,
+    pub likelihood: String,
+    pub threads: usize,
+    /// Likelihood pass over 4 receivers, ms (median).
+    pub pass_ms: f64,
+    /// Whole filter step, ms (median).
+    pub step_ms: f64,
+    /// Scalar reference pass over 4 receivers, ms (median, one thread).
+    pub scalar_pass_ms: f64,
+    /// Particle-receiver evaluations per second in the fast pass.
+    pub evals_per_s: f64,
+    /// scalar_pass_ms / step_ms.
+    pub step_speedup_vs_scalar_pass: f64,
+    pub reps: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Machine {
+    pub cpu: String,
+    pub cores: usize,
+    pub simd: String,
+}
+
+/// The whole report (`emloc bench --json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct BenchReport {
+    pub machine: Machine,
+    pub rows: Vec<Row>,
+    /// Whether 1 and 2 threads gave bit-identical estimates.
+    pub threads_identical: bool,
+    pub latency: serde_json::Value,
+    pub memory: serde_json::Value,
+}
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    pub sizes: Vec<usize>,
+    pub threads: Vec<usize>,
+    /// Target wall time per measurement, s (reps adapt to it).
+    pub budget_s: f64,
+}
+
+impl BenchOptions {
+    pub fn full() -> Self {
+        Self {
+            sizes: vec![1_000, 10_000, 100_000, 1_000_000],
+            threads: vec![1, 2],
+            budget_s: 1.5,
+        }
+    }
+
+    pub fn quick() -> Self {
+        Self {
+            budget_s: 0.3,
+            ..Self::full()
+        }
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// The paper scenario with `n` particles, Algorithm 1, systematic
+/// resampling and the given likelihood.
+pub fn bench_scenario(n: usize, kind: LikelihoodKind) -> Scenario {
+    let mut s = Scenario::paper();
+    s.filter.particles = n;
+    s.filter.likelihood = kind;
+    s.filter.method = Some(MethodKind::Paper);
+    s.filter.resampling = ResamplingKind::Systematic;
+    s
+}
+
+fn data(s: &Scenario, steps: u32) -> Vec<Vec<Observation>> {
+    let mut rxs: Vec<SimulatedReceiver> = (0..s.receivers.len())
+        .map(|i| SimulatedReceiver::new(s, i, 1))
+        .collect();
+    (1..=steps)
+        .map(|k| rxs.iter_mut().map(|r| r.sample(k)).collect())
+        .collect()
+}
+
+/// Time `f` repeatedly for about `budget_s` (at least 3 and at most 500
+/// times) and return the median in ms and the count.
+fn time_it(budget_s: f64, mut f: impl FnMut()) -> (f64, usize) {
+    let start = Instant::now();
+    let mut times = Vec::new();
+    while times.len() < 3 || (start.elapsed().as_secs_f64() < budget_s && times.len() < 500) {
+        let t = Instant::now();
+        f();
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let n = times.len();
+    (median(times), n)
+}
+
+/// The scalar reference pass: per particle, per receiver, libm math.
+pub fn scalar_pass(
+    model: &EmitterModel,
+    prepared: &[<EmitterModel as MeasurementModel>::Prepared],
+    pos: &[Vec<f64>; 3],
+    out: &mut [f64],
+) {
+    for s in prepared {
+        for i in 0..out.len() {
+            out[i] += model.log_likelihood_one(s, [pos[0][i], pos[1][i], pos[2][i]], None);
+        }
+    }
+}
+
+fn measure(n: usize, kind: LikelihoodKind, threads: usize, budget_s: f64) -> Row {
+    let s = bench_scenario(n, kind);
+    let obs = data(&s, 400);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool");
+    pool.install(|| {
+        let mut filter = twin::build_filter(&s, 1);
+        // warm up: converge a little so the cloud is realistic
+        for (k, o) in obs.iter().take(3).enumerate() {
+            filter.step((k + 1) as f64, o);
+        }
+        let tick = &obs[3];
+        let (pass_ms, _) = time_it(budget_s, || {
+            filter.assimilate_batch(tick);
+            filter.state.pending.iter_mut().for_each(|x| *x = 0.0);
+            filter.state.pending_samples = 0;
+        });
+        let mut k = 3usize;
+        let (step_ms, reps) = time_it(budget_s, || {
+            let o = &obs[k % obs.len()];
+            k += 1;
+            filter.step(k as f64, o);
+        });
+        let model = filter.model;
+        let prepared: Vec<_> = tick.iter().map(|o| model.prepare(o)).collect();
+        let mut out = vec![0.0; n];
+        let pos = filter.state.particles.pos.clone();
+        let (scalar_pass_ms, _) = time_it(budget_s, || {
+            out.iter_mut().for_each(|x| *x = 0.0);
+            scalar_pass(&model, &prepared, &pos, &mut out);
+            std::hint::black_box(&out);
+        });
+        let evals = (n * tick.len()) as f64;
+        Row {
+            particles: n,
+            likelihood: twin::serde_name(&kind),
+            threads,
+            pass_ms,
+            step_ms,
+            scalar_pass_ms,
+            evals_per_s: evals / (pass_ms * 1e-3),
+            step_speedup_vs_scalar_pass: scalar_pass_ms / step_ms,
+            reps,
+        }
+    })
+}
+
+/// Run a short filter with 1 and with 2 threads and compare every estimate
+/// bit for bit.
+pub fn threads_identical(n: usize) -> bool {
+    let run = |threads: usize| {
+        let s = bench_scenario(n, LikelihoodKind::Amplitude);
+        let obs = data(&s, 5);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("thread pool");
+        pool.install(|| {
+            let mut f = twin::build_filter(&s, 9);
+            obs.iter()
+                .enumerate()
+                .map(|(k, o)| serde_json::to_string(&f.step((k + 1) as f64, o)).expect("estimate serialises"))
+                .collect::<Vec<_>>()
+        })
+    };
+    run(1) == run(2)
+}
+
+/// Which instruction set the kernels dispatch to on this machine.
+pub fn simd_level() -> String {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return "x86_64+avx2+fma".into();
+        }
+        if std::is_x86_feature_detected!("sse4.1") {
+            return "x86_64+sse4.1".into();
+        }
+    }
+    "baseline".into()
+}
+
+pub fn machine() -> Machine {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    Machine {
+        cpu,
+        cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        simd: simd_level(),
+    }
+}
+
+/// Run the filter benchmarks; `progress` gets a line per row.
+pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
+    let mut rows = Vec::new();
+    for &n in &opts.sizes {
+        for kind in [LikelihoodKind::Complex, LikelihoodKind::Amplitude] {
+            for &t in &opts.threads {
+                let row = measure(n, kind, t, opts.budget_s);
+                progress(&row);
+                rows.push(row);
+            }
+        }
+    }
+    BenchReport {
+        machine: machine(),
+        rows,
+        threads_identical: threads_identical(50_000),
+        latency: serde_json::Value::Null,
+        memory: serde_json::Value::Null,
+    }
+}
+
+/// The report as Markdown (docs/PERFORMANCE.md).
+pub fn markdown(r: &BenchReport) -> String {
+    let mut s = String::new();
+    s.push_str("# Performance\n\nRegenerate with `cargo run --release -- bench --write-doc docs/PERFORMANCE.md` (about 3 minutes; `--quick` for a shorter run).\n\n");
+    s.push_str(&format!(
+        "Machine: {}, {} cores, kernels dispatched to `{}`.\n\n",
+        r.machine.cpu, r.machine.cores, r.machine.simd
+    ));
+    s.push_str("Medians, 4 receivers, paper scenario. `pass` is the likelihood pass alone; `step` a whole step of Algorithm 1 (predict, weight, normalise, ESS, systematic resampling, estimate); `scalar` the plain per-particle loop with libm `sin_cos`/`ln`, one thread, same run.\n\n");
+    s.push_str("| particles | likelihood | threads | pass (ms) | step (ms) | scalar pass (ms) | evals/s | scalar pass / step |\n|---:|---|---:|---:|---:|---:|---:|---:|\n");
+    for row in &r.rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3e} | {:.1}x |\n",
+            row.particles,
+            row.likelihood,
+            row.threads,
+            row.pass_ms,
+            row.step_ms,
+            row.scalar_pass_ms,
+            row.evals_per_s,
+            row.step_speedup_vs_scalar_pass
+        ));
+    }
+    s.push_str(&format!(
+        "\n1 and 2 threads give bit-identical estimates: **{}**.\n",
+        r.threads_identical
+    ));
+    if !r.latency.is_null() {
+        s.push_str(&format!(
+            "\n## End-to-end latency\n\n```json\n{}\n```\n",
+            serde_json::to_string_pretty(&r.latency).unwrap_or_default()
+        ));
+    }
+    if !r.memory.is_null() {
+        s.push_str(&format!(
+            "\n## Memory\n\n```json\n{}\n```\n",
+            serde_json::to_string_pretty(&r.memory).unwrap_or_default()
+        ));
+    }
+    s
+}
