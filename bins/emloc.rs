@@ -104,6 +104,9 @@ struct TwinArgs {
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Skip the classical baselines (RSS least squares, ML grid) on the same data.
+    #[arg(long)]
+    no_baselines: bool,
 }
 
 fn load_scenario(path: Option<&PathBuf>) -> Result<Scenario> {
@@ -153,7 +156,7 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             .expect("valid template"),
     );
     bar.set_prefix(format!("twin {}", s.name));
-    let report = twin::run_twin(&s, a.runs, &|_| bar.inc(1));
+    let report = twin::run_twin_with(&s, a.runs, !a.no_baselines, &|_| bar.inc(1));
     bar.finish_and_clear();
     if a.json {
         println!("{}", serde_json::to_string(&report).context("serialising the report")?);
@@ -188,6 +191,26 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
         );
         if let Some(v) = report.rmse_velocity_mps {
             println!("{:<28} {:>12.2} m/s", "velocity RMSE", v);
+        }
+        println!(
+            "{:<28} {:>12.1} {:>12.1}",
+            "Cramér-Rao bound, last step", report.crlb_x_m, report.crlb_y_m
+        );
+        println!(
+            "{:<28} {:>12.2} {:>12.2}",
+            "final error / bound", report.final_over_crlb[0], report.final_over_crlb[1]
+        );
+        if let Some(b) = &report.baselines {
+            for (name, v) in [
+                ("RSS LS per snapshot", &b.rss_ls_snapshot),
+                ("RSS LS stacked", &b.rss_ls_stacked),
+                ("ML grid search", &b.ml_grid),
+            ] {
+                println!(
+                    "{:<28} {:>12.1} {:>12.1}   (RMSE all steps; final {:.1} / {:.1})",
+                    name, v.rmse_x_m, v.rmse_y_m, v.final_error_x_m, v.final_error_y_m
+                );
+            }
         }
         println!(
             "mean ESS {:.1} of {}; collapsed steps per run {:.1}",

@@ -125,6 +125,9 @@ pub struct RunResult {
     pub collapsed_steps: u32,
     pub degenerate_steps: u32,
     /// Per-step errors (x, y), m.
+    /// The classical baselines on the same data.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baselines: Option<crate::baselines::Baselines>,
     #[serde(skip)]
     pub errors: Vec<[f64; 2]>,
     #[serde(skip)]
@@ -177,6 +180,7 @@ pub fn score(s: &Scenario, seed: u64, estimates: Vec<Estimate>) -> RunResult {
             .iter()
             .filter(|e| e.status == FilterStatus::Degenerate)
             .count() as u32,
+        baselines: None,
         errors,
         estimates,
     }
@@ -186,6 +190,14 @@ pub fn score(s: &Scenario, seed: u64, estimates: Vec<Estimate>) -> RunResult {
 pub fn run_once(s: &Scenario, run_seed: u64) -> RunResult {
     let data = simulate(s, run_seed);
     run_on_data(s, run_seed, &data)
+}
+
+/// [`run_once`] plus the classical baselines on the same data.
+pub fn run_once_with_baselines(s: &Scenario, run_seed: u64) -> RunResult {
+    let data = simulate(s, run_seed);
+    let mut r = run_on_data(s, run_seed, &data);
+    r.baselines = Some(crate::baselines::run_all(s, &data));
+    r
 }
 
 /// Run the filter of `s` on given data.
@@ -224,6 +236,21 @@ pub struct TwinReport {
     pub rmse_velocity_mps: Option<f64>,
     pub ess_mean: f64,
     pub collapsed_steps_mean: f64,
+    /// Cramér-Rao bound after the last step (z known), m: square roots of
+    /// the bound's x and y diagonal (`crate::crlb`).
+    pub crlb_x_m: f64,
+    pub crlb_y_m: f64,
+    /// The bound after each step, [x, y] m (null where not yet finite).
+    pub crlb_per_step: Vec<[f64; 2]>,
+    /// final_error / crlb, per axis.
+    pub final_over_crlb: [f64; 2],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crlb_velocity_mps: Option<[f64; 2]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crlb_amplitude_rel: Option<f64>,
+    /// The classical baselines on the same data, summarised over runs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baselines: Option<crate::baselines::BaselinesSummary>,
     pub seconds: f64,
     pub per_run: Vec<RunResult>,
 }
@@ -250,12 +277,23 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
 /// Run `runs` seeds (in parallel over runs) and summarise. `progress` is
 /// called after each run with the number done.
 pub fn run_twin(s: &Scenario, runs: usize, progress: &(dyn Fn(usize) + Sync)) -> TwinReport {
+    run_twin_with(s, runs, false, progress)
+}
+
+/// [`run_twin`], with the classical baselines on each run's data when
+/// `baselines` is set.
+pub fn run_twin_with(s: &Scenario, runs: usize, baselines: bool, progress: &(dyn Fn(usize) + Sync)) -> TwinReport {
     let start = std::time::Instant::now();
     let done = std::sync::atomic::AtomicUsize::new(0);
     let per_run: Vec<RunResult> = (0..runs as u64)
         .into_par_iter()
         .map(|r| {
-            let res = run_once(s, s.seed.wrapping_add(r));
+            let seed = s.seed.wrapping_add(r);
+            let res = if baselines {
+                run_once_with_baselines(s, seed)
+            } else {
+                run_once(s, seed)
+            };
             progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
             res
         })
@@ -270,6 +308,10 @@ pub fn summarise(s: &Scenario, per_run: Vec<RunResult>, seconds: f64) -> TwinRep
     let (ry, rys) = mean_std(&col(|r| r.rmse_y_m));
     let rms = |v: Vec<f64>| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
     let vel: Vec<f64> = per_run.iter().filter_map(|r| r.rmse_velocity_mps).collect();
+    let bound = crate::crlb::bound(s);
+    let final_x = rms(col(|r| r.final_error_x_m));
+    let final_y = rms(col(|r| r.final_error_y_m));
+    let base: Vec<crate::baselines::Baselines> = per_run.iter().filter_map(|r| r.baselines.clone()).collect();
     TwinReport {
         scenario: s.name.clone(),
         method: serde_name(&s.method()),
@@ -284,11 +326,18 @@ pub fn summarise(s: &Scenario, per_run: Vec<RunResult>, seconds: f64) -> TwinRep
         rmse_y_m_std: rys,
         rmse_x_m_last50: mean_std(&col(|r| r.rmse_x_m_last50)).0,
         rmse_y_m_last50: mean_std(&col(|r| r.rmse_y_m_last50)).0,
-        final_error_x_m: rms(col(|r| r.final_error_x_m)),
-        final_error_y_m: rms(col(|r| r.final_error_y_m)),
+        final_error_x_m: final_x,
+        final_error_y_m: final_y,
         rmse_velocity_mps: (!vel.is_empty()).then(|| mean_std(&vel).0),
         ess_mean: mean_std(&col(|r| r.ess_mean)).0,
         collapsed_steps_mean: mean_std(&col(|r| f64::from(r.collapsed_steps))).0,
+        crlb_x_m: bound.x_m,
+        crlb_y_m: bound.y_m,
+        final_over_crlb: [final_x / bound.x_m, final_y / bound.y_m],
+        crlb_per_step: bound.per_step,
+        crlb_velocity_mps: bound.velocity_mps,
+        crlb_amplitude_rel: bound.amplitude_rel,
+        baselines: (!base.is_empty()).then(|| crate::baselines::summarise(&base)),
         seconds,
         per_run,
     }
