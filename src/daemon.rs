@@ -1,6 +1,6 @@
 //! The filter daemon: subscribes to every receiver of a scenario,
-//! assimilates each sample as it arrives, publishes estimates (Sect. 4.3)
-//! on `emloc/v1/<scenario>/estimate`.
+//! assimilates the samples as they arrive (in receiver order, see below),
+//! publishes estimates (Sect. 4.3) on `emloc/v1/<scenario>/estimate`.
 //!
 //! The logic is [`Assimilator`], a pure state machine (no zenoh, no clock:
 //! the caller passes the time) that takes raw or decoded samples and returns
@@ -10,12 +10,26 @@
 //!
 //! A tick is one step number k (`seq` of the samples; their time is
 //! t = k dt). The filter sees a tick as `advance_to(k dt)` (the motion
-//! model, when time advances), one `assimilate` per sample as it arrives
-//! (Eq. 8, in any order), and `end_tick` (weights, resampling by the
-//! method's policy, estimate). The tick open is the lowest one with data
-//! that has not been closed; samples of later ticks wait in a buffer (per
-//! receiver, zenoh keeps a publisher's order). The open tick closes, and
-//! its estimate is published, as soon as one of these holds:
+//! model, when time advances), one `assimilate` per sample (Eq. 8), and
+//! `end_tick` (weights, resampling by the method's policy, estimate). The
+//! tick open is the lowest one with data that has not been closed; samples
+//! of later ticks wait in a buffer (per receiver, zenoh keeps a publisher's
+//! order).
+//!
+//! Samples of the open tick are assimilated in the scenario's receiver
+//! order, each as soon as every receiver before it has been assimilated:
+//! a sample that arrives in order (the usual case) is assimilated on
+//! arrival; one that overtakes an earlier receiver's waits for it or for
+//! the tick's close. The likelihood terms of a tick commute anyway, but
+//! `resample_move` keeps its samples in arrival order for its bounded
+//! history and folds the oldest by a rule that looks at each sample in
+//! turn, so a fixed order is what makes a tick's estimate exactly
+//! independent of arrival order, and exactly the offline twin's (which
+//! assimilates in receiver order). Admitted receivers that are not in the
+//! scenario come last, by id.
+//!
+//! The open tick closes, and its estimate is published, as soon as one of
+//! these holds:
 //!
 //! 1. every expected receiver (the scenario's) has delivered it;
 //! 2. every expected receiver that has not delivered it has delivered a
@@ -167,6 +181,10 @@ struct OpenTick {
     /// Receivers whose samples this tick assimilates: `delivered` and the
     /// senders of late samples.
     contributors: BTreeSet<String>,
+    /// Rank (scenario order) of the next receiver to assimilate.
+    next_rank: usize,
+    /// Samples that arrived before a receiver ranked earlier, by (rank, id).
+    held: BTreeMap<(usize, String), Observation>,
 }
 
 /// The daemon's filter logic, free of I/O: feed it samples and the time,
@@ -179,6 +197,8 @@ pub struct Assimilator {
     tick_timeout: Duration,
     max_future_s: f64,
     expected: BTreeSet<String>,
+    /// Each expected receiver's rank: its index in the scenario.
+    rank: HashMap<String, usize>,
     admit_unknown: bool,
     open: Option<OpenTick>,
     /// Samples of later ticks, by tick, in arrival order.
@@ -212,6 +232,12 @@ impl Assimilator {
             tick_timeout: Duration::from_secs_f64(scenario.daemon.tick_timeout_s),
             max_future_s: scenario.daemon.max_future_s,
             expected: scenario.receivers.iter().map(|r| r.id.clone()).collect(),
+            rank: scenario
+                .receivers
+                .iter()
+                .enumerate()
+                .map(|(i, r)| (r.id.clone(), i))
+                .collect(),
             admit_unknown: scenario.daemon.admit_unknown_receivers,
             open: None,
             buffer: BTreeMap::new(),
@@ -320,12 +346,7 @@ impl Assimilator {
         let seq = obs.seq;
         let closed = self.last_closed.is_some_and(|c| seq <= c);
         match &self.open {
-            Some(o) if seq == o.seq => {
-                self.assimilate(&obs);
-                let o = self.open.as_mut().expect("open");
-                o.contributors.insert(obs.receiver.clone());
-                o.delivered.insert(obs.receiver);
-            }
+            Some(o) if seq == o.seq => self.deliver(obs),
             Some(o) if seq < o.seq => self.late(obs),
             None if closed => self.late(obs),
             _ => {
@@ -363,6 +384,8 @@ impl Assimilator {
                 opened_at: now,
                 delivered: BTreeSet::new(),
                 contributors: BTreeSet::new(),
+                next_rank: 0,
+                held: BTreeMap::new(),
             });
             out.extend(self.close(CloseReason::Shutdown));
         }
@@ -434,20 +457,40 @@ impl Assimilator {
             .map(|(_, at)| *at)
             .min()
             .expect("a buffered tick has a sample");
-        let mut contributors = std::mem::take(&mut self.carried);
-        let mut delivered = BTreeSet::new();
-        for (obs, _) in &items {
-            self.assimilate(obs);
-            contributors.insert(obs.receiver.clone());
-            delivered.insert(obs.receiver.clone());
-        }
         self.open = Some(OpenTick {
             seq,
             opened_at,
-            delivered,
-            contributors,
+            delivered: BTreeSet::new(),
+            contributors: std::mem::take(&mut self.carried),
+            next_rank: 0,
+            held: BTreeMap::new(),
         });
+        for (obs, _) in items {
+            self.deliver(obs);
+        }
         true
+    }
+
+    /// A sample of the open tick: assimilate it now if every receiver
+    /// ranked before it has been assimilated, else hold it; then whatever
+    /// held samples it unblocks.
+    fn deliver(&mut self, obs: Observation) {
+        let rank = self.rank.get(&obs.receiver).copied().unwrap_or(usize::MAX);
+        let o = self.open.as_mut().expect("a tick is open");
+        o.contributors.insert(obs.receiver.clone());
+        o.delivered.insert(obs.receiver.clone());
+        o.held.insert((rank, obs.receiver.clone()), obs);
+        let mut ready = Vec::new();
+        while let Some(entry) = o.held.first_entry() {
+            if entry.key().0 != o.next_rank {
+                break;
+            }
+            ready.push(entry.remove());
+            o.next_rank += 1;
+        }
+        for obs in &ready {
+            self.assimilate(obs);
+        }
     }
 
     fn close_reason(&self, now: Instant) -> Option<CloseReason> {
@@ -481,7 +524,10 @@ impl Assimilator {
     }
 
     fn close(&mut self, reason: CloseReason) -> Option<EstimateMsg> {
-        let o = self.open.take()?;
+        let mut o = self.open.take()?;
+        for obs in std::mem::take(&mut o.held).values() {
+            self.assimilate(obs);
+        }
         let receivers: BTreeSet<String> = o
             .contributors
             .into_iter()
@@ -758,6 +804,24 @@ mod tests {
         assert_eq!(c.received, 9);
         assert_eq!(c.assimilated, 1);
         assert_eq!(a.filter().state.pending_samples, 1);
+    }
+
+    #[test]
+    fn a_sample_that_overtakes_waits_for_the_receivers_before_it() {
+        let s = scenario(false);
+        let data = twin::simulate(&s, 1);
+        let mut a = Assimilator::new(&s, 1);
+        let now = Instant::now();
+        let pending = |a: &Assimilator| a.filter().state.pending_samples;
+        a.offer(data[0][2].clone(), now); // drone3 first: held
+        assert_eq!(pending(&a), 0);
+        a.offer(data[0][0].clone(), now); // drone1: assimilated
+        assert_eq!(pending(&a), 1);
+        a.offer(data[0][1].clone(), now); // drone2, then the held drone3
+        assert_eq!(pending(&a), 3);
+        let out = a.offer(data[0][3].clone(), now);
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].samples_tick, 4);
     }
 
     #[test]

@@ -164,6 +164,22 @@ fn binary(dir: &Path, name: &str) -> Result<PathBuf, DemoError> {
     }
 }
 
+/// Seeds of the twin band printed after the demo.
+const BAND_RUNS: u64 = 20;
+
+/// RMS over `runs` seeds from `seed` of the twin's final error (x, y): the
+/// band a streamed run of the same scenario falls in.
+fn twin_band(s: &Scenario, seed: u64, runs: u64) -> (f64, f64) {
+    let finals: Vec<(f64, f64)> = (seed..seed + runs)
+        .map(|r| {
+            let res = twin::run_once(s, r);
+            (res.final_error_x_m, res.final_error_y_m)
+        })
+        .collect();
+    let rms = |f: fn(&(f64, f64)) -> f64| (finals.iter().map(|e| f(e).powi(2)).sum::<f64>() / runs as f64).sqrt();
+    (rms(|e| e.0), rms(|e| e.1))
+}
+
 /// Run the demo; see the module docs. Writes the live lines and the
 /// summary to `out`.
 ///
@@ -243,13 +259,13 @@ async fn demo(
     let (tx, ty, td) = last(&offline);
     writeln!(
         out,
-        "\ndemo: {} estimates in {:.1} s ({} receivers at {} Hz, seed {}, method {:?}, {} particles)",
+        "\ndemo: {} estimates in {:.1} s ({} receivers at {} Hz, seed {}, method {}, {} particles)",
         estimates.len(),
         seconds,
         s.receivers.len(),
         cfg.rate_hz,
         cfg.seed,
-        s.method(),
+        format!("{:?}", s.method()).to_lowercase(),
         s.filter.particles
     )?;
     writeln!(
@@ -268,6 +284,13 @@ async fn demo(
     writeln!(
         out,
         "streamed vs twin estimates:  max relative difference {max_rel:.1e}"
+    )?;
+    let (bx, by) = twin_band(&s_n, cfg.seed, BAND_RUNS);
+    writeln!(
+        out,
+        "offline twin, seeds {}..{}: final error RMS x {bx:>9.1} m  y {by:>9.1} m",
+        cfg.seed,
+        cfg.seed + BAND_RUNS - 1
     )?;
     Ok(DemoReport {
         estimates,
