@@ -35,6 +35,11 @@ enum Command {
     /// likelihood pass, of a whole step of Algorithm 1, and of a plain scalar
     /// loop (libm sin_cos) measured in the same run.
     Bench(BenchArgs),
+    /// Regenerate docs/ACCURACY.md: every method on five geometries against
+    /// the Cramér-Rao bound and the classical baselines, with plots.
+    ///
+    /// Run from the repository root (it reads config/ and writes docs/).
+    Report(ReportArgs),
     /// Print live estimates published by emloc-filterd.
     ///
     /// Subscribes to emloc/v1/<scenario>/estimate (every scenario by default)
@@ -63,6 +68,19 @@ enum MethodArg {
     Sir,
     LiuWest,
     ResampleMove,
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// Seeds per method on the other scenarios.
+    #[arg(long, default_value_t = 20)]
+    runs: usize,
+    /// Seeds per method on the paper scenario.
+    #[arg(long, default_value_t = 100)]
+    paper_runs: usize,
+    /// Where to write the report (plots go to a folder beside it).
+    #[arg(long, default_value = "docs/ACCURACY.md")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -221,6 +239,35 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
     Ok(())
 }
 
+fn report_cmd(a: ReportArgs) -> Result<()> {
+    anyhow::ensure!(
+        a.runs >= 2 && a.paper_runs >= 2,
+        "--runs and --paper-runs must be at least 2"
+    );
+    let cases = emloc::report::cases(std::path::Path::new("."), a.runs, a.paper_runs)
+        .context("reading the report's scenarios (run from the repository root)")?;
+    let results = emloc::report::run(&cases, &|line| eprintln!("{line}"))?;
+    let dir = a.out.with_extension("");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut plots = Vec::new();
+    for (ci, outs) in &results {
+        let file = dir.join(format!("{}.svg", cases[*ci].label));
+        emloc::report::plot(&file, cases[*ci].label, outs)?;
+        let rel = file
+            .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
+            .unwrap_or(&file);
+        plots.push(rel.display().to_string());
+    }
+    let mut command = "cargo run --release -- report".to_string();
+    if a.runs != 20 || a.paper_runs != 100 {
+        command.push_str(&format!(" --runs {} --paper-runs {}", a.runs, a.paper_runs));
+    }
+    let md = emloc::report::markdown(&cases, &results, &plots, &command);
+    print!("{md}");
+    std::fs::write(&a.out, &md).with_context(|| format!("writing {}", a.out.display()))?;
+    Ok(())
+}
+
 fn bench_cmd(a: BenchArgs) -> Result<()> {
     let mut opts = if a.quick {
         emloc::bench::BenchOptions::quick()
@@ -366,6 +413,7 @@ fn main() {
     let result = match cli.command {
         Command::Twin(a) => twin_cmd(a),
         Command::Bench(a) => bench_cmd(a),
+        Command::Report(a) => report_cmd(a),
         Command::Watch(a) => watch_cmd(a),
         Command::Demo(a) => demo_cmd(a),
     };

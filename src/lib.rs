@@ -15,6 +15,7 @@
 //! | [`crlb`] | the Cramér-Rao bound of a scenario's geometry (static, moving) | Sect. 5.1 noise |
 //! | [`kernel`] | the vectorised likelihood pass and log-sum-exp (runtime SIMD dispatch) | Eq. 8 |
 //! | [`bench`] | `emloc bench`: fast pass vs scalar reference, threads, latency, memory | |
+//! | [`report`] | `emloc report`: docs/ACCURACY.md, methods vs bound vs baselines, plots | Eq. 9 |
 //! | [`twin`] | the identical-twin experiment and its scores | Sect. 5, Eq. 9 |
 //! | [`wire`] | sample, estimate and truth messages; bincode and JSON (docs/WIRE.md) | Eq. 5 samples, Sect. 4.3 estimates |
 //! | [`keys`] | every zenoh key expression, in one place | |
@@ -43,6 +44,7 @@ pub mod measurement;
 pub mod motion;
 pub mod propagation;
 pub mod receiver;
+pub mod report;
 pub mod scenario;
 pub mod transport;
 pub mod twin;
