@@ -89,10 +89,26 @@ impl Particles {
     /// weights to uniform. `scratch` is reused between calls (one column of
     /// extra memory, not a second cloud).
     pub fn gather(&mut self, ancestors: &[u32], scratch: &mut Vec<f64>) {
+        use rayon::prelude::*;
         scratch.resize(ancestors.len(), 0.0);
+        let par = ancestors.len() >= crate::filter::PAR_MIN;
         for col in self.columns_mut() {
-            for (s, &a) in scratch.iter_mut().zip(ancestors) {
-                *s = col[a as usize];
+            let src: &[f64] = col;
+            let fill = |(s, a): (&mut [f64], &[u32])| {
+                for (x, &i) in s.iter_mut().zip(a) {
+                    *x = src[i as usize];
+                }
+            };
+            if par {
+                scratch
+                    .par_chunks_mut(crate::filter::CHUNK)
+                    .zip(ancestors.par_chunks(crate::filter::CHUNK))
+                    .for_each(fill);
+            } else {
+                scratch
+                    .chunks_mut(crate::filter::CHUNK)
+                    .zip(ancestors.chunks(crate::filter::CHUNK))
+                    .for_each(fill);
             }
             std::mem::swap(col, scratch);
         }

@@ -82,8 +82,8 @@ pub fn resample<R: Rng + ?Sized>(kind: ResamplingKind, w: &[f64], n: usize, rng:
     let nf = n as f64;
     match kind {
         ResamplingKind::Systematic => {
-            let u0: f64 = rng.random::<f64>() / nf;
-            walk(w, (0..n).map(|k| u0 + k as f64 / nf), out);
+            let u0: f64 = rng.random::<f64>();
+            systematic_chunked(w, n, u0, out);
         }
         ResamplingKind::Stratified => {
             let pts: Vec<f64> = (0..n).map(|k| (k as f64 + rng.random::<f64>()) / nf).collect();
@@ -116,6 +116,66 @@ pub fn resample<R: Rng + ?Sized>(kind: ResamplingKind, w: &[f64], n: usize, rng:
                 out.sort_unstable();
             }
         }
+    }
+}
+
+/// Systematic resampling, points (u0 + k) / n, k = 0..n, cut into fixed
+/// chunks of weights so chunks can walk in parallel: chunk c owns the points
+/// that fall in its slice of the cumulative sum, computed from the same
+/// prefix sums on both sides of each boundary, so the slices partition
+/// 0..n exactly. Points are scaled to the actual total weight, which
+/// absorbs round-off in the sum.
+pub fn systematic_chunked(w: &[f64], n: usize, u0: f64, out: &mut Vec<u32>) {
+    use rayon::prelude::*;
+    const C: usize = crate::filter::CHUNK;
+    let par = w.len() >= crate::filter::PAR_MIN;
+    let sums: Vec<f64> = if par {
+        w.par_chunks(C).map(|c| c.iter().sum()).collect()
+    } else {
+        w.chunks(C).map(|c| c.iter().sum()).collect()
+    };
+    let mut prefix = Vec::with_capacity(sums.len() + 1);
+    let mut acc = 0.0;
+    prefix.push(0.0);
+    for s in &sums {
+        acc += s;
+        prefix.push(acc);
+    }
+    let total = acc;
+    let nf = n as f64;
+    // first point index at or above cumulative weight c: ceil(c / total * n - u0)
+    let first = |c: f64| -> usize { ((c / total * nf - u0).ceil().max(0.0) as usize).min(n) };
+    let mut bounds: Vec<usize> = prefix.iter().map(|&c| first(c)).collect();
+    *bounds.last_mut().expect("at least one chunk boundary") = n;
+    bounds[0] = 0;
+    out.clear();
+    out.resize(n, 0);
+    let mut pieces: Vec<&mut [u32]> = Vec::with_capacity(sums.len());
+    let mut rest: &mut [u32] = out.as_mut_slice();
+    for c in 0..sums.len() {
+        let len = bounds[c + 1].saturating_sub(bounds[c]);
+        let (head, tail) = rest.split_at_mut(len.min(rest.len()));
+        pieces.push(head);
+        rest = tail;
+    }
+    let work = |(c, piece): (usize, &mut [u32])| {
+        let lo = c * C;
+        let hi = ((c + 1) * C).min(w.len());
+        let mut i = lo;
+        let mut cum = prefix[c] + w[lo];
+        for (j, slot) in piece.iter_mut().enumerate() {
+            let u = (u0 + (bounds[c] + j) as f64) / nf * total;
+            while u >= cum && i + 1 < hi {
+                i += 1;
+                cum += w[i];
+            }
+            *slot = i as u32;
+        }
+    };
+    if par {
+        pieces.into_par_iter().enumerate().for_each(work);
+    } else {
+        pieces.into_iter().enumerate().for_each(work);
     }
 }
 
@@ -200,6 +260,33 @@ mod tests {
                 prop_assert_eq!(out.len(), n);
                 prop_assert!(out.iter().all(|&i| (i as usize) < w.len()));
                 prop_assert!(out.iter().all(|&i| w[i as usize] > 0.0), "{:?} picked a zero weight", kind);
+            }
+        }
+    }
+
+    /// Systematic resampling gives particle i either floor(N w_i) or
+    /// ceil(N w_i) copies, also across the chunks that walk in parallel.
+    #[test]
+    fn systematic_copies_are_floor_or_ceil_across_chunks() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
+        for &len in &[3usize, 5000, 50_000] {
+            let raw: Vec<f64> = (0..len).map(|_| rng.random::<f64>().powi(4)).collect();
+            let total: f64 = raw.iter().sum();
+            let w: Vec<f64> = raw.iter().map(|x| x / total).collect();
+            for &n in &[len, len / 2 + 1, 2 * len] {
+                let mut out = Vec::new();
+                systematic_chunked(&w, n, rng.random(), &mut out);
+                assert_eq!(out.len(), n);
+                assert!(out.windows(2).all(|p| p[0] <= p[1]));
+                let mut counts = vec![0usize; len];
+                out.iter().for_each(|&i| counts[i as usize] += 1);
+                for (i, &c) in counts.iter().enumerate() {
+                    let e = n as f64 * w[i];
+                    assert!(
+                        c as f64 >= e.floor() - 1e-6 && c as f64 <= e.ceil() + 1e-6,
+                        "len {len} n {n} i {i}: {c} copies, expected {e}"
+                    );
+                }
             }
         }
     }
