@@ -270,12 +270,12 @@ mod tests {
     fn systematic_copies_are_floor_or_ceil_across_chunks() {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
         for &len in &[3usize, 5000, 50_000] {
-            let raw: Vec<f64> = (0..len).map(|_| rng.random::<f64>().powi(4)).collect();
+            let raw: Vec<f64> = (0..len).map(|_| rand::Rng::random::<f64>(&mut rng).powi(4)).collect();
             let total: f64 = raw.iter().sum();
             let w: Vec<f64> = raw.iter().map(|x| x / total).collect();
             for &n in &[len, len / 2 + 1, 2 * len] {
                 let mut out = Vec::new();
-                systematic_chunked(&w, n, rng.random(), &mut out);
+                systematic_chunked(&w, n, rand::Rng::random(&mut rng), &mut out);
                 assert_eq!(out.len(), n);
                 assert!(out.windows(2).all(|p| p[0] <= p[1]));
                 let mut counts = vec![0usize; len];
