@@ -587,7 +587,8 @@ pub struct DaemonReport {
 /// Run the daemon until `token` is cancelled (or the session closes):
 /// subscribe to `emloc/v1/<scenario>/rx/*/sample`, feed an [`Assimilator`],
 /// publish its estimates; on the way out close the remaining ticks, publish
-/// them, and close `session`.
+/// them, and close `session`. Estimates are published whether or not anyone
+/// subscribes: a watcher that joins late sees the estimates from then on.
 ///
 /// # Errors
 /// [`TransportError`] when the subscriber or publisher cannot be declared

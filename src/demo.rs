@@ -193,26 +193,6 @@ pub async fn run(
     if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
         return Err(DemoError::BadRate(cfg.rate_hz));
     }
-    let rx_bin = binary(&cfg.bin_dir, "emloc-rx")?;
-    let daemon_bin = binary(&cfg.bin_dir, "emloc-filterd")?;
-    let endpoint = transport::loopback_endpoint(free_port()?);
-    let mut children = Children { list: Vec::new() };
-    let result = demo(&cfg, &token, out, &endpoint, &rx_bin, &daemon_bin, &mut children).await;
-    children.stop().await;
-    result
-}
-
-#[allow(clippy::too_many_arguments)]
-async fn demo(
-    cfg: &DemoConfig,
-    token: &CancellationToken,
-    out: &mut (dyn Write + Send),
-    endpoint: &str,
-    rx_bin: &Path,
-    daemon_bin: &Path,
-    children: &mut Children,
-) -> Result<DemoReport, DemoError> {
-    let s = &cfg.scenario;
     let mut common = vec![
         "--seed".to_string(),
         cfg.seed.to_string(),
@@ -222,15 +202,137 @@ async fn demo(
     if let Some(f) = &cfg.scenario_file {
         common.extend(["--config".to_string(), f.display().to_string()]);
     }
-    let mut args = vec!["--listen".to_string(), endpoint.to_string()];
-    args.extend(common.iter().cloned());
-    children.spawn("emloc-filterd".into(), daemon_bin, &args)?;
+    let mut launch = Launch {
+        rx_bin: binary(&cfg.bin_dir, "emloc-rx")?,
+        daemon_bin: binary(&cfg.bin_dir, "emloc-filterd")?,
+        endpoint: transport::loopback_endpoint(free_port()?),
+        common,
+        children: Children { list: Vec::new() },
+        cfg: &cfg,
+    };
+    let streamed = launch.stream(&token, out).await;
+    launch.children.stop().await;
+    let (estimates, seconds) = streamed?;
+    summarise(&cfg, estimates, seconds, out)
+}
 
-    let session = transport::open(&ZenohOptions::loopback(endpoint), Role::Connector).await?;
-    let watched = watch(cfg, token, out, endpoint, rx_bin, children, &session, &common).await;
-    transport::close(session).await;
-    let (estimates, seconds) = watched?;
+/// One run of the demo: where the binaries are, the endpoint, the flags
+/// every child gets, and the children.
+struct Launch<'a> {
+    cfg: &'a DemoConfig,
+    rx_bin: PathBuf,
+    daemon_bin: PathBuf,
+    endpoint: String,
+    /// `--seed`, `--encoding` and `--config` for every child.
+    common: Vec<String>,
+    children: Children,
+}
 
+impl Launch<'_> {
+    /// Start the daemon, connect, start the receivers, collect estimates
+    /// up to the last step. Returns them and the seconds from the
+    /// receivers' start.
+    async fn stream(
+        &mut self,
+        token: &CancellationToken,
+        out: &mut (dyn Write + Send),
+    ) -> Result<(Vec<EstimateMsg>, f64), DemoError> {
+        let mut args = vec!["--listen".to_string(), self.endpoint.clone()];
+        args.extend(self.common.iter().cloned());
+        let daemon_bin = self.daemon_bin.clone();
+        self.children.spawn("emloc-filterd".into(), &daemon_bin, &args)?;
+        let session = transport::open(&ZenohOptions::loopback(&self.endpoint), Role::Connector).await?;
+        let result = self.watch(&session, token, out).await;
+        transport::close(session).await;
+        result
+    }
+
+    async fn watch(
+        &mut self,
+        session: &transport::Session,
+        token: &CancellationToken,
+        out: &mut (dyn Write + Send),
+    ) -> Result<(Vec<EstimateMsg>, f64), DemoError> {
+        let cfg = self.cfg;
+        let s = &cfg.scenario;
+        let topics = Topics::new(&s.name).map_err(TransportError::from)?;
+        let sub = transport::subscribe(session, topics.estimate()).await?;
+        if !transport::wait_for_peer(session, Duration::from_secs(15), token).await {
+            if token.is_cancelled() {
+                return Err(DemoError::Interrupted);
+            }
+            return Err(self
+                .children
+                .failed()
+                .unwrap_or_else(|| DemoError::NoDaemon(self.endpoint.clone())));
+        }
+        let start = Instant::now();
+        for r in &s.receivers {
+            let mut args = vec![
+                "--receiver".to_string(),
+                r.id.clone(),
+                "--connect".into(),
+                self.endpoint.clone(),
+                "--rate".into(),
+                cfg.rate_hz.to_string(),
+                "--steps".into(),
+                cfg.steps.to_string(),
+            ];
+            args.extend(self.common.iter().cloned());
+            let rx_bin = self.rx_bin.clone();
+            self.children.spawn(format!("emloc-rx {}", r.id), &rx_bin, &args)?;
+        }
+        let truth = Truth::from_scenario(s);
+        let budget = Duration::from_secs_f64(f64::from(cfg.steps) / cfg.rate_hz + 20.0);
+        let deadline = tokio::time::Instant::now() + budget;
+        let mut check = tokio::time::interval(Duration::from_millis(250));
+        let mut estimates: Vec<EstimateMsg> = Vec::new();
+        loop {
+            tokio::select! {
+                biased;
+                _ = token.cancelled() => return Err(DemoError::Interrupted),
+                _ = tokio::time::sleep_until(deadline) => {
+                    return Err(DemoError::Timeout { seconds: budget.as_secs_f64(), got: estimates.len(), want: cfg.steps });
+                }
+                _ = check.tick() => {
+                    if let Some(e) = self.children.failed() {
+                        return Err(e);
+                    }
+                }
+                r = sub.recv() => {
+                    let Some(r) = r else { break };
+                    let e: EstimateMsg = match r.decode() {
+                        Ok(e) => e,
+                        Err(err) => {
+                            tracing::warn!(reason = %err, "undecodable estimate");
+                            continue;
+                        }
+                    };
+                    if cfg.live {
+                        writeln!(out, "{}", format_estimate(&e, Some(truth.emitter.position_at(e.t_s))))?;
+                        out.flush()?;
+                    }
+                    let done = e.seq >= u64::from(cfg.steps);
+                    estimates.push(e);
+                    if done {
+                        break;
+                    }
+                }
+            }
+        }
+        Ok((estimates, start.elapsed().as_secs_f64()))
+    }
+}
+
+/// Score the streamed estimates against the truth and the offline twin,
+/// and print the summary.
+fn summarise(
+    cfg: &DemoConfig,
+    estimates: Vec<EstimateMsg>,
+    seconds: f64,
+    out: &mut (dyn Write + Send),
+) -> Result<DemoReport, DemoError> {
+    let s = &cfg.scenario;
     let mut s_n = s.clone();
     s_n.steps = cfg.steps;
     let streamed = twin::score(&s_n, cfg.seed, estimates.iter().map(EstimateMsg::to_estimate).collect());
@@ -257,15 +359,18 @@ async fn demo(
     };
     let (sx, sy, sd) = last(&streamed);
     let (tx, ty, td) = last(&offline);
+    let method = serde_json::to_value(s.method())
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default();
     writeln!(
         out,
-        "\ndemo: {} estimates in {:.1} s ({} receivers at {} Hz, seed {}, method {}, {} particles)",
+        "\ndemo: {} estimates in {:.1} s ({} receivers at {} Hz, seed {}, method {method}, {} particles)",
         estimates.len(),
         seconds,
         s.receivers.len(),
         cfg.rate_hz,
         cfg.seed,
-        format!("{:?}", s.method()).to_lowercase(),
         s.filter.particles
     )?;
     writeln!(
@@ -299,82 +404,4 @@ async fn demo(
         twin: offline,
         max_relative_difference: max_rel,
     })
-}
-
-#[allow(clippy::too_many_arguments)]
-async fn watch(
-    cfg: &DemoConfig,
-    token: &CancellationToken,
-    out: &mut (dyn Write + Send),
-    endpoint: &str,
-    rx_bin: &Path,
-    children: &mut Children,
-    session: &transport::Session,
-    common: &[String],
-) -> Result<(Vec<EstimateMsg>, f64), DemoError> {
-    let s = &cfg.scenario;
-    let topics = Topics::new(&s.name).map_err(TransportError::from)?;
-    let sub = transport::subscribe(session, topics.estimate()).await?;
-    if !transport::wait_for_peer(session, Duration::from_secs(15), token).await {
-        if token.is_cancelled() {
-            return Err(DemoError::Interrupted);
-        }
-        return Err(children
-            .failed()
-            .unwrap_or_else(|| DemoError::NoDaemon(endpoint.to_string())));
-    }
-    let start = Instant::now();
-    for r in &s.receivers {
-        let mut args = vec![
-            "--receiver".to_string(),
-            r.id.clone(),
-            "--connect".into(),
-            endpoint.to_string(),
-            "--rate".into(),
-            cfg.rate_hz.to_string(),
-            "--steps".into(),
-            cfg.steps.to_string(),
-        ];
-        args.extend(common.iter().cloned());
-        children.spawn(format!("emloc-rx {}", r.id), rx_bin, &args)?;
-    }
-    let truth = Truth::from_scenario(s);
-    let budget = Duration::from_secs_f64(f64::from(cfg.steps) / cfg.rate_hz + 20.0);
-    let deadline = tokio::time::Instant::now() + budget;
-    let mut check = tokio::time::interval(Duration::from_millis(250));
-    let mut estimates: Vec<EstimateMsg> = Vec::new();
-    loop {
-        tokio::select! {
-            biased;
-            _ = token.cancelled() => return Err(DemoError::Interrupted),
-            _ = tokio::time::sleep_until(deadline) => {
-                return Err(DemoError::Timeout { seconds: budget.as_secs_f64(), got: estimates.len(), want: cfg.steps });
-            }
-            _ = check.tick() => {
-                if let Some(e) = children.failed() {
-                    return Err(e);
-                }
-            }
-            r = sub.recv() => {
-                let Some(r) = r else { break };
-                let e: EstimateMsg = match r.decode() {
-                    Ok(e) => e,
-                    Err(err) => {
-                        tracing::warn!(reason = %err, "undecodable estimate");
-                        continue;
-                    }
-                };
-                if cfg.live {
-                    writeln!(out, "{}", format_estimate(&e, Some(truth.emitter.position_at(e.t_s))))?;
-                    out.flush()?;
-                }
-                let done = e.seq >= u64::from(cfg.steps);
-                estimates.push(e);
-                if done {
-                    break;
-                }
-            }
-        }
-    }
-    Ok((estimates, start.elapsed().as_secs_f64()))
 }

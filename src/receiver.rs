@@ -3,7 +3,7 @@
 //! comes from the scenario) and publishes both on
 //! `emloc/v1/<scenario>/rx/<receiver>/sample`.
 //!
-//! The samples are [`twin::SimulatedReceiver`]'s: the noise stream of
+//! The samples are [`crate::twin::SimulatedReceiver`]'s: the noise stream of
 //! receiver `id` in run seed `seed` is the one `emloc twin` uses, so the
 //! daemon fed by these processes sees exactly the twin's data.
 //!

@@ -3,7 +3,7 @@
 //! line per estimate: human-readable with the error against the truth when
 //! the truth of that step has been seen, or (`--json`) the estimate message
 //! as one JSON object per line, exactly the fields of
-//! [`EstimateMsg`](crate::wire::EstimateMsg) (docs/WIRE.md).
+//! [`crate::wire::EstimateMsg`] (docs/WIRE.md).
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;

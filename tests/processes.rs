@@ -146,6 +146,44 @@ fn the_binaries_stream_estimates_that_watch_prints_as_json() {
         assert!(status.success(), "{name}: {status}");
     }
 
+    // SIGINT stops a receiver mid-run and a watcher without --count: exit 0
+    let rx = spawn(
+        env!("CARGO_BIN_EXE_emloc-rx"),
+        &[
+            "--receiver",
+            "drone1",
+            "--rate",
+            "10",
+            "--steps",
+            "100000",
+            "--truth",
+            "never",
+            "--connect",
+            &endpoint,
+        ],
+        "warn",
+        Stdio::null(),
+        Stdio::inherit(),
+    );
+    children.0.push(("long emloc-rx".into(), rx));
+    let watch = spawn(
+        env!("CARGO_BIN_EXE_emloc"),
+        &["watch", "--connect", &endpoint],
+        "warn",
+        Stdio::null(),
+        Stdio::inherit(),
+    );
+    children.0.push(("emloc watch without --count".into(), watch));
+    std::thread::sleep(Duration::from_millis(500));
+    for i in [children.0.len() - 2, children.0.len() - 1] {
+        let (name, child) = &mut children.0[i];
+        assert!(child.try_wait().unwrap().is_none(), "{name} still runs");
+        // SAFETY: kill(2) on our own child, which has not been reaped.
+        assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) }, 0);
+        let status = wait(child, 10, name);
+        assert!(status.success(), "{name} after SIGINT: {status}");
+    }
+
     // SIGTERM: the daemon closes its session and exits 0
     let pid = children.0[0].1.id() as libc::pid_t;
     // SAFETY: kill(2) on our own child, which has not been reaped.
