@@ -5,7 +5,12 @@ use emloc::scenario::LikelihoodKind;
 use emloc::twin::{build_filter, SimulatedReceiver};
 fn main() {
     let n: usize = std::env::args().nth(1).map(|s| s.parse().unwrap()).unwrap_or(1_000_000);
-    let s = bench_scenario(n, LikelihoodKind::Complex);
+    let kind = if std::env::args().nth(2).as_deref() == Some("amplitude") {
+        LikelihoodKind::Amplitude
+    } else {
+        LikelihoodKind::Complex
+    };
+    let s = bench_scenario(n, kind);
     let mut rxs: Vec<SimulatedReceiver> = (0..4).map(|i| SimulatedReceiver::new(&s, i, 1)).collect();
     let obs: Vec<Vec<_>> = (1..=40)
         .map(|k| rxs.iter_mut().map(|r| r.sample(k)).collect())

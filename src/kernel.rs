@@ -121,9 +121,12 @@ pub fn fill_normals<R: rand::RngCore + ?Sized>(rng: &mut R, out: &mut [f64]) {
     for block in out.chunks_mut(B) {
         let pairs = block.len().div_ceil(2);
         for j in 0..pairs {
-            // (0, 1]: never ln(0)
-            u1[j] = ((rng.next_u64() >> 11) + 1) as f64 * (1.0 / 9_007_199_254_740_992.0);
-            u2[j] = (rng.next_u64() >> 11) as f64 * (1.0 / 9_007_199_254_740_992.0) - 0.5;
+            // one 64-bit draw per pair: u1 in (0, 1] (never ln 0; 32 bits
+            // cap |z| at 6.7 sigma, a tail of probability 2^-32), u2 in
+            // [-1/2, 1/2) turns
+            let r = rng.next_u64();
+            u1[j] = ((r >> 32) + 1) as f64 * (1.0 / 4_294_967_296.0);
+            u2[j] = (r & 0xffff_ffff) as f64 * (1.0 / 4_294_967_296.0) - 0.5;
         }
         box_muller(&u1[..pairs], &u2[..pairs], block);
     }

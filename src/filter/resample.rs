@@ -158,18 +158,30 @@ pub fn systematic_chunked(w: &[f64], n: usize, u0: f64, out: &mut Vec<u32>) {
         pieces.push(head);
         rest = tail;
     }
+    let scale = nf / total;
+    // Point k belongs to the first particle i whose cumulative weight
+    // exceeds (u0 + k) / scale, so out[k] = lo + #{i in chunk : end_i <= k}
+    // with end_i = ceil(cum_i * scale - u0): count the ends into the output
+    // slice and take a running sum. No data-dependent branch per point.
     let work = |(c, piece): (usize, &mut [u32])| {
         let lo = c * C;
         let hi = ((c + 1) * C).min(w.len());
-        let mut i = lo;
-        let mut cum = prefix[c] + w[lo];
-        for (j, slot) in piece.iter_mut().enumerate() {
-            let u = (u0 + (bounds[c] + j) as f64) / nf * total;
-            while u >= cum && i + 1 < hi {
-                i += 1;
-                cum += w[i];
+        let base = bounds[c] as f64;
+        let len = piece.len();
+        piece.iter_mut().for_each(|x| *x = 0);
+        let mut cum = prefix[c];
+        for &wi in &w[lo..hi - 1] {
+            cum += wi;
+            let end = ((cum * scale - u0).ceil() - base).max(0.0);
+            if end < len as f64 {
+                piece[end as usize] += 1;
             }
-            *slot = i as u32;
+        }
+        let mut acc = lo as u32;
+        let last = (hi - 1) as u32;
+        for x in piece.iter_mut() {
+            acc += *x;
+            *x = acc.min(last);
         }
     };
     if par {
