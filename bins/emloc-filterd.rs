@@ -50,7 +50,7 @@ async fn run(a: Args) -> Result<()> {
 
 fn main() {
     let args = Args::parse();
-    cli::init_tracing("info");
+    cli::init_tracing("info,zenoh=warn");
     let result = cli::runtime()
         .context("starting the runtime")
         .and_then(|rt| rt.block_on(run(args)));

@@ -61,6 +61,7 @@ async fn run(a: Args) -> Result<()> {
     cfg.format = a.encoding.into();
     cfg.truth = a.truth;
     cfg.wait_for_subscriber = Duration::from_secs_f64(a.wait_s);
+    cfg.check()?;
     let token = cli::shutdown_token().context("installing the signal handlers")?;
     let session = transport::open(&(&a.zenoh).into(), Role::Connector)
         .await
@@ -71,7 +72,7 @@ async fn run(a: Args) -> Result<()> {
 
 fn main() {
     let args = Args::parse();
-    cli::init_tracing("info");
+    cli::init_tracing("info,zenoh=warn");
     let result = cli::runtime()
         .context("starting the runtime")
         .and_then(|rt| rt.block_on(run(args)));

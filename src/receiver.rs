@@ -85,6 +85,23 @@ impl ReceiverConfig {
             wait_for_subscriber: Duration::from_secs(30),
         }
     }
+
+    /// The receiver's index in the scenario and the rate in force.
+    ///
+    /// # Errors
+    /// [`ReceiverError::UnknownReceiver`], [`ReceiverError::BadRate`].
+    pub fn check(&self) -> Result<(usize, f64), ReceiverError> {
+        let s = &self.scenario;
+        let index = s.receivers.iter().position(|r| r.id == self.receiver).ok_or_else(|| {
+            let ids: Vec<&str> = s.receivers.iter().map(|r| r.id.as_str()).collect();
+            ReceiverError::UnknownReceiver(self.receiver.clone(), ids.join(", "))
+        })?;
+        let rate = self.rate_hz.unwrap_or(1.0 / s.dt_s);
+        if !(rate.is_finite() && rate > 0.0) {
+            return Err(ReceiverError::BadRate(rate));
+        }
+        Ok((index, rate))
+    }
 }
 
 /// A receiver task that cannot run.
@@ -128,15 +145,8 @@ async fn publish(
     cfg: &ReceiverConfig,
     token: &CancellationToken,
 ) -> Result<ReceiverReport, ReceiverError> {
+    let (index, rate) = cfg.check()?;
     let s = &cfg.scenario;
-    let index = s.receivers.iter().position(|r| r.id == cfg.receiver).ok_or_else(|| {
-        let ids: Vec<&str> = s.receivers.iter().map(|r| r.id.as_str()).collect();
-        ReceiverError::UnknownReceiver(cfg.receiver.clone(), ids.join(", "))
-    })?;
-    let rate = cfg.rate_hz.unwrap_or(1.0 / s.dt_s);
-    if !(rate.is_finite() && rate > 0.0) {
-        return Err(ReceiverError::BadRate(rate));
-    }
     let period = Duration::from_secs_f64(1.0 / rate);
     let steps = cfg.steps.unwrap_or(s.steps);
     let topics = Topics::new(&s.name).map_err(TransportError::from)?;
