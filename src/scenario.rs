@@ -285,8 +285,8 @@ impl Default for DaemonSpec {
 /// A scenario file that cannot be used. `Display` is one line.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
-    #[error("cannot read {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    #[error("cannot read {path}: {reason}")]
+    Io { path: String, reason: String },
     #[error("{origin}:{line}: {field}: {message}")]
     Parse {
         origin: String,
@@ -314,9 +314,9 @@ impl Scenario {
     /// [`ScenarioError`] naming the file, the field and the problem.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ScenarioError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io {
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
             path: path.display().to_string(),
-            source,
+            reason: e.to_string(),
         })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
