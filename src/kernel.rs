@@ -250,6 +250,33 @@ pub fn max_of(v: &[f64]) -> f64 {
     max
 }
 
+/// logw_i += pending_i (NaN counts as -inf), pending_i = 0; returns the
+/// largest new logw. One pass for what would be three.
+#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+pub fn add_pending(logw: &mut [f64], pending: &mut [f64]) -> f64 {
+    let n = logw.len();
+    let pending = &mut pending[..n];
+    for i in 0..n {
+        let l = pending[i];
+        logw[i] += if l.is_nan() { f64::NEG_INFINITY } else { l };
+        pending[i] = 0.0;
+    }
+    max_of(logw)
+}
+
+/// w_i = exp(logw_i - max) (0 for NaN); returns (sum w, sum w^2).
+#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+pub fn exp_shifted2(logw: &[f64], w: &mut [f64], max: f64) -> (f64, f64) {
+    let n = logw.len();
+    let w = &mut w[..n];
+    for i in 0..n {
+        let l = logw[i];
+        w[i] = if l.is_nan() { 0.0 } else { fast_exp(l - max) };
+    }
+    let w = &*w;
+    (lanes_sum(n, |i| w[i]), lanes_sum(n, |i| w[i] * w[i]))
+}
+
 /// w_i = exp(logw_i - max) (0 for NaN), returning their sum.
 #[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn exp_shifted(logw: &[f64], w: &mut [f64], max: f64) -> f64 {

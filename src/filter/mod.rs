@@ -184,6 +184,9 @@ pub struct FilterState<P, R = Xoshiro256PlusPlus> {
     /// Log-likelihood of the data of the open tick, per particle.
     pub pending: Vec<f64>,
     pub pending_samples: u32,
+    /// Largest entry of `pending` (-inf: no particle explains the data).
+    #[serde(default = "neg_inf")]
+    pub pending_max: f64,
     /// `resample_move`: log-likelihood of all completed ticks, per particle.
     pub ll_past: Vec<f64>,
     /// `resample_move`: raw samples and the summary of older ones.
@@ -462,6 +465,7 @@ where
             step: 0,
             pending: vec![0.0; n],
             pending_samples: 0,
+            pending_max: f64::NEG_INFINITY,
             ll_past: if method == MethodKind::ResampleMove {
                 vec![0.0; n]
             } else {
@@ -521,31 +525,7 @@ where
     /// Add one sample's log-likelihood to the open tick (Eq. 8). Samples of
     /// a tick may come in any order.
     pub fn assimilate(&mut self, obs: &L::Obs) {
-        let prepared = self.model.prepare(obs);
-        let p = &self.state.particles;
-        let model = &self.model;
-        let run = |(c, out): (usize, &mut [f64])| {
-            let r = c * CHUNK..c * CHUNK + out.len();
-            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
-            model.add_log_likelihood(
-                &prepared,
-                &p.pos[0][r.clone()],
-                &p.pos[1][r.clone()],
-                &p.pos[2][r],
-                la,
-                out,
-            );
-        };
-        if p.len() >= PAR_MIN {
-            self.state.pending.par_chunks_mut(CHUNK).enumerate().for_each(run);
-        } else {
-            self.state.pending.chunks_mut(CHUNK).enumerate().for_each(run);
-        }
-        self.state.pending_samples += 1;
-        self.state.counters.samples += 1;
-        if self.config.method == MethodKind::ResampleMove {
-            self.state.history.push_pending(prepared);
-        }
+        self.assimilate_batch(std::slice::from_ref(obs));
     }
 
     /// Close the open tick: weight, resample by the method's policy, and
@@ -560,9 +540,10 @@ where
             return self.estimate(ess, samples, FilterStatus::NoData, 0.0, false);
         }
         // Degenerate data: no particle has a finite likelihood.
-        let any_finite = self.state.pending.iter().any(|l| l.is_finite());
+        let any_finite = self.state.pending_max > f64::NEG_INFINITY;
         if !any_finite {
             self.state.pending.iter_mut().for_each(|l| *l = 0.0);
+            self.state.pending_max = f64::NEG_INFINITY;
             self.state.history.drop_pending();
             self.state.counters.degenerate_ticks += 1;
             let ess = resample::ess_of_log_weights(&self.state.particles.logw);
@@ -572,7 +553,7 @@ where
             MethodKind::ResampleMove => self.end_tick_resample_move(),
             method => self.end_tick_reweight(method),
         };
-        self.state.pending.iter_mut().for_each(|l| *l = 0.0);
+        self.state.pending_max = f64::NEG_INFINITY;
         let status = if ess < 2.0 {
             FilterStatus::Collapsed
         } else {
@@ -583,25 +564,84 @@ where
 
     /// `paper`, `sir` and `liu_west`: w_k = w_{k-1} p(d | m).
     fn end_tick_reweight(&mut self, method: MethodKind) -> (f64, f64, bool) {
+        use crate::kernel::{add_pending, exp_shifted2, rescale};
         let p = &mut self.state.particles;
-        let add = |(lw, l): (&mut f64, &f64)| *lw += nan_to_neg_inf(*l);
-        if p.len() >= PAR_MIN {
-            p.logw.par_iter_mut().zip(&self.state.pending).for_each(add);
+        let n = p.len();
+        let par = n >= PAR_MIN;
+        // logw += pending (pending cleared), then unnormalised weights: two
+        // passes; the third (normalising logw) only when no resampling
+        // follows, since resampling resets the weights anyway.
+        let (logw, pending) = (&mut p.logw, &mut self.state.pending);
+        let maxes: Vec<f64> = if par {
+            logw.par_chunks_mut(CHUNK)
+                .zip(pending.par_chunks_mut(CHUNK))
+                .map(|(l, q)| add_pending(l, q))
+                .collect()
         } else {
-            p.logw.iter_mut().zip(&self.state.pending).for_each(add);
+            logw.chunks_mut(CHUNK)
+                .zip(pending.chunks_mut(CHUNK))
+                .map(|(l, q)| add_pending(l, q))
+                .collect()
+        };
+        let max = maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if !max.is_finite() {
+            // the data ruled out every particle that still had weight:
+            // restart the weights on the same cloud rather than keep -inf
+            let uniform = -(n as f64).ln();
+            logw.iter_mut().for_each(|l| *l = uniform);
+            self.weights_valid = false;
+            return (0.0, f64::NEG_INFINITY, false);
         }
-        let norm = normalise(&mut p.logw, &mut self.weights);
-        self.weights_valid = norm.is_some();
-        let (log_evidence, ess) = norm.unwrap_or((f64::NEG_INFINITY, 0.0));
+        self.weights.resize(n, 0.0);
+        let w = &mut self.weights;
+        let sums: Vec<(f64, f64)> = if par {
+            logw.par_chunks(CHUNK)
+                .zip(w.par_chunks_mut(CHUNK))
+                .map(|(l, w)| exp_shifted2(l, w, max))
+                .collect()
+        } else {
+            logw.chunks(CHUNK)
+                .zip(w.chunks_mut(CHUNK))
+                .map(|(l, w)| exp_shifted2(l, w, max))
+                .collect()
+        };
+        let sum: f64 = sums.iter().map(|s| s.0).sum();
+        let sum2: f64 = sums.iter().map(|s| s.1).sum();
+        let log_evidence = max + sum.ln();
+        let ess = sum * sum / sum2;
         let must = match method {
             MethodKind::Paper => true,
-            _ => ess < self.config.ess_threshold * p.len() as f64,
+            _ => ess < self.config.ess_threshold * n as f64,
         };
+        let scale = 1.0 / sum;
         if must {
+            // systematic resampling takes unnormalised weights; the others
+            // want them normalised
+            if self.config.resampling != ResamplingKind::Systematic {
+                if par {
+                    w.par_chunks_mut(CHUNK)
+                        .for_each(|c| c.iter_mut().for_each(|x| *x *= scale));
+                } else {
+                    w.iter_mut().for_each(|x| *x *= scale);
+                }
+            }
             self.resample();
             if method == MethodKind::LiuWest {
                 self.liu_west_jitter();
             }
+        } else {
+            if par {
+                logw.par_chunks_mut(CHUNK)
+                    .zip(w.par_chunks_mut(CHUNK))
+                    .for_each(|(l, w)| {
+                        rescale(l, w, log_evidence, scale);
+                    });
+            } else {
+                logw.chunks_mut(CHUNK).zip(w.chunks_mut(CHUNK)).for_each(|(l, w)| {
+                    rescale(l, w, log_evidence, scale);
+                });
+            }
+            self.weights_valid = true;
         }
         (ess, log_evidence, must)
     }
@@ -751,6 +791,7 @@ where
         for (past, cur) in self.state.ll_past.iter_mut().zip(&self.state.pending) {
             *past += nan_to_neg_inf(*cur);
         }
+        self.state.pending.iter_mut().for_each(|l| *l = 0.0);
         self.state.history.commit_pending();
         self.fold_history();
         (ess_first, log_evidence, resampled)
@@ -963,11 +1004,15 @@ where
                     out,
                 );
             }
+            crate::kernel::max_of(out)
         };
-        if p.len() >= PAR_MIN {
-            self.state.pending.par_chunks_mut(CHUNK).enumerate().for_each(run);
+        let maxes: Vec<f64> = if p.len() >= PAR_MIN {
+            self.state.pending.par_chunks_mut(CHUNK).enumerate().map(run).collect()
         } else {
-            self.state.pending.chunks_mut(CHUNK).enumerate().for_each(run);
+            self.state.pending.chunks_mut(CHUNK).enumerate().map(run).collect()
+        };
+        if !prepared.is_empty() {
+            self.state.pending_max = maxes.into_iter().fold(f64::NEG_INFINITY, f64::max);
         }
         self.state.pending_samples += prepared.len() as u32;
         self.state.counters.samples += prepared.len() as u64;
@@ -984,6 +1029,10 @@ where
         self.assimilate_batch(samples);
         self.end_tick()
     }
+}
+
+fn neg_inf() -> f64 {
+    f64::NEG_INFINITY
 }
 
 #[inline]
