@@ -8,7 +8,7 @@
 //! `sin_cos` are calls that stop vectorisation, so this module has its own
 //! polynomial versions, accurate to ~1e-14 (tests below check them against
 //! libm to 1e-12 and the whole pass against the scalar reference
-//! [`crate::measurement::EmitterModel::log_likelihood_one`] to 1e-9).
+//! `log_likelihood_one` of [`crate::measurement::EmitterModel`] to 1e-9).
 //! No crate offers vectorisable `f64` `sin_cos`/`ln`/`exp` of this accuracy on
 //! stable Rust; these are 60 lines of textbook range reduction.
 

@@ -14,7 +14,8 @@
 //! | [`baselines`] | classical RSS baselines: least squares (snapshot, stacked), ML grid | Sect. 1, Eq. 9 |
 //! | [`crlb`] | the Cramér-Rao bound of a scenario's geometry (static, moving) | Sect. 5.1 noise |
 //! | [`kernel`] | the vectorised likelihood pass and log-sum-exp (runtime SIMD dispatch) | Eq. 8 |
-//! | [`bench`] | `emloc bench`: fast pass vs scalar reference, threads, latency, memory | |
+//! | [`bench`](mod@bench) | `emloc bench`: fast pass vs scalar reference, threads, latency, memory | |
+//! | [`loadtest`] | `emloc loadtest`: the daemon process under load on loopback: soak, latency, rate, memory | |
 //! | [`report`] | `emloc report`: docs/ACCURACY.md, methods vs bound vs baselines, plots | Eq. 9 |
 //! | [`twin`] | the identical-twin experiment and its scores | Sect. 5, Eq. 9 |
 //! | [`wire`] | sample, estimate and truth messages; bincode and JSON (docs/WIRE.md) | Eq. 5 samples, Sect. 4.3 estimates |
@@ -22,6 +23,8 @@
 //! | [`transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
 //! | [`receiver`] | a simulated drone receiver task: `run(session, cfg, token)` | Eq. 5 + noise, Sect. 5.1 |
 //! | [`daemon`] | the filter daemon: tick policy, validation, `run(session, cfg, token)` | Algorithm 1, streaming |
+//! | [`health`] | receiver liveness and residual scores, divergence detection (pure) | |
+//! | [`checkpoint`] | the daemon's checkpoint file: layout, atomic write, refusal | |
 //! | [`watch`] | printing live estimates (`emloc watch`) | |
 //! | [`demo`] | the five-process loopback demo (`emloc demo`) | Sect. 5, streamed |
 //! | [`cli`] | what the binaries share: flags, tracing, runtime, signals | |
@@ -33,13 +36,16 @@
 
 pub mod baselines;
 pub mod bench;
+pub mod checkpoint;
 pub mod cli;
 pub mod crlb;
 pub mod daemon;
 pub mod demo;
 pub mod filter;
+pub mod health;
 pub mod kernel;
 pub mod keys;
+pub mod loadtest;
 pub mod measurement;
 pub mod motion;
 pub mod propagation;

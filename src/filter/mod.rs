@@ -66,7 +66,7 @@ pub struct Prior {
 }
 
 impl Prior {
-    /// Bounds of each state column (x, y, z, [v], [ln|s|]).
+    /// Bounds of each state column (x, y, z, then vx, vy, vz and ln|s| when present).
     pub fn bounds(&self) -> Vec<(f64, f64)> {
         let mut b: Vec<(f64, f64)> = (0..3).map(|a| (self.min_m[a], self.max_m[a])).collect();
         if let Some((lo, hi)) = self.velocity_mps {
