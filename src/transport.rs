@@ -324,6 +324,20 @@ impl Publisher {
             .map_err(zerr)
     }
 
+    /// Put raw bytes with the encoding string `encoding`, unchecked: for
+    /// tests and tools that must send what a faulty or hostile publisher
+    /// would (the daemon's validation is what they exercise).
+    ///
+    /// # Errors
+    /// [`TransportError::Zenoh`] when the session is closed.
+    pub async fn put_raw(&self, bytes: Vec<u8>, encoding: &str) -> Result<(), TransportError> {
+        self.inner
+            .put(bytes)
+            .encoding(Encoding::from(encoding.to_string()))
+            .await
+            .map_err(zerr)
+    }
+
     /// Whether a subscriber anywhere matches this publisher's key.
     ///
     /// # Errors
@@ -420,6 +434,79 @@ impl Subscriber {
     pub async fn recv(&self) -> Option<Received> {
         self.inner.recv_async().await.ok().map(Received::from)
     }
+}
+
+/// A queryable: answers `get`s on one key expression; keep it alive as
+/// long as queries should be answered (dropping it undeclares it).
+pub struct Queryable {
+    inner: zenoh::query::Queryable<FifoChannelHandler<zenoh::query::Query>>,
+    key: String,
+}
+
+/// Declare a queryable on `key`.
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key or a closed session.
+pub async fn queryable(session: &Session, key: String) -> Result<Queryable, TransportError> {
+    let inner = session
+        .declare_queryable(key.clone())
+        .with(zenoh::handlers::FifoChannel::new(64))
+        .await
+        .map_err(zerr)?;
+    Ok(Queryable { inner, key })
+}
+
+impl Queryable {
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// The next query; `None` once the session is closed.
+    pub async fn recv(&self) -> Option<Request> {
+        self.inner.recv_async().await.ok().map(|inner| Request { inner })
+    }
+}
+
+/// One query to answer.
+pub struct Request {
+    inner: zenoh::query::Query,
+}
+
+impl Request {
+    /// The key expression asked for.
+    pub fn key(&self) -> &str {
+        self.inner.key_expr().as_str()
+    }
+
+    /// Reply with `msg` on `key`, encoded in `format`, with its encoding.
+    ///
+    /// # Errors
+    /// [`TransportError::Wire`] when the message cannot be encoded,
+    /// [`TransportError::Zenoh`] when the reply cannot be sent.
+    pub async fn reply<M: Message>(&self, key: &str, msg: &M, format: Format) -> Result<(), TransportError> {
+        let bytes = wire::encode(msg, format)?;
+        self.inner
+            .reply(key.to_string(), bytes)
+            .encoding(Encoding::from(format.encoding()))
+            .await
+            .map_err(zerr)
+    }
+}
+
+/// Query `key` and collect the replies that arrive within `timeout`
+/// (error replies are skipped).
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key or a closed session.
+pub async fn get(session: &Session, key: String, timeout: Duration) -> Result<Vec<Received>, TransportError> {
+    let replies = session.get(key).timeout(timeout).await.map_err(zerr)?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.into_result() {
+            out.push(Received::from(sample));
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
