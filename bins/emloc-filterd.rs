@@ -31,6 +31,10 @@ struct Args {
     /// Encoding of the published estimates (samples are decoded by their own).
     #[arg(long, value_enum, default_value_t = EncodingArg::Bincode)]
     encoding: EncodingArg,
+    /// Checkpoint file: restored on start when valid (else refused, with the reason, and a
+    /// fresh start), written every daemon.checkpoint_every_s and on shutdown.
+    #[arg(long, value_name = "PATH")]
+    checkpoint: Option<PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -40,6 +44,15 @@ async fn run(a: Args) -> Result<()> {
     let mut cfg = DaemonConfig::new(scenario);
     cfg.seed = a.seed.unwrap_or(cfg.seed);
     cfg.format = a.encoding.into();
+    if let Some(path) = &a.checkpoint {
+        let dir = path.parent().filter(|d| !d.as_os_str().is_empty());
+        anyhow::ensure!(
+            dir.is_none_or(|d| d.is_dir()),
+            "--checkpoint {}: its directory does not exist",
+            path.display()
+        );
+    }
+    cfg.checkpoint = a.checkpoint;
     let token = cli::shutdown_token().context("installing the signal handlers")?;
     let session = transport::open(&(&a.zenoh).into(), Role::Listener)
         .await

@@ -1,10 +1,12 @@
 //! The filter daemon: subscribes to every receiver of a scenario,
 //! assimilates the samples as they arrive (in receiver order, see below),
-//! publishes estimates (Sect. 4.3) on `emloc/v1/<scenario>/estimate`.
+//! publishes estimates (Sect. 4.3) on `emloc/v1/<scenario>/estimate` and
+//! its health on `emloc/v1/<scenario>/health`, and checkpoints its state.
 //!
 //! The logic is [`Assimilator`], a pure state machine (no zenoh, no clock:
 //! the caller passes the time) that takes raw or decoded samples and returns
-//! the estimates to publish; [`run`] is the zenoh loop around it.
+//! the estimates to publish; [`run`] is the zenoh loop around it. The
+//! policies are summed up for operators in `docs/OPERATIONS.md`.
 //!
 //! # Ticks
 //!
@@ -17,64 +19,115 @@
 //! order).
 //!
 //! Samples of the open tick are assimilated in the scenario's receiver
-//! order, each as soon as every receiver before it has been assimilated:
-//! a sample that arrives in order (the usual case) is assimilated on
-//! arrival; one that overtakes an earlier receiver's waits for it or for
-//! the tick's close. The likelihood terms of a tick commute anyway, but
-//! `resample_move` keeps its samples in arrival order for its bounded
-//! history and folds the oldest by a rule that looks at each sample in
-//! turn, so a fixed order is what makes a tick's estimate exactly
-//! independent of arrival order, and exactly the offline twin's (which
-//! assimilates in receiver order). Admitted receivers that are not in the
-//! scenario come last, by id.
+//! order, each as soon as every receiver before it has been assimilated or
+//! is not awaited (stale or left out): a sample that arrives in order (the
+//! usual case) is assimilated on arrival; one that overtakes an earlier
+//! receiver's waits for it or for the tick's close. The likelihood terms of
+//! a tick commute anyway, but `resample_move` keeps its samples in arrival
+//! order for its bounded history and folds the oldest by a rule that looks
+//! at each sample in turn, so a fixed order is what makes a tick's estimate
+//! exactly independent of arrival order, and exactly the offline twin's
+//! (which assimilates in receiver order). Admitted receivers that are not
+//! in the scenario come last, by id.
 //!
 //! The open tick closes, and its estimate is published, as soon as one of
 //! these holds:
 //!
-//! 1. every expected receiver (the scenario's) has delivered it;
-//! 2. every expected receiver that has not delivered it has delivered a
+//! 1. every awaited receiver (the scenario's that are pending or active,
+//!    see [`crate::health`]) has delivered it;
+//! 2. every awaited receiver that has not delivered it has delivered a
 //!    later tick (so its sample of this tick is lost or will come late);
 //! 3. `daemon.tick_timeout_s` (wall clock) has passed since the tick's
 //!    first sample arrived;
 //! 4. the buffer of later samples is full ([`MAX_BUFFERED_SAMPLES`]).
 //!
+//! A receiver that falls silent is awaited until it is stale
+//! (`daemon.stale_after_s`), then ticks close without it, at once.
+//!
 //! So there is exactly one estimate per tick that received data, published
-//! when the tick closes; a tick without any sample gets none.
+//! when the tick closes; a tick without any sample gets none. Its `status`
+//! is `ok` when every receiver of the scenario delivered it, `degraded`
+//! when some did not (see `receivers`), `lost` while the filter
+//! re-converges after a divergence, or the filter's own `collapsed`,
+//! `degenerate`.
+//!
+//! # Late samples
 //!
 //! A sample of a tick already closed is *late*. With the static motion
 //! model it is still exact to use it (the state has not moved): it is
-//! assimilated into the open tick (or, between ticks, into the next one)
-//! and counted as late. With any other model it is dropped and counted.
+//! assimilated into the open tick (or, between ticks, into the next one).
+//! With a moving model it is used the same way if it is at most
+//! `daemon.reorder_window_s` older than the filter's time, an approximation
+//! (its likelihood is evaluated on the cloud of a later time; between ticks
+//! the weight applies to each particle's path, exactly); older ones are
+//! dropped as `too_late`. Either way it is counted.
 //!
 //! # Validation at the edge
 //!
-//! [`Assimilator::offer_payload`] checks encoding, wire version, decoding,
-//! the key against the message, the scenario, the receiver (admitted by
-//! default if it is one of the scenario's), finite numbers, the time
-//! against `seq * dt`, the future horizon and duplicates; a rejected sample
-//! is counted by [`Reject`] reason, logged with a rate-limited `warn!`, and
-//! never reaches the filter.
+//! [`Assimilator::offer_payload`] checks, in this order: the key, the
+//! encoding, the wire version, decoding, the key against the message, the
+//! scenario, the receiver (admitted by default if it is one of the
+//! scenario's; `daemon.admit_unknown_receivers` admits others, up to
+//! `daemon.max_receivers`), finite numbers, sane ranges (value modulus,
+//! position, speed, centre frequency, gain), the time against `seq * dt`,
+//! the future horizon (`daemon.max_future_s`) and duplicates (a window of
+//! [`DEDUP_WINDOW`] recent steps per receiver). A rejected sample is
+//! counted by [`Reject`] reason, logged with a `warn!` at most once per
+//! second per reason (with the count of those not logged), and never
+//! reaches the filter.
+//!
+//! # Residuals, divergence, checkpoints
+//!
+//! Each sample of the open tick is scored against the cloud; receivers
+//! with persistently bad scores are left out for a while, and a tick whose
+//! evidence stays far below expectation re-initialises the filter from the
+//! prior and the tick's data ([`crate::health`]). [`Assimilator::snapshot`]
+//! and [`Assimilator::restore`] carry the whole state through a
+//! [`crate::checkpoint`] file.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::time::{Duration, Instant};
+use std::path::PathBuf;
+use std::time::{Duration, Instant, SystemTime};
 
+use rand::{RngCore, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
+use crate::checkpoint::{self, CheckpointError};
+use crate::filter::{Estimate, Filter, FilterConfig, FilterState};
+use crate::health::{
+    DivergenceMonitor, DivergencePolicy, Judgement, ReceiverRecord, ReceiverState, Receivers, Verdict,
+};
 use crate::keys::{self, Topic, Topics};
-use crate::measurement::Observation;
-use crate::motion::MotionModel;
-use crate::scenario::Scenario;
+use crate::measurement::{MeasurementModel, Observation, PreparedSample};
+use crate::motion::{Motion, MotionModel};
+use crate::scenario::{MethodKind, Scenario};
 use crate::transport::{self, Session, TransportError};
 use crate::twin::{self, EmitterFilter};
-use crate::wire::{self, EstimateMsg, EstimateStatus, Format, Message, SampleMsg, WireError};
+use crate::wire::{
+    self, CheckpointHealth, DivergenceHealth, EstimateMsg, EstimateStatus, Format, HealthCounters, HealthMsg,
+    HealthStatus, Message, ReceiverHealth, SampleMsg, WireError,
+};
 
 /// Most samples of later ticks held while a tick is open.
 pub const MAX_BUFFERED_SAMPLES: usize = 65_536;
 
 /// Duplicate detection remembers this many recent step numbers per receiver.
-const DEDUP_WINDOW: u64 = 4096;
+pub const DEDUP_WINDOW: u64 = 4096;
+
+/// Highest receiver centre frequency accepted, Hz.
+pub const MAX_CENTER_FREQUENCY_HZ: f64 = 1e12;
+
+/// Largest LNA gain magnitude accepted, dB (the scenario's own bound).
+pub const MAX_LNA_GAIN_DB: f64 = 400.0;
+
+/// Most particles a residual score looks at (a systematic subset beyond).
+pub const SCORE_PARTICLES: usize = 4096;
+
+/// One `warn!` per rejection reason per this long.
+const WARN_EVERY: Duration = Duration::from_secs(1);
 
 /// Why a sample was not used.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -102,6 +155,13 @@ pub enum Reject {
     Duplicate,
     /// A sample of a closed tick that the motion model cannot take.
     TooLate,
+    /// A value, position, speed, centre frequency or gain outside its sane
+    /// range.
+    OutOfRange,
+    /// One receiver more than `daemon.max_receivers`.
+    ReceiverLimit,
+    /// The receiver is left out for bad residuals.
+    Excluded,
 }
 
 impl Reject {
@@ -118,6 +178,9 @@ impl Reject {
             Reject::Future => "future",
             Reject::Duplicate => "duplicate",
             Reject::TooLate => "too_late",
+            Reject::OutOfRange => "out_of_range",
+            Reject::ReceiverLimit => "receiver_limit",
+            Reject::Excluded => "excluded",
         }
     }
 
@@ -135,7 +198,7 @@ impl Reject {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CloseReason {
-    /// Every expected receiver delivered.
+    /// Every awaited receiver delivered.
     Complete,
     /// The missing receivers have moved on to later ticks.
     Overtaken,
@@ -147,27 +210,58 @@ pub enum CloseReason {
     Shutdown,
 }
 
-/// The daemon's counters (the health topic of issue 5 publishes them).
+/// The daemon's counters (the health topic publishes them; a checkpoint
+/// keeps them).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Counters {
     /// Samples offered, valid or not.
     pub received: u64,
     /// Samples assimilated (late ones included).
     pub assimilated: u64,
-    /// Late samples assimilated (static model).
+    /// Late samples assimilated (static model, or within the reorder window).
     pub late_assimilated: u64,
-    /// Samples rejected, by reason.
+    /// Samples not used, by reason.
     pub rejected: BTreeMap<Reject, u64>,
     /// Ticks closed, by reason.
     pub ticks: BTreeMap<String, u64>,
     /// Estimates not published because a number was not finite.
     pub non_finite_estimates: u64,
+    /// Times the filter was found lost and re-initialised.
+    pub recoveries: u64,
+    /// Times a receiver was left out for bad residuals.
+    pub exclusions: u64,
 }
 
 impl Counters {
     /// Total rejected samples.
     pub fn rejected_total(&self) -> u64 {
         self.rejected.values().sum()
+    }
+
+    /// Samples rejected for `reason`.
+    pub fn rejected_for(&self, reason: Reject) -> u64 {
+        self.rejected.get(&reason).copied().unwrap_or(0)
+    }
+
+    fn to_health(&self) -> HealthCounters {
+        let too_late = self.rejected_for(Reject::TooLate);
+        HealthCounters {
+            received: self.received,
+            used: self.assimilated,
+            late_used: self.late_assimilated,
+            late_dropped: too_late,
+            dropped: too_late + self.rejected_for(Reject::Excluded),
+            rejected: self
+                .rejected
+                .iter()
+                .map(|(r, n)| (r.as_str().to_string(), *n))
+                .collect(),
+            rejected_total: self.rejected_total(),
+            ticks: self.ticks.clone(),
+            non_finite_estimates: self.non_finite_estimates,
+            recoveries: self.recoveries,
+            exclusions: self.exclusions,
+        }
     }
 }
 
@@ -185,6 +279,43 @@ struct OpenTick {
     next_rank: usize,
     /// Samples that arrived before a receiver ranked earlier, by (rank, id).
     held: BTreeMap<(usize, String), Observation>,
+    /// Residual scores of this tick's samples, (receiver, nats).
+    scores: Vec<(String, f64)>,
+    /// Samples assimilated into this tick (a recovery re-uses them).
+    samples: Vec<Observation>,
+}
+
+impl OpenTick {
+    fn new(seq: u64, opened_at: Instant) -> Self {
+        Self {
+            seq,
+            opened_at,
+            delivered: BTreeSet::new(),
+            contributors: BTreeSet::new(),
+            next_rank: 0,
+            held: BTreeMap::new(),
+            scores: Vec::new(),
+            samples: Vec::new(),
+        }
+    }
+}
+
+/// The sane ranges of a sample's values (the scenario's `[daemon]` table).
+#[derive(Debug, Clone, Copy)]
+struct Limits {
+    max_abs_value: f64,
+    max_position_m: f64,
+    max_speed_mps: f64,
+    max_receivers: usize,
+}
+
+/// Scratch columns for residual scores of a subset of particles.
+#[derive(Debug, Default)]
+struct ScoreScratch {
+    cols: [Vec<f64>; 3],
+    log_amp: Vec<f64>,
+    logw: Vec<f64>,
+    ll: Vec<f64>,
 }
 
 /// The daemon's filter logic, free of I/O: feed it samples and the time,
@@ -196,8 +327,11 @@ pub struct Assimilator {
     static_motion: bool,
     tick_timeout: Duration,
     max_future_s: f64,
+    reorder_window_s: f64,
+    limits: Limits,
     expected: BTreeSet<String>,
-    /// Each expected receiver's rank: its index in the scenario.
+    /// The scenario's receivers, in order (rank = index).
+    order: Vec<String>,
     rank: HashMap<String, usize>,
     admit_unknown: bool,
     open: Option<OpenTick>,
@@ -207,12 +341,17 @@ pub struct Assimilator {
     last_closed: Option<u64>,
     /// Late samples assimilated between ticks: they count in the next one.
     carried: BTreeSet<String>,
-    /// Highest tick delivered, per receiver.
-    progress: HashMap<String, u64>,
+    carried_samples: Vec<Observation>,
     /// Recent ticks delivered, per receiver (duplicate detection).
     seen: HashMap<String, BTreeSet<u64>>,
+    receivers: Receivers,
+    monitor: DivergenceMonitor,
     counters: Counters,
     samples_total: u64,
+    last_ess: Option<f64>,
+    /// Per reason: when it was last logged, and how many since.
+    warned: HashMap<Reject, (Instant, u64)>,
+    scratch: ScoreScratch,
 }
 
 impl Assimilator {
@@ -222,32 +361,46 @@ impl Assimilator {
         Self::with_filter(scenario, twin::build_filter(scenario, run_seed))
     }
 
-    /// Around a given filter (e.g. one restored from a checkpoint).
+    /// Around a given filter.
     pub fn with_filter(scenario: &Scenario, filter: EmitterFilter) -> Self {
+        let d = &scenario.daemon;
         Self {
             scenario: scenario.name.clone(),
             dt_s: scenario.dt_s,
             static_motion: filter.motion.is_static(),
             filter,
-            tick_timeout: Duration::from_secs_f64(scenario.daemon.tick_timeout_s),
-            max_future_s: scenario.daemon.max_future_s,
+            tick_timeout: Duration::from_secs_f64(d.tick_timeout_s),
+            max_future_s: d.max_future_s,
+            reorder_window_s: d.reorder_window_s,
+            limits: Limits {
+                max_abs_value: d.max_abs_value,
+                max_position_m: d.max_position_m,
+                max_speed_mps: d.max_speed_mps,
+                max_receivers: d.max_receivers,
+            },
             expected: scenario.receivers.iter().map(|r| r.id.clone()).collect(),
+            order: scenario.receivers.iter().map(|r| r.id.clone()).collect(),
             rank: scenario
                 .receivers
                 .iter()
                 .enumerate()
                 .map(|(i, r)| (r.id.clone(), i))
                 .collect(),
-            admit_unknown: scenario.daemon.admit_unknown_receivers,
+            admit_unknown: d.admit_unknown_receivers,
             open: None,
             buffer: BTreeMap::new(),
             buffered: 0,
             last_closed: None,
             carried: BTreeSet::new(),
-            progress: HashMap::new(),
+            carried_samples: Vec::new(),
             seen: HashMap::new(),
+            receivers: Receivers::new(scenario),
+            monitor: DivergenceMonitor::new(DivergencePolicy::from_scenario(scenario)),
             counters: Counters::default(),
             samples_total: 0,
+            last_ess: None,
+            warned: HashMap::new(),
+            scratch: ScoreScratch::default(),
         }
     }
 
@@ -257,6 +410,25 @@ impl Assimilator {
 
     pub fn counters(&self) -> &Counters {
         &self.counters
+    }
+
+    /// The receivers' records (counts, last step).
+    pub fn receivers(&self) -> &Receivers {
+        &self.receivers
+    }
+
+    pub fn monitor(&self) -> &DivergenceMonitor {
+        &self.monitor
+    }
+
+    /// The state of one receiver at `now`.
+    pub fn receiver_state(&self, id: &str, now: Instant) -> Option<ReceiverState> {
+        self.receivers.state(id, now)
+    }
+
+    /// Samples assimilated since the first start.
+    pub fn samples_total(&self) -> u64 {
+        self.samples_total
     }
 
     /// The last tick closed.
@@ -269,17 +441,32 @@ impl Assimilator {
         self.open.as_ref().map(|o| o.seq)
     }
 
-    /// When [`Self::poll`] should be called next (the open tick's timeout).
-    pub fn deadline(&self) -> Option<Instant> {
-        self.open.as_ref().map(|o| o.opened_at + self.tick_timeout)
+    /// When [`Self::poll`] should be called next: the open tick's timeout,
+    /// or the moment a receiver it waits for turns stale.
+    pub fn deadline(&self, now: Instant) -> Option<Instant> {
+        let o = self.open.as_ref()?;
+        let timeout = o.opened_at + self.tick_timeout;
+        let missing = self.receivers.awaited(now).filter(|r| !o.delivered.contains(*r));
+        let stale = self.receivers.next_change(missing, now);
+        Some(stale.map_or(timeout, |s| s.min(timeout)))
     }
 
-    fn reject(&mut self, reason: Reject, receiver: &str, detail: &dyn std::fmt::Display) {
+    fn reject(&mut self, reason: Reject, receiver: &str, detail: &dyn std::fmt::Display, now: Instant) {
         let n = self.counters.rejected.entry(reason).or_insert(0);
         *n += 1;
-        // rate-limited: the 1st, 10th, 100th, ... of each reason
-        if is_log_step(*n) {
-            warn!(reason = reason.as_str(), receiver, count = *n, detail = %detail, "dropped sample");
+        let count = *n;
+        if let Some(r) = self.receivers.record_mut(receiver) {
+            r.rejected += 1;
+        }
+        match self.warned.get_mut(&reason) {
+            Some((at, _)) if now.saturating_duration_since(*at) < WARN_EVERY => {
+                self.warned.get_mut(&reason).expect("present").1 += 1;
+            }
+            _ => {
+                let suppressed = self.warned.get(&reason).map_or(0, |(_, s)| *s);
+                warn!(reason = reason.as_str(), receiver, count, suppressed, detail = %detail, "dropped sample");
+                self.warned.insert(reason, (now, 0));
+            }
         }
     }
 
@@ -290,24 +477,22 @@ impl Assimilator {
         let key_receiver = match keys::parse(key) {
             Some(Topic::Sample { scenario, receiver }) if scenario == self.scenario => receiver,
             _ => {
-                self.reject(Reject::KeyMismatch, "", &key);
-                return Vec::new();
+                let key: String = key.chars().take(200).collect();
+                self.reject(Reject::KeyMismatch, "", &key, now);
+                return self.poll(now);
             }
         };
         let msg = match wire::Format::from_encoding(encoding).and_then(|f| wire::decode::<SampleMsg>(payload, f)) {
             Ok(m) => m,
             Err(e) => {
-                self.reject(Reject::of_wire(&e), &key_receiver, &e);
-                return Vec::new();
+                self.reject(Reject::of_wire(&e), &key_receiver, &e, now);
+                return self.poll(now);
             }
         };
         if msg.receiver != key_receiver {
-            self.reject(
-                Reject::KeyMismatch,
-                &key_receiver,
-                &format_args!("message says {:?}", msg.receiver),
-            );
-            return Vec::new();
+            let detail = format!("message says {:?}", msg.receiver.chars().take(64).collect::<String>());
+            self.reject(Reject::KeyMismatch, &key_receiver, &detail, now);
+            return self.poll(now);
         }
         self.checked_sample(&msg, now)
     }
@@ -326,29 +511,41 @@ impl Assimilator {
 
     fn checked_sample(&mut self, msg: &SampleMsg, now: Instant) -> Vec<EstimateMsg> {
         if msg.scenario != self.scenario {
-            self.reject(Reject::WrongScenario, &msg.receiver, &msg.scenario);
-            return Vec::new();
-        }
-        if let Err(e) = msg.check_finite() {
-            self.reject(Reject::NonFinite, &msg.receiver, &e);
-            return Vec::new();
+            let detail: String = msg.scenario.chars().take(64).collect();
+            self.reject(Reject::WrongScenario, &msg.receiver, &detail, now);
+            return self.poll(now);
         }
         self.observation(msg.to_observation(), now)
     }
 
     fn observation(&mut self, obs: Observation, now: Instant) -> Vec<EstimateMsg> {
         let mut out = Vec::new();
-        if let Err(reason) = self.admit(&obs) {
-            let detail = format_args!("seq {} t_s {}", obs.seq, obs.t_s);
-            self.reject(reason, &obs.receiver.clone(), &detail);
+        if let Err((reason, detail)) = self.admit(&obs, now) {
+            let receiver: String = obs.receiver.chars().take(64).collect();
+            self.reject(reason, &receiver, &detail, now);
+            self.settle(now, &mut out);
             return out;
         }
         let seq = obs.seq;
+        if self.receivers.is_excluded(&obs.receiver, now) {
+            if self.open.as_ref().is_some_and(|o| o.seq == seq) {
+                let score = self.score(&obs);
+                self.open
+                    .as_mut()
+                    .expect("open")
+                    .scores
+                    .push((obs.receiver.clone(), score));
+            }
+            let detail = format!("seq {seq}: left out for bad residuals");
+            self.reject(Reject::Excluded, &obs.receiver.clone(), &detail, now);
+            self.settle(now, &mut out);
+            return out;
+        }
         let closed = self.last_closed.is_some_and(|c| seq <= c);
         match &self.open {
-            Some(o) if seq == o.seq => self.deliver(obs),
-            Some(o) if seq < o.seq => self.late(obs),
-            None if closed => self.late(obs),
+            Some(o) if seq == o.seq => self.deliver(obs, now),
+            Some(o) if seq < o.seq => self.late(obs, now),
+            None if closed => self.late(obs, now),
             _ => {
                 self.buffer.entry(seq).or_default().push((obs, now));
                 self.buffered += 1;
@@ -358,8 +555,8 @@ impl Assimilator {
         out
     }
 
-    /// Close the open tick if its timeout has passed (and any buffered tick
-    /// that is then due).
+    /// Close the open tick if it is due (timeout, stale receivers), and any
+    /// buffered tick that is then due.
     pub fn poll(&mut self, now: Instant) -> Vec<EstimateMsg> {
         let mut out = Vec::new();
         self.settle(now, &mut out);
@@ -370,52 +567,126 @@ impl Assimilator {
     pub fn flush(&mut self, now: Instant) -> Vec<EstimateMsg> {
         let mut out = Vec::new();
         loop {
-            if self.open.is_none() && !self.open_next() {
+            if self.open.is_none() && !self.open_next(now) {
                 break;
             }
-            out.extend(self.close(CloseReason::Shutdown));
+            out.extend(self.close(CloseReason::Shutdown, now));
         }
         if !self.carried.is_empty() {
             // late samples between ticks with no tick after them: a final
             // estimate that repeats the last tick's number
             let seq = self.last_closed.unwrap_or(0);
-            self.open = Some(OpenTick {
-                seq,
-                opened_at: now,
-                delivered: BTreeSet::new(),
-                contributors: BTreeSet::new(),
-                next_rank: 0,
-                held: BTreeMap::new(),
-            });
-            out.extend(self.close(CloseReason::Shutdown));
+            self.open = Some(OpenTick::new(seq, now));
+            out.extend(self.close(CloseReason::Shutdown, now));
         }
         out
     }
 
-    fn admit(&mut self, obs: &Observation) -> Result<(), Reject> {
-        if !self.admit_unknown && !self.expected.contains(&obs.receiver) {
-            return Err(Reject::UnknownReceiver);
+    /// Numbers finite and within their sane ranges.
+    fn check_values(&self, obs: &Observation) -> Result<(), (Reject, String)> {
+        let rx = &obs.rx;
+        let numbers = [
+            obs.t_s,
+            rx.center_frequency_hz,
+            rx.lna_gain_db,
+            obs.value.re,
+            obs.value.im,
+        ];
+        let finite = numbers
+            .iter()
+            .chain(&rx.position_m)
+            .chain(&rx.velocity_mps)
+            .all(|v| v.is_finite());
+        if !finite {
+            return Err((Reject::NonFinite, format!("seq {}: a number is not finite", obs.seq)));
         }
+        let l = &self.limits;
+        let modulus = obs.value.norm();
+        if modulus > l.max_abs_value {
+            return Err((
+                Reject::OutOfRange,
+                format!(
+                    "value modulus {modulus:e} above daemon.max_abs_value {:e}",
+                    l.max_abs_value
+                ),
+            ));
+        }
+        if rx.position_m.iter().any(|p| p.abs() > l.max_position_m) {
+            return Err((
+                Reject::OutOfRange,
+                format!(
+                    "position_m {:?} beyond daemon.max_position_m {:e}",
+                    rx.position_m, l.max_position_m
+                ),
+            ));
+        }
+        let speed = crate::propagation::norm(rx.velocity_mps);
+        if speed > l.max_speed_mps {
+            return Err((
+                Reject::OutOfRange,
+                format!("speed {speed:e} m/s above daemon.max_speed_mps {:e}", l.max_speed_mps),
+            ));
+        }
+        let f = rx.center_frequency_hz;
+        if !(f > 0.0 && f <= MAX_CENTER_FREQUENCY_HZ) {
+            return Err((
+                Reject::OutOfRange,
+                format!("center_frequency_hz {f:e} not in (0, 1e12]"),
+            ));
+        }
+        if rx.lna_gain_db.abs() > MAX_LNA_GAIN_DB {
+            return Err((
+                Reject::OutOfRange,
+                format!("lna_gain_db {} beyond +-{MAX_LNA_GAIN_DB}", rx.lna_gain_db),
+            ));
+        }
+        Ok(())
+    }
+
+    fn admit(&mut self, obs: &Observation, now: Instant) -> Result<(), (Reject, String)> {
+        let known = self.receivers.contains(&obs.receiver);
+        if !known && !self.admit_unknown {
+            return Err((Reject::UnknownReceiver, format!("seq {}", obs.seq)));
+        }
+        if !known && self.receivers.len() >= self.limits.max_receivers {
+            return Err((
+                Reject::ReceiverLimit,
+                format!("{} receivers tracked (daemon.max_receivers)", self.receivers.len()),
+            ));
+        }
+        if crate::scenario::check_key_chunk(&obs.receiver).is_err() {
+            return Err((Reject::UnknownReceiver, "receiver id is not a key chunk".into()));
+        }
+        self.check_values(obs)?;
         let nominal = obs.seq as f64 * self.dt_s;
         if (obs.t_s - nominal).abs() > 1e-6 * self.dt_s.max(nominal.abs()) {
-            return Err(Reject::TimeMismatch);
+            return Err((
+                Reject::TimeMismatch,
+                format!("seq {} t_s {} (expected {nominal})", obs.seq, obs.t_s),
+            ));
         }
         if obs.t_s > self.filter.state.t_s + self.max_future_s {
-            return Err(Reject::Future);
+            return Err((
+                Reject::Future,
+                format!(
+                    "t_s {} beyond filter time {} + daemon.max_future_s",
+                    obs.t_s, self.filter.state.t_s
+                ),
+            ));
         }
         let seen = self.seen.entry(obs.receiver.clone()).or_default();
         if !seen.insert(obs.seq) {
-            return Err(Reject::Duplicate);
+            return Err((Reject::Duplicate, format!("seq {}", obs.seq)));
         }
         let top = *seen.last().expect("just inserted");
         while seen.first().is_some_and(|&f| f + DEDUP_WINDOW < top) {
             seen.pop_first();
         }
         if seen.first().is_some_and(|&f| obs.seq < f) {
-            return Err(Reject::Duplicate); // too old to tell: treat as seen
+            // too old to tell: treat as seen
+            return Err((Reject::Duplicate, format!("seq {} older than the window", obs.seq)));
         }
-        let p = self.progress.entry(obs.receiver.clone()).or_insert(obs.seq);
-        *p = (*p).max(obs.seq);
+        self.receivers.seen(&obs.receiver, obs.seq, now);
         Ok(())
     }
 
@@ -423,83 +694,157 @@ impl Assimilator {
         self.filter.assimilate(obs);
         self.counters.assimilated += 1;
         self.samples_total += 1;
+        if let Some(r) = self.receivers.record_mut(&obs.receiver) {
+            r.used += 1;
+        }
+    }
+
+    /// ln sum_i w_i p(obs | x_i) over the cloud before the open tick's data
+    /// (the weights are those of the last tick), on at most
+    /// [`SCORE_PARTICLES`] particles (a systematic subset beyond).
+    fn score(&mut self, obs: &Observation) -> f64 {
+        let p = &self.filter.state.particles;
+        let n = p.len();
+        if n == 0 {
+            return f64::NEG_INFINITY;
+        }
+        let prepared: PreparedSample = self.filter.model.prepare(obs);
+        let stride = n.div_ceil(SCORE_PARTICLES).max(1);
+        let s = &mut self.scratch;
+        let idx = (0..n).step_by(stride);
+        for c in 0..3 {
+            s.cols[c].clear();
+            s.cols[c].extend(idx.clone().map(|i| p.pos[c][i]));
+        }
+        s.logw.clear();
+        s.logw.extend(idx.clone().map(|i| p.logw[i]));
+        let la = p.log_amp.as_ref().map(|la| {
+            s.log_amp.clear();
+            s.log_amp.extend(idx.clone().map(|i| la[i]));
+            &s.log_amp[..]
+        });
+        s.ll.clear();
+        s.ll.resize(s.logw.len(), 0.0);
+        self.filter
+            .model
+            .add_log_likelihood(&prepared, &s.cols[0], &s.cols[1], &s.cols[2], la, &mut s.ll);
+        let joint = log_sum_exp(s.logw.iter().zip(&s.ll).map(|(w, l)| w + l));
+        let norm = log_sum_exp(s.logw.iter().copied());
+        let score = joint - norm;
+        if score.is_nan() {
+            f64::NEG_INFINITY
+        } else {
+            score
+        }
     }
 
     /// A sample of a tick already closed (or older than the open one).
-    fn late(&mut self, obs: Observation) {
-        if !self.static_motion {
-            let detail = format!("seq {} after tick {:?} closed", obs.seq, self.last_closed);
-            self.reject(Reject::TooLate, &obs.receiver.clone(), &detail);
+    fn late(&mut self, obs: Observation, now: Instant) {
+        let age_s = self.filter.state.t_s - obs.t_s;
+        if !self.static_motion && age_s > self.reorder_window_s {
+            let detail = format!(
+                "seq {} is {age_s} s behind the filter (daemon.reorder_window_s {})",
+                obs.seq, self.reorder_window_s
+            );
+            self.reject(Reject::TooLate, &obs.receiver.clone(), &detail, now);
             return;
         }
         self.assimilate(&obs);
         self.counters.late_assimilated += 1;
-        debug!(receiver = %obs.receiver, seq = obs.seq, "late sample assimilated (static model)");
+        if let Some(r) = self.receivers.record_mut(&obs.receiver) {
+            r.late += 1;
+        }
+        debug!(receiver = %obs.receiver, seq = obs.seq, age_s, "late sample assimilated");
         match self.open.as_mut() {
             Some(o) => {
-                o.contributors.insert(obs.receiver);
+                o.contributors.insert(obs.receiver.clone());
+                o.samples.push(obs);
             }
             None => {
-                self.carried.insert(obs.receiver);
+                self.carried.insert(obs.receiver.clone());
+                self.carried_samples.push(obs);
             }
         }
     }
 
     /// Open the lowest buffered tick; false if there is none.
-    fn open_next(&mut self) -> bool {
+    fn open_next(&mut self, now: Instant) -> bool {
         let Some((seq, items)) = self.buffer.pop_first() else {
             return false;
         };
         self.buffered -= items.len();
         self.filter.advance_to(seq as f64 * self.dt_s);
-        let opened_at = items
-            .iter()
-            .map(|(_, at)| *at)
-            .min()
-            .expect("a buffered tick has a sample");
-        self.open = Some(OpenTick {
-            seq,
-            opened_at,
-            delivered: BTreeSet::new(),
-            contributors: std::mem::take(&mut self.carried),
-            next_rank: 0,
-            held: BTreeMap::new(),
-        });
+        let opened_at = items.iter().map(|(_, at)| *at).min().unwrap_or(now);
+        let mut o = OpenTick::new(seq, opened_at);
+        o.contributors = std::mem::take(&mut self.carried);
+        o.samples = std::mem::take(&mut self.carried_samples);
+        self.open = Some(o);
         for (obs, _) in items {
-            self.deliver(obs);
+            self.deliver(obs, now);
         }
         true
     }
 
-    /// A sample of the open tick: assimilate it now if every receiver
-    /// ranked before it has been assimilated, else hold it; then whatever
-    /// held samples it unblocks.
-    fn deliver(&mut self, obs: Observation) {
+    /// A sample of the open tick: score it, assimilate it now if every
+    /// receiver ranked before it has been assimilated or is not awaited,
+    /// else hold it; then whatever held samples it unblocks.
+    fn deliver(&mut self, obs: Observation, now: Instant) {
+        let score = self.score(&obs);
         let rank = self.rank.get(&obs.receiver).copied().unwrap_or(usize::MAX);
         let o = self.open.as_mut().expect("a tick is open");
+        o.scores.push((obs.receiver.clone(), score));
         o.contributors.insert(obs.receiver.clone());
         o.delivered.insert(obs.receiver.clone());
         o.held.insert((rank, obs.receiver.clone()), obs);
+        self.release(now);
+    }
+
+    /// Assimilate the held samples whose turn has come.
+    fn release(&mut self, now: Instant) {
         let mut ready = Vec::new();
-        while let Some(entry) = o.held.first_entry() {
-            if entry.key().0 != o.next_rank {
-                break;
+        let Some(o) = self.open.as_mut() else {
+            return;
+        };
+        loop {
+            if let Some(entry) = o.held.first_entry() {
+                let rank = entry.key().0;
+                if rank <= o.next_rank {
+                    ready.push(entry.remove());
+                    if rank == o.next_rank {
+                        o.next_rank += 1;
+                    }
+                    continue;
+                }
             }
-            ready.push(entry.remove());
-            o.next_rank += 1;
+            // skip a receiver that delivered already or is not awaited
+            match self.order.get(o.next_rank) {
+                Some(id)
+                    if o.delivered.contains(id)
+                        || !self.receivers.state(id, now).is_some_and(ReceiverState::awaited) =>
+                {
+                    o.next_rank += 1;
+                }
+                _ => break,
+            }
         }
-        for obs in &ready {
-            self.assimilate(obs);
+        for obs in ready {
+            self.assimilate(&obs);
+            self.open.as_mut().expect("open").samples.push(obs);
         }
     }
 
     fn close_reason(&self, now: Instant) -> Option<CloseReason> {
         let o = self.open.as_ref()?;
-        let mut missing = self.expected.iter().filter(|r| !o.delivered.contains(*r)).peekable();
+        let mut missing = self
+            .receivers
+            .awaited(now)
+            .filter(|r| !o.delivered.contains(*r))
+            .peekable();
         if missing.peek().is_none() {
             return Some(CloseReason::Complete);
         }
-        if missing.all(|r| self.progress.get(r).is_some_and(|&p| p > o.seq)) {
+        let records = self.receivers.records();
+        if missing.all(|r| records.get(r).and_then(|x| x.last_seq).is_some_and(|p| p > o.seq)) {
             return Some(CloseReason::Overtaken);
         }
         if now >= o.opened_at + self.tick_timeout {
@@ -513,29 +858,82 @@ impl Assimilator {
 
     fn settle(&mut self, now: Instant, out: &mut Vec<EstimateMsg>) {
         loop {
-            if self.open.is_none() && !self.open_next() {
+            if self.open.is_none() && !self.open_next(now) {
                 return;
             }
+            // receivers that turned stale may release held samples
+            self.release(now);
             match self.close_reason(now) {
-                Some(reason) => out.extend(self.close(reason)),
+                Some(reason) => out.extend(self.close(reason, now)),
                 None => return,
             }
         }
     }
 
-    fn close(&mut self, reason: CloseReason) -> Option<EstimateMsg> {
+    fn close(&mut self, reason: CloseReason, now: Instant) -> Option<EstimateMsg> {
         let mut o = self.open.take()?;
-        for obs in std::mem::take(&mut o.held).values() {
-            self.assimilate(obs);
+        for obs in std::mem::take(&mut o.held).into_values() {
+            self.assimilate(&obs);
+            o.samples.push(obs);
         }
         let receivers: BTreeSet<String> = o
             .contributors
-            .into_iter()
+            .iter()
+            .cloned()
             .chain(std::mem::take(&mut self.carried))
             .collect();
-        let estimate = self.filter.end_tick();
+        o.samples.append(&mut self.carried_samples);
+        let mut estimate = self.filter.end_tick();
         let all = self.expected.iter().all(|r| o.delivered.contains(r));
-        let status = EstimateStatus::from_filter(estimate.status, all);
+        let mut status = EstimateStatus::from_filter(estimate.status, all);
+        // When the tick's median residual score is itself far below the
+        // expected evidence per sample, the cloud is wrong, not a receiver:
+        // nobody is judged, and the divergence monitor decides.
+        let finite: Vec<f64> = o.scores.iter().map(|(_, s)| *s).filter(|s| s.is_finite()).collect();
+        let cloud_wrong = !finite.is_empty()
+            && self
+                .monitor
+                .expectation()
+                .is_some_and(|m| crate::health::median(&finite) < m - self.monitor.policy.nats);
+        let judgement = if cloud_wrong {
+            Judgement::default()
+        } else {
+            self.receivers.judge(&o.scores, now)
+        };
+        for ex in &judgement.exclusions {
+            self.counters.exclusions += 1;
+            warn!(receiver = %ex.receiver, seq = o.seq, deficit_nats = ex.deficit_nats,
+                  for_s = ex.until.saturating_duration_since(now).as_secs_f64(),
+                  "receiver left out: persistently bad residuals");
+        }
+        // a bad receiver explains the tick's surprise: not the filter's
+        let verdict = match judgement.bad {
+            0 => self
+                .monitor
+                .observe(estimate.log_evidence, estimate.samples, estimate.ess),
+            _ => Verdict::Sound,
+        };
+        match verdict {
+            Verdict::Lost => {
+                warn!(seq = o.seq, log_evidence = estimate.log_evidence, ess = estimate.ess,
+                      expectation = ?self.monitor.expectation(), "filter lost: re-initialising from the prior and this tick's data");
+                estimate = self.recover(&o.samples);
+                self.counters.recoveries += 1;
+            }
+            Verdict::Suspicious => {
+                debug!(
+                    seq = o.seq,
+                    log_evidence = estimate.log_evidence,
+                    run = self.monitor.suspicious_run,
+                    "suspicious tick"
+                );
+            }
+            Verdict::Sound => {}
+        }
+        if self.monitor.recovering {
+            status = EstimateStatus::Lost;
+        }
+        self.last_ess = Some(estimate.ess);
         self.last_closed = Some(self.last_closed.map_or(o.seq, |c| c.max(o.seq)));
         let key = format!("{reason:?}").to_lowercase();
         *self.counters.ticks.entry(key).or_insert(0) += 1;
@@ -555,6 +953,279 @@ impl Assimilator {
         debug!(seq = o.seq, close = ?reason, samples = msg.samples_tick, status = %status, "tick closed");
         Some(msg)
     }
+
+    /// Re-initialise the filter from the prior (a fresh cloud drawn from
+    /// the filter's own RNG stream) and assimilate the tick's samples into
+    /// it; the filter's time, step and counters carry on.
+    fn recover(&mut self, samples: &[Observation]) -> Estimate {
+        let seed = self.filter.state.rng.next_u64();
+        let old = &self.filter;
+        let mut fresh = Filter::new(
+            old.config.clone(),
+            old.motion,
+            old.model,
+            Xoshiro256PlusPlus::seed_from_u64(seed),
+        );
+        fresh.state.t_s = old.state.t_s;
+        fresh.state.step = old.state.step.saturating_sub(1);
+        let counters = old.state.counters.clone();
+        self.filter = fresh;
+        for obs in samples {
+            self.filter.assimilate(obs);
+        }
+        let estimate = self.filter.end_tick();
+        self.filter.state.counters = counters;
+        self.monitor.recovered();
+        estimate
+    }
+
+    /// The health at `now` (uptime, estimates and checkpoints are the
+    /// caller's: zero and empty here).
+    pub fn health(&self, now: Instant) -> HealthMsg {
+        let receivers: Vec<ReceiverHealth> = self
+            .receivers
+            .records()
+            .iter()
+            .map(|(id, r)| ReceiverHealth {
+                id: id.clone(),
+                expected: r.expected,
+                state: self.receivers.state(id, now).unwrap_or(ReceiverState::Pending),
+                last_seq: r.last_seq,
+                last_seen_s_ago: r.last_seen.map(|t| now.saturating_duration_since(t).as_secs_f64()),
+                used: r.used,
+                rejected: r.rejected,
+                late: r.late,
+                exclusions: r.exclusions,
+                excluded_for_s: r
+                    .excluded_until
+                    .filter(|u| *u > now)
+                    .map(|u| u.saturating_duration_since(now).as_secs_f64()),
+                last_deficit_nats: r.last_deficit_nats,
+            })
+            .collect();
+        let expected: Vec<&ReceiverHealth> = receivers.iter().filter(|r| r.expected).collect();
+        let live = expected.iter().filter(|r| r.state.awaited()).count();
+        let status = if self.monitor.recovering || live == 0 {
+            HealthStatus::Lost
+        } else if expected.iter().all(|r| r.state == ReceiverState::Active) {
+            HealthStatus::Ok
+        } else {
+            HealthStatus::Degraded
+        };
+        HealthMsg {
+            version: wire::WIRE_VERSION,
+            scenario: self.scenario.clone(),
+            status,
+            uptime_s: 0.0,
+            last_tick: self.last_closed,
+            filter_t_s: self.filter.state.t_s,
+            ess: self.last_ess.filter(|e| e.is_finite()),
+            particles: self.filter.state.particles.len() as u64,
+            estimates: 0,
+            counters: self.counters.to_health(),
+            receivers,
+            divergence: DivergenceHealth {
+                expectation_per_sample: self.monitor.expectation(),
+                last_per_sample: self.monitor.last_per_sample,
+                suspicious_run: self.monitor.suspicious_run,
+                recovering: self.monitor.recovering,
+            },
+            checkpoint: CheckpointHealth::default(),
+        }
+    }
+
+    /// The whole state, for a checkpoint.
+    pub fn snapshot(&self) -> Snapshot {
+        Snapshot {
+            filter: self.filter.state.clone(),
+            open: self.open.as_ref().map(|o| OpenTickSnapshot {
+                seq: o.seq,
+                delivered: o.delivered.clone(),
+                contributors: o.contributors.clone(),
+                next_rank: o.next_rank,
+                held: o.held.values().cloned().collect(),
+                scores: o.scores.clone(),
+                samples: o.samples.clone(),
+            }),
+            buffer: self
+                .buffer
+                .iter()
+                .map(|(k, v)| (*k, v.iter().map(|(o, _)| o.clone()).collect()))
+                .collect(),
+            last_closed: self.last_closed,
+            carried: self.carried.clone(),
+            carried_samples: self.carried_samples.clone(),
+            seen: self
+                .seen
+                .iter()
+                .map(|(k, v)| (k.clone(), v.iter().copied().collect()))
+                .collect(),
+            receivers: self.receivers.records().clone(),
+            monitor: self.monitor.clone(),
+            counters: self.counters.clone(),
+            samples_total: self.samples_total,
+            last_ess: self.last_ess,
+        }
+    }
+
+    /// Rebuild from a checkpoint's snapshot; the clock restarts at `now`
+    /// (every receiver is pending again, an open tick's timeout restarts).
+    ///
+    /// # Errors
+    /// [`CheckpointError::Inconsistent`] when the snapshot does not fit the
+    /// scenario's filter (particle count, state columns, non-finite values).
+    pub fn restore(scenario: &Scenario, snap: Snapshot, now: Instant) -> Result<Self, CheckpointError> {
+        let config = FilterConfig::from_scenario(scenario);
+        let motion = Motion::from_scenario(scenario);
+        check_state(&config, &motion, &snap.filter).map_err(CheckpointError::Inconsistent)?;
+        let model = crate::measurement::EmitterModel::from_scenario(scenario);
+        let filter = Filter::from_state(config, motion, model, snap.filter);
+        let mut a = Self::with_filter(scenario, filter);
+        a.open = snap.open.map(|o| {
+            let mut t = OpenTick::new(o.seq, now);
+            t.delivered = o.delivered;
+            t.contributors = o.contributors;
+            t.next_rank = o.next_rank;
+            t.held = o
+                .held
+                .into_iter()
+                .map(|obs| {
+                    (
+                        (
+                            a.rank.get(&obs.receiver).copied().unwrap_or(usize::MAX),
+                            obs.receiver.clone(),
+                        ),
+                        obs,
+                    )
+                })
+                .collect();
+            t.scores = o.scores;
+            t.samples = o.samples;
+            t
+        });
+        for (seq, items) in snap.buffer {
+            a.buffered += items.len();
+            a.buffer.insert(seq, items.into_iter().map(|o| (o, now)).collect());
+        }
+        a.last_closed = snap.last_closed;
+        a.carried = snap.carried;
+        a.carried_samples = snap.carried_samples;
+        a.seen = snap
+            .seen
+            .into_iter()
+            .map(|(k, v)| (k, v.into_iter().collect()))
+            .collect();
+        a.receivers = Receivers::restore(scenario, snap.receivers);
+        a.monitor = snap.monitor;
+        a.monitor.policy = DivergencePolicy::from_scenario(scenario);
+        a.counters = snap.counters;
+        a.samples_total = snap.samples_total;
+        a.last_ess = snap.last_ess;
+        Ok(a)
+    }
+}
+
+/// ln sum exp over an iterator, -inf when empty or all -inf.
+fn log_sum_exp(values: impl Iterator<Item = f64> + Clone) -> f64 {
+    let max = values.clone().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return max;
+    }
+    max + values.map(|v| (v - max).exp()).sum::<f64>().ln()
+}
+
+/// A restored filter state fits the scenario's filter.
+fn check_state(
+    config: &FilterConfig,
+    motion: &Motion,
+    st: &FilterState<PreparedSample, Xoshiro256PlusPlus>,
+) -> Result<(), String> {
+    let n = config.particles;
+    let p = &st.particles;
+    let len = |name: &str, v: &[f64], want: usize| -> Result<(), String> {
+        if v.len() == want {
+            Ok(())
+        } else {
+            Err(format!("{name} has {} values, the scenario's filter {want}", v.len()))
+        }
+    };
+    let finite = |name: &str, v: &[f64]| -> Result<(), String> {
+        if v.iter().all(|x| x.is_finite()) {
+            Ok(())
+        } else {
+            Err(format!("{name} holds a number that is not finite"))
+        }
+    };
+    for (c, name) in ["particles.x", "particles.y", "particles.z"].iter().enumerate() {
+        len(name, &p.pos[c], n)?;
+        finite(name, &p.pos[c])?;
+    }
+    match (&p.vel, motion.has_velocity()) {
+        (Some(v), true) => {
+            for c in v {
+                len("particles.velocity", c, n)?;
+                finite("particles.velocity", c)?;
+            }
+        }
+        (None, false) => {}
+        (Some(_), false) => return Err("particles carry a velocity; the scenario's motion does not".into()),
+        (None, true) => return Err("particles carry no velocity; the scenario's motion does".into()),
+    }
+    match (&p.log_amp, config.prior.log_amp.is_some()) {
+        (Some(la), true) => {
+            len("particles.log_amp", la, n)?;
+            finite("particles.log_amp", la)?;
+        }
+        (None, false) => {}
+        _ => return Err("amplitude state differs from the scenario's filter.estimate_amplitude".into()),
+    }
+    len("particles.logw", &p.logw, n)?;
+    if p.logw.iter().any(|w| w.is_nan()) || !p.logw.iter().any(|w| w.is_finite()) {
+        return Err("particles.logw holds NaN or no finite weight".into());
+    }
+    len("pending", &st.pending, n)?;
+    let past = if config.method == MethodKind::ResampleMove {
+        n
+    } else {
+        0
+    };
+    len("ll_past", &st.ll_past, past)?;
+    if !(st.t_s.is_finite() && st.t_s >= 0.0) {
+        return Err(format!("time {} is not a filter time", st.t_s));
+    }
+    if !(st.mcmc_scale.is_finite() && st.mcmc_scale > 0.0) {
+        return Err(format!("mcmc_scale {} is not positive", st.mcmc_scale));
+    }
+    Ok(())
+}
+
+/// The open tick in a [`Snapshot`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OpenTickSnapshot {
+    pub seq: u64,
+    pub delivered: BTreeSet<String>,
+    pub contributors: BTreeSet<String>,
+    pub next_rank: usize,
+    pub held: Vec<Observation>,
+    pub scores: Vec<(String, f64)>,
+    pub samples: Vec<Observation>,
+}
+
+/// The [`Assimilator`]'s whole state: the body of a checkpoint file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    pub filter: FilterState<PreparedSample, Xoshiro256PlusPlus>,
+    pub open: Option<OpenTickSnapshot>,
+    pub buffer: Vec<(u64, Vec<Observation>)>,
+    pub last_closed: Option<u64>,
+    pub carried: BTreeSet<String>,
+    pub carried_samples: Vec<Observation>,
+    pub seen: BTreeMap<String, Vec<u64>>,
+    pub receivers: BTreeMap<String, ReceiverRecord>,
+    pub monitor: DivergenceMonitor,
+    pub counters: Counters,
+    pub samples_total: u64,
+    pub last_ess: Option<f64>,
 }
 
 /// What the daemon does.
@@ -563,8 +1234,12 @@ pub struct DaemonConfig {
     pub scenario: Scenario,
     /// Run seed of the filter (the twin's run r uses `scenario.seed + r`).
     pub seed: u64,
-    /// Encoding of the published estimates (samples are decoded by theirs).
+    /// Encoding of the published estimates (samples are decoded by theirs;
+    /// health is always JSON).
     pub format: Format,
+    /// Checkpoint file: restored on start if it is there and valid, written
+    /// every `daemon.checkpoint_every_s` and on shutdown.
+    pub checkpoint: Option<PathBuf>,
 }
 
 impl DaemonConfig {
@@ -573,6 +1248,7 @@ impl DaemonConfig {
             seed: scenario.seed,
             scenario,
             format: Format::Bincode,
+            checkpoint: None,
         }
     }
 }
@@ -582,17 +1258,24 @@ impl DaemonConfig {
 pub struct DaemonReport {
     pub estimates: u64,
     pub counters: Counters,
+    /// Checkpoints: written, restored, refused.
+    pub checkpoint: CheckpointHealth,
 }
 
 /// Run the daemon until `token` is cancelled (or the session closes):
-/// subscribe to `emloc/v1/<scenario>/rx/*/sample`, feed an [`Assimilator`],
-/// publish its estimates; on the way out close the remaining ticks, publish
-/// them, and close `session`. Estimates are published whether or not anyone
+/// restore the checkpoint if there is one, subscribe to
+/// `emloc/v1/<scenario>/rx/*/sample`, feed an [`Assimilator`], publish its
+/// estimates, publish and answer queries for its health on
+/// `emloc/v1/<scenario>/health`, checkpoint periodically; on the way out
+/// close the remaining ticks, publish them, write a last checkpoint, and
+/// close `session`. Estimates are published whether or not anyone
 /// subscribes: a watcher that joins late sees the estimates from then on.
 ///
 /// # Errors
-/// [`TransportError`] when the subscriber or publisher cannot be declared
-/// or a put fails (the session is closed in every case).
+/// [`TransportError`] when the subscriber, publisher or queryable cannot be
+/// declared or a put fails (the session is closed in every case). A
+/// checkpoint that cannot be read or written is not an error: it is logged,
+/// counted, and the daemon goes on.
 pub async fn run(
     session: Session,
     cfg: DaemonConfig,
@@ -603,20 +1286,155 @@ pub async fn run(
     result
 }
 
+/// Checkpoint bookkeeping of the run loop.
+struct Checkpoints {
+    path: Option<PathBuf>,
+    every: Option<Duration>,
+    next_due: Option<Instant>,
+    /// `received` at the last write: nothing new, no write.
+    received_at_last: Option<u64>,
+    health: CheckpointHealth,
+}
+
+impl Checkpoints {
+    fn new(cfg: &DaemonConfig, now: Instant) -> Self {
+        let every = (cfg.scenario.daemon.checkpoint_every_s > 0.0)
+            .then(|| Duration::from_secs_f64(cfg.scenario.daemon.checkpoint_every_s));
+        Self {
+            path: cfg.checkpoint.clone(),
+            every,
+            next_due: cfg.checkpoint.as_ref().and(every).map(|e| now + e),
+            received_at_last: None,
+            health: CheckpointHealth {
+                path: cfg.checkpoint.as_ref().map(|p| p.display().to_string()),
+                ..Default::default()
+            },
+        }
+    }
+
+    /// The assimilator: restored from the checkpoint if there is a valid
+    /// one, else fresh.
+    fn start(&mut self, cfg: &DaemonConfig, now: Instant) -> Assimilator {
+        let fresh = || Assimilator::new(&cfg.scenario, cfg.seed);
+        let Some(path) = &self.path else {
+            return fresh();
+        };
+        let restored = checkpoint::read::<Snapshot>(&cfg.scenario, path)
+            .and_then(|snap| snap.map(|s| Assimilator::restore(&cfg.scenario, s, now)).transpose());
+        match restored {
+            Ok(Some(a)) => {
+                info!(path = %path.display(), tick = ?a.last_closed(), samples = a.samples_total(),
+                      "restored checkpoint");
+                self.health.restored_tick = a.last_closed();
+                self.received_at_last = Some(a.counters().received);
+                a
+            }
+            Ok(None) => {
+                info!(path = %path.display(), "no checkpoint yet; starting fresh");
+                fresh()
+            }
+            Err(e) => {
+                let reason = e.to_string();
+                let aside = path.with_extension("refused");
+                let moved = std::fs::rename(path, &aside).is_ok();
+                warn!(path = %path.display(), reason = %reason, kept_as = %if moved { aside.display().to_string() } else { "-".into() },
+                      "checkpoint refused; starting fresh");
+                self.health.refused = Some(reason);
+                fresh()
+            }
+        }
+    }
+
+    fn due(&self, now: Instant) -> bool {
+        self.next_due.is_some_and(|d| now >= d)
+    }
+
+    async fn write(&mut self, a: &Assimilator, scenario: &Scenario, now: Instant, force: bool) {
+        let Some(path) = self.path.clone() else {
+            return;
+        };
+        self.next_due = self.every.map(|e| now + e);
+        let received = a.counters().received;
+        if !force && self.received_at_last == Some(received) {
+            return;
+        }
+        let tick = a.last_closed();
+        let result = match checkpoint::encode(scenario, &a.snapshot()) {
+            Ok(bytes) => {
+                let p = path.clone();
+                tokio::task::spawn_blocking(move || checkpoint::write_atomic(&p, &bytes))
+                    .await
+                    .unwrap_or_else(|e| {
+                        Err(CheckpointError::Write {
+                            path: path.display().to_string(),
+                            source: std::io::Error::other(e.to_string()),
+                        })
+                    })
+            }
+            Err(e) => Err(e),
+        };
+        match result {
+            Ok(()) => {
+                self.received_at_last = Some(received);
+                self.health.writes += 1;
+                self.health.last_unix_s = Some(unix_now_s());
+                self.health.last_tick = tick;
+                debug!(path = %path.display(), tick = ?tick, "checkpoint written");
+            }
+            Err(e) => {
+                self.health.failures += 1;
+                warn!(path = %path.display(), reason = %e, "checkpoint not written");
+                self.health.last_error = Some(e.to_string());
+            }
+        }
+    }
+}
+
+fn unix_now_s() -> f64 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// The next multiple of `every` after `now`, if periodic.
+fn next_period(every_s: f64, now: Instant) -> Option<Instant> {
+    (every_s > 0.0).then(|| now + Duration::from_secs_f64(every_s))
+}
+
 async fn serve(
     session: &Session,
     cfg: &DaemonConfig,
     token: &CancellationToken,
 ) -> Result<DaemonReport, TransportError> {
+    let started = Instant::now();
     let topics = Topics::new(&cfg.scenario.name)?;
+    let mut checkpoints = Checkpoints::new(cfg, started);
+    let mut assimilator = checkpoints.start(cfg, started);
     let estimates = transport::publisher(session, topics.estimate(), cfg.format).await?;
+    let health_pub = transport::publisher(session, topics.health(), Format::Json).await?;
+    let health_queries = transport::queryable(session, topics.health()).await?;
     let samples = transport::subscribe(session, topics.all_samples()).await?;
-    let mut assimilator = Assimilator::new(&cfg.scenario, cfg.seed);
+    let d = &cfg.scenario.daemon;
+    let mut next_health = next_period(d.health_every_s, started);
+    let mut next_log = next_period(d.health_log_every_s, started);
     let mut published = 0u64;
+    let health = |a: &Assimilator, c: &Checkpoints, published: u64, now: Instant| {
+        let mut h = a.health(now);
+        h.uptime_s = now.saturating_duration_since(started).as_secs_f64();
+        h.estimates = published;
+        h.checkpoint = c.health.clone();
+        h
+    };
     info!(scenario = %cfg.scenario.name, key = %topics.all_samples(), method = ?cfg.scenario.method(),
-          particles = cfg.scenario.filter.particles, seed = cfg.seed, "daemon listening");
+          particles = cfg.scenario.filter.particles, seed = cfg.seed,
+          checkpoint = %cfg.checkpoint.as_ref().map_or("-".into(), |p| p.display().to_string()), "daemon listening");
     loop {
-        let deadline = assimilator.deadline().map(tokio::time::Instant::from_std);
+        let now = Instant::now();
+        let wake = [assimilator.deadline(now), next_health, next_log, checkpoints.next_due]
+            .into_iter()
+            .flatten()
+            .min()
+            .map(tokio::time::Instant::from_std);
         let out = tokio::select! {
             biased;
             _ = token.cancelled() => break,
@@ -627,17 +1445,46 @@ async fn serve(
                     break;
                 }
             },
-            _ = sleep_until(deadline) => assimilator.poll(Instant::now()),
+            query = health_queries.recv() => {
+                if let Some(q) = query {
+                    let h = health(&assimilator, &checkpoints, published, Instant::now());
+                    if let Err(e) = q.reply(&topics.health(), &h, Format::Json).await {
+                        warn!(reason = %e, "health query not answered");
+                    }
+                }
+                Vec::new()
+            },
+            _ = sleep_until(wake) => assimilator.poll(Instant::now()),
         };
         for msg in &out {
             estimates.put(msg).await?;
             published += 1;
+        }
+        let now = Instant::now();
+        if next_health.is_some_and(|t| now >= t) {
+            health_pub
+                .put(&health(&assimilator, &checkpoints, published, now))
+                .await?;
+            next_health = next_period(d.health_every_s, now);
+        }
+        if next_log.is_some_and(|t| now >= t) {
+            log_health(&health(&assimilator, &checkpoints, published, now));
+            next_log = next_period(d.health_log_every_s, now);
+        }
+        if checkpoints.due(now) {
+            checkpoints.write(&assimilator, &cfg.scenario, now, false).await;
         }
     }
     for msg in assimilator.flush(Instant::now()) {
         estimates.put(&msg).await?;
         published += 1;
     }
+    checkpoints
+        .write(&assimilator, &cfg.scenario, Instant::now(), true)
+        .await;
+    let last = health(&assimilator, &checkpoints, published, Instant::now());
+    health_pub.put(&last).await?;
+    log_health(&last);
     let counters = assimilator.counters().clone();
     info!(
         estimates = published,
@@ -645,21 +1492,28 @@ async fn serve(
         assimilated = counters.assimilated,
         late = counters.late_assimilated,
         rejected = counters.rejected_total(),
+        checkpoints = checkpoints.health.writes,
         "daemon stopped"
     );
     Ok(DaemonReport {
         estimates: published,
         counters,
+        checkpoint: checkpoints.health,
     })
 }
 
-/// 1, 10, 100, ...: when a repeated warning is logged again.
-fn is_log_step(n: u64) -> bool {
-    let mut x = n;
-    while x >= 10 && x % 10 == 0 {
-        x /= 10;
-    }
-    x == 1
+fn log_health(h: &HealthMsg) {
+    let active = h.receivers.iter().filter(|r| r.state == ReceiverState::Active).count();
+    let states: Vec<String> = h
+        .receivers
+        .iter()
+        .filter(|r| r.state != ReceiverState::Active)
+        .map(|r| format!("{}={}", r.id, r.state))
+        .collect();
+    let c = &h.counters;
+    info!(status = %h.status, tick = ?h.last_tick, ess = ?h.ess, received = c.received, used = c.used,
+          late = c.late_used, dropped = c.dropped, rejected = c.rejected_total, recoveries = c.recoveries,
+          receivers_active = active, others = %states.join(","), checkpoints = h.checkpoint.writes, "health");
 }
 
 async fn sleep_until(deadline: Option<tokio::time::Instant>) {
@@ -718,7 +1572,7 @@ mod tests {
             assert!(a.offer(obs.clone(), t0).is_empty());
         }
         assert_eq!(
-            a.deadline(),
+            a.deadline(t0),
             Some(t0 + Duration::from_secs_f64(s.daemon.tick_timeout_s))
         );
         assert!(a.poll(t0 + Duration::from_millis(100)).is_empty());
@@ -734,9 +1588,38 @@ mod tests {
         assert_eq!(out.len(), 1);
         assert_eq!(out[0].seq, 2);
         assert_eq!(a.counters().ticks.get("overtaken"), Some(&1));
-        // drone4's tick 1 now is too late for the random walk
+        // drone4's tick 1 is 1 s late: within the random walk's reorder window
         assert!(a.offer(data[0][3].clone(), t0).is_empty());
-        assert_eq!(a.counters().rejected.get(&Reject::TooLate), Some(&1));
+        assert_eq!(a.counters().late_assimilated, 1);
+    }
+
+    #[test]
+    fn late_samples_beyond_the_reorder_window_are_dropped_for_a_moving_model() {
+        let mut s = scenario(false);
+        s.daemon.reorder_window_s = 2.5;
+        let data = twin::simulate(&s, 1);
+        let mut a = Assimilator::new(&s, 1);
+        let t0 = Instant::now();
+        // drone4 misses ticks 1-4; the others close them by timeout
+        for k in 0..4 {
+            for obs in &data[k][..3] {
+                a.offer(obs.clone(), t0);
+            }
+            assert_eq!(a.poll(t0 + Duration::from_secs(3)).len(), 1);
+        }
+        assert_eq!(a.filter().state.t_s, 4.0);
+        // 3 s behind: dropped; 2 s behind: used (between ticks: carried)
+        assert!(a.offer(data[0][3].clone(), t0).is_empty());
+        assert_eq!(a.counters().rejected_for(Reject::TooLate), 1);
+        assert!(a.offer(data[1][3].clone(), t0).is_empty());
+        assert_eq!(a.counters().late_assimilated, 1);
+        let mut out = Vec::new();
+        for obs in &data[4] {
+            out.extend(a.offer(obs.clone(), t0));
+        }
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].samples_tick, 5);
+        assert!(out[0].mean_m.iter().all(|v| v.is_finite()));
     }
 
     #[test]
@@ -773,6 +1656,9 @@ mod tests {
         let bytes = wire::encode(&good, Format::Bincode).unwrap();
         a.offer_payload(&key, "text/plain", &bytes, now);
         a.offer_payload(&key, wire::BINCODE_ENCODING, &bytes[..10], now);
+        let mut v2 = bytes.clone();
+        v2[0] = 2;
+        a.offer_payload(&key, wire::BINCODE_ENCODING, &v2, now);
         let other = Topics::new("paper").unwrap().sample("drone2").unwrap();
         a.offer_payload(&other, wire::BINCODE_ENCODING, &bytes, now);
         let mut m = good.clone();
@@ -787,24 +1673,87 @@ mod tests {
         let mut m = good.clone();
         m.value.re = f64::INFINITY;
         a.offer_sample(&m, now);
+        let mut m = good.clone();
+        m.value.re = 1e30;
+        a.offer_sample(&m, now);
+        let mut m = good.clone();
+        m.seq = 1_000_000;
+        m.t_s = 1_000_000.0;
+        a.offer_sample(&m, now);
         a.offer_payload(&key, wire::BINCODE_ENCODING, &bytes, now);
         a.offer_payload(&key, wire::BINCODE_ENCODING, &bytes, now);
         let c = a.counters();
         for r in [
             Reject::Encoding,
             Reject::Decode,
+            Reject::Version,
             Reject::KeyMismatch,
             Reject::WrongScenario,
             Reject::UnknownReceiver,
             Reject::TimeMismatch,
             Reject::NonFinite,
+            Reject::OutOfRange,
+            Reject::Future,
             Reject::Duplicate,
         ] {
             assert_eq!(c.rejected.get(&r), Some(&1), "{r:?}: {c:?}");
         }
-        assert_eq!(c.received, 9);
+        assert_eq!(c.received, 12);
         assert_eq!(c.assimilated, 1);
         assert_eq!(a.filter().state.pending_samples, 1);
+        let h = a.health(now);
+        assert_eq!(h.counters.rejected.get("out_of_range"), Some(&1));
+        assert_eq!(h.counters.rejected_total, 11);
+        let d1 = h.receivers.iter().find(|r| r.id == "drone1").unwrap();
+        assert_eq!((d1.used, d1.state), (1, ReceiverState::Active));
+    }
+
+    #[test]
+    fn each_absurd_value_is_out_of_range() {
+        let s = scenario(false);
+        let obs = twin::simulate(&s, 1)[0][0].clone();
+        let now = Instant::now();
+        let edits: [(&str, fn(&mut SampleMsg)); 6] = [
+            ("value", |m| m.value.im = -2e12),
+            ("position", |m| m.position_m[2] = 2e8),
+            ("speed", |m| m.velocity_mps = [8e3, 8e3, 0.0]),
+            ("frequency 0", |m| m.center_frequency_hz = 0.0),
+            ("frequency huge", |m| m.center_frequency_hz = 5e12),
+            ("gain", |m| m.lna_gain_db = -500.0),
+        ];
+        for (what, edit) in edits {
+            let mut a = Assimilator::new(&s, 1);
+            let mut m = SampleMsg::from_observation("paper", &obs);
+            edit(&mut m);
+            a.offer_sample(&m, now);
+            assert_eq!(a.counters().rejected_for(Reject::OutOfRange), 1, "{what}");
+            assert_eq!(a.counters().assimilated, 0, "{what}");
+        }
+    }
+
+    #[test]
+    fn unknown_receivers_are_admitted_by_policy_up_to_the_limit() {
+        let mut s = scenario(true);
+        s.daemon.admit_unknown_receivers = true;
+        s.daemon.max_receivers = 5;
+        let obs = twin::simulate(&s, 1)[0][0].clone();
+        let mut a = Assimilator::new(&s, 1);
+        let now = Instant::now();
+        for id in ["extra1", "extra2", "extra3"] {
+            let mut o = obs.clone();
+            o.receiver = id.into();
+            a.offer(o, now);
+        }
+        assert_eq!(a.counters().rejected_for(Reject::ReceiverLimit), 2);
+        assert_eq!(a.receivers().len(), 5);
+        // an admitted receiver outside the scenario comes last, at the close
+        assert_eq!(a.filter().state.pending_samples, 0);
+        let out = a.flush(now);
+        assert_eq!(out[0].receivers, vec!["extra1"]);
+        assert_eq!(a.counters().assimilated, 1);
+        let h = a.health(now);
+        let extra = h.receivers.iter().find(|r| r.id == "extra1").unwrap();
+        assert!(!extra.expected);
     }
 
     #[test]
@@ -836,5 +1785,223 @@ mod tests {
         let out = a.flush(now);
         assert_eq!(out.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2]);
         assert!(out.iter().all(|e| e.status == EstimateStatus::Degraded));
+    }
+
+    #[test]
+    fn a_stale_receiver_is_not_waited_for_and_is_used_again_when_it_returns() {
+        let mut s = scenario(false);
+        s.daemon.stale_after_s = 0.5;
+        let data = twin::simulate(&s, 2);
+        let mut a = Assimilator::new(&s, 2);
+        let t0 = Instant::now();
+        let ms = |k: u64| t0 + Duration::from_millis(k);
+        for obs in &data[0] {
+            a.offer(obs.clone(), ms(0));
+        }
+        // drone2 falls silent: tick 2 waits for it until it is stale
+        for obs in [&data[1][0], &data[1][2], &data[1][3]] {
+            assert!(a.offer(obs.clone(), ms(100)).is_empty());
+        }
+        let due = a.deadline(ms(100)).unwrap();
+        assert!(due > ms(500) && due < ms(510), "{:?}", due - t0);
+        let out = a.poll(due);
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].receivers, vec!["drone1", "drone3", "drone4"]);
+        assert_eq!(out[0].status, EstimateStatus::Degraded);
+        assert_eq!(a.receiver_state("drone2", due), Some(ReceiverState::Stale));
+        assert_eq!(a.health(due).status, HealthStatus::Degraded);
+        // stale: later ticks close without it, at once, in order
+        for obs in [&data[2][2], &data[2][0], &data[2][3]] {
+            a.offer(obs.clone(), ms(600));
+        }
+        assert_eq!(a.last_closed(), Some(3));
+        // back: used at once, and waited for again
+        let mut out = Vec::new();
+        for obs in &data[3] {
+            out.extend(a.offer(obs.clone(), ms(700)));
+        }
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].receivers.len(), 4);
+        assert_eq!(a.receiver_state("drone2", ms(700)), Some(ReceiverState::Active));
+        assert_eq!(a.health(ms(700)).status, HealthStatus::Ok);
+    }
+
+    /// The paper's data, with one receiver's reported gain 20 dB off from
+    /// tick `from` on (its samples then say the emitter is 10 times closer).
+    fn with_bad_gain(data: &mut [Vec<Observation>], receiver: usize, from: usize) {
+        for tick in &mut data[from..] {
+            tick[receiver].rx.lna_gain_db -= 20.0;
+        }
+    }
+
+    #[test]
+    fn a_receiver_with_persistently_bad_residuals_is_left_out_for_a_while() {
+        let mut s = scenario(false);
+        s.daemon.exclude_for_s = 10.0;
+        let mut data = twin::simulate(&s, 1);
+        with_bad_gain(&mut data, 3, 30);
+        let mut a = Assimilator::new(&s, 1);
+        let t0 = Instant::now();
+        let mut out = Vec::new();
+        for (k, tick) in data.iter().enumerate() {
+            // one tick per 100 ms of wall clock
+            let now = t0 + Duration::from_millis(100 * k as u64);
+            for obs in tick {
+                out.extend(a.offer(obs.clone(), now));
+            }
+        }
+        assert_eq!(out.len(), data.len());
+        assert!(out[..30].iter().all(|e| e.receivers.len() == 4));
+        let left_out = out
+            .iter()
+            .position(|e| e.receivers.len() == 3)
+            .expect("drone4 is left out");
+        assert!((30..45).contains(&left_out), "left out at tick {}", left_out + 1);
+        // 10 s of exclusion = 100 ticks: still out at the end
+        assert!(out[left_out..]
+            .iter()
+            .all(|e| e.receivers == ["drone1", "drone2", "drone3"]));
+        // the three bad ticks before it dragged the cloud off: it says so
+        // (degraded, or lost while it re-converges), never a silent ok
+        assert!(out[30..].iter().all(|e| e.status != EstimateStatus::Ok));
+        assert!(out[left_out..].iter().all(|e| matches!(
+            e.status,
+            EstimateStatus::Degraded | EstimateStatus::Lost | EstimateStatus::Collapsed
+        )));
+        assert_eq!(out.last().unwrap().status, EstimateStatus::Degraded);
+        let c = a.counters();
+        assert_eq!(c.exclusions, 1);
+        assert!(c.rejected_for(Reject::Excluded) > 40, "{c:?}");
+        let end = t0 + Duration::from_millis(100 * data.len() as u64);
+        let h = a.health(end);
+        let d4 = h.receivers.iter().find(|r| r.id == "drone4").unwrap();
+        assert_eq!(d4.state, ReceiverState::Excluded);
+        assert!(d4.last_deficit_nats.unwrap() > s.daemon.bad_residual_nats);
+        // the estimate stays in the normal band (the twin's: ~1 km in x)
+        let last = out.last().unwrap();
+        let truth = s.emitter.position_m;
+        assert!((last.mean_m[0] - truth[0]).abs() < 3_000.0, "{:?}", last.mean_m);
+        assert!((last.mean_m[1] - truth[1]).abs() < 10_000.0, "{:?}", last.mean_m);
+        assert!(c.recoveries <= 1, "{c:?}");
+    }
+
+    #[test]
+    fn sound_runs_never_diverge_nor_leave_a_receiver_out() {
+        for (method, seeds) in [("paper", 1..6), ("sir", 1..3), ("liu_west", 1..3), ("", 1..3)] {
+            let text = crate::scenario::PAPER_TOML.replace(
+                "method = \"paper\"",
+                &if method.is_empty() {
+                    String::new()
+                } else {
+                    format!("method = \"{method}\"")
+                },
+            );
+            let s = Scenario::from_toml_str(&text, "t").unwrap();
+            for seed in seeds {
+                let data = twin::simulate(&s, seed);
+                let mut a = Assimilator::new(&s, seed);
+                let now = Instant::now();
+                for obs in data.iter().flatten() {
+                    a.offer(obs.clone(), now);
+                }
+                let c = a.counters();
+                assert_eq!((c.recoveries, c.exclusions), (0, 0), "{method} seed {seed}: {c:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_lost_filter_is_detected_and_recovers() {
+        // a static filter converges on the emitter; then the emitter is
+        // somewhere else: the evidence collapses, the filter starts over
+        let s = scenario(true);
+        let mut moved = s.clone();
+        moved.emitter.position_m = [60_000.0, 180_000.0, 0.0];
+        let before = twin::simulate(&s, 1);
+        let after = twin::simulate(&moved, 1);
+        let mut a = Assimilator::new(&s, 1);
+        let now = Instant::now();
+        let mut out = Vec::new();
+        for tick in before[..40].iter().chain(&after[40..]) {
+            for obs in tick {
+                out.extend(a.offer(obs.clone(), now));
+            }
+        }
+        let c = a.counters();
+        assert_eq!(c.recoveries, 1, "{c:?}");
+        let lost: Vec<u64> = out
+            .iter()
+            .filter(|e| e.status == EstimateStatus::Lost)
+            .map(|e| e.seq)
+            .collect();
+        assert!(!lost.is_empty() && lost[0] > 40 && lost[0] <= 44, "{lost:?}");
+        assert!(lost.len() >= s.daemon.divergence_warmup_ticks as usize, "{lost:?}");
+        assert!(out.iter().all(|e| e.mean_m.iter().all(|v| v.is_finite())));
+        // it found the new position
+        let last = out.last().unwrap();
+        assert_eq!(last.status, EstimateStatus::Ok);
+        let err = ((last.mean_m[0] - 60_000.0).powi(2) + (last.mean_m[1] - 180_000.0).powi(2)).sqrt();
+        assert!(err < 10_000.0, "error {err} m at {:?}", last.mean_m);
+        assert_eq!(a.monitor().divergences, 1);
+    }
+
+    #[test]
+    fn a_snapshot_restores_the_same_future() {
+        let s = scenario(false);
+        let data = twin::simulate(&s, 4);
+        let now = Instant::now();
+        let mut a = Assimilator::new(&s, 4);
+        for obs in data[..20].iter().flatten().chain(&data[20][..2]) {
+            a.offer(obs.clone(), now);
+        }
+        let bytes = checkpoint::encode(&s, &a.snapshot()).unwrap();
+        let snap: Snapshot = checkpoint::decode(&s, &bytes).unwrap();
+        let mut b = Assimilator::restore(&s, snap, now).unwrap();
+        let rest: Vec<&Observation> = data[20][2..].iter().chain(data[21..30].iter().flatten()).collect();
+        let (mut ea, mut eb) = (Vec::new(), Vec::new());
+        for obs in rest {
+            ea.extend(a.offer(obs.clone(), now));
+            eb.extend(b.offer(obs.clone(), now));
+        }
+        assert_eq!(ea.len(), 10);
+        assert_eq!(ea, eb, "the restored daemon continues exactly");
+        assert_eq!(a.counters(), b.counters());
+        // a duplicate of a sample before the checkpoint is still one
+        b.offer(data[5][0].clone(), now);
+        assert_eq!(b.counters().rejected_for(Reject::Duplicate), 1);
+    }
+
+    #[test]
+    fn a_snapshot_of_another_filter_is_inconsistent() {
+        let s = scenario(false);
+        let a = Assimilator::new(&s, 1);
+        let mut snap = a.snapshot();
+        snap.filter.particles.pos[0].pop();
+        let e = Assimilator::restore(&s, snap, Instant::now())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("particles.x has 999 values"), "{e}");
+        let mut snap = a.snapshot();
+        snap.filter.particles.pos[1][3] = f64::NAN;
+        assert!(Assimilator::restore(&s, snap, Instant::now()).is_err());
+    }
+
+    #[test]
+    fn warnings_are_rate_limited_per_reason() {
+        let s = scenario(false);
+        let mut a = Assimilator::new(&s, 1);
+        let t0 = Instant::now();
+        for i in 0..50 {
+            a.offer_payload(
+                "emloc/v1/paper/rx/drone1/sample",
+                "text/plain",
+                b"x",
+                t0 + Duration::from_millis(i * 50),
+            );
+        }
+        let (at, suppressed) = a.warned[&Reject::Encoding];
+        assert_eq!(at, t0 + Duration::from_millis(2000), "logged at 0, 1 s, 2 s");
+        assert_eq!(suppressed, 9);
     }
 }

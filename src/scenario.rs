@@ -226,7 +226,9 @@ pub enum DopplerReading {
     Eq1,
 }
 
-/// Policy of the streaming daemon.
+/// Policy of the streaming daemon (docs/OPERATIONS.md). Times are wall
+/// clock unless they compare sample times (`reorder_window_s`,
+/// `max_future_s`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DaemonSpec {
@@ -251,6 +253,49 @@ pub struct DaemonSpec {
     /// Reject samples whose time is this far (s) ahead of the filter's time.
     #[serde(default = "default_max_future")]
     pub max_future_s: f64,
+    /// Most receivers tracked at once (the scenario's and admitted unknown
+    /// ones); a sample of one more is rejected. Bounds the daemon's memory.
+    #[serde(default = "default_max_receivers")]
+    pub max_receivers: usize,
+    /// Largest modulus of a sample's complex value accepted.
+    #[serde(default = "default_max_abs_value")]
+    pub max_abs_value: f64,
+    /// Largest magnitude of a receiver position component accepted, m.
+    #[serde(default = "default_max_position")]
+    pub max_position_m: f64,
+    /// Largest receiver speed accepted, m/s.
+    #[serde(default = "default_max_speed")]
+    pub max_speed_mps: f64,
+    /// A receiver's sample is *bad* when its log predictive density under
+    /// the current cloud is this many nats below the median of its tick's
+    /// samples.
+    #[serde(default = "default_bad_residual_nats")]
+    pub bad_residual_nats: f64,
+    /// This many bad samples in a row leave a receiver out; 0 never does.
+    #[serde(default = "default_bad_residual_samples")]
+    pub bad_residual_samples: u32,
+    /// How long (wall clock, s) a receiver with bad residuals is left out.
+    #[serde(default = "default_exclude_for")]
+    pub exclude_for_s: f64,
+    /// A tick is *suspicious* when its log-evidence per sample is this many
+    /// nats below the running median of sound ticks.
+    #[serde(default = "default_divergence_nats")]
+    pub divergence_nats: f64,
+    /// This many suspicious ticks in a row mean the filter is lost: it is
+    /// re-initialised from the prior; 0 disables divergence detection.
+    #[serde(default = "default_divergence_ticks")]
+    pub divergence_ticks: u32,
+    /// Sound ticks needed before ticks are judged, and after a recovery
+    /// before estimates stop saying `lost`.
+    #[serde(default = "default_divergence_warmup")]
+    pub divergence_warmup_ticks: u32,
+    /// Health publication period on `emloc/v1/<scenario>/health` (wall
+    /// clock, s); 0 publishes only on query.
+    #[serde(default = "default_health_every")]
+    pub health_every_s: f64,
+    /// Period of the health summary in the log (wall clock, s); 0 disables.
+    #[serde(default = "default_health_log_every")]
+    pub health_log_every_s: f64,
 }
 
 fn default_tick_timeout() -> f64 {
@@ -268,6 +313,42 @@ fn default_checkpoint_every() -> f64 {
 fn default_max_future() -> f64 {
     3600.0
 }
+fn default_max_receivers() -> usize {
+    256
+}
+fn default_max_abs_value() -> f64 {
+    1e12
+}
+fn default_max_position() -> f64 {
+    1e8
+}
+fn default_max_speed() -> f64 {
+    1e4
+}
+fn default_bad_residual_nats() -> f64 {
+    20.0
+}
+fn default_bad_residual_samples() -> u32 {
+    3
+}
+fn default_exclude_for() -> f64 {
+    30.0
+}
+fn default_divergence_nats() -> f64 {
+    10.0
+}
+fn default_divergence_ticks() -> u32 {
+    3
+}
+fn default_divergence_warmup() -> u32 {
+    8
+}
+fn default_health_every() -> f64 {
+    1.0
+}
+fn default_health_log_every() -> f64 {
+    30.0
+}
 
 impl Default for DaemonSpec {
     fn default() -> Self {
@@ -278,9 +359,24 @@ impl Default for DaemonSpec {
             checkpoint_every_s: default_checkpoint_every(),
             admit_unknown_receivers: false,
             max_future_s: default_max_future(),
+            max_receivers: default_max_receivers(),
+            max_abs_value: default_max_abs_value(),
+            max_position_m: default_max_position(),
+            max_speed_mps: default_max_speed(),
+            bad_residual_nats: default_bad_residual_nats(),
+            bad_residual_samples: default_bad_residual_samples(),
+            exclude_for_s: default_exclude_for(),
+            divergence_nats: default_divergence_nats(),
+            divergence_ticks: default_divergence_ticks(),
+            divergence_warmup_ticks: default_divergence_warmup(),
+            health_every_s: default_health_every(),
+            health_log_every_s: default_health_log_every(),
         }
     }
 }
+
+/// Upper bound of the daemon's wall-clock periods, s (about 11.6 days).
+pub const MAX_DAEMON_SECONDS: f64 = 1e6;
 
 /// A scenario file that cannot be used. `Display` is one line.
 #[derive(Debug, thiserror::Error)]
@@ -500,16 +596,46 @@ impl Scenario {
             return Err(bad("model.speed_of_light_mps", format!("must be positive, got {c}")));
         }
         let d = &self.daemon;
-        for (name, v) in [
-            ("daemon.tick_timeout_s", d.tick_timeout_s),
-            ("daemon.reorder_window_s", d.reorder_window_s),
-            ("daemon.stale_after_s", d.stale_after_s),
-            ("daemon.checkpoint_every_s", d.checkpoint_every_s),
-            ("daemon.max_future_s", d.max_future_s),
+        // wall-clock durations become `Duration`s and `Instant` offsets:
+        // bounded so that neither can overflow
+        for (name, v, max) in [
+            ("daemon.tick_timeout_s", d.tick_timeout_s, MAX_DAEMON_SECONDS),
+            ("daemon.reorder_window_s", d.reorder_window_s, f64::MAX),
+            ("daemon.stale_after_s", d.stale_after_s, MAX_DAEMON_SECONDS),
+            ("daemon.checkpoint_every_s", d.checkpoint_every_s, MAX_DAEMON_SECONDS),
+            ("daemon.max_future_s", d.max_future_s, f64::MAX),
+            ("daemon.exclude_for_s", d.exclude_for_s, MAX_DAEMON_SECONDS),
+            ("daemon.health_every_s", d.health_every_s, MAX_DAEMON_SECONDS),
+            ("daemon.health_log_every_s", d.health_log_every_s, MAX_DAEMON_SECONDS),
         ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(bad(name, format!("must be finite and >= 0, got {v}")));
+            if !(v.is_finite() && v >= 0.0 && v <= max) {
+                return Err(bad(name, format!("must be finite, >= 0 and <= {max:e}, got {v}")));
             }
+        }
+        for (name, v) in [
+            ("daemon.max_abs_value", d.max_abs_value),
+            ("daemon.max_position_m", d.max_position_m),
+            ("daemon.max_speed_mps", d.max_speed_mps),
+            ("daemon.bad_residual_nats", d.bad_residual_nats),
+            ("daemon.divergence_nats", d.divergence_nats),
+        ] {
+            positive(name, v).map_err(|m| bad(name, m))?;
+        }
+        if d.max_receivers < self.receivers.len() || d.max_receivers > 1_000_000 {
+            return Err(bad(
+                "daemon.max_receivers",
+                format!(
+                    "must be at least the {} receivers of the scenario and at most 1000000, got {}",
+                    self.receivers.len(),
+                    d.max_receivers
+                ),
+            ));
+        }
+        if d.divergence_warmup_ticks > 100_000 {
+            return Err(bad(
+                "daemon.divergence_warmup_ticks",
+                format!("must be at most 100000, got {}", d.divergence_warmup_ticks),
+            ));
         }
         Ok(())
     }

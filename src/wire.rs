@@ -1,7 +1,7 @@
 //! Wire messages and their two encodings. No zenoh here: bytes in, bytes
 //! out; [`crate::transport`] carries them.
 //!
-//! Three messages, each a plain serde struct whose first field is
+//! Four messages, each a plain serde struct whose first field is
 //! `version: u16` ([`WIRE_VERSION`]):
 //!
 //! - [`SampleMsg`]: one receiver's complex sample r_i(t) (Eq. 1/5) with the
@@ -9,7 +9,9 @@
 //!   daemon knows no trajectories);
 //! - [`EstimateMsg`]: the filter's estimate after a tick (Sect. 4.3: mean
 //!   and full covariance), with its health;
-//! - [`TruthMsg`]: the simulated emitter position, for scoring only.
+//! - [`TruthMsg`]: the simulated emitter position, for scoring only;
+//! - [`HealthMsg`]: the daemon's counters, receivers and checkpoints
+//!   (published as JSON).
 //!
 //! Encodings ([`Format`]): bincode 2 through serde with
 //! `config::standard().with_fixed_int_encoding()` (little-endian,
@@ -515,6 +517,167 @@ impl Message for TruthMsg {
         finite("t_s", &[self.t_s])?;
         finite("position_m", &self.position_m)?;
         finite("velocity_mps", &self.velocity_mps)
+    }
+}
+
+/// The daemon's overall health, as [`HealthMsg`] reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HealthStatus {
+    /// Every receiver of the scenario active, the filter sound.
+    Ok,
+    /// Some receivers pending, stale or left out; the filter sound.
+    Degraded,
+    /// The filter was found lost and is re-converging, or no receiver is
+    /// live.
+    Lost,
+}
+
+impl HealthStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            HealthStatus::Ok => "ok",
+            HealthStatus::Degraded => "degraded",
+            HealthStatus::Lost => "lost",
+        }
+    }
+}
+
+impl std::fmt::Display for HealthStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Sample and tick counters since the daemon's first start (they survive
+/// a restart from a checkpoint).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HealthCounters {
+    /// Samples offered, valid or not.
+    pub received: u64,
+    /// Samples assimilated (late ones included).
+    pub used: u64,
+    /// Late samples assimilated (the static model, or within the reorder window).
+    pub late_used: u64,
+    /// Late samples dropped (beyond the reorder window).
+    pub late_dropped: u64,
+    /// Valid samples not used: late beyond the window, or of a receiver left out.
+    pub dropped: u64,
+    /// Every sample not used, by reason (`docs/OPERATIONS.md`).
+    pub rejected: std::collections::BTreeMap<String, u64>,
+    pub rejected_total: u64,
+    /// Ticks closed, by why they closed.
+    pub ticks: std::collections::BTreeMap<String, u64>,
+    /// Estimates withheld because a number was not finite.
+    pub non_finite_estimates: u64,
+    /// Times the filter was found lost and re-initialised.
+    pub recoveries: u64,
+    /// Times a receiver was left out for bad residuals.
+    pub exclusions: u64,
+}
+
+/// One receiver in [`HealthMsg`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReceiverHealth {
+    pub id: String,
+    /// One of the scenario's receivers (else admitted by policy).
+    pub expected: bool,
+    pub state: crate::health::ReceiverState,
+    /// Highest step delivered.
+    pub last_seq: Option<u64>,
+    /// Seconds since its last valid sample (none since this start: null).
+    pub last_seen_s_ago: Option<f64>,
+    pub used: u64,
+    pub rejected: u64,
+    pub late: u64,
+    /// Times it was left out for bad residuals.
+    pub exclusions: u64,
+    /// Seconds until it is used again, while left out.
+    pub excluded_for_s: Option<f64>,
+    /// Its last scored sample against its tick's median, nats (positive: worse).
+    pub last_deficit_nats: Option<f64>,
+}
+
+/// The divergence monitor in [`HealthMsg`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DivergenceHealth {
+    /// Median log-evidence per sample of recent sound ticks, nats.
+    pub expectation_per_sample: Option<f64>,
+    /// The last tick's, nats.
+    pub last_per_sample: Option<f64>,
+    /// Suspicious ticks in a row.
+    pub suspicious_run: u32,
+    /// Re-converging after a recovery (estimates say `lost`).
+    pub recovering: bool,
+}
+
+/// Checkpoints in [`HealthMsg`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointHealth {
+    /// The checkpoint file, if any.
+    pub path: Option<String>,
+    /// Checkpoints written since this start.
+    pub writes: u64,
+    /// Failed writes since this start.
+    pub failures: u64,
+    /// When the last one was written, s since the Unix epoch.
+    pub last_unix_s: Option<f64>,
+    /// The tick the last one holds.
+    pub last_tick: Option<u64>,
+    /// The last write error.
+    pub last_error: Option<String>,
+    /// The tick this start resumed from.
+    pub restored_tick: Option<u64>,
+    /// Why the checkpoint found at start was refused.
+    pub refused: Option<String>,
+}
+
+/// The daemon's health: `emloc/v1/<scenario>/health`, JSON, published
+/// every `daemon.health_every_s` and as the reply to a query on that key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HealthMsg {
+    pub version: u16,
+    pub scenario: String,
+    pub status: HealthStatus,
+    /// Seconds since this process started.
+    pub uptime_s: f64,
+    /// The last tick closed.
+    pub last_tick: Option<u64>,
+    /// The filter's time, s.
+    pub filter_t_s: f64,
+    /// The last estimate's ESS.
+    pub ess: Option<f64>,
+    pub particles: u64,
+    /// Estimates published since this start.
+    pub estimates: u64,
+    pub counters: HealthCounters,
+    pub receivers: Vec<ReceiverHealth>,
+    pub divergence: DivergenceHealth,
+    pub checkpoint: CheckpointHealth,
+}
+
+impl Message for HealthMsg {
+    fn version(&self) -> u16 {
+        self.version
+    }
+    fn check_finite(&self) -> Result<(), WireError> {
+        finite("uptime_s", &[self.uptime_s])?;
+        finite("filter_t_s", &[self.filter_t_s])?;
+        finite("ess", self.ess.as_slice())?;
+        for r in &self.receivers {
+            finite("receivers.last_seen_s_ago", r.last_seen_s_ago.as_slice())?;
+            finite("receivers.excluded_for_s", r.excluded_for_s.as_slice())?;
+            finite("receivers.last_deficit_nats", r.last_deficit_nats.as_slice())?;
+        }
+        let d = &self.divergence;
+        finite("divergence.expectation_per_sample", d.expectation_per_sample.as_slice())?;
+        finite("divergence.last_per_sample", d.last_per_sample.as_slice())?;
+        finite("checkpoint.last_unix_s", self.checkpoint.last_unix_s.as_slice())
     }
 }
 
