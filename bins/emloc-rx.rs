@@ -31,6 +31,10 @@ struct Args {
     /// Steps to publish; default the scenario's steps.
     #[arg(long, value_name = "N")]
     steps: Option<u32>,
+    /// First step to publish (a receiver joining or restarting mid-run); the steps
+    /// before it are skipped, the later ones are the same samples as from step 1.
+    #[arg(long, value_name = "K")]
+    first_step: Option<u32>,
     /// Run seed (the twin's run r uses the scenario seed + r); default the scenario's.
     #[arg(long, value_name = "S")]
     seed: Option<u64>,
@@ -58,6 +62,7 @@ async fn run(a: Args) -> Result<()> {
     cfg.seed = a.seed.unwrap_or(cfg.seed);
     cfg.rate_hz = a.rate;
     cfg.steps = a.steps;
+    cfg.first_step = a.first_step;
     cfg.format = a.encoding.into();
     cfg.truth = a.truth;
     cfg.wait_for_subscriber = Duration::from_secs_f64(a.wait_s);

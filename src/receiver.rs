@@ -64,6 +64,10 @@ pub struct ReceiverConfig {
     pub rate_hz: Option<f64>,
     /// Steps to publish; `None`: the scenario's `steps`.
     pub steps: Option<u32>,
+    /// The first step published (a receiver that joins or restarts
+    /// mid-run); the noise of the steps before it is drawn and discarded,
+    /// so step k is still the twin's. `None`: step 1.
+    pub first_step: Option<u32>,
     pub format: Format,
     pub truth: TruthPolicy,
     /// How long to wait for a subscriber before publishing anyway.
@@ -80,6 +84,7 @@ impl ReceiverConfig {
             receiver: receiver.to_string(),
             rate_hz: None,
             steps: None,
+            first_step: None,
             format: Format::Bincode,
             truth: TruthPolicy::Auto,
             wait_for_subscriber: Duration::from_secs(30),
@@ -167,6 +172,10 @@ async fn publish(
     };
     let emitter = Truth::from_scenario(s).emitter;
     let mut sim = SimulatedReceiver::new(s, index, cfg.seed);
+    let first = cfg.first_step.unwrap_or(1).max(1);
+    for k in 1..first {
+        sim.sample(k);
+    }
 
     if !samples.wait_for_subscribers(cfg.wait_for_subscriber, token).await? && !token.is_cancelled() {
         warn!(receiver = %cfg.receiver, waited_s = cfg.wait_for_subscriber.as_secs_f64(), "no subscriber yet; publishing anyway");
@@ -174,8 +183,8 @@ async fn publish(
     info!(receiver = %cfg.receiver, key = samples.key(), steps, rate_hz = rate, seed = cfg.seed, "publishing");
     let start = tokio::time::Instant::now();
     let mut published = 0;
-    for k in 1..=steps {
-        let due = start + period * (k - 1);
+    for k in first..=steps {
+        let due = start + period * (k - first);
         tokio::select! {
             biased;
             _ = token.cancelled() => {
