@@ -97,6 +97,31 @@ pub fn all_truths() -> String {
     format!("{ROOT}/{KEY_VERSION}/*/truth")
 }
 
+/// `emloc/v1/*/health`: the health of every scenario.
+pub fn all_health() -> String {
+    format!("{ROOT}/{KEY_VERSION}/*/health")
+}
+
+/// `emloc/v1/*/rx/*/sample`: every receiver's samples, in every scenario.
+pub fn all_receivers_samples() -> String {
+    format!("{ROOT}/{KEY_VERSION}/*/rx/*/sample")
+}
+
+/// `emloc/v1/*/rx/<receiver>/sample`: one receiver's samples in every
+/// scenario (what access control lets that receiver publish).
+///
+/// # Errors
+/// [`KeyError`] when `receiver` is not one key chunk.
+pub fn receiver_samples(receiver: &str) -> Result<String, KeyError> {
+    chunk("receiver", receiver)?;
+    Ok(format!("{ROOT}/{KEY_VERSION}/*/rx/{receiver}/sample"))
+}
+
+/// `emloc/**`: the whole emloc key space, every version.
+pub fn everything() -> String {
+    format!("{ROOT}/**")
+}
+
 /// A concrete key of the emloc key space, parsed.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Topic {
@@ -142,6 +167,11 @@ mod tests {
         assert_eq!(t.truth(), "emloc/v1/paper/truth");
         assert_eq!(t.health(), "emloc/v1/paper/health");
         assert_eq!(all_estimates(), "emloc/v1/*/estimate");
+        assert_eq!(all_health(), "emloc/v1/*/health");
+        assert_eq!(all_receivers_samples(), "emloc/v1/*/rx/*/sample");
+        assert_eq!(receiver_samples("drone1").unwrap(), "emloc/v1/*/rx/drone1/sample");
+        assert!(receiver_samples("*").is_err());
+        assert_eq!(everything(), "emloc/**");
     }
 
     #[test]

@@ -17,6 +17,11 @@
 //! A zenoh JSON5 file (`config/zenoh/*.json5`) replaces these defaults;
 //! `--mode`, `--connect` and `--listen` override the file only when given.
 //!
+//! A mutual-TLS deployment (docs/SECURITY.md, `config/zenoh/tls-*.json5`)
+//! adds [`apply_tls`] and the access-control rules of [`PublishPolicy`]:
+//! only listed receivers may publish samples, each under its own id, and
+//! only the daemon's estimates and health are accepted by the others.
+//!
 //! Publishers block on congestion (`CongestionControl::Block`: no silent
 //! loss; zenoh closes a link that stays blocked for its 5 s timeout) and are
 //! express (no batching delay). Every put carries its zenoh encoding
@@ -33,6 +38,7 @@ use zenoh::handlers::FifoChannelHandler;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
+use crate::keys;
 use crate::wire::{self, Format, Message, WireError};
 
 /// The session type the library's entry points take.
@@ -248,6 +254,16 @@ pub async fn open(opts: &ZenohOptions, role: Role) -> Result<Session, TransportE
     zenoh::open(config).await.map_err(zerr)
 }
 
+/// Open a session with a configuration already built (e.g. by
+/// [`build_config`] and then [`apply_tls`]).
+///
+/// # Errors
+/// [`TransportError::Zenoh`] when zenoh refuses the configuration (a
+/// missing certificate, a listener it cannot bind, ...).
+pub async fn open_config(config: zenoh::Config) -> Result<Session, TransportError> {
+    zenoh::open(config).await.map_err(zerr)
+}
+
 /// Close a session, logging (not returning) a failure: used on the way
 /// out of every entry point.
 pub async fn close(session: Session) {
@@ -436,6 +452,201 @@ impl Subscriber {
     }
 }
 
+/// Common name of the daemon's certificate in the shipped TLS set-up.
+pub const DAEMON_COMMON_NAME: &str = "emloc-daemon";
+
+/// The PEM files of one process in a mutual-TLS deployment.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TlsFiles {
+    /// The CA that signs every certificate of the deployment: the only
+    /// trust anchor of listeners (zenoh's connectors also trust the Web PKI
+    /// roots; access control keys on common names, see docs/SECURITY.md).
+    pub root_ca_certificate: PathBuf,
+    /// This process's certificate. Its common name is its identity in the
+    /// access-control rules: [`DAEMON_COMMON_NAME`], a receiver's id, or
+    /// any other name for a watcher.
+    pub certificate: PathBuf,
+    /// Its private key (PKCS#8, PKCS#1 or SEC1, PEM).
+    pub private_key: PathBuf,
+}
+
+fn json_path(what: &str, p: &std::path::Path) -> Result<String, TransportError> {
+    let s = p
+        .to_str()
+        .ok_or_else(|| TransportError::Config(format!("{what} {} is not UTF-8", p.display())))?;
+    Ok(serde_json::to_string(s).expect("a string serialises"))
+}
+
+/// Switch `config` to mutual TLS with `files` (`transport/link/tls`): the
+/// same certificate and key to listen and to connect, a client certificate
+/// signed by the CA required on every link (`enable_mtls`), the server's
+/// name checked against its certificate (`verify_name_on_connect`), links
+/// closed when a certificate expires, and TLS as the only link protocol
+/// (`transport/link/protocols`), so that a `tcp/...` endpoint left in the
+/// configuration fails instead of opening a plain-text way in.
+///
+/// The endpoints are not touched: they must be `tls/...`.
+///
+/// # Errors
+/// [`TransportError::Config`] for a path that is not UTF-8 or a key zenoh
+/// refuses. Missing files are reported when the session opens.
+pub fn apply_tls(config: &mut zenoh::Config, files: &TlsFiles) -> Result<(), TransportError> {
+    let ca = json_path("root CA certificate", &files.root_ca_certificate)?;
+    let cert = json_path("certificate", &files.certificate)?;
+    let key = json_path("private key", &files.private_key)?;
+    let tls = "transport/link/tls";
+    insert(config, &format!("{tls}/root_ca_certificate"), &ca)?;
+    insert(config, &format!("{tls}/listen_certificate"), &cert)?;
+    insert(config, &format!("{tls}/listen_private_key"), &key)?;
+    insert(config, &format!("{tls}/connect_certificate"), &cert)?;
+    insert(config, &format!("{tls}/connect_private_key"), &key)?;
+    insert(config, &format!("{tls}/enable_mtls"), "true")?;
+    insert(config, &format!("{tls}/verify_name_on_connect"), "true")?;
+    insert(config, &format!("{tls}/close_link_on_expiration"), "true")?;
+    insert(config, "transport/link/protocols", r#"["tls"]"#)
+}
+
+/// Who may publish what in a mutual-TLS deployment, as zenoh access-control
+/// rules. Identities are certificate common names (zenoh's
+/// `cert_common_names` subjects); every rule is deny-by-default.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PublishPolicy {
+    /// The daemon's common name: the only peer whose estimates and health
+    /// receivers and watchers accept.
+    pub daemon: String,
+    /// The receivers that may publish samples, by id. A receiver's
+    /// certificate common name is its id, and it may publish under that id
+    /// only: `drone1` cannot publish `drone2`'s samples.
+    pub receivers: Vec<String>,
+}
+
+impl PublishPolicy {
+    /// The daemon [`DAEMON_COMMON_NAME`] and these receivers.
+    pub fn new<S: Into<String>>(receivers: impl IntoIterator<Item = S>) -> Self {
+        Self {
+            daemon: DAEMON_COMMON_NAME.to_string(),
+            receivers: receivers.into_iter().map(Into::into).collect(),
+        }
+    }
+
+    /// The daemon's `access_control`. Every peer on a TLS link may declare
+    /// subscribers and queryables in `emloc/**`, receive estimates and
+    /// health, and query health; a listed receiver may also put samples
+    /// under its own id. Nothing else comes in: no samples from anyone
+    /// else, no estimates, no truth.
+    ///
+    /// # Errors
+    /// [`crate::keys::KeyError`] when a receiver id is not one key chunk (so
+    /// no id can widen a rule with a wildcard).
+    pub fn daemon_rules(&self) -> Result<serde_json::Value, crate::keys::KeyError> {
+        let mut rules = common_rules();
+        rules.extend([
+            acl_rule(
+                "estimates-out",
+                &["put"],
+                "egress",
+                &[keys::all_estimates(), keys::all_health()],
+            ),
+            acl_rule("health-queries-in", &["query"], "ingress", &[keys::all_health()]),
+            acl_rule("health-replies-out", &["reply"], "egress", &[keys::all_health()]),
+        ]);
+        let mut subjects = vec![authenticated_subject()];
+        let mut policies = vec![serde_json::json!({
+            "id": "every-peer",
+            "rules": ["declarations", "estimates-out", "health-queries-in", "health-replies-out"],
+            "subjects": ["tls-peers"],
+        })];
+        for id in &self.receivers {
+            let name = format!("receiver-{id}");
+            rules.push(acl_rule(&name, &["put"], "ingress", &[keys::receiver_samples(id)?]));
+            subjects.push(serde_json::json!({ "id": name, "cert_common_names": [id] }));
+            policies.push(serde_json::json!({ "id": name, "rules": [name], "subjects": [name] }));
+        }
+        Ok(access_control(rules, subjects, policies))
+    }
+
+    /// The `access_control` of a receiver or a watcher: declarations with
+    /// every TLS peer; samples out, estimates and health in, health queries
+    /// out, with the daemon only.
+    pub fn peer_rules(&self) -> serde_json::Value {
+        let mut rules = common_rules();
+        rules.extend([
+            acl_rule("samples-out", &["put"], "egress", &[keys::all_receivers_samples()]),
+            acl_rule(
+                "estimates-in",
+                &["put", "reply"],
+                "ingress",
+                &[keys::all_estimates(), keys::all_health()],
+            ),
+            acl_rule("health-queries-out", &["query"], "egress", &[keys::all_health()]),
+        ]);
+        let subjects = vec![
+            authenticated_subject(),
+            serde_json::json!({ "id": "daemon", "cert_common_names": [self.daemon] }),
+        ];
+        let policies = vec![
+            serde_json::json!({ "id": "every-peer", "rules": ["declarations"], "subjects": ["tls-peers"] }),
+            serde_json::json!({
+                "id": "daemon",
+                "rules": ["samples-out", "estimates-in", "health-queries-out"],
+                "subjects": ["daemon"],
+            }),
+        ];
+        access_control(rules, subjects, policies)
+    }
+}
+
+/// Declarations travel both ways between all TLS peers, so that publishers
+/// see their subscribers; what is restricted is the data.
+fn common_rules() -> Vec<serde_json::Value> {
+    vec![serde_json::json!({
+        "id": "declarations",
+        "messages": ["declare_subscriber", "declare_queryable"],
+        "flows": ["ingress", "egress"],
+        "key_exprs": [keys::everything()],
+        "permission": "allow",
+    })]
+}
+
+/// Every peer on a TLS link: with `enable_mtls`, one whose certificate the
+/// CA signed.
+fn authenticated_subject() -> serde_json::Value {
+    serde_json::json!({ "id": "tls-peers", "link_protocols": ["tls"] })
+}
+
+fn acl_rule(id: &str, messages: &[&str], flow: &str, key_exprs: &[String]) -> serde_json::Value {
+    serde_json::json!({
+        "id": id,
+        "messages": messages,
+        "flows": [flow],
+        "key_exprs": key_exprs,
+        "permission": "allow",
+    })
+}
+
+fn access_control(
+    rules: Vec<serde_json::Value>,
+    subjects: Vec<serde_json::Value>,
+    policies: Vec<serde_json::Value>,
+) -> serde_json::Value {
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    })
+}
+
+/// Replace `config`'s `access_control` with `rules` (e.g.
+/// [`PublishPolicy::daemon_rules`]).
+///
+/// # Errors
+/// [`TransportError::Config`] when zenoh refuses the section.
+pub fn apply_access_control(config: &mut zenoh::Config, rules: &serde_json::Value) -> Result<(), TransportError> {
+    insert(config, "access_control", &rules.to_string())
+}
+
 /// A queryable: answers `get`s on one key expression; keep it alive as
 /// long as queries should be answered (dropping it undeclares it).
 pub struct Queryable {
@@ -583,6 +794,81 @@ mod tests {
         };
         let e = build_config(&bad, Role::Connector).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/zenoh.json5"), "{e}");
+    }
+
+    fn shipped(name: &str) -> zenoh::Config {
+        let o = ZenohOptions {
+            config_file: Some(format!("{}/config/zenoh/{name}", env!("CARGO_MANIFEST_DIR")).into()),
+            ..Default::default()
+        };
+        build_config(&o, Role::Connector).unwrap()
+    }
+
+    fn generated(rules: &serde_json::Value) -> serde_json::Value {
+        let mut c = zenoh::Config::default();
+        apply_access_control(&mut c, rules).unwrap();
+        get(&c, "access_control")
+    }
+
+    #[test]
+    fn shipped_tls_files_are_the_generated_policy_over_mutual_tls() {
+        let policy = PublishPolicy::new(["drone1", "drone2", "drone3", "drone4"]);
+        let d = shipped("tls-daemon.json5");
+        let r = shipped("tls-receiver.json5");
+        assert_eq!(get(&d, "access_control"), generated(&policy.daemon_rules().unwrap()));
+        assert_eq!(get(&r, "access_control"), generated(&policy.peer_rules()));
+        assert_eq!(get(&d, "access_control")["rules"].as_array().map(Vec::len), Some(8));
+        assert_eq!(
+            get(&r, "access_control")["subjects"][1]["cert_common_names"],
+            serde_json::json!([DAEMON_COMMON_NAME])
+        );
+        assert_eq!(get(&d, "listen/endpoints"), serde_json::json!(["tls/127.0.0.1:7448"]));
+        assert_eq!(get(&r, "listen/endpoints"), serde_json::json!([]));
+        assert_eq!(get(&r, "connect/endpoints"), serde_json::json!(["tls/127.0.0.1:7448"]));
+        for c in [&d, &r] {
+            assert_eq!(get(c, "transport/link/protocols"), serde_json::json!(["tls"]));
+            assert_eq!(get(c, "transport/link/tls/enable_mtls"), true);
+            assert_eq!(get(c, "transport/link/tls/verify_name_on_connect"), true);
+            assert_eq!(get(c, "scouting/multicast/enabled"), false);
+            assert_eq!(
+                get(c, "scouting/gossip/autoconnect"),
+                serde_json::json!({ "router": [], "peer": [] })
+            );
+        }
+    }
+
+    #[test]
+    fn apply_tls_sets_both_sides_and_tls_only() {
+        let mut c = build_config(&ZenohOptions::loopback("tls/127.0.0.1:9"), Role::Listener).unwrap();
+        let files = TlsFiles {
+            root_ca_certificate: "/x/ca.pem".into(),
+            certificate: "/x/cert.pem".into(),
+            private_key: "/x/key.pem".into(),
+        };
+        apply_tls(&mut c, &files).unwrap();
+        let tls = get(&c, "transport/link/tls");
+        assert_eq!(tls["root_ca_certificate"], "/x/ca.pem");
+        for side in ["listen", "connect"] {
+            assert_eq!(tls[format!("{side}_certificate")], "/x/cert.pem");
+            assert_eq!(tls[format!("{side}_private_key")], "/x/key.pem");
+        }
+        assert_eq!(tls["enable_mtls"], true);
+        assert_eq!(get(&c, "transport/link/protocols"), serde_json::json!(["tls"]));
+    }
+
+    #[test]
+    fn a_receiver_id_cannot_widen_a_rule() {
+        assert!(PublishPolicy::new(["*"]).daemon_rules().is_err());
+        assert!(PublishPolicy::new(["a/b"]).daemon_rules().is_err());
+        let rules = PublishPolicy::new(["rx-7"]).daemon_rules().unwrap();
+        let keys: Vec<&serde_json::Value> = rules["rules"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["id"] == "receiver-rx-7")
+            .map(|r| &r["key_exprs"])
+            .collect();
+        assert_eq!(keys, vec![&serde_json::json!(["emloc/v1/*/rx/rx-7/sample"])]);
     }
 
     #[test]
