@@ -1,0 +1,416 @@
+//! Who may publish (issue 5, item 9): the mutual-TLS deployment of
+//! `config/zenoh/tls-*.json5` on loopback, with a CA and certificates made
+//! here with rcgen. The daemon runs in-process on its own `tls/127.0.0.1`
+//! port; a listed receiver (`drone1`), a watcher and an intruder (a
+//! certificate of the same CA, common name `intruder`, not listed) connect
+//! with their own certificates. The intruder forges samples under
+//! `drone1`'s key and its own, and forged estimates: with access control
+//! none of it reaches the daemon's filter or the watcher; without it (the
+//! control) it does. Certificate-less, plain-TCP and foreign-CA peers do
+//! not get a link at all.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use common::within;
+use emloc::daemon::{self, DaemonConfig, DaemonReport};
+use emloc::keys::Topics;
+use emloc::receiver::{self, ReceiverConfig, TruthPolicy};
+use emloc::scenario::{Scenario, PAPER_TOML};
+use emloc::transport::{self, Received, Role, Session, TlsFiles, ZenohOptions, DAEMON_COMMON_NAME};
+use emloc::twin;
+use emloc::wire::{EstimateMsg, Format, SampleMsg, BINCODE_ENCODING, JSON_ENCODING};
+use rcgen::{
+    BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose,
+};
+use tokio_util::sync::CancellationToken;
+
+/// Steps drone1 publishes.
+const STEPS: u32 = 20;
+/// Forged samples per key (and forged estimates) the intruder puts.
+const FORGED: u64 = 5;
+
+/// A certificate authority in a temporary directory.
+struct Pki {
+    dir: tempfile::TempDir,
+    name: String,
+    issuer: Issuer<'static, KeyPair>,
+    ca_path: PathBuf,
+}
+
+impl Pki {
+    fn new(name: &str) -> Self {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let mut params = CertificateParams::new(Vec::<String>::new()).expect("CA parameters");
+        params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        params.distinguished_name.push(DnType::CommonName, format!("{name} CA"));
+        params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
+        let key = KeyPair::generate().expect("a CA key");
+        let cert = params.self_signed(&key).expect("the CA certificate");
+        let ca_path = dir.path().join(format!("{name}-ca.pem"));
+        std::fs::write(&ca_path, cert.pem()).expect("write the CA certificate");
+        Self {
+            dir,
+            name: name.to_string(),
+            issuer: Issuer::new(params, key),
+            ca_path,
+        }
+    }
+
+    /// A leaf certificate with common name `cn`, valid for localhost and
+    /// 127.0.0.1, for both ends of a link; its files and the CA's.
+    fn issue(&self, cn: &str) -> TlsFiles {
+        let mut params =
+            CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()]).expect("leaf parameters");
+        params.distinguished_name.push(DnType::CommonName, cn);
+        params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
+        params.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
+        params.use_authority_key_identifier_extension = true;
+        let key = KeyPair::generate().expect("a leaf key");
+        let cert = params.signed_by(&key, &self.issuer).expect("a leaf certificate");
+        let at = |suffix: &str| self.dir.path().join(format!("{}-{cn}{suffix}", self.name));
+        let files = TlsFiles {
+            root_ca_certificate: self.ca_path.clone(),
+            certificate: at(".pem"),
+            private_key: at("-key.pem"),
+        };
+        std::fs::write(&files.certificate, cert.pem()).expect("write a certificate");
+        std::fs::write(&files.private_key, key.serialize_pem()).expect("write a key");
+        files
+    }
+}
+
+/// `tls/127.0.0.1:<port>` with a port the OS just handed out.
+fn tls_endpoint() -> String {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind port 0");
+    format!("tls/127.0.0.1:{}", l.local_addr().expect("local addr").port())
+}
+
+fn shipped(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("config/zenoh").join(name)
+}
+
+/// A shipped TLS file with `files` for its certificates, the given
+/// endpoints, and its access control on or off.
+fn tls_config(
+    file: &str,
+    role: Role,
+    files: &TlsFiles,
+    listen: &[String],
+    connect: &[String],
+    acl: bool,
+) -> zenoh::Config {
+    let opts = ZenohOptions {
+        config_file: Some(shipped(file)),
+        listen: listen.to_vec(),
+        connect: connect.to_vec(),
+        ..Default::default()
+    };
+    let mut c = transport::build_config(&opts, role).expect("the shipped TLS file builds");
+    transport::apply_tls(&mut c, files).expect("TLS paths");
+    if !acl {
+        c.insert_json5("access_control/enabled", "false")
+            .expect("access control off");
+    }
+    c
+}
+
+async fn open(what: &str, config: zenoh::Config) -> Session {
+    within(10, what, transport::open_config(config))
+        .await
+        .unwrap_or_else(|e| panic!("{what}: {e}"))
+}
+
+async fn peers(session: &Session) -> usize {
+    session.info().peers_zid().await.count()
+}
+
+/// Wait (at most 10 s) until `session` has `n` peers.
+async fn wait_for_peers(session: &Session, n: usize, what: &str) {
+    within(10, what, async {
+        while peers(session).await < n {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+}
+
+/// The paper scenario with drone1 only and [`STEPS`] steps: every tick
+/// closes on drone1's sample, so any other sample the filter took would
+/// show in the counters.
+fn one_receiver_scenario() -> Scenario {
+    let start = PAPER_TOML.find("[[receivers]]\nid = \"drone2\"").expect("drone2");
+    let end = PAPER_TOML.find("[noise]").expect("[noise]");
+    let text =
+        format!("{}{}", &PAPER_TOML[..start], &PAPER_TOML[end..]).replace("steps = 100", &format!("steps = {STEPS}"));
+    let s = Scenario::from_toml_str(&text, "drone1 only").expect("the one-receiver scenario");
+    assert_eq!(s.receivers.len(), 1);
+    assert_eq!(s.receivers[0].id, "drone1");
+    s
+}
+
+struct Outcome {
+    daemon: DaemonReport,
+    /// Everything the watcher received on the estimate key.
+    watched: Vec<Received>,
+}
+
+/// The daemon, the intruder, a watcher and drone1 over mutual TLS, with
+/// (`acl`) or without the shipped access-control rules on the daemon and
+/// the watcher. The intruder never has any: it is the attacker.
+async fn run_deployment(acl: bool) -> Outcome {
+    let s = one_receiver_scenario();
+    let topics = Topics::new(&s.name).unwrap();
+    let pki = Pki::new("emloc");
+    let daemon_ep = tls_endpoint();
+    let intruder_ep = tls_endpoint();
+    let token = CancellationToken::new();
+
+    let c = tls_config(
+        "tls-daemon.json5",
+        Role::Listener,
+        &pki.issue(DAEMON_COMMON_NAME),
+        std::slice::from_ref(&daemon_ep),
+        &[],
+        acl,
+    );
+    assert_eq!(
+        c.get_json("listen/endpoints").unwrap(),
+        serde_json::json!([daemon_ep]).to_string(),
+        "the daemon listens on its loopback TLS endpoint only"
+    );
+    let session = open("daemon session", c).await;
+    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+
+    // The intruder listens too, and the watcher is given its address, so
+    // that forged estimates have a direct link to arrive by.
+    let c = tls_config(
+        "tls-receiver.json5",
+        Role::Connector,
+        &pki.issue("intruder"),
+        std::slice::from_ref(&intruder_ep),
+        std::slice::from_ref(&daemon_ep),
+        false,
+    );
+    let intruder = open("intruder session", c).await;
+    let c = tls_config(
+        "tls-receiver.json5",
+        Role::Connector,
+        &pki.issue("watcher"),
+        &[],
+        &[daemon_ep.clone(), intruder_ep.clone()],
+        acl,
+    );
+    let watcher = open("watcher session", c).await;
+    let sub = within(10, "subscribe", transport::subscribe(&watcher, topics.estimate()))
+        .await
+        .expect("subscribe to estimates");
+    wait_for_peers(&watcher, 2, "the watcher links to the daemon and the intruder").await;
+    wait_for_peers(&intruder, 2, "the intruder links to the daemon and the watcher").await;
+
+    // The intruder sees the daemon's subscription to samples and the
+    // watcher's to estimates (declarations are allowed), so its puts do go
+    // on the wire: only the receiving side's rules can stop them.
+    let forged_drone1 = transport::publisher(&intruder, topics.sample("drone1").unwrap(), Format::Bincode);
+    let forged_drone1 = within(10, "intruder publisher", forged_drone1).await.unwrap();
+    let own = transport::publisher(&intruder, topics.sample("intruder").unwrap(), Format::Bincode);
+    let own = within(10, "intruder publisher", own).await.unwrap();
+    let fake_estimates = transport::publisher(&intruder, topics.estimate(), Format::Json);
+    let fake_estimates = within(10, "intruder publisher", fake_estimates).await.unwrap();
+    for p in [&forged_drone1, &own, &fake_estimates] {
+        let matched = within(
+            15,
+            "intruder matching",
+            p.wait_for_subscribers(Duration::from_secs(10), &token),
+        )
+        .await
+        .unwrap();
+        assert!(
+            matched,
+            "{} has no subscriber: the intruder's puts would not be sent",
+            p.key()
+        );
+    }
+    let truth = twin::simulate(&s, s.seed);
+    for k in 1..=FORGED {
+        let mut m = SampleMsg::from_observation(&s.name, &truth[k as usize - 1][0]);
+        m.value.re *= 10.0;
+        m.value.im *= 10.0;
+        within(5, "forged put", forged_drone1.put(&m)).await.unwrap();
+        m.receiver = "intruder".into();
+        within(5, "forged put", own.put(&m)).await.unwrap();
+        within(5, "forged put", fake_estimates.put(&m)).await.unwrap();
+    }
+
+    // Then the listed receiver.
+    let c = tls_config(
+        "tls-receiver.json5",
+        Role::Connector,
+        &pki.issue("drone1"),
+        &[],
+        std::slice::from_ref(&daemon_ep),
+        acl,
+    );
+    let rx_session = open("drone1 session", c).await;
+    let mut cfg = ReceiverConfig::new(s.clone(), "drone1");
+    cfg.rate_hz = Some(100.0);
+    cfg.truth = TruthPolicy::Never;
+    cfg.wait_for_subscriber = Duration::from_secs(10);
+    let rx = tokio::spawn(receiver::run(rx_session, cfg, token.clone()));
+
+    let mut watched = Vec::new();
+    loop {
+        let r = within(20, "next estimate", sub.recv())
+            .await
+            .expect("watcher session closed");
+        let last = r.encoding == BINCODE_ENCODING && r.decode::<EstimateMsg>().is_ok_and(|e| e.seq == u64::from(STEPS));
+        watched.push(r);
+        if last {
+            break;
+        }
+    }
+    let report = within(10, "drone1 ends", rx)
+        .await
+        .expect("receiver task")
+        .expect("receiver run");
+    assert_eq!(report.published, STEPS);
+    token.cancel();
+    let daemon = within(10, "daemon stops", daemon)
+        .await
+        .expect("daemon task")
+        .expect("daemon run");
+    within(10, "intruder closes", transport::close(intruder)).await;
+    within(10, "watcher closes", transport::close(watcher)).await;
+    Outcome { daemon, watched }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn only_listed_receivers_samples_reach_the_filter_and_only_the_daemons_estimates_the_watcher() {
+    let out = run_deployment(true).await;
+    let c = &out.daemon.counters;
+    // Every sample that reached the daemon is one of drone1's own: the
+    // 2 x FORGED forged ones were dropped by the daemon's access control.
+    assert_eq!(c.received, u64::from(STEPS), "{c:?}");
+    assert_eq!(c.assimilated, u64::from(STEPS), "{c:?}");
+    assert_eq!(c.rejected_total(), 0, "{c:?}");
+    // The watcher saw the daemon's estimates and nothing else.
+    assert_eq!(
+        out.watched.len(),
+        STEPS as usize,
+        "forged estimates reached the watcher"
+    );
+    for (k, r) in out.watched.iter().enumerate() {
+        assert_eq!(r.encoding, BINCODE_ENCODING, "payload {k} is not the daemon's");
+        let e: EstimateMsg = r.decode().expect("an estimate");
+        assert_eq!(e.seq, k as u64 + 1);
+        assert_eq!(e.receivers, vec!["drone1"]);
+        assert_eq!(e.samples_tick, 1);
+        assert_eq!(e.samples_total, k as u64 + 1);
+    }
+}
+
+/// The control: the same deployment without access control lets the
+/// intruder in, so the test above is about the rules, not the topology.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn without_access_control_the_intruder_reaches_the_daemon_and_the_watcher() {
+    let out = run_deployment(false).await;
+    let c = &out.daemon.counters;
+    // all 2 x FORGED forged samples reach the daemon; the ones under
+    // drone1's key arrive first and are taken for drone1's (whose own then
+    // count as duplicates)
+    assert_eq!(
+        c.received,
+        u64::from(STEPS) + 2 * FORGED,
+        "the forged samples did not all reach the daemon: {c:?}"
+    );
+    let forged = out.watched.iter().filter(|r| r.encoding == JSON_ENCODING).count();
+    assert_eq!(
+        forged as u64, FORGED,
+        "the forged estimates did not all reach the watcher"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn only_peers_with_a_certificate_of_the_ca_get_a_link() {
+    let pki = Pki::new("emloc");
+    let rogue = Pki::new("rogue");
+    let ep = tls_endpoint();
+    let port = ep.rsplit(':').next().unwrap().to_string();
+    let listener = tls_config(
+        "tls-daemon.json5",
+        Role::Listener,
+        &pki.issue(DAEMON_COMMON_NAME),
+        std::slice::from_ref(&ep),
+        &[],
+        true,
+    );
+    let daemon = open("daemon session", listener).await;
+
+    let peer = |files: &TlsFiles| {
+        tls_config(
+            "tls-receiver.json5",
+            Role::Connector,
+            files,
+            &[],
+            std::slice::from_ref(&ep),
+            true,
+        )
+    };
+    // plain TCP to the TLS port
+    let plain = ZenohOptions::loopback(&format!("tcp/127.0.0.1:{port}"));
+    let plain = transport::build_config(&plain, Role::Connector).unwrap();
+    // TLS that trusts the CA but presents no certificate
+    let mut anonymous = peer(&pki.issue("anonymous"));
+    anonymous
+        .insert_json5("transport/link/tls/enable_mtls", "false")
+        .unwrap();
+    // a certificate named like a listed receiver, from another CA
+    let mut foreign = peer(&rogue.issue("drone1"));
+    foreign
+        .insert_json5(
+            "transport/link/tls/root_ca_certificate",
+            &serde_json::to_string(&pki.ca_path).unwrap(),
+        )
+        .unwrap();
+
+    let token = CancellationToken::new();
+    let refused = [
+        ("plain TCP", open("plain TCP", plain).await),
+        ("no client certificate", open("no client certificate", anonymous).await),
+        ("foreign CA", open("foreign CA", foreign).await),
+    ];
+    let two_s = Duration::from_secs(2);
+    let linked = within(10, "refused peers wait", async {
+        let (a, b, c) = tokio::join!(
+            transport::wait_for_peer(&refused[0].1, two_s, &token),
+            transport::wait_for_peer(&refused[1].1, two_s, &token),
+            transport::wait_for_peer(&refused[2].1, two_s, &token),
+        );
+        [a, b, c]
+    })
+    .await;
+    for ((what, _), linked) in refused.iter().zip(linked) {
+        assert!(!linked, "a {what} peer got a link to the TLS listener");
+    }
+    assert_eq!(within(5, "daemon peers", peers(&daemon)).await, 0);
+
+    // the positive control: a listed receiver's certificate links at once
+    let good = open("drone1 session", peer(&pki.issue("drone1"))).await;
+    assert!(
+        within(
+            10,
+            "drone1 links",
+            transport::wait_for_peer(&good, Duration::from_secs(5), &token)
+        )
+        .await,
+        "a certificate of the CA did not get a link"
+    );
+    assert_eq!(within(5, "daemon peers", peers(&daemon)).await, 1);
+    for (what, s) in refused {
+        within(10, what, transport::close(s)).await;
+    }
+    within(10, "drone1 closes", transport::close(good)).await;
+    within(10, "daemon closes", transport::close(daemon)).await;
+}
