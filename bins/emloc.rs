@@ -54,6 +54,16 @@ enum Command {
     /// with the error against the truth next to the offline twin's for the
     /// same seed. About 30 s with the defaults; Ctrl-C stops the children.
     Demo(DemoArgs),
+    /// Load-test emloc-filterd as a child process on loopback.
+    ///
+    /// Generates N receivers around the paper's emitter, publishes their
+    /// samples from one process tick by tick (at --rate, or as fast as the
+    /// daemon takes them) for a fixed time, and reports samples published /
+    /// used / not used, the rate assimilated, estimate latency (last sample of
+    /// a tick to its estimate, p50/p99/max) and the daemon's RSS at start,
+    /// end and peak. The soak of issue 5: --receivers 32 --rate 50
+    /// --duration-s 30. --mode suite runs what emloc bench reports.
+    Loadtest(emloc::loadtest::LoadtestArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -408,6 +418,22 @@ fn demo_cmd(a: DemoArgs) -> Result<()> {
     })
 }
 
+fn loadtest_cmd(a: emloc::loadtest::LoadtestArgs) -> Result<()> {
+    emloc::cli::init_tracing("warn");
+    let exe = std::env::current_exe().context("locating the emloc binary")?;
+    let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
+    emloc::cli::runtime().context("starting the runtime")?.block_on(async {
+        let token = emloc::cli::shutdown_token().context("installing the signal handlers")?;
+        let (json, text) = emloc::loadtest::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
+        if a.json {
+            println!("{json}");
+        } else {
+            println!("{text}");
+        }
+        Ok(())
+    })
+}
+
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -416,6 +442,7 @@ fn main() {
         Command::Report(a) => report_cmd(a),
         Command::Watch(a) => watch_cmd(a),
         Command::Demo(a) => demo_cmd(a),
+        Command::Loadtest(a) => loadtest_cmd(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
