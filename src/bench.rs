@@ -63,6 +63,9 @@ pub struct BenchOptions {
     pub threads: Vec<usize>,
     /// Target wall time per measurement, s (reps adapt to it).
     pub budget_s: f64,
+    /// The process-level runs (latency, sustained rate, memory of the real
+    /// daemon, [`crate::loadtest`]); `None` skips them.
+    pub processes: Option<crate::loadtest::Suite>,
 }
 
 impl BenchOptions {
@@ -71,12 +74,14 @@ impl BenchOptions {
             sizes: vec![1_000, 10_000, 100_000, 1_000_000],
             threads: vec![1, 2],
             budget_s: 1.5,
+            processes: Some(crate::loadtest::Suite::full()),
         }
     }
 
     pub fn quick() -> Self {
         Self {
             budget_s: 0.3,
+            processes: Some(crate::loadtest::Suite::quick()),
             ..Self::full()
         }
     }
@@ -252,12 +257,16 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
             }
         }
     }
+    let (latency, memory) = match &opts.processes {
+        Some(suite) => crate::loadtest::bench_figures(suite),
+        None => (serde_json::Value::Null, serde_json::Value::Null),
+    };
     BenchReport {
         machine: machine(),
         rows,
         threads_identical: threads_identical(50_000),
-        latency: serde_json::Value::Null,
-        memory: serde_json::Value::Null,
+        latency,
+        memory,
     }
 }
 
@@ -288,17 +297,6 @@ pub fn markdown(r: &BenchReport) -> String {
         "\n1 and 2 threads give bit-identical estimates: **{}**.\n",
         r.threads_identical
     ));
-    if !r.latency.is_null() {
-        s.push_str(&format!(
-            "\n## End-to-end latency\n\n```json\n{}\n```\n",
-            serde_json::to_string_pretty(&r.latency).unwrap_or_default()
-        ));
-    }
-    if !r.memory.is_null() {
-        s.push_str(&format!(
-            "\n## Memory\n\n```json\n{}\n```\n",
-            serde_json::to_string_pretty(&r.memory).unwrap_or_default()
-        ));
-    }
+    s.push_str(&crate::loadtest::bench_markdown(&r.latency, &r.memory));
     s
 }
