@@ -316,6 +316,8 @@ struct ScoreScratch {
     log_amp: Vec<f64>,
     logw: Vec<f64>,
     ll: Vec<f64>,
+    /// exp() terms of the log-sum-exps.
+    w: Vec<f64>,
 }
 
 /// The daemon's filter logic, free of I/O: feed it samples and the time,
@@ -724,12 +726,12 @@ impl Assimilator {
             &s.log_amp[..]
         });
         s.ll.clear();
-        s.ll.resize(s.logw.len(), 0.0);
+        s.ll.extend_from_slice(&s.logw); // ln w_i + ln p(obs | x_i)
         self.filter
             .model
             .add_log_likelihood(&prepared, &s.cols[0], &s.cols[1], &s.cols[2], la, &mut s.ll);
-        let joint = log_sum_exp(s.logw.iter().zip(&s.ll).map(|(w, l)| w + l));
-        let norm = log_sum_exp(s.logw.iter().copied());
+        let joint = log_sum_exp(&s.ll, &mut s.w);
+        let norm = log_sum_exp(&s.logw, &mut s.w);
         let score = joint - norm;
         if score.is_nan() {
             f64::NEG_INFINITY
@@ -1125,13 +1127,15 @@ impl Assimilator {
     }
 }
 
-/// ln sum exp over an iterator, -inf when empty or all -inf.
-fn log_sum_exp(values: impl Iterator<Item = f64> + Clone) -> f64 {
-    let max = values.clone().fold(f64::NEG_INFINITY, f64::max);
+/// ln sum exp of `v` with the vectorised kernels (`buf`: scratch for the
+/// terms); -inf when empty or all -inf; a NaN entry counts as -inf.
+fn log_sum_exp(v: &[f64], buf: &mut Vec<f64>) -> f64 {
+    let max = crate::kernel::max_of(v);
     if !max.is_finite() {
         return max;
     }
-    max + values.map(|v| (v - max).exp()).sum::<f64>().ln()
+    buf.resize(v.len(), 0.0);
+    max + crate::kernel::exp_shifted(v, buf, max).ln()
 }
 
 /// A restored filter state fits the scenario's filter.
