@@ -14,6 +14,14 @@
 //! receiver started before its daemon connects within ~0.5 s of the
 //! daemon's start instead of seconds later.
 //!
+//! Batches are at most [`BATCH_SIZE`] bytes (zenoh's default is 64 KiB;
+//! links use the smaller of the two sides'). A received sample holds on to
+//! the whole receive buffer of its batch until it is dropped, so a daemon
+//! that falls behind, with [`SUBSCRIBER_QUEUE`] samples waiting, held
+//! ~64 MB of buffers with zenoh's size and holds ~10 MB with this one
+//! (`emloc loadtest --mode max-rate`); emloc's messages are a few hundred
+//! bytes, and larger ones are fragmented.
+//!
 //! A zenoh JSON5 file (`config/zenoh/*.json5`) replaces these defaults;
 //! `--mode`, `--connect` and `--listen` override the file only when given.
 //!
@@ -47,6 +55,9 @@ pub use zenoh::Session;
 /// Where the daemon listens by default (and the others connect): loopback.
 /// Not zenoh's 7447, so that a local `zenohd` does not collide with it.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7448";
+
+/// Largest zenoh batch, bytes (see the module docs).
+pub const BATCH_SIZE: u16 = 8192;
 
 /// Capacity of a subscriber's queue, samples. When it is full zenoh waits,
 /// and with blocking publishers the back-pressure reaches the senders.
@@ -203,6 +214,7 @@ pub fn build_config(opts: &ZenohOptions, role: Role) -> Result<zenoh::Config, Tr
         "connect/retry",
         "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 1.5 }",
     )?;
+    insert(&mut c, "transport/link/tx/batch_size", &BATCH_SIZE.to_string())?;
     insert(&mut c, "listen/endpoints", &json_list(&listen))?;
     insert(&mut c, "connect/endpoints", &json_list(&connect))?;
     Ok(c)
@@ -739,6 +751,7 @@ mod tests {
         assert_eq!(get(&c, "connect/endpoints"), serde_json::json!([DEFAULT_ENDPOINT]));
         assert_eq!(get(&c, "listen/endpoints"), serde_json::json!(["tcp/127.0.0.1:0"]));
         assert_eq!(get(&c, "scouting/delay"), 50);
+        assert_eq!(get(&c, "transport/link/tx/batch_size"), BATCH_SIZE);
         let retry = get(&c, "connect/retry").to_string();
         assert!(retry.contains("\"period_init_ms\":50"), "{retry}");
     }
