@@ -87,16 +87,6 @@ impl BenchOptions {
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
 /// The paper scenario with `n` particles, Algorithm 1, systematic
 /// resampling and the given likelihood.
 pub fn bench_scenario(n: usize, kind: LikelihoodKind) -> Scenario {
@@ -128,7 +118,7 @@ fn time_it(budget_s: f64, mut f: impl FnMut()) -> (f64, usize) {
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let n = times.len();
-    (median(times), n)
+    (crate::health::median(&times), n)
 }
 
 /// The scalar reference pass: per particle, per receiver, libm math.
