@@ -1717,7 +1717,8 @@ mod tests {
         let s = scenario(false);
         let obs = twin::simulate(&s, 1)[0][0].clone();
         let now = Instant::now();
-        let edits: [(&str, fn(&mut SampleMsg)); 6] = [
+        type Edit = (&'static str, fn(&mut SampleMsg));
+        let edits: [Edit; 6] = [
             ("value", |m| m.value.im = -2e12),
             ("position", |m| m.position_m[2] = 2e8),
             ("speed", |m| m.velocity_mps = [8e3, 8e3, 0.0]),
