@@ -269,6 +269,9 @@ impl Counters {
 struct OpenTick {
     seq: u64,
     /// Arrival of its first sample.
+    first_at: Instant,
+    /// When it opened (later than `first_at` when its samples waited for
+    /// an earlier tick).
     opened_at: Instant,
     /// Receivers that delivered this tick's sample.
     delivered: BTreeSet<String>,
@@ -286,9 +289,10 @@ struct OpenTick {
 }
 
 impl OpenTick {
-    fn new(seq: u64, opened_at: Instant) -> Self {
+    fn new(seq: u64, first_at: Instant, opened_at: Instant) -> Self {
         Self {
             seq,
+            first_at,
             opened_at,
             delivered: BTreeSet::new(),
             contributors: BTreeSet::new(),
@@ -446,11 +450,57 @@ impl Assimilator {
     /// When [`Self::poll`] should be called next: the open tick's timeout,
     /// or the moment a receiver it waits for turns stale.
     pub fn deadline(&self, now: Instant) -> Option<Instant> {
-        let o = self.open.as_ref()?;
-        let timeout = o.opened_at + self.tick_timeout;
-        let missing = self.receivers.awaited(now).filter(|r| !o.delivered.contains(*r));
-        let stale = self.receivers.next_change(missing, now);
-        Some(stale.map_or(timeout, |s| s.min(timeout)))
+        let Some(o) = self.open.as_ref() else {
+            // a buffered tick waits for the receivers behind it while they
+            // are heard from
+            let (&seq, _) = self.buffer.first_key_value()?;
+            return self
+                .blockers(seq, now)
+                .filter_map(|r| self.receivers.records().get(r)?.last_seen)
+                .map(|t| t + self.tick_timeout + Duration::from_millis(1))
+                .min();
+        };
+        let t = self.tick_timeout;
+        let missing: Vec<&str> = self.missing(o, now).collect();
+        let mut due = vec![o.first_at + t];
+        for r in &missing {
+            if let Some(seen) = self.coming(o, r, now) {
+                due.push(o.opened_at + t);
+                due.push(seen + t + Duration::from_millis(1));
+            }
+        }
+        due.extend(self.receivers.next_change(missing.into_iter(), now));
+        due.into_iter().filter(|d| *d > now).min()
+    }
+
+    /// Awaited receivers that have not delivered the open tick.
+    fn missing<'a>(&'a self, o: &'a OpenTick, now: Instant) -> impl Iterator<Item = &'a str> + 'a {
+        self.receivers.awaited(now).filter(move |r| !o.delivered.contains(*r))
+    }
+
+    /// When `r`, missing from the open tick, was last heard from, if it is
+    /// *coming*: behind the tick and heard from within `tick_timeout_s`.
+    fn coming(&self, o: &OpenTick, r: &str, now: Instant) -> Option<Instant> {
+        let rec = self.receivers.records().get(r)?;
+        let seen = rec.last_seen?;
+        let behind = rec.last_seq.is_some_and(|l| l < o.seq);
+        (behind && now.saturating_duration_since(seen) < self.tick_timeout).then_some(seen)
+    }
+
+    /// Awaited receivers that may still deliver a tick before `seq`: their
+    /// last step is below `seq - 1` (zenoh keeps each publisher's order, so
+    /// a receiver's next sample is after its last one), and they were heard
+    /// from within `tick_timeout_s` (one that has gone silent holds nothing
+    /// back).
+    fn blockers(&self, seq: u64, now: Instant) -> impl Iterator<Item = &str> {
+        let records = self.receivers.records();
+        let timeout = self.tick_timeout;
+        self.receivers.awaited(now).filter(move |r| {
+            records.get(*r).is_some_and(|x| {
+                x.last_seq.is_some_and(|l| l.saturating_add(1) < seq)
+                    && x.last_seen.is_some_and(|t| now.saturating_duration_since(t) < timeout)
+            })
+        })
     }
 
     fn reject(&mut self, reason: Reject, receiver: &str, detail: &dyn std::fmt::Display, now: Instant) {
@@ -569,7 +619,7 @@ impl Assimilator {
     pub fn flush(&mut self, now: Instant) -> Vec<EstimateMsg> {
         let mut out = Vec::new();
         loop {
-            if self.open.is_none() && !self.open_next(now) {
+            if self.open.is_none() && !self.open_next(now, true) {
                 break;
             }
             out.extend(self.close(CloseReason::Shutdown, now));
@@ -578,7 +628,7 @@ impl Assimilator {
             // late samples between ticks with no tick after them: a final
             // estimate that repeats the last tick's number
             let seq = self.last_closed.unwrap_or(0);
-            self.open = Some(OpenTick::new(seq, now));
+            self.open = Some(OpenTick::new(seq, now, now));
             out.extend(self.close(CloseReason::Shutdown, now));
         }
         out
@@ -769,15 +819,22 @@ impl Assimilator {
         }
     }
 
-    /// Open the lowest buffered tick; false if there is none.
-    fn open_next(&mut self, now: Instant) -> bool {
-        let Some((seq, items)) = self.buffer.pop_first() else {
+    /// Open the lowest buffered tick; false if there is none, or (unless
+    /// `force`) while an awaited receiver may still deliver an earlier tick
+    /// (a receiver that runs ahead does not make the others late) and the
+    /// buffer is not full.
+    fn open_next(&mut self, now: Instant, force: bool) -> bool {
+        let Some((&seq, _)) = self.buffer.first_key_value() else {
             return false;
         };
+        if !force && self.buffered <= MAX_BUFFERED_SAMPLES && self.blockers(seq, now).next().is_some() {
+            return false;
+        }
+        let (seq, items) = self.buffer.pop_first().expect("a buffered tick");
         self.buffered -= items.len();
         self.filter.advance_to(seq as f64 * self.dt_s);
-        let opened_at = items.iter().map(|(_, at)| *at).min().unwrap_or(now);
-        let mut o = OpenTick::new(seq, opened_at);
+        let first = items.iter().map(|(_, at)| *at).min().unwrap_or(now);
+        let mut o = OpenTick::new(seq, first, now);
         o.contributors = std::mem::take(&mut self.carried);
         o.samples = std::mem::take(&mut self.carried_samples);
         self.open = Some(o);
@@ -837,19 +894,25 @@ impl Assimilator {
 
     fn close_reason(&self, now: Instant) -> Option<CloseReason> {
         let o = self.open.as_ref()?;
-        let mut missing = self
-            .receivers
-            .awaited(now)
-            .filter(|r| !o.delivered.contains(*r))
-            .peekable();
-        if missing.peek().is_none() {
+        let missing: Vec<&str> = self.missing(o, now).collect();
+        if missing.is_empty() {
             return Some(CloseReason::Complete);
         }
         let records = self.receivers.records();
-        if missing.all(|r| records.get(r).and_then(|x| x.last_seq).is_some_and(|p| p > o.seq)) {
+        if missing
+            .iter()
+            .all(|r| records.get(*r).and_then(|x| x.last_seq).is_some_and(|p| p > o.seq))
+        {
             return Some(CloseReason::Overtaken);
         }
-        if now >= o.opened_at + self.tick_timeout {
+        // a silent receiver gets tick_timeout_s from the tick's first
+        // sample (so a backlog closes at once); one that is behind and
+        // still heard from gets it from the tick's opening (so a receiver
+        // that runs ahead does not make the others late)
+        let t = self.tick_timeout;
+        let coming = missing.iter().any(|r| self.coming(o, r, now).is_some());
+        let due = if coming { o.opened_at + t } else { o.first_at + t };
+        if now >= due {
             return Some(CloseReason::Timeout);
         }
         if self.buffered > MAX_BUFFERED_SAMPLES {
@@ -860,7 +923,7 @@ impl Assimilator {
 
     fn settle(&mut self, now: Instant, out: &mut Vec<EstimateMsg>) {
         loop {
-            if self.open.is_none() && !self.open_next(now) {
+            if self.open.is_none() && !self.open_next(now, false) {
                 return;
             }
             // receivers that turned stale may release held samples
@@ -1084,7 +1147,7 @@ impl Assimilator {
         let filter = Filter::from_state(config, motion, model, snap.filter);
         let mut a = Self::with_filter(scenario, filter);
         a.open = snap.open.map(|o| {
-            let mut t = OpenTick::new(o.seq, now);
+            let mut t = OpenTick::new(o.seq, now, now);
             t.delivered = o.delivered;
             t.contributors = o.contributors;
             t.next_rank = o.next_rank;
@@ -1829,6 +1892,73 @@ mod tests {
         assert_eq!(out[0].receivers.len(), 4);
         assert_eq!(a.receiver_state("drone2", ms(700)), Some(ReceiverState::Active));
         assert_eq!(a.health(ms(700)).status, HealthStatus::Ok);
+    }
+
+    #[test]
+    fn a_receiver_that_runs_ahead_does_not_make_the_others_late() {
+        let s = scenario(false);
+        let data = twin::simulate(&s, 5);
+        let mut a = Assimilator::new(&s, 5);
+        let t0 = Instant::now();
+        for obs in &data[0] {
+            a.offer(obs.clone(), t0);
+        }
+        // drone4 returns 10 ticks ahead of the others (the ticks between
+        // it has skipped): its samples wait, the others' ticks close as
+        // usual, without it (overtaken), and none is late
+        for obs in &data[11..16] {
+            assert!(a.offer(obs[3].clone(), t0).is_empty());
+        }
+        assert_eq!(a.open_tick(), None, "tick 12 waits for the three behind it");
+        let hold = Duration::from_secs_f64(s.daemon.tick_timeout_s) + Duration::from_millis(1);
+        assert_eq!(a.deadline(t0), Some(t0 + hold), "while the three are heard from");
+        let mut out = Vec::new();
+        for tick in &data[1..16] {
+            for obs in &tick[..3] {
+                out.extend(a.offer(obs.clone(), t0));
+            }
+        }
+        assert_eq!(out.len(), 15);
+        assert_eq!(a.counters().late_assimilated + a.counters().rejected_total(), 0);
+        assert!(out[..10].iter().all(|e| e.receivers.len() == 3));
+        assert!(out[10..]
+            .iter()
+            .all(|e| e.receivers.len() == 4 && e.status == EstimateStatus::Ok));
+    }
+
+    #[test]
+    fn a_silent_receiver_costs_each_tick_the_timeout_until_it_is_stale() {
+        let s = scenario(false);
+        let data = twin::simulate(&s, 5);
+        let mut a = Assimilator::new(&s, 5);
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        for obs in &data[0] {
+            a.offer(obs.clone(), at(0));
+        }
+        // drone4 falls silent; the others go on at one tick per second
+        let mut closed = Vec::new();
+        for k in 1..8u64 {
+            for obs in &data[k as usize][..3] {
+                for e in a.offer(obs.clone(), at(1000 * k)) {
+                    closed.push((e.seq, 1000 * k));
+                }
+            }
+            // poll every 100 ms up to the next tick's arrival
+            for ms in (1000 * k..1000 * (k + 1)).step_by(100) {
+                for e in a.poll(at(ms)) {
+                    closed.push((e.seq, ms));
+                }
+            }
+        }
+        // tick k closes tick_timeout_s (2 s) after its first sample while
+        // drone4 is awaited, then (stale after 5 s) at once
+        assert_eq!(&closed[..3], &[(2, 3000), (3, 4000), (4, 5000)], "{closed:?}");
+        assert_eq!(
+            &closed[3..],
+            &[(5, 5100), (6, 5100), (7, 6000), (8, 7000)],
+            "{closed:?}"
+        );
     }
 
     /// The paper's data, with one receiver's reported gain 20 dB off from

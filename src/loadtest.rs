@@ -59,6 +59,15 @@ pub const SCENARIO_NAME: &str = "loadtest";
 /// samples' time stamps depend on it).
 const MAX_RATE_DT_S: f64 = 1e-3;
 
+/// Ticks published ahead of the last estimate in the max-rate runs: enough
+/// that the daemon always has samples waiting (its subscriber queue holds
+/// 1024), few enough that the backlog stays out of the TCP buffers. Without
+/// a window, a daemon slower than the publisher fills megabytes of socket
+/// buffer; a blocked writer is woken only when half of that has drained,
+/// and a put blocked for 5 s makes zenoh close the link (its
+/// `wait_before_close`), which loses samples.
+pub const MAX_RATE_IN_FLIGHT: u64 = 256;
+
 /// How long to wait after the last estimate for a health message that has
 /// seen every sample (the daemon publishes one a second by default).
 const HEALTH_WAIT: Duration = Duration::from_secs(3);
@@ -100,6 +109,10 @@ pub struct LoadConfig {
     pub duration_s: f64,
     /// Stop publishing after this many ticks, if sooner.
     pub max_ticks: Option<u64>,
+    /// Publish tick k only once the estimate of tick k - W has arrived
+    /// (`None`: no window, only zenoh's blocking back-pressure). See
+    /// [`MAX_RATE_IN_FLIGHT`].
+    pub in_flight: Option<u64>,
     pub particles: usize,
     pub method: Method,
     pub likelihood: LikelihoodKind,
@@ -119,6 +132,7 @@ impl LoadConfig {
             rate_hz: Some(50.0),
             duration_s: 10.0,
             max_ticks: None,
+            in_flight: None,
             particles: 1000,
             method: Method::Paper,
             likelihood: LikelihoodKind::Amplitude,
@@ -142,6 +156,9 @@ impl LoadConfig {
         }
         if self.max_ticks == Some(0) {
             return bad("ticks must be at least 1".into());
+        }
+        if self.in_flight == Some(0) {
+            return bad("in-flight window must be at least 1 tick".into());
         }
         Ok(())
     }
@@ -223,6 +240,9 @@ pub struct Memory {
     pub hwm_kb: u64,
     /// `rss_end_kb - rss_start_kb` (negative: it shrank).
     pub growth_kb: i64,
+    /// Least-squares slope of `rss_series_kb` over the second half of the
+    /// run, kB per minute: what is left once start-up growth is over.
+    pub late_slope_kb_per_min: f64,
     /// `VmRSS` once a second from the first sample on.
     pub rss_series_kb: Vec<u64>,
 }
@@ -237,6 +257,8 @@ pub struct LoadReport {
     pub layout: Layout,
     /// Ticks per second asked for; `null`: as fast as possible.
     pub rate_hz: Option<f64>,
+    /// The in-flight window, ticks (`null`: none).
+    pub in_flight: Option<u64>,
     pub particles: usize,
     pub method: Method,
     /// The method the daemon ran (`paper`, `resample_move`, ...).
@@ -621,6 +643,16 @@ async fn drive(
             } else if token.is_cancelled() {
                 return Err(LoadError::Interrupted);
             }
+            if let Some(w) = cfg.in_flight.filter(|&w| k > w) {
+                // a lost estimate must not stall the run: give up waiting
+                // after the daemon's tick timeout and a margin
+                let wait = Duration::from_secs_f64(s.daemon.tick_timeout_s + 5.0);
+                tokio::select! {
+                    biased;
+                    _ = token.cancelled() => return Err(LoadError::Interrupted),
+                    _ = tokio::time::timeout(wait, seen_rx.wait_for(|s| s.tick >= k - w)) => {}
+                }
+            }
             let last = pubs.len() - 1;
             for (i, (p, sim)) in pubs.iter().zip(&mut sims).enumerate() {
                 let msg = SampleMsg::from_observation(&s.name, &sim.sample(k as u32));
@@ -659,16 +691,18 @@ async fn drive(
     // wait for the last tick's estimate (it closes at once when complete,
     // else on the daemon's tick timeout) while estimates keep coming
     let wait = Duration::from_secs_f64(s.daemon.tick_timeout_s + 5.0);
-    let mut drained = seen_rx.borrow_and_update().tick >= k;
-    while !drained {
-        tokio::select! {
-            r = tokio::time::timeout(wait, seen_rx.changed()) => match r {
-                Ok(Ok(())) => drained = seen_rx.borrow_and_update().tick >= k,
-                _ => break,
-            },
-            _ = token.cancelled() => break,
+    let mut last = seen_rx.borrow_and_update().tick;
+    while last < k {
+        let advanced = tokio::select! {
+            r = tokio::time::timeout(wait, seen_rx.wait_for(|s| s.tick > last)) => r.ok().and_then(Result::ok).map(|s| s.tick),
+            _ = token.cancelled() => None,
+        };
+        match advanced {
+            Some(t) => last = t,
+            None => break,
         }
     }
+    let drained = last >= k;
     if !drained && !token.is_cancelled() {
         tracing::warn!(tick = k, "no estimate of the last tick; counting what arrived");
     }
@@ -705,6 +739,7 @@ async fn drive(
                 rss_end_kb,
                 hwm_kb,
                 growth_kb: 0,
+                late_slope_kb_per_min: 0.0,
                 rss_series_kb: series,
             },
         },
@@ -720,6 +755,24 @@ struct Summary {
     loadavg_1m: f64,
     ticks: u64,
     memory: Memory,
+}
+
+/// Least-squares slope of samples taken once a second, per minute (0 for
+/// fewer than 3).
+fn slope_per_min(v: &[u64]) -> f64 {
+    let n = v.len();
+    if n < 3 {
+        return 0.0;
+    }
+    let mx = (n - 1) as f64 / 2.0;
+    let my = v.iter().map(|&y| y as f64).sum::<f64>() / n as f64;
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (i, &y) in v.iter().enumerate() {
+        let dx = i as f64 - mx;
+        sxy += dx * (y as f64 - my);
+        sxx += dx * dx;
+    }
+    60.0 * sxy / sxx
 }
 
 fn health_count(h: &Option<serde_json::Value>, pointer: &str) -> Option<u64> {
@@ -738,6 +791,8 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
         mut memory,
     } = m;
     memory.growth_kb = memory.rss_end_kb as i64 - memory.rss_start_kb as i64;
+    let series = &memory.rss_series_kb;
+    memory.late_slope_kb_per_min = slope_per_min(&series[series.len() / 2..]);
     let samples_published = ticks * s.receivers.len() as u64;
     let latencies: Vec<f64> = c
         .arrivals
@@ -770,6 +825,7 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
         receivers: s.receivers.len(),
         layout: cfg.layout,
         rate_hz: cfg.rate_hz,
+        in_flight: cfg.in_flight,
         particles: s.filter.particles,
         method: cfg.method,
         filter_method: crate::twin::serde_name(&s.method()),
@@ -800,14 +856,10 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
 /// The runs `emloc bench` adds to its report.
 #[derive(Debug, Clone)]
 pub struct Suite {
-    /// Particle counts of the latency runs.
-    pub latency_particles: Vec<usize>,
+    /// The latency runs (4 receivers each).
+    pub latency: Vec<LatencyRun>,
+    /// Methods of the sustained-rate and memory runs.
     pub methods: Vec<Method>,
-    /// Ticks per latency run (4 receivers).
-    pub latency_ticks: u64,
-    /// Tick rate of the latency runs, Hz: slow enough that the daemon is
-    /// idle when a tick starts, so the figure is latency, not queueing.
-    pub latency_rate_hz: f64,
     /// Particles of the sustained-rate run.
     pub rate_particles: usize,
     /// Length of the sustained-rate run, s.
@@ -818,15 +870,37 @@ pub struct Suite {
     pub memory_ticks: u64,
 }
 
+/// One latency run: 4 receivers at `rate_hz` ticks per second, slow enough
+/// that the daemon is idle when a tick starts (so the figure is latency,
+/// not queueing), for `ticks` ticks.
+#[derive(Debug, Clone, Copy)]
+pub struct LatencyRun {
+    pub particles: usize,
+    pub method: Method,
+    pub rate_hz: f64,
+    pub ticks: u64,
+}
+
 impl Suite {
-    /// 1000 ticks at 1e3 and 1e4 particles (both methods), 10 s at full
-    /// rate, memory at 1e3 and 1e6: about 1.5 minutes.
+    /// `paper`: 1000 ticks at 1e3 and 1e4 particles (200 ticks/s);
+    /// `resample_move`: 500 ticks at 1e3 (50/s), 200 at 1e4 (10/s, its
+    /// ticks take tens of ms); both methods' sustained rate for 10 s and
+    /// memory at 1e3 and 1e6: about 1.5 minutes.
     pub fn full() -> Self {
+        let run = |particles, method, rate_hz, ticks| LatencyRun {
+            particles,
+            method,
+            rate_hz,
+            ticks,
+        };
         Self {
-            latency_particles: vec![1_000, 10_000],
+            latency: vec![
+                run(1_000, Method::Paper, 200.0, 1_000),
+                run(10_000, Method::Paper, 200.0, 1_000),
+                run(1_000, Method::Default, 50.0, 500),
+                run(10_000, Method::Default, 10.0, 200),
+            ],
             methods: vec![Method::Paper, Method::Default],
-            latency_ticks: 1_000,
-            latency_rate_hz: 200.0,
             rate_particles: 1_000,
             rate_duration_s: 10.0,
             memory_particles: [1_000, 1_000_000],
@@ -834,13 +908,19 @@ impl Suite {
         }
     }
 
-    /// `paper` only, 3 s at full rate: about 25 s.
+    /// `paper` only, 1000 ticks at 400/s, 3 s at full rate: about 15 s.
     pub fn quick() -> Self {
+        let full = Self::full();
         Self {
+            latency: full
+                .latency
+                .iter()
+                .filter(|r| r.method == Method::Paper)
+                .map(|&r| LatencyRun { rate_hz: 400.0, ..r })
+                .collect(),
             methods: vec![Method::Paper],
-            latency_rate_hz: 400.0,
             rate_duration_s: 3.0,
-            ..Self::full()
+            ..full
         }
     }
 }
@@ -928,39 +1008,43 @@ pub async fn run_suite_async(
     let quiet = |_: &str| {};
     let base = LoadConfig::new(bin_dir.to_path_buf());
     let mut latency = Vec::new();
-    for &method in &suite.methods {
-        for &n in &suite.latency_particles {
-            let cfg = LoadConfig {
-                particles: n,
-                method,
-                rate_hz: Some(suite.latency_rate_hz),
-                max_ticks: Some(suite.latency_ticks),
-                duration_s: suite.latency_ticks as f64 / suite.latency_rate_hz * 3.0 + 10.0,
-                ..base.clone()
-            };
-            let r = run(&cfg, token, &quiet).await?;
-            let row = LatencyRow {
-                particles: n,
-                method,
-                filter_method: r.filter_method.clone(),
-                receivers: r.receivers,
-                rate_hz: suite.latency_rate_hz,
-                ticks: r.ticks_published,
-                estimates: r.estimates,
-                p50_ms: r.latency.p50_ms,
-                p99_ms: r.latency.p99_ms,
-                max_ms: r.latency.max_ms,
-                mean_ms: r.latency.mean_ms,
-                over_3ms: r.latency.over_3ms,
-                samples_not_used: r.samples_not_used,
-                loadavg_1m: r.loadavg_1m,
-            };
-            progress(&format!(
-                "latency: {n} particles, {}: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} ticks",
-                row.filter_method, row.p50_ms, row.p99_ms, row.max_ms, r.latency.ticks
-            ));
-            latency.push(row);
-        }
+    for &LatencyRun {
+        particles: n,
+        method,
+        rate_hz,
+        ticks,
+    } in &suite.latency
+    {
+        let cfg = LoadConfig {
+            particles: n,
+            method,
+            rate_hz: Some(rate_hz),
+            max_ticks: Some(ticks),
+            duration_s: ticks as f64 / rate_hz * 3.0 + 10.0,
+            ..base.clone()
+        };
+        let r = run(&cfg, token, &quiet).await?;
+        let row = LatencyRow {
+            particles: n,
+            method,
+            filter_method: r.filter_method.clone(),
+            receivers: r.receivers,
+            rate_hz,
+            ticks: r.ticks_published,
+            estimates: r.estimates,
+            p50_ms: r.latency.p50_ms,
+            p99_ms: r.latency.p99_ms,
+            max_ms: r.latency.max_ms,
+            mean_ms: r.latency.mean_ms,
+            over_3ms: r.latency.over_3ms,
+            samples_not_used: r.samples_not_used,
+            loadavg_1m: r.loadavg_1m,
+        };
+        progress(&format!(
+            "latency: {n} particles, {}: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} ticks",
+            row.filter_method, row.p50_ms, row.p99_ms, row.max_ms, r.latency.ticks
+        ));
+        latency.push(row);
     }
     let mut sustained = Vec::new();
     for &method in &suite.methods {
@@ -968,6 +1052,7 @@ pub async fn run_suite_async(
             particles: suite.rate_particles,
             method,
             rate_hz: None,
+            in_flight: Some(MAX_RATE_IN_FLIGHT),
             duration_s: suite.rate_duration_s,
             ..base.clone()
         };
@@ -1178,7 +1263,8 @@ pub enum Mode {
     /// 50 --duration-s 30`; latency: `--particles 10000 --rate 200 --ticks 1000`).
     #[default]
     Run,
-    /// As fast as the daemon takes the samples (`--rate` ignored).
+    /// As fast as the daemon takes the samples (`--rate` ignored), at most
+    /// `--in-flight` ticks (default 256) ahead of the last estimate.
     MaxRate,
     /// Peak RSS at 1e3 and at `--particles` (default 1e6) particles: bytes per particle.
     Memory,
@@ -1206,6 +1292,10 @@ pub struct LoadtestArgs {
     /// Stop after this many ticks, if sooner than --duration-s.
     #[arg(long, value_name = "N")]
     pub ticks: Option<u64>,
+    /// Publish a tick only when the estimate of the tick N before it is in
+    /// (default: none; 256 in max-rate mode, 0 there for none).
+    #[arg(long, value_name = "N")]
+    pub in_flight: Option<u64>,
     /// Particles of the daemon's filter (memory mode: the large count, default 1e6).
     #[arg(long)]
     pub particles: Option<usize>,
@@ -1260,6 +1350,13 @@ pub async fn command(
         Mode::Run | Mode::MaxRate => {
             if a.mode == Mode::MaxRate {
                 cfg.rate_hz = None;
+                cfg.in_flight = match a.in_flight {
+                    None => Some(MAX_RATE_IN_FLIGHT),
+                    Some(0) => None,
+                    w => w,
+                };
+            } else {
+                cfg.in_flight = a.in_flight;
             }
             let r = run(&cfg, token, progress).await?;
             Ok((json(&r), text(&r)))
@@ -1310,7 +1407,7 @@ pub fn text(r: &LoadReport) -> String {
          samples: {} published ({:.0}/s), {} used, {} not used; {:.0}/s assimilated while loaded\n\
          estimates: {} {:?}\n\
          latency (last sample of a tick -> its estimate): p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} ticks\n\
-         daemon RSS: idle {:.1} MB, start {:.1} MB, end {:.1} MB (growth {:+.1} MB), peak {:.1} MB\n\
+         daemon RSS: idle {:.1} MB, start {:.1} MB, end {:.1} MB (growth {:+.1} MB; second half {:+.0} kB/min), peak {:.1} MB\n\
          health: {} messages; rejected {}, dropped {}",
         r.receivers,
         r.layout,
@@ -1334,6 +1431,7 @@ pub fn text(r: &LoadReport) -> String {
         m.rss_start_kb as f64 / 1024.0,
         m.rss_end_kb as f64 / 1024.0,
         m.growth_kb as f64 / 1024.0,
+        m.late_slope_kb_per_min,
         m.hwm_kb as f64 / 1024.0,
         r.health_messages,
         r.samples_rejected.map_or("-".into(), |n| n.to_string()),
@@ -1381,6 +1479,14 @@ mod tests {
         assert_eq!((l.ticks, l.p50_ms, l.p99_ms, l.max_ms), (1000, 500.0, 990.0, 1000.0));
         assert_eq!(Latency::of(vec![]).ticks, 0);
         assert_eq!(Latency::of(vec![2.0]).p99_ms, 2.0);
+    }
+
+    #[test]
+    fn slope_is_per_minute_of_one_second_samples() {
+        let v: Vec<u64> = (0..10).map(|i| 1000 + 2 * i).collect();
+        assert!((slope_per_min(&v) - 120.0).abs() < 1e-9);
+        assert_eq!(slope_per_min(&[5, 6]), 0.0);
+        assert_eq!(slope_per_min(&[7, 7, 7, 7]), 0.0);
     }
 
     #[test]

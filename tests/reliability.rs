@@ -1,0 +1,400 @@
+//! Issue 5 in-process, over real zenoh sessions on loopback (distinct
+//! ports, a timeout around every await): every kind of bad input is
+//! rejected and counted while the estimates stay the twin's; the health
+//! topic is published and answers queries; a checkpoint is restored exactly,
+//! and a corrupt or foreign one is refused with its reason and a fresh start.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use common::{close_rel, free_endpoint, within};
+use emloc::checkpoint;
+use emloc::daemon::{self, DaemonConfig, DaemonReport, Snapshot};
+use emloc::health::ReceiverState;
+use emloc::keys::Topics;
+use emloc::receiver::{self, ReceiverConfig, TruthPolicy};
+use emloc::scenario::Scenario;
+use emloc::transport::{self, Publisher, Role, Session, ZenohOptions};
+use emloc::twin::{self, SimulatedReceiver};
+use emloc::wire::{
+    self, EstimateMsg, EstimateStatus, Format, HealthMsg, HealthStatus, SampleMsg, BINCODE_ENCODING, JSON_ENCODING,
+};
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+const SEED: u64 = 1;
+
+/// The paper scenario, `steps` long, with a fast health period.
+fn scenario(steps: u32) -> Scenario {
+    let mut s = Scenario::paper();
+    s.steps = steps;
+    s.daemon.health_every_s = 0.2;
+    s
+}
+
+async fn session(opts: &ZenohOptions, role: Role) -> Session {
+    within(10, "open a session", transport::open(opts, role))
+        .await
+        .expect("zenoh session")
+}
+
+/// The daemon as a task on its own session.
+async fn start_daemon(
+    s: &Scenario,
+    opts: &ZenohOptions,
+    checkpoint: Option<PathBuf>,
+    token: &CancellationToken,
+) -> JoinHandle<Result<DaemonReport, transport::TransportError>> {
+    let mut cfg = DaemonConfig::new(s.clone());
+    cfg.seed = SEED;
+    cfg.checkpoint = checkpoint;
+    let session = session(opts, Role::Listener).await;
+    tokio::spawn(daemon::run(session, cfg, token.clone()))
+}
+
+/// One receiver task per receiver of `s`, steps `first..=last` at `rate_hz`.
+async fn start_receivers(
+    s: &Scenario,
+    opts: &ZenohOptions,
+    first: u32,
+    last: u32,
+    rate_hz: f64,
+    token: &CancellationToken,
+) -> Vec<JoinHandle<Result<receiver::ReceiverReport, receiver::ReceiverError>>> {
+    let mut out = Vec::new();
+    for r in &s.receivers {
+        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
+        cfg.seed = SEED;
+        cfg.rate_hz = Some(rate_hz);
+        cfg.first_step = Some(first);
+        cfg.steps = Some(last);
+        cfg.truth = TruthPolicy::Never;
+        cfg.wait_for_subscriber = Duration::from_secs(10);
+        let session = session(opts, Role::Connector).await;
+        out.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+    }
+    out
+}
+
+/// A connected watcher session and its estimate subscriber.
+async fn watcher(s: &Scenario, opts: &ZenohOptions, token: &CancellationToken) -> (Session, transport::Subscriber) {
+    let w = session(opts, Role::Connector).await;
+    let topics = Topics::new(&s.name).unwrap();
+    let sub = within(10, "subscribe", transport::subscribe(&w, topics.estimate()))
+        .await
+        .expect("subscribe");
+    let found = within(
+        15,
+        "watcher connects",
+        transport::wait_for_peer(&w, Duration::from_secs(10), token),
+    )
+    .await;
+    assert!(found, "the watcher found no peer");
+    (w, sub)
+}
+
+async fn next_estimate(sub: &transport::Subscriber) -> EstimateMsg {
+    let r = within(20, "next estimate", sub.recv()).await.expect("session open");
+    r.decode().expect("an estimate decodes")
+}
+
+/// The offline twin's estimates of the scenario for the run seed.
+fn twin_estimates(s: &Scenario) -> Vec<emloc::filter::Estimate> {
+    twin::run_once(s, SEED).estimates
+}
+
+fn assert_same_as_twin(e: &EstimateMsg, w: &emloc::filter::Estimate) {
+    assert_eq!(e.seq, w.step);
+    for a in 0..3 {
+        assert!(
+            close_rel(e.mean_m[a], w.mean_m[a], 1e-9, 1.0),
+            "tick {} axis {a}: {:?} vs {:?}",
+            e.seq,
+            e.mean_m,
+            w.mean_m
+        );
+    }
+}
+
+/// A publisher on `key` that has found the daemon's subscriber.
+async fn publisher(session: &Session, key: String, token: &CancellationToken) -> Publisher {
+    let p = within(
+        10,
+        "declare publisher",
+        transport::publisher(session, key, Format::Bincode),
+    )
+    .await
+    .expect("publisher");
+    let matched = within(
+        15,
+        "publisher matches",
+        p.wait_for_subscribers(Duration::from_secs(10), token),
+    )
+    .await
+    .expect("matching status");
+    assert!(matched, "no subscriber for {}", p.key());
+    p
+}
+
+/// Every kind of bad input, and the reason each must be counted under.
+fn bad_inputs(s: &Scenario) -> Vec<(&'static str, &'static str, Vec<u8>, &'static str)> {
+    // drone1's own stream: step 1 is exactly what drone1 sends
+    let step1 = SampleMsg::from_observation(&s.name, &SimulatedReceiver::new(s, 0, SEED).sample(1));
+    let step0 = SampleMsg::from_observation(&s.name, &SimulatedReceiver::new(s, 0, SEED).sample(0));
+    let enc = |m: &SampleMsg| wire::encode(m, Format::Bincode).unwrap();
+    let edit = |f: &dyn Fn(&mut SampleMsg)| {
+        let mut m = step1.clone();
+        f(&mut m);
+        enc(&m)
+    };
+    let good = enc(&step1);
+    let mut version2 = good.clone();
+    version2[0] = 2;
+    // a NaN and an infinity that no encoder would write, patched into the bytes
+    let mut nan = good.clone();
+    let at = nan.len() - 16;
+    nan[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+    let mut inf = good.clone();
+    inf[45..53].copy_from_slice(&f64::INFINITY.to_le_bytes());
+    let json = serde_json::to_vec(&step1).unwrap();
+    vec![
+        ("drone1", BINCODE_ENCODING, b"\x01\x00not a sample".to_vec(), "decode"),
+        (
+            "drone1",
+            JSON_ENCODING,
+            b"{\"version\":1,\"scenario\":".to_vec(),
+            "decode",
+        ),
+        ("drone1", "text/plain", good.clone(), "encoding"),
+        ("drone1", BINCODE_ENCODING, version2, "version"),
+        (
+            "drone1",
+            BINCODE_ENCODING,
+            edit(&|m| m.scenario = "other".into()),
+            "wrong_scenario",
+        ),
+        ("drone2", JSON_ENCODING, json, "key_mismatch"),
+        (
+            "intruder",
+            BINCODE_ENCODING,
+            edit(&|m| m.receiver = "intruder".into()),
+            "unknown_receiver",
+        ),
+        ("drone1", BINCODE_ENCODING, nan, "non_finite"),
+        ("drone1", BINCODE_ENCODING, inf, "non_finite"),
+        ("drone1", BINCODE_ENCODING, edit(&|m| m.value.re = 1e20), "out_of_range"),
+        (
+            "drone1",
+            BINCODE_ENCODING,
+            edit(&|m| m.position_m[0] = -1e10),
+            "out_of_range",
+        ),
+        (
+            "drone1",
+            BINCODE_ENCODING,
+            edit(&|m| m.velocity_mps = [1e6, 0.0, 0.0]),
+            "out_of_range",
+        ),
+        (
+            "drone1",
+            BINCODE_ENCODING,
+            edit(&|m| m.center_frequency_hz = -1.0),
+            "out_of_range",
+        ),
+        (
+            "drone1",
+            BINCODE_ENCODING,
+            edit(&|m| m.lna_gain_db = 1000.0),
+            "out_of_range",
+        ),
+        ("drone1", BINCODE_ENCODING, edit(&|m| m.t_s += 0.25), "time_mismatch"),
+        (
+            "drone1",
+            BINCODE_ENCODING,
+            edit(&|m| {
+                m.seq = 10_000_000;
+                m.t_s = 10_000_000.0;
+            }),
+            "future",
+        ),
+        // step 1 again (the same bytes drone1 sent): one of the two is a duplicate
+        ("drone1", BINCODE_ENCODING, good, "duplicate"),
+        // step 0, which nobody sent, 10+ s behind the random-walk filter
+        ("drone1", BINCODE_ENCODING, enc(&step0), "too_late"),
+    ]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn every_kind_of_bad_input_is_counted_and_the_estimates_stay_the_twins() {
+    let s = scenario(60);
+    let opts = ZenohOptions::loopback(&free_endpoint());
+    let token = CancellationToken::new();
+    let daemon = start_daemon(&s, &opts, None, &token).await;
+    let (w, sub) = watcher(&s, &opts, &token).await;
+    let topics = Topics::new(&s.name).unwrap();
+    let health_sub = within(10, "subscribe health", transport::subscribe(&w, topics.health()))
+        .await
+        .unwrap();
+    let attacker = session(&opts, Role::Connector).await;
+    let mut pubs = std::collections::HashMap::new();
+    for id in ["drone1", "drone2", "intruder"] {
+        pubs.insert(id, publisher(&attacker, topics.sample(id).unwrap(), &token).await);
+    }
+    let receivers = start_receivers(&s, &opts, 1, s.steps, 50.0, &token).await;
+
+    let inputs = bad_inputs(&s);
+    let mut estimates = Vec::new();
+    while estimates.len() < s.steps as usize {
+        let e = next_estimate(&sub).await;
+        if e.seq == 10 {
+            // the daemon is running: everything at once
+            for (id, encoding, bytes, _) in &inputs {
+                within(5, "bad put", pubs[id].put_raw(bytes.clone(), encoding))
+                    .await
+                    .unwrap();
+            }
+        }
+        estimates.push(e);
+    }
+    // every estimate is the twin's: nothing bad reached the filter
+    let offline = twin_estimates(&s);
+    for (k, e) in estimates.iter().enumerate() {
+        assert_eq!(e.seq, k as u64 + 1);
+        assert_eq!(e.receivers.len(), 4, "tick {}", e.seq);
+        assert_eq!(e.status, EstimateStatus::Ok, "tick {}", e.seq);
+        assert!(e.mean_m.iter().chain(e.cov_m2.as_flattened()).all(|v| v.is_finite()));
+        assert_same_as_twin(e, &offline[k]);
+    }
+    let last = estimates.last().unwrap();
+    let truth = s.emitter.position_m;
+    assert!((last.mean_m[0] - truth[0]).abs() < 3_000.0, "{:?}", last.mean_m);
+    assert!((last.mean_m[1] - truth[1]).abs() < 10_000.0, "{:?}", last.mean_m);
+
+    // the health topic: published periodically, and on demand
+    let periodic: HealthMsg = within(5, "periodic health", health_sub.recv())
+        .await
+        .unwrap()
+        .decode()
+        .expect("health decodes");
+    assert_eq!(periodic.scenario, "paper");
+    let replies = within(
+        10,
+        "health query",
+        transport::get(&w, topics.health(), Duration::from_secs(5)),
+    )
+    .await
+    .unwrap();
+    assert_eq!(replies.len(), 1, "one daemon answers");
+    assert_eq!(replies[0].encoding, JSON_ENCODING);
+    let h: HealthMsg = replies[0].decode().unwrap();
+    let mut want = std::collections::BTreeMap::<String, u64>::new();
+    for (_, _, _, reason) in &inputs {
+        *want.entry((*reason).to_string()).or_default() += 1;
+    }
+    assert_eq!(h.counters.rejected, want, "every rejection is named and counted");
+    assert_eq!(h.counters.used, 4 * u64::from(s.steps));
+    assert_eq!(h.counters.late_dropped, 1);
+    assert_eq!(h.counters.received, 4 * u64::from(s.steps) + inputs.len() as u64);
+    assert_eq!(h.status, HealthStatus::Ok);
+    assert_eq!(h.last_tick, Some(u64::from(s.steps)));
+    assert!(h.uptime_s > 0.0 && h.ess.is_some());
+    assert_eq!(h.estimates, u64::from(s.steps));
+    assert!(h
+        .receivers
+        .iter()
+        .all(|r| r.state == ReceiverState::Active && r.expected));
+    assert_eq!(h.receivers.len(), 4, "the intruder is not tracked");
+
+    for task in receivers {
+        within(10, "receiver ends", task).await.unwrap().unwrap();
+    }
+    assert!(!daemon.is_finished(), "the daemon keeps running");
+    token.cancel();
+    let report = within(10, "daemon stops", daemon).await.unwrap().unwrap();
+    assert_eq!(report.counters.rejected_total(), inputs.len() as u64);
+    assert_eq!(report.counters.recoveries, 0);
+    within(10, "close", transport::close(w)).await;
+    within(10, "close", transport::close(attacker)).await;
+}
+
+/// One daemon run: receivers publish `first..=last`; returns the estimates
+/// and the daemon's report.
+async fn run_with_checkpoint(s: &Scenario, path: &Path, first: u32, last: u32) -> (Vec<EstimateMsg>, DaemonReport) {
+    let opts = ZenohOptions::loopback(&free_endpoint());
+    let token = CancellationToken::new();
+    let daemon = start_daemon(s, &opts, Some(path.to_path_buf()), &token).await;
+    let (w, sub) = watcher(s, &opts, &token).await;
+    let receivers = start_receivers(s, &opts, first, last, 100.0, &token).await;
+    let mut estimates = Vec::new();
+    while estimates.len() < (last - first + 1) as usize {
+        estimates.push(next_estimate(&sub).await);
+    }
+    for task in receivers {
+        within(10, "receiver ends", task).await.unwrap().unwrap();
+    }
+    token.cancel();
+    let report = within(10, "daemon stops", daemon).await.unwrap().unwrap();
+    within(10, "close", transport::close(w)).await;
+    (estimates, report)
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("emloc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_checkpoint_resumes_exactly_and_a_corrupt_or_foreign_one_is_refused() {
+    let s = scenario(40);
+    let offline = twin_estimates(&s);
+    let dir = temp_dir("ckpt-inproc");
+    let path = dir.join("paper.ckpt");
+
+    // a first run writes its checkpoint on shutdown
+    let (first, report) = run_with_checkpoint(&s, &path, 1, 20).await;
+    assert_eq!(first.len(), 20);
+    assert!(report.checkpoint.writes >= 1, "{:?}", report.checkpoint);
+    assert_eq!(report.checkpoint.last_tick, Some(20));
+    assert_eq!(report.checkpoint.refused, None);
+    let snap: Snapshot = checkpoint::read(&s, &path).unwrap().expect("a checkpoint");
+    assert_eq!(snap.last_closed, Some(20));
+
+    // the next run resumes from it: the same estimates as one run of 40
+    let (second, report) = run_with_checkpoint(&s, &path, 21, 30).await;
+    assert_eq!(report.checkpoint.restored_tick, Some(20));
+    assert_eq!(second[0].seq, 21);
+    assert_eq!(second[0].samples_total, 84, "the counters carry on");
+    for e in &second {
+        assert_same_as_twin(e, &offline[e.seq as usize - 1]);
+    }
+
+    // a corrupt checkpoint: refused with the reason, kept aside, fresh start
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x5a;
+    std::fs::write(&path, &bytes).unwrap();
+    let (third, report) = run_with_checkpoint(&s, &path, 1, 5).await;
+    let refused = report.checkpoint.refused.clone().expect("refused");
+    assert!(refused.starts_with("corrupt: body checksum"), "{refused}");
+    assert!(!refused.contains('\n'));
+    assert_eq!(report.checkpoint.restored_tick, None);
+    assert!(dir.join("paper.refused").exists(), "the refused file is kept aside");
+    assert_eq!(third[0].samples_total, 4, "a fresh start");
+    for e in &third {
+        assert_same_as_twin(e, &offline[e.seq as usize - 1]);
+    }
+
+    // a checkpoint of another scenario: refused, named
+    let mut other = s.clone();
+    other.name = "other".into();
+    let foreign = emloc::daemon::Assimilator::new(&other, SEED).snapshot();
+    checkpoint::write_atomic(&path, &checkpoint::encode(&other, &foreign).unwrap()).unwrap();
+    let (_, report) = run_with_checkpoint(&s, &path, 1, 2).await;
+    let refused = report.checkpoint.refused.expect("refused");
+    assert_eq!(refused, "checkpoint of scenario \"other\", not \"paper\"");
+    let _ = std::fs::remove_dir_all(&dir);
+}
