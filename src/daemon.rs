@@ -38,11 +38,20 @@
 //! 2. every awaited receiver that has not delivered it has delivered a
 //!    later tick (so its sample of this tick is lost or will come late);
 //! 3. `daemon.tick_timeout_s` (wall clock) has passed since the tick's
-//!    first sample arrived;
+//!    first sample arrived, or, while a missing receiver is *coming*
+//!    (behind the tick and heard from within `tick_timeout_s`), since the
+//!    tick opened;
 //! 4. the buffer of later samples is full ([`MAX_BUFFERED_SAMPLES`]).
 //!
 //! A receiver that falls silent is awaited until it is stale
-//! (`daemon.stale_after_s`), then ticks close without it, at once.
+//! (`daemon.stale_after_s`), then ticks close without it, at once; until
+//! then each tick waits `tick_timeout_s` from its first sample (a backlog
+//! closes in a cascade, not one timeout after another).
+//!
+//! A buffered tick does not open while a receiver that is heard from may
+//! still deliver an earlier one (its last step is more than one behind):
+//! a receiver that runs ahead, e.g. one restarted with a later first step,
+//! waits in the buffer instead of making the others late.
 //!
 //! So there is exactly one estimate per tick that received data, published
 //! when the tick closes; a tick without any sample gets none. Its `status`
@@ -763,25 +772,35 @@ impl Assimilator {
         let prepared: PreparedSample = self.filter.model.prepare(obs);
         let stride = n.div_ceil(SCORE_PARTICLES).max(1);
         let s = &mut self.scratch;
-        let idx = (0..n).step_by(stride);
-        for c in 0..3 {
-            s.cols[c].clear();
-            s.cols[c].extend(idx.clone().map(|i| p.pos[c][i]));
-        }
-        s.logw.clear();
-        s.logw.extend(idx.clone().map(|i| p.logw[i]));
-        let la = p.log_amp.as_ref().map(|la| {
-            s.log_amp.clear();
-            s.log_amp.extend(idx.clone().map(|i| la[i]));
-            &s.log_amp[..]
-        });
+        // the whole cloud when it is small enough: no copy
+        let (cols, logw, la): ([&[f64]; 3], &[f64], Option<&[f64]>) = if stride == 1 {
+            (
+                [&p.pos[0], &p.pos[1], &p.pos[2]],
+                &p.logw,
+                p.log_amp.as_deref(),
+            )
+        } else {
+            let idx = (0..n).step_by(stride);
+            for c in 0..3 {
+                s.cols[c].clear();
+                s.cols[c].extend(idx.clone().map(|i| p.pos[c][i]));
+            }
+            s.logw.clear();
+            s.logw.extend(idx.clone().map(|i| p.logw[i]));
+            let la = p.log_amp.as_ref().map(|la| {
+                s.log_amp.clear();
+                s.log_amp.extend(idx.clone().map(|i| la[i]));
+                &s.log_amp[..]
+            });
+            ([&s.cols[0], &s.cols[1], &s.cols[2]], &s.logw, la)
+        };
         s.ll.clear();
-        s.ll.extend_from_slice(&s.logw); // ln w_i + ln p(obs | x_i)
+        s.ll.extend_from_slice(logw); // ln w_i + ln p(obs | x_i)
         self.filter
             .model
-            .add_log_likelihood(&prepared, &s.cols[0], &s.cols[1], &s.cols[2], la, &mut s.ll);
+            .add_log_likelihood(&prepared, cols[0], cols[1], cols[2], la, &mut s.ll);
         let joint = log_sum_exp(&s.ll, &mut s.w);
-        let norm = log_sum_exp(&s.logw, &mut s.w);
+        let norm = log_sum_exp(logw, &mut s.w);
         let score = joint - norm;
         if score.is_nan() {
             f64::NEG_INFINITY

@@ -4,7 +4,7 @@
 //! emloc/v1/<scenario>/rx/<receiver>/sample   one receiver's samples (SampleMsg)
 //! emloc/v1/<scenario>/estimate               the daemon's estimates (EstimateMsg)
 //! emloc/v1/<scenario>/truth                  simulated truth, for scoring only (TruthMsg)
-//! emloc/v1/<scenario>/health                 reserved: daemon health (issue 5)
+//! emloc/v1/<scenario>/health                 the daemon's health, JSON (HealthMsg); also a queryable
 //! ```
 //!
 //! `v1` is the version of this key space, independent of the message
@@ -81,7 +81,8 @@ impl Topics {
         format!("{ROOT}/{KEY_VERSION}/{}/truth", self.scenario)
     }
 
-    /// `emloc/v1/<scenario>/health` (reserved for issue 5).
+    /// `emloc/v1/<scenario>/health`: the daemon's health (published, and
+    /// answered on query).
     pub fn health(&self) -> String {
         format!("{ROOT}/{KEY_VERSION}/{}/health", self.scenario)
     }
