@@ -280,6 +280,12 @@ pub struct LoadReport {
     /// Samples per second the daemon assimilated while loaded (after the
     /// first 10 % of the run), from the estimates' `samples_total`.
     pub assimilated_per_s: f64,
+    /// CPU time the daemon process used from the first sample to the last
+    /// estimate (every thread), s.
+    pub daemon_cpu_s: f64,
+    /// `daemon_cpu_s` per sample used, microseconds: the cost of a sample,
+    /// less sensitive than the rates to other work on the machine.
+    pub daemon_cpu_us_per_sample: f64,
     pub latency: Latency,
     pub memory: Memory,
     /// Health messages received on `emloc/v1/<scenario>/health`.
@@ -429,6 +435,21 @@ impl Daemon {
             let _ = self.child.kill().await;
         }
     }
+}
+
+/// CPU time (user + system, every thread) of process `pid`, s (0 when
+/// unreadable).
+pub fn proc_cpu_s(pid: u32) -> f64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // the fields after the command name, which is in parentheses
+    let rest = text.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+    // utime and stime are fields 14 and 15 of stat(5), 11 and 12 here
+    // SAFETY: sysconf takes a plain integer and has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    let hz = if hz > 0 { hz as f64 } else { 100.0 };
+    (ticks(11) + ticks(12)) as f64 / hz
 }
 
 /// `VmRSS` and `VmHWM` of process `pid`, kB (0 when unreadable).
@@ -619,6 +640,7 @@ async fn drive(
         .collect();
 
     let (rss_idle_kb, _) = daemon.memory_kb();
+    let cpu_idle_s = proc_cpu_s(daemon.pid);
     let loadavg_1m = loadavg_1m();
     let mut series = Vec::new();
     let duration = Duration::from_secs_f64(cfg.duration_s);
@@ -707,6 +729,7 @@ async fn drive(
         tracing::warn!(tick = k, "no estimate of the last tick; counting what arrived");
     }
     let (rss_end_kb, hwm_kb) = daemon.memory_kb();
+    let daemon_cpu_s = proc_cpu_s(daemon.pid) - cpu_idle_s;
     // a daemon that publishes its health: wait (briefly) for a message that
     // counts every sample published
     let published = k * pubs.len() as u64;
@@ -732,6 +755,7 @@ async fn drive(
             publish_end,
             publish_s,
             loadavg_1m,
+            daemon_cpu_s,
             ticks: k,
             memory: Memory {
                 rss_idle_kb,
@@ -753,6 +777,7 @@ struct Summary {
     publish_end: Instant,
     publish_s: f64,
     loadavg_1m: f64,
+    daemon_cpu_s: f64,
     ticks: u64,
     memory: Memory,
 }
@@ -787,6 +812,7 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
         publish_end,
         publish_s,
         loadavg_1m,
+        daemon_cpu_s,
         ticks,
         mut memory,
     } = m;
@@ -839,6 +865,8 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
         samples_used,
         samples_not_used: samples_published.saturating_sub(samples_used),
         assimilated_per_s,
+        daemon_cpu_s,
+        daemon_cpu_us_per_sample: daemon_cpu_s * 1e6 / samples_used.max(1) as f64,
         latency: Latency::of(latencies),
         memory,
         health_messages: c.health_messages,
@@ -956,6 +984,8 @@ pub struct RateRow {
     pub published_per_s: f64,
     /// Samples per second the daemon assimilated while loaded.
     pub assimilated_per_s: f64,
+    /// Daemon CPU time per sample used, microseconds.
+    pub cpu_us_per_sample: f64,
     pub samples_not_used: u64,
     /// Latency under saturation: mostly queueing.
     pub p50_ms: f64,
@@ -1066,6 +1096,7 @@ pub async fn run_suite_async(
             samples_published: r.samples_published,
             published_per_s: r.published_per_s,
             assimilated_per_s: r.assimilated_per_s,
+            cpu_us_per_sample: r.daemon_cpu_us_per_sample,
             samples_not_used: r.samples_not_used,
             p50_ms: r.latency.p50_ms,
             p99_ms: r.latency.p99_ms,
@@ -1184,7 +1215,13 @@ pub fn bench_markdown(latency: &serde_json::Value, memory: &serde_json::Value) -
              nearest-rank percentiles over every tick. `paper` is Algorithm 1 (fixed cost per tick), `resample_move` \
              the default method (tempering and MCMC moves when the ESS falls: variable cost). \
              Target at 1e4 particles: p50 < 1 ms, p99 < 3 ms. \
-             Rerun one row with `emloc loadtest --particles 10000 --rate 200 --ticks 1000`.\n\n",
+             Rerun one row with `emloc loadtest --particles 10000 --rate 200 --ticks 1000` \
+             (`--method default` for `resample_move`).\n\n\
+             What limits it: the daemon's CPU time per tick (each sample's likelihood over the cloud, each \
+             sample's residual score over up to 4096 particles, the step) plus two zenoh hops on loopback (a few \
+             hundred microseconds); `resample_move` adds its MCMC moves over the recent history. The tail is the \
+             scheduler: with other work on the two cores (see the load average) a wake-up of the daemon or of a \
+             zenoh thread waits up to a few ms; the same run under `nice -n -10` has no such tail.\n\n",
         );
         s.push_str("| particles | method | ticks/s | ticks | p50 (ms) | p99 (ms) | max (ms) | mean (ms) | ticks > 3 ms | samples not used | load average |\n|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for r in &lat {
@@ -1207,21 +1244,27 @@ pub fn bench_markdown(latency: &serde_json::Value, memory: &serde_json::Value) -
     if let Ok(rate) = serde_json::from_value::<Vec<RateRow>>(rows(latency, "sustained")) {
         s.push_str("\n## Sustained sample rate\n\n");
         s.push_str(
-            "The same set-up publishing as fast as the daemon takes the samples (blocking congestion control: \
-             back-pressure, no loss). `assimilated/s` is the growth of the estimates' `samples_total` over their \
-             arrival times after the first 10 % of the run; the latency under saturation is queueing. \
-             Target at 1e3 particles: at least 20 000 samples/s. Rerun with `emloc loadtest --mode max-rate`.\n\n",
+            "The same set-up publishing as fast as the daemon takes the samples: at most 256 ticks ahead of the \
+             last estimate, over blocking congestion control (back-pressure, no loss). `assimilated/s` is the \
+             growth of the estimates' `samples_total` over their arrival times after the first 10 % of the run; \
+             the latency under saturation is the window's queueing. Target at 1e3 particles: at least 20 000 \
+             samples/s. Rerun with `emloc loadtest --mode max-rate`.\n\n\
+             What limits it: the daemon's one loop thread, on a core it shares with everything else: per sample \
+             the decode and checks, the likelihood and the residual score (each a pass over the 1e3 particles), \
+             per tick the step and the estimate's put, and, with the subscriber queue full, a wake-up of zenoh's \
+             receive thread per sample taken.\n\n",
         );
-        s.push_str("| particles | method | receivers | s | published/s | assimilated/s | not used | p50 (ms) | p99 (ms) | peak RSS (MB) | load average |\n|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        s.push_str("| particles | method | receivers | s | published/s | assimilated/s | daemon CPU (us/sample) | not used | p50 (ms) | p99 (ms) | peak RSS (MB) | load average |\n|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for r in &rate {
             s.push_str(&format!(
-                "| {} | {} | {} | {:.1} | {:.0} | {:.0} | {} | {:.1} | {:.1} | {:.1} | {:.2} |\n",
+                "| {} | {} | {} | {:.1} | {:.0} | {:.0} | {:.1} | {} | {:.1} | {:.1} | {:.1} | {:.2} |\n",
                 r.particles,
                 r.filter_method,
                 r.receivers,
                 r.duration_s,
                 r.published_per_s,
                 r.assimilated_per_s,
+                r.cpu_us_per_sample,
                 r.samples_not_used,
                 r.p50_ms,
                 r.p99_ms,
@@ -1235,7 +1278,11 @@ pub fn bench_markdown(latency: &serde_json::Value, memory: &serde_json::Value) -
         s.push_str(
             "Peak RSS (`VmHWM`) of the daemon process after a few ticks at each particle count; bytes per particle \
              is the slope between the two, gross is the large run's peak over its particles (the process's base \
-             included). Target at 1e6 particles: under 100 bytes per particle. Rerun with `emloc loadtest --mode memory`.\n\n",
+             included). Target at 1e6 particles: under 100 bytes per particle. Rerun with `emloc loadtest --mode memory`.\n\n\
+             What limits it: the columns the filter keeps per particle (position x, y, z; log-weight; the tick's \
+             pending log-likelihood; the normalised weight; the resampling ancestor and the gather's scratch \
+             column), about 7.5 f64 for `paper`; `resample_move` adds its proposal columns. The intercept is \
+             the daemon's base (runtime, zenoh, buffers), about 13 MB.\n\n",
         );
         s.push_str(
             "| method | particles | peak RSS (MB) | bytes/particle | gross bytes/particle |\n|---|---|---|---:|---:|\n",
@@ -1404,7 +1451,7 @@ pub fn text(r: &LoadReport) -> String {
     let m = &r.memory;
     format!(
         "loadtest: {} receivers ({:?}) at {rate}, {} particles, {} ({}), {:.1} s, load average {:.2}\n\
-         samples: {} published ({:.0}/s), {} used, {} not used; {:.0}/s assimilated while loaded\n\
+         samples: {} published ({:.0}/s), {} used, {} not used; {:.0}/s assimilated while loaded; daemon CPU {:.1} us/sample\n\
          estimates: {} {:?}\n\
          latency (last sample of a tick -> its estimate): p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} ticks\n\
          daemon RSS: idle {:.1} MB, start {:.1} MB, end {:.1} MB (growth {:+.1} MB; second half {:+.0} kB/min), peak {:.1} MB\n\
@@ -1421,6 +1468,7 @@ pub fn text(r: &LoadReport) -> String {
         r.samples_used,
         r.samples_not_used,
         r.assimilated_per_s,
+        r.daemon_cpu_us_per_sample,
         r.estimates,
         r.estimate_status,
         r.latency.p50_ms,
@@ -1487,6 +1535,18 @@ mod tests {
         assert!((slope_per_min(&v) - 120.0).abs() < 1e-9);
         assert_eq!(slope_per_min(&[5, 6]), 0.0);
         assert_eq!(slope_per_min(&[7, 7, 7, 7]), 0.0);
+    }
+
+    #[test]
+    fn proc_cpu_reads_this_process() {
+        let t0 = proc_cpu_s(std::process::id());
+        let mut x = 0u64;
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_millis(50) {
+            x = std::hint::black_box(x.wrapping_add(1));
+        }
+        assert!(proc_cpu_s(std::process::id()) > t0, "{x}");
+        assert_eq!(proc_cpu_s(u32::MAX), 0.0);
     }
 
     #[test]
