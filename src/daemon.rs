@@ -774,11 +774,7 @@ impl Assimilator {
         let s = &mut self.scratch;
         // the whole cloud when it is small enough: no copy
         let (cols, logw, la): ([&[f64]; 3], &[f64], Option<&[f64]>) = if stride == 1 {
-            (
-                [&p.pos[0], &p.pos[1], &p.pos[2]],
-                &p.logw,
-                p.log_amp.as_deref(),
-            )
+            ([&p.pos[0], &p.pos[1], &p.pos[2]], &p.logw, p.log_amp.as_deref())
         } else {
             let idx = (0..n).step_by(stride);
             for c in 0..3 {

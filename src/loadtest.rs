@@ -7,14 +7,17 @@
 //! starts `emloc-filterd` on a free loopback port as a child process, and
 //! from one in-process zenoh session publishes every receiver's samples
 //! ([`SimulatedReceiver`], one blocking publisher per receiver key) tick by
-//! tick, at a fixed rate or as fast as the daemon takes them, for a fixed
-//! time or number of ticks. It subscribes to the estimates (and to the
-//! health topic, when the daemon publishes one) and reports:
+//! tick, at a fixed rate or as fast as the daemon takes them (at most
+//! [`MAX_RATE_IN_FLIGHT`] ticks ahead of the last estimate), for a fixed
+//! time or number of ticks. It subscribes to the estimates and to the
+//! health topic and reports:
 //!
 //! - samples published, samples the daemon used (`samples_total` of the
-//!   last estimate) and the difference (dropped or rejected);
+//!   last estimate) and the difference; rejected and dropped from the last
+//!   health message's counters;
 //! - the rate the daemon assimilated at while loaded: the growth of
-//!   `samples_total` over the estimates' arrival times;
+//!   `samples_total` over the estimates' arrival times; the daemon's CPU
+//!   time per sample (`/proc/<pid>/stat`);
 //! - estimate latency per tick k: from just before the put of tick k's last
 //!   sample to the arrival of tick k's estimate at this process's
 //!   subscriber (one wall clock, this process's), p50/p99/max;
