@@ -129,6 +129,11 @@ struct TwinArgs {
     /// Method (overrides filter.method).
     #[arg(long, value_enum)]
     method: Option<MethodArg>,
+    /// With the complex likelihood, weigh the samples' phase (true: Eq. 8 as
+    /// written) or only their modulus (false); overrides filter.use_phase.
+    /// Default: only the paper method uses it.
+    #[arg(long, value_name = "BOOL")]
+    use_phase: Option<bool>,
     /// Print exactly one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -171,6 +176,9 @@ fn apply_overrides(mut s: Scenario, a: &TwinArgs) -> Result<Scenario> {
             s.filter.motion = None;
         }
         s.filter.method = Some(m);
+    }
+    if let Some(p) = a.use_phase {
+        s.filter.use_phase = Some(p);
     }
     Ok(Scenario::from_toml_str(&s.to_toml_string(), "command line")?)
 }
@@ -228,6 +236,12 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             "{:<28} {:>12.2} {:>12.2}",
             "final error / bound", report.final_over_crlb[0], report.final_over_crlb[1]
         );
+        if let Some([bx, by]) = report.crlb_with_phase_m {
+            println!(
+                "{:<28} {:>12.3} {:>12.3}   (phase not used: filter.use_phase = false; the bound above is the modulus')",
+                "bound with the phase", bx, by
+            );
+        }
         if let Some(b) = &report.baselines {
             for (name, v) in [
                 ("RSS LS per snapshot", &b.rss_ls_snapshot),

@@ -113,8 +113,21 @@ pub struct InformationWeights {
     pub phase: f64,
 }
 
+/// The relative sigma of likelihood `kind` on the scenario: r for
+/// `complex`, the matched r' = sd / mean of the modulus for `amplitude`
+/// ([`crate::measurement::AmplitudeMoments`]; r' = r with
+/// `filter.amplitude_model = "gaussian"`).
+pub fn likelihood_sigma(s: &Scenario, kind: LikelihoodKind) -> f64 {
+    match kind {
+        LikelihoodKind::Complex => s.noise.relative_sigma,
+        LikelihoodKind::Amplitude => {
+            crate::measurement::AmplitudeMoments::of(s.noise.relative_sigma, s.filter.amplitude_model).rel_sd
+        }
+    }
+}
+
 /// The information weights of a sample for likelihood `kind` with relative
-/// noise `relative_sigma` (r).
+/// noise `relative_sigma` (r; r' for `amplitude`, [`likelihood_sigma`]).
 pub fn information_weights(kind: LikelihoodKind, relative_sigma: f64, form: FisherForm) -> InformationWeights {
     let mean = 1.0 / (relative_sigma * relative_sigma);
     let variance = match form {
@@ -249,7 +262,7 @@ pub fn static_bound(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool
 
 /// [`static_bound`] with a chosen [`FisherForm`].
 pub fn static_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool, form: FisherForm) -> Bound {
-    let w = information_weights(kind, s.noise.relative_sigma, form);
+    let w = information_weights(kind, likelihood_sigma(s, kind), form);
     let mut amp = Matrix3::<f64>::zeros(); // over (x, y, ln|s|)
     let mut phase = vec![Scatter::default(); s.receivers.len()];
     let mut per_step = Vec::with_capacity(s.steps as usize);
@@ -302,7 +315,7 @@ fn uniform_variance(lo: f64, hi: f64) -> f64 {
 pub fn moving_bound(s: &Scenario) -> Bound {
     moving_bound_with(
         s,
-        s.filter.likelihood,
+        s.likelihood_used(),
         s.filter.estimate_amplitude,
         FisherForm::Likelihood,
     )
@@ -311,7 +324,7 @@ pub fn moving_bound(s: &Scenario) -> Bound {
 /// [`moving_bound`] with the likelihood, the amplitude option and the
 /// [`FisherForm`] chosen.
 pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool, form: FisherForm) -> Bound {
-    let w = information_weights(kind, s.noise.relative_sigma, form);
+    let w = information_weights(kind, likelihood_sigma(s, kind), form);
     let dt = s.dt_s;
     let f = &s.filter;
     let n_rx = s.receivers.len();
@@ -411,14 +424,21 @@ pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude:
 
 /// The bound that fits the scenario: [`moving_bound`] for
 /// `filter.motion = "constant_velocity"`, else [`static_bound`] with the
-/// scenario's likelihood and `estimate_amplitude` (the truth is still, the
-/// paper's random walk being a modelling choice of the filter).
+/// likelihood the filter evaluates ([`Scenario::likelihood_used`]: complex
+/// samples whose phase the filter ignores count by their modulus) and
+/// `estimate_amplitude` (the truth is still, the paper's random walk being a
+/// modelling choice of the filter).
 pub fn bound(s: &Scenario) -> Bound {
+    bound_for(s, s.likelihood_used())
+}
+
+/// [`bound`] for the information of the likelihood `kind`: with
+/// [`LikelihoodKind::Complex`] on a scenario whose filter ignores the phase,
+/// the bound the phase would allow.
+pub fn bound_for(s: &Scenario, kind: LikelihoodKind) -> Bound {
     match s.motion() {
-        MotionKind::ConstantVelocity => moving_bound(s),
-        MotionKind::Static | MotionKind::RandomWalk => {
-            static_bound(s, s.filter.likelihood, s.filter.estimate_amplitude)
-        }
+        MotionKind::ConstantVelocity => moving_bound_with(s, kind, s.filter.estimate_amplitude, FisherForm::Likelihood),
+        MotionKind::Static | MotionKind::RandomWalk => static_bound(s, kind, s.filter.estimate_amplitude),
     }
 }
 
@@ -520,7 +540,8 @@ mod tests {
         let s = short(60);
         let model = EmitterModel::from_scenario(&s);
         assert_eq!(model.kind, LikelihoodKind::Amplitude);
-        let r = s.noise.relative_sigma;
+        // the likelihood's relative sigma (prepared moduli are |d| / mu)
+        let r = likelihood_sigma(&s, LikelihoodKind::Amplitude);
         let full = information_weights(LikelihoodKind::Amplitude, r, FisherForm::Likelihood);
         let mean_only = information_weights(LikelihoodKind::Amplitude, r, FisherForm::MeanOnly);
         let ln_s = s.emitter.amplitude.ln();
@@ -601,7 +622,7 @@ mod tests {
         let mut observed = [[0.0; 2]; 2];
         let w = information_weights(
             LikelihoodKind::Amplitude,
-            s.noise.relative_sigma,
+            likelihood_sigma(&s, LikelihoodKind::Amplitude),
             FisherForm::Likelihood,
         );
         for seed in 0..8 {
@@ -638,7 +659,9 @@ mod tests {
     /// the variance term lowers it by 0.25 %.
     #[test]
     fn paper_bound_matches_the_reference() {
-        let s = Scenario::paper();
+        // the reference is for the naive N(a, (r a)^2) likelihood
+        let mut s = Scenario::paper();
+        s.filter.amplitude_model = crate::scenario::AmplitudeModel::Gaussian;
         let b = static_bound(&s, LikelihoodKind::Amplitude, false);
         assert_eq!(b.per_step.len(), 100);
         assert_relative_eq!(b.x_m, 219.0, max_relative = 0.005);
@@ -650,6 +673,15 @@ mod tests {
         assert!(b.amplitude_rel.is_none() && b.velocity_mps.is_none());
         // bound() picks the static amplitude bound for the paper scenario
         assert_eq!(bound(&s), b);
+        // the default Rice-matched likelihood: r' = sd / mean of the Rician
+        // modulus, 1/r'^2 = 401.50 instead of 400
+        let rice = Scenario::paper();
+        let rp = likelihood_sigma(&rice, LikelihoodKind::Amplitude);
+        assert_relative_eq!(1.0 / (rp * rp), 401.5, max_relative = 1e-4);
+        let br = static_bound(&rice, LikelihoodKind::Amplitude, false);
+        let expect = ((400.0 + 2.0) / (1.0 / (rp * rp) + 2.0)).sqrt();
+        assert_relative_eq!(br.x_m / b.x_m, expect, max_relative = 1e-9);
+        assert_relative_eq!(br.y_m / b.y_m, expect, max_relative = 1e-9);
     }
 
     #[test]
@@ -757,6 +789,7 @@ mod tests {
             for est in [false, true] {
                 let mut s = Scenario::paper();
                 s.filter.likelihood = kind;
+                s.filter.use_phase = Some(true);
                 s.filter.estimate_amplitude = est;
                 constant_velocity(&mut s, 0.0, 0.0);
                 let m = moving_bound(&s);

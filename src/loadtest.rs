@@ -858,7 +858,7 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
         particles: s.filter.particles,
         method: cfg.method,
         filter_method: crate::twin::serde_name(&s.method()),
-        likelihood: crate::twin::serde_name(&s.filter.likelihood),
+        likelihood: crate::twin::serde_name(&s.likelihood_used()),
         publish_s,
         ticks_published: ticks,
         samples_published,

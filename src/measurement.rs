@@ -7,9 +7,16 @@
 //!
 //! - `complex`: Eq. 8 as written, per complex sample
 //!   log p = -|m - d|^2 / (2 sigma^2) - ln(2 pi sigma^2).
-//! - `amplitude`: the modulus only. |d| is Rician with nu = |m|, sigma; at
-//!   the paper's SNR (nu / sigma = 20) it is Gaussian to within 1e-3:
-//!   log p = -(|d| - |m|)^2 / (2 sigma^2) - ln(sigma) - ln(2 pi) / 2.
+//! - `amplitude`: the modulus only. |d| is Rician with nu = a = |m| and
+//!   sigma = r a, so |d| / a has a law that depends on r alone, with mean
+//!   mu(r) = 1 + r^2/2 + r^4/8 + ... and variance s(r)^2 = 1 + 2 r^2 - mu^2
+//!   ([`AmplitudeMoments`]). The likelihood is the Gaussian with those
+//!   moments (`filter.amplitude_model = "rice"`, the default), written for
+//!   q = |d| / mu: log p = -(q - a)^2 / (2 (r' a)^2) - ln(r' a) - ln(2 pi)/2
+//!   with r' = s / mu (a density of q, so ln mu per sample below that of
+//!   |d|: a constant). `"gaussian"` is the naive N(a, (r a)^2): its mean is
+//!   low by a r^2 / 2, which reads every range long by r^2 / 2 (125 m at
+//!   100 km and r = 0.05, 2 km at r = 0.2: more than the bound).
 //!
 //! Everything is a log density; nothing here exponentiates.
 
@@ -17,7 +24,7 @@ use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 
 use crate::propagation::{frac, frac_product, gain_linear, norm, Propagation, ReceiverState, Vec3};
-use crate::scenario::{LikelihoodKind, Scenario};
+use crate::scenario::{AmplitudeModel, LikelihoodKind, Scenario};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -54,12 +61,105 @@ pub struct PreparedSample {
     pub modulus: f64,
 }
 
+/// Moments of the Rician modulus |d| / a of a sample whose complex
+/// Gaussian noise has sigma = r a per part (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AmplitudeMoments {
+    /// mu = E|d| / a.
+    pub mean: f64,
+    /// r' = sd(|d|) / E|d|: the relative sigma of the likelihood.
+    pub rel_sd: f64,
+}
+
+impl AmplitudeMoments {
+    /// The moments the `amplitude` likelihood uses for relative noise `r`:
+    /// the Rician's for [`AmplitudeModel::Rice`], (1, r) for
+    /// [`AmplitudeModel::Gaussian`].
+    pub fn of(r: f64, model: AmplitudeModel) -> Self {
+        match model {
+            AmplitudeModel::Gaussian => Self { mean: 1.0, rel_sd: r },
+            AmplitudeModel::Rice => {
+                let delta = rice_mean_minus_one(r);
+                let mean = 1.0 + delta;
+                // E|d|^2 / a^2 = 1 + 2 r^2 exactly; var = 2 r^2 - delta (2 + delta)
+                let var = (2.0 * r * r - delta * (2.0 + delta)).max(0.0);
+                Self {
+                    mean,
+                    rel_sd: var.sqrt() / mean,
+                }
+            }
+        }
+    }
+}
+
+/// E|d| / a - 1 for the Rician with nu = 1 and sigma = r:
+/// r sqrt(pi/2) L_{1/2}(-1 / (2 r^2)) - 1, where, with z = 1 / (4 r^2),
+/// r sqrt(pi/2) L_{1/2} = r sqrt(pi/2) ((1 + 2z) I0e(z) + 2z I1e(z)) and
+/// I0e, I1e the exponentially scaled modified Bessel functions. For large z
+/// the asymptotic series of I0e and I1e are summed so the leading 1 cancels
+/// exactly (no round-off at small r).
+fn rice_mean_minus_one(r: f64) -> f64 {
+    let z = 0.25 / (r * r);
+    if z < 30.0 {
+        let (i0e, i1e) = bessel_i01e_series(z);
+        r * (std::f64::consts::PI / 2.0).sqrt() * ((1.0 + 2.0 * z) * i0e + 2.0 * z * i1e) - 1.0
+    } else {
+        // sqrt(2 pi z) I_nu e(z) = sum t_k, t_0 = 1; with A, B the sums for
+        // nu = 0, 1 and r sqrt(pi/2) / sqrt(2 pi z) = r^2:
+        // mu - 1 = r^2 (A + 2 z (A + B - 2)).
+        let (a, b) = bessel_i01e_asymptotic_sums(z);
+        r * r * (1.0 + a + 2.0 * z * (a + b))
+    }
+}
+
+/// I0(z) e^-z and I1(z) e^-z by their power series (z < 30).
+fn bessel_i01e_series(z: f64) -> (f64, f64) {
+    let y = 0.25 * z * z;
+    let (mut t0, mut s0) = (1.0, 1.0);
+    let (mut t1, mut s1) = (1.0, 1.0);
+    for k in 1..200 {
+        let k = f64::from(k);
+        t0 *= y / (k * k);
+        t1 *= y / (k * (k + 1.0));
+        s0 += t0;
+        s1 += t1;
+        if t0 < 1e-17 * s0 && t1 < 1e-17 * s1 {
+            break;
+        }
+    }
+    let e = (-z).exp();
+    (s0 * e, 0.5 * z * s1 * e)
+}
+
+/// The asymptotic series of sqrt(2 pi z) I0(z) e^-z and of
+/// sqrt(2 pi z) I1(z) e^-z less their leading 1 (z >= 30: the terms fall
+/// below 1e-17 long before the series turns).
+fn bessel_i01e_asymptotic_sums(z: f64) -> (f64, f64) {
+    let (mut t0, mut s0) = (1.0, 0.0);
+    let (mut t1, mut s1) = (1.0, 0.0);
+    for k in 1..40 {
+        let odd = f64::from(2 * k - 1);
+        let k8z = 8.0 * f64::from(k) * z;
+        t0 *= odd * odd / k8z;
+        t1 *= -(4.0 - odd * odd) / k8z;
+        s0 += t0;
+        s1 += t1;
+        if t0.abs() < 1e-18 && t1.abs() < 1e-18 {
+            break;
+        }
+    }
+    (s0, s1)
+}
+
 /// The emitter measurement model: which likelihood, the noise level, and
 /// the emitter's known signal parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EmitterModel {
     pub kind: LikelihoodKind,
+    /// r: the noise sigma over the true amplitude, per part (Sect. 5.1).
     pub relative_sigma: f64,
+    /// The moments of the `amplitude` likelihood ([`AmplitudeMoments`]).
+    pub amplitude_moments: AmplitudeMoments,
     /// |s|, used when the amplitude is not a state.
     pub amplitude: f64,
     pub frequency_hz: f64,
@@ -124,8 +224,9 @@ pub type Taylor = (f64, [f64; 4], [[f64; 4]; 4]);
 impl EmitterModel {
     pub fn from_scenario(s: &Scenario) -> Self {
         Self {
-            kind: s.filter.likelihood,
+            kind: s.likelihood_used(),
             relative_sigma: s.noise.relative_sigma,
+            amplitude_moments: AmplitudeMoments::of(s.noise.relative_sigma, s.filter.amplitude_model),
             amplitude: s.emitter.amplitude,
             frequency_hz: s.emitter.frequency_hz,
             propagation: Propagation::from_scenario(s),
@@ -171,7 +272,8 @@ impl MeasurementModel for EmitterModel {
             const_turns: self.propagation.constant_turns(f, &obs.rx, obs.t_s),
             re: obs.value.re,
             im: obs.value.im,
-            modulus: obs.value.norm(),
+            // the likelihood's q = |d| / mu (module docs)
+            modulus: obs.value.norm() / self.amplitude_moments.mean,
         }
     }
 
@@ -187,7 +289,7 @@ impl MeasurementModel for EmitterModel {
             self.amplitude.ln()
         };
         let u = s.gain.ln() + ln_amp - 0.5 * d2.ln();
-        let (l, l1, l2) = amplitude_ll_in_u(s.modulus, u, self.relative_sigma);
+        let (l, l1, l2) = amplitude_ll_in_u(s.modulus, u, self.amplitude_moments.rel_sd);
         // du/dx = -(G - P) / d^2; du/dln|s| = 1
         let mut du = [
             -rel[0] / d2,
@@ -228,7 +330,7 @@ impl MeasurementModel for EmitterModel {
     ) {
         match (log_amp, self.kind) {
             (None, LikelihoodKind::Amplitude) => {
-                crate::kernel::add_amplitude(s, s.gain * self.amplitude, self.relative_sigma, x, y, z, out)
+                crate::kernel::add_amplitude(s, s.gain * self.amplitude, self.amplitude_moments.rel_sd, x, y, z, out)
             }
             (None, LikelihoodKind::Complex) => {
                 crate::kernel::add_complex(s, s.gain * self.amplitude, self.relative_sigma, x, y, z, out)
@@ -252,13 +354,14 @@ impl MeasurementModel for EmitterModel {
     #[inline]
     fn log_likelihood_one(&self, s: &PreparedSample, pos: Vec3, log_amp: Option<f64>) -> f64 {
         let (a, turns) = self.predict(s, pos, log_amp);
-        let sigma = self.relative_sigma * a;
         match self.kind {
             LikelihoodKind::Amplitude => {
+                let sigma = self.amplitude_moments.rel_sd * a;
                 let z = (s.modulus - a) / sigma;
                 -0.5 * z * z - sigma.ln() - 0.5 * LN_2PI
             }
             LikelihoodKind::Complex => {
+                let sigma = self.relative_sigma * a;
                 let (sin, cos) = (std::f64::consts::TAU * turns).sin_cos();
                 let er = s.re - a * cos;
                 let ei = s.im - a * sin;
@@ -365,5 +468,82 @@ mod tests {
         let (l, _, _) = amplitude_ll_in_u(1.1, 0.0, 0.05);
         let z: f64 = (1.1 - 1.0) / 0.05;
         approx::assert_relative_eq!(l, -0.5 * z * z - 0.05f64.ln() - 0.5 * LN_2PI, max_relative = 1e-12);
+    }
+
+    /// The Rician moments: the power series and the asymptotic branch agree
+    /// where they meet; small r follows mu = 1 + r^2/2 + r^4/8 + 3 r^6/16;
+    /// and a Monte-Carlo draw of |1 + r (n1 + j n2)| has that mean and
+    /// variance.
+    #[test]
+    fn rice_moments_are_the_moduluss() {
+        // both branches at z = 30
+        let z = 30.0f64;
+        let r = (0.25 / z).sqrt();
+        let (i0e, i1e) = bessel_i01e_series(z);
+        let series = r * (std::f64::consts::PI / 2.0).sqrt() * ((1.0 + 2.0 * z) * i0e + 2.0 * z * i1e) - 1.0;
+        let (a, b) = bessel_i01e_asymptotic_sums(z);
+        let asym = r * r * (1.0 + a + 2.0 * z * (a + b));
+        approx::assert_relative_eq!(series, asym, max_relative = 1e-9);
+        for r in [1e-6f64, 1e-3, 0.02] {
+            let expansion = r * r / 2.0 + r.powi(4) / 8.0 + 3.0 * r.powi(6) / 16.0;
+            approx::assert_relative_eq!(rice_mean_minus_one(r), expansion, max_relative = 1e-6);
+        }
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(7);
+        for r in [0.05, 0.2, 0.5, 0.9] {
+            let m = AmplitudeMoments::of(r, AmplitudeModel::Rice);
+            let n = 400_000;
+            let (mut s1, mut s2) = (0.0, 0.0);
+            for _ in 0..n {
+                let a: f64 = StandardNormal.sample(&mut rng);
+                let b: f64 = StandardNormal.sample(&mut rng);
+                let q = Complex64::new(1.0 + r * a, r * b).norm();
+                s1 += q;
+                s2 += q * q;
+            }
+            let mean = s1 / n as f64;
+            let sd = (s2 / n as f64 - mean * mean).sqrt();
+            // 5 standard errors of the mean
+            assert!(
+                (mean - m.mean).abs() < 5.0 * sd / (n as f64).sqrt(),
+                "r {r}: mean {mean} vs {}",
+                m.mean
+            );
+            approx::assert_relative_eq!(sd / mean, m.rel_sd, max_relative = 0.01);
+        }
+        let g = AmplitudeMoments::of(0.2, AmplitudeModel::Gaussian);
+        assert_eq!((g.mean, g.rel_sd), (1.0, 0.2));
+    }
+
+    /// On Rician data the Rice-matched likelihood's score in u = ln a has
+    /// mean zero at the truth (an unbiased estimating equation); the naive
+    /// Gaussian's is off by about r^2/2 / r^2 = 1/2 per sample, whatever r.
+    #[test]
+    fn rice_matched_score_is_unbiased_on_rician_data() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(11);
+        for r in [0.05, 0.2] {
+            let n = 200_000;
+            let mut score = [0.0; 2];
+            for _ in 0..n {
+                let a: f64 = StandardNormal.sample(&mut rng);
+                let b: f64 = StandardNormal.sample(&mut rng);
+                let q = Complex64::new(1.0 + r * a, r * b).norm();
+                for (k, model) in [AmplitudeModel::Rice, AmplitudeModel::Gaussian].into_iter().enumerate() {
+                    let m = AmplitudeMoments::of(r, model);
+                    score[k] += amplitude_ll_in_u(q / m.mean, 0.0, m.rel_sd).1;
+                }
+            }
+            let (rice, gauss) = (score[0] / n as f64, score[1] / n as f64);
+            // per-sample score sd is about sqrt(1/r^2 + 2): 5 standard errors
+            let se = ((1.0 / (r * r) + 2.0) / n as f64).sqrt();
+            assert!(rice.abs() < 5.0 * se, "r {r}: Rice score mean {rice} (se {se})");
+            assert!(
+                gauss > 0.4,
+                "r {r}: naive Gaussian score mean {gauss} should be about 0.5"
+            );
+        }
     }
 }

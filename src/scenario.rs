@@ -86,8 +86,22 @@ pub struct NoiseSpec {
 pub enum LikelihoodKind {
     /// Eq. 8 as written: the complex residual, amplitude and phase.
     Complex,
-    /// The modulus only (Gaussian approximation of the Rician density).
+    /// The modulus only: a Gaussian matched to the Rician density of the
+    /// modulus (`filter.amplitude_model`).
     Amplitude,
+}
+
+/// The density of the modulus in the `amplitude` likelihood.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AmplitudeModel {
+    /// A Gaussian with the mean and variance of the Rician modulus of the
+    /// complex Gaussian noise (E|d| = a (1 + r^2/2 + ...)): unbiased.
+    #[default]
+    Rice,
+    /// N(a, (r a)^2): the naive approximation, biased low in amplitude by
+    /// about r^2 / 2 (so high in range by the same fraction).
+    Gaussian,
 }
 
 /// Resampling scheme (Algorithm 1, line 14).
@@ -176,6 +190,20 @@ pub struct FilterSpec {
     /// are folded into a second-order summary (docs/ACCURACY.md).
     #[serde(default = "default_history_window")]
     pub history_window: usize,
+    /// With `likelihood = "complex"`: whether the filter weighs the phase of
+    /// the samples (Eq. 8 as written) or only their modulus. Default: `true`
+    /// for `paper` (Algorithm 1 exactly), `false` for the other methods. The
+    /// phase pins the range to a fraction of a wavelength, so from a prior of
+    /// kilometres its likelihood has thousands of modes per axis and a
+    /// 1000-particle cloud collapses onto a wrong one (docs/MODEL.md); the
+    /// modulus carries the information the filter can use from such a prior.
+    #[serde(default)]
+    pub use_phase: Option<bool>,
+    /// The density of the modulus in the `amplitude` likelihood: `"rice"`
+    /// (default: the Rician's own mean and variance) or `"gaussian"`
+    /// (N(a, (r a)^2), biased by r^2 / 2 in amplitude).
+    #[serde(default)]
+    pub amplitude_model: AmplitudeModel,
 }
 
 fn default_ess_threshold() -> f64 {
@@ -453,6 +481,22 @@ impl Scenario {
             MotionKind::RandomWalk => MethodKind::Sir,
             _ => MethodKind::ResampleMove,
         })
+    }
+
+    /// Whether the filter weighs the phase of complex samples (explicit or
+    /// default: only `paper` does).
+    pub fn uses_phase(&self) -> bool {
+        self.filter.use_phase.unwrap_or(self.method() == MethodKind::Paper)
+    }
+
+    /// The likelihood the filter evaluates: `filter.likelihood`, except that
+    /// `complex` without [`Scenario::uses_phase`] is the modulus-only
+    /// `amplitude` likelihood of the same complex Gaussian noise.
+    pub fn likelihood_used(&self) -> LikelihoodKind {
+        match self.filter.likelihood {
+            LikelihoodKind::Complex if !self.uses_phase() => LikelihoodKind::Amplitude,
+            k => k,
+        }
     }
 
     /// The motion model in force (explicit or default).

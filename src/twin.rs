@@ -17,7 +17,7 @@ use crate::filter::{Estimate, Filter, FilterConfig, FilterStatus};
 use crate::measurement::{EmitterModel, Observation};
 use crate::motion::Motion;
 use crate::propagation::Truth;
-use crate::scenario::Scenario;
+use crate::scenario::{LikelihoodKind, Scenario};
 
 /// The filter the scenario describes.
 pub type EmitterFilter = Filter<Motion, EmitterModel, Xoshiro256PlusPlus>;
@@ -248,6 +248,14 @@ pub struct TwinReport {
     pub crlb_velocity_mps: Option<[f64; 2]>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub crlb_amplitude_rel: Option<f64>,
+    /// Whether the filter weighed the phase of the samples
+    /// (`filter.use_phase`; only meaningful with `likelihood = "complex"`).
+    pub phase_used: bool,
+    /// Complex samples whose phase the filter ignored: the bound the phase
+    /// would allow, [x, y] m (the `crlb_*` fields are the modulus-only bound,
+    /// the information the filter used).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crlb_with_phase_m: Option<[f64; 2]>,
     /// The classical baselines on the same data, summarised over runs.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub baselines: Option<crate::baselines::BaselinesSummary>,
@@ -337,6 +345,11 @@ pub fn summarise(s: &Scenario, per_run: Vec<RunResult>, seconds: f64) -> TwinRep
         crlb_per_step: bound.per_step,
         crlb_velocity_mps: bound.velocity_mps,
         crlb_amplitude_rel: bound.amplitude_rel,
+        phase_used: s.likelihood_used() == LikelihoodKind::Complex,
+        crlb_with_phase_m: (s.filter.likelihood == LikelihoodKind::Complex && !s.uses_phase()).then(|| {
+            let b = crate::crlb::bound_for(s, LikelihoodKind::Complex);
+            [b.x_m, b.y_m]
+        }),
         baselines: (!base.is_empty()).then(|| crate::baselines::summarise(&base)),
         seconds,
         per_run,

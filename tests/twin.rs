@@ -62,6 +62,37 @@ fn complex_likelihood_collapses_without_nan() {
     }
 }
 
+/// The default method on complex data weighs their modulus only (the phase
+/// would collapse it as above): the same estimates as the amplitude
+/// likelihood, near the modulus bound, and the report names the tighter
+/// bound the phase would allow. `use_phase = true` restores Eq. 8.
+#[test]
+fn default_method_on_complex_data_uses_the_modulus_and_says_so() {
+    let mut s = paper_with(None, 500);
+    s.steps = 40;
+    s.filter.likelihood = LikelihoodKind::Complex;
+    assert!(!s.uses_phase());
+    let complex = twin::run_twin(&s, 2, &|_| {});
+    assert!(!complex.phase_used);
+    let [px, py] = complex.crlb_with_phase_m.expect("the phase's bound is reported");
+    assert!(px < 0.01 * complex.crlb_x_m && py < 0.01 * complex.crlb_y_m);
+    let mut a = s.clone();
+    a.filter.likelihood = LikelihoodKind::Amplitude;
+    let amplitude = twin::run_twin(&a, 2, &|_| {});
+    assert_eq!(complex.rmse_x_m, amplitude.rmse_x_m);
+    assert_eq!(complex.crlb_x_m, amplitude.crlb_x_m);
+    assert!(amplitude.crlb_with_phase_m.is_none());
+    assert!(
+        complex.final_error_x_m < 4.0 * complex.crlb_x_m,
+        "{}",
+        complex.final_error_x_m
+    );
+    let mut p = s.clone();
+    p.filter.use_phase = Some(true);
+    assert_eq!(p.likelihood_used(), LikelihoodKind::Complex);
+    assert!(twin::run_once(&p, 1).ess_mean < 0.5 * twin::run_once(&s, 1).ess_mean);
+}
+
 /// Same seed, same output, bit for bit; another seed, another output.
 #[test]
 fn twin_is_deterministic() {
