@@ -69,6 +69,6 @@ fn main() {
         .and_then(|rt| rt.block_on(run(args)));
     if let Err(e) = result {
         eprintln!("emloc-filterd: error: {e:#}");
-        std::process::exit(1);
+        std::process::exit(cli::exit_code(&e));
     }
 }

@@ -83,6 +83,6 @@ fn main() {
         .and_then(|rt| rt.block_on(run(args)));
     if let Err(e) = result {
         eprintln!("emloc-rx: error: {e:#}");
-        std::process::exit(1);
+        std::process::exit(cli::exit_code(&e));
     }
 }

@@ -202,7 +202,11 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             report.scenario,
             report.method,
             report.motion,
-            report.likelihood,
+            if report.crlb_with_phase_m.is_some() {
+                format!("{} (modulus only)", report.likelihood)
+            } else {
+                report.likelihood.clone()
+            },
             report.particles,
             report.steps,
             report.runs,
@@ -450,6 +454,11 @@ fn loadtest_cmd(a: emloc::loadtest::LoadtestArgs) -> Result<()> {
 
 fn main() {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Demo(_) | Command::Loadtest(_)) {
+        // the commands with children keep EPIPE as an error, so they still
+        // clean up; the others end quietly when their reader goes away
+        emloc::cli::default_sigpipe();
+    }
     let result = match cli.command {
         Command::Twin(a) => twin_cmd(a),
         Command::Bench(a) => bench_cmd(a),

@@ -79,6 +79,26 @@ pub const QUIET_ZENOH: &str = "zenoh::net::runtime::orchestrator=error";
 
 /// Log to stderr, filtered by `RUST_LOG` (default: `default_filter` plus
 /// [`QUIET_ZENOH`]).
+/// The exit status for a failed run: 2 when the scenario (or a flag that
+/// overrides it) is bad, as for `emloc`; 1 for anything else.
+pub fn exit_code(e: &anyhow::Error) -> i32 {
+    if e.chain().any(|c| c.is::<ScenarioError>()) {
+        2
+    } else {
+        1
+    }
+}
+
+/// Restore the default SIGPIPE action, so `emloc twin | head -1` ends
+/// quietly instead of panicking in `println!` on the closed pipe.
+pub fn default_sigpipe() {
+    // SAFETY: setting a signal's disposition to SIG_DFL at start-up, before
+    // any thread is spawned, has no memory-safety preconditions.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 pub fn init_tracing(default_filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("{default_filter},{QUIET_ZENOH}")));

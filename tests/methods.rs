@@ -97,6 +97,34 @@ fn moving_emitter_is_tracked() {
     );
 }
 
+/// The prior box bounds the state at t = 0: an emitter that drives out of
+/// it (here after about 50 s, east at 60 m/s) is still followed to within
+/// the bound's band. (The MCMC moves check a particle's position where its
+/// track was at t = 0; checking the current position, as before, did as
+/// well here: 0.82 / 0.62 of the bound over 20 seeds, against 0.95 / 0.60.)
+#[test]
+fn a_moving_emitter_that_leaves_the_prior_box_is_followed() {
+    let s = load("config/scenarios/moving.toml", |s| {
+        s.filter.particles = 500;
+        s.emitter.velocity_mps = [60.0, -50.0, 0.0];
+        s.filter.prior_min_m = [-150_000.0, 121_186.0, 0.0];
+        s.filter.prior_max_m = [-6_960.0, 200_000.0, 0.0];
+        s.filter.prior_velocity_min_mps = [-80.0, -80.0, 0.0];
+        s.filter.prior_velocity_max_mps = [80.0, 80.0, 0.0];
+    });
+    let r = twin::run_twin(&s, 4, &|_| {});
+    // the final emitter x (-3960 m) is outside the box's x range
+    assert!(s.emitter.position_m[0] + 100.0 * s.emitter.velocity_mps[0] > s.filter.prior_max_m[0]);
+    assert!(
+        r.final_error_x_m < 2.5 * r.crlb_x_m && r.final_error_y_m < 2.5 * r.crlb_y_m,
+        "final {} {} vs bound {} {}",
+        r.final_error_x_m,
+        r.final_error_y_m,
+        r.crlb_x_m,
+        r.crlb_y_m
+    );
+}
+
 /// The bound is reported and the default method is near it on the paper
 /// scenario (reduced: 8 seeds, so a wide band).
 #[test]

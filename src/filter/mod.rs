@@ -831,13 +831,25 @@ where
                 for v in z.iter_mut() {
                     *v = StandardNormal.sample(rng);
                 }
-                let mut inside = true;
                 for (r, &c) in active.iter().enumerate() {
                     let step: f64 = (0..=r).map(|s| chol[r][s] * z[s]).sum();
                     theta[c] += scale * step;
-                    let (lo, hi) = bounds[c];
-                    inside &= theta[c] >= lo && theta[c] <= hi;
                 }
+                // The prior is on the state at t = 0: a moving particle's
+                // position is checked where its track was then (the target
+                // follows samples back along the track, exact for q = 0),
+                // so an emitter that has left the initial box is still
+                // reachable.
+                let moving = self.state.particles.vel.is_some();
+                let inside = active.iter().all(|&c| {
+                    let v = if moving && c < 3 {
+                        theta[c] - theta[3 + c] * t_now
+                    } else {
+                        theta[c]
+                    };
+                    let (lo, hi) = bounds[c];
+                    v >= lo && v <= hi
+                });
                 let u: f64 = rng.random();
                 if !inside {
                     continue;
