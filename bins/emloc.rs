@@ -417,6 +417,12 @@ fn watch_cmd(a: WatchArgs) -> Result<()> {
 fn demo_cmd(a: DemoArgs) -> Result<()> {
     emloc::cli::init_tracing("warn");
     let scenario = load_scenario(a.config.as_ref())?;
+    anyhow::ensure!(a.steps != Some(0), "--steps must be at least 1");
+    anyhow::ensure!(
+        a.rate.is_finite() && a.rate > 0.0,
+        "--rate must be finite and > 0, got {}",
+        a.rate
+    );
     let exe = std::env::current_exe().context("locating the emloc binary")?;
     let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
     let cfg = emloc::demo::DemoConfig {

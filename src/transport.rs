@@ -182,6 +182,16 @@ fn insert(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), Tran
 /// [`ZenohOptions::loopback`] serves both sides).
 ///
 /// # Errors
+/// A zenoh error on one line, without the " at <source path>:<line>." that
+/// zenoh appends (a path on the build machine, no use to the reader).
+fn zenoh_message(m: &str) -> String {
+    let one_line = m.replace('\n', " ");
+    match one_line.rfind(" at /") {
+        Some(i) if one_line[i..].contains(".rs:") => one_line[..i].to_string(),
+        _ => one_line,
+    }
+}
+
 /// [`TransportError::ConfigFile`] for an unreadable or invalid file,
 /// [`TransportError::Config`] for an endpoint zenoh refuses.
 pub fn build_config(opts: &ZenohOptions, role: Role) -> Result<zenoh::Config, TransportError> {
@@ -190,7 +200,7 @@ pub fn build_config(opts: &ZenohOptions, role: Role) -> Result<zenoh::Config, Tr
         Some(path) => {
             let mut c = zenoh::Config::from_file(path).map_err(|e| TransportError::ConfigFile {
                 path: path.display().to_string(),
-                message: e.to_string().replace('\n', " "),
+                message: zenoh_message(&e.to_string()),
             })?;
             if let Some(m) = opts.mode {
                 insert(&mut c, "mode", &format!("{:?}", m.as_str()))?;
