@@ -13,6 +13,7 @@
 //! stable Rust; these are 60 lines of textbook range reduction.
 
 use multiversion::multiversion;
+use multiversion::target::target_cfg_f;
 
 use crate::measurement::PreparedSample;
 
@@ -25,7 +26,15 @@ const TAU: f64 = std::f64::consts::TAU;
 /// [sqrt(1/2), sqrt(2)), then 2 atanh(s) as an odd series in s = (m-1)/(m+1),
 /// |s| < 0.1716, to s^13: truncation error < 2e-12.
 #[inline(always)]
-pub fn fast_ln(x: f64) -> f64 {
+pub fn fast_ln<const FMA: bool>(x: f64) -> f64 {
+    let (e, m) = ln_parts(x);
+    ln_finish::<FMA>(e, (m - 1.0) / (m + 1.0))
+}
+
+/// The range reduction of [`fast_ln`]: x = 2^e m with m in
+/// [sqrt(1/2), sqrt(2)), e as a float (the 2^52 magic-number trick).
+#[inline(always)]
+fn ln_parts(x: f64) -> (f64, f64) {
     let bits = x.to_bits();
     let exp_bits = (bits >> 52) & 0x7ff;
     let e = f64::from_bits(exp_bits | 0x4330_0000_0000_0000) - (4_503_599_627_370_496.0 + 1023.0);
@@ -33,15 +42,53 @@ pub fn fast_ln(x: f64) -> f64 {
     let big = m > std::f64::consts::SQRT_2;
     let m = if big { m * 0.5 } else { m };
     let e = if big { e + 1.0 } else { e };
-    let s = (m - 1.0) / (m + 1.0);
+    (e, m)
+}
+
+/// ln x = e ln 2 + 2 atanh(s) from [`ln_parts`] and s = (m - 1) / (m + 1).
+#[inline(always)]
+fn ln_finish<const FMA: bool>(e: f64, s: f64) -> f64 {
     let s2 = s * s;
-    let p = 1.0
-        + s2 * (1.0 / 3.0
-            + s2 * (1.0 / 5.0
-                + s2 * (1.0 / 7.0
-                    + s2 * (1.0 / 9.0
-                        + s2 * (1.0 / 11.0 + s2 * (1.0 / 13.0 + s2 * (1.0 / 15.0 + s2 * (1.0 / 17.0))))))));
-    e * LN2 + 2.0 * s * p
+    let p = horner::<FMA>(
+        s2,
+        &[
+            1.0 / 17.0,
+            1.0 / 15.0,
+            1.0 / 13.0,
+            1.0 / 11.0,
+            1.0 / 9.0,
+            1.0 / 7.0,
+            1.0 / 5.0,
+            1.0 / 3.0,
+            1.0,
+        ],
+    );
+    mad::<FMA>(e, LN2, 2.0 * s * p)
+}
+
+/// a b + c: fused (one rounding) when `FMA`, for the kernels compiled for
+/// FMA hardware; two roundings otherwise (a fused multiply-add without the
+/// instruction is a slow libm call). The two give results that differ in
+/// the last bits, so a run is reproducible on machines of one kernel class
+/// (`emloc bench` prints the class it uses).
+#[inline(always)]
+pub fn mad<const FMA: bool>(a: f64, b: f64, c: f64) -> f64 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// The polynomial with coefficients `c` (highest degree first) at x, by
+/// Horner's rule with [`mad`].
+#[inline(always)]
+fn horner<const FMA: bool>(x: f64, c: &[f64]) -> f64 {
+    let mut p = c[0];
+    for &k in &c[1..] {
+        p = mad::<FMA>(p, x, k);
+    }
+    p
 }
 
 /// exp(x) for x in about [-708, 709]; below that it returns 0 (the weights
@@ -49,24 +96,29 @@ pub fn fast_ln(x: f64) -> f64 {
 /// reduction x = k ln2 + r, |r| <= ln2/2, Taylor to r^11 (error < 1e-14
 /// relative), 2^k built in the exponent bits.
 #[inline(always)]
-pub fn fast_exp(x: f64) -> f64 {
+pub fn fast_exp<const FMA: bool>(x: f64) -> f64 {
     // max/min, not clamp: NaN maps to -708 (weight 0) instead of NaN
     #[allow(clippy::manual_clamp)]
     let x = x.max(-708.0).min(709.0);
     let k = (x * std::f64::consts::LOG2_E).round_ties_even();
     let r = (x - k * 0.693_147_180_369_123_8) - k * 1.908_214_929_270_587_7e-10;
-    let mut p = 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
+    let p = horner::<FMA>(
+        r,
+        &[
+            1.0 / 39_916_800.0,
+            1.0 / 3_628_800.0,
+            1.0 / 362_880.0,
+            1.0 / 40_320.0,
+            1.0 / 5_040.0,
+            1.0 / 720.0,
+            1.0 / 120.0,
+            1.0 / 24.0,
+            1.0 / 6.0,
+            0.5,
+            1.0,
+            1.0,
+        ],
+    );
     // 2^k: k + 1023 into the exponent field (k + 2^52 + 1023 as a float has
     // the integer in its low mantissa bits)
     let kb = (k + (4_503_599_627_370_496.0 + 1023.0)).to_bits() << 52;
@@ -82,26 +134,37 @@ pub fn fast_exp(x: f64) -> f64 {
 /// remainder x = 2 pi (t - q/4) in [-pi/4, pi/4], Taylor to x^13 / x^14
 /// (error < 3e-14), then a branch-free quadrant swap.
 #[inline(always)]
-pub fn fast_sin_cos_turns(t: f64) -> (f64, f64) {
+pub fn fast_sin_cos_turns<const FMA: bool>(t: f64) -> (f64, f64) {
     let q = (4.0 * t).round_ties_even();
     let x = TAU * (t - 0.25 * q);
     let x2 = x * x;
-    let s = x
-        * (1.0
-            + x2 * (-1.0 / 6.0
-                + x2 * (1.0 / 120.0
-                    + x2 * (-1.0 / 5040.0
-                        + x2 * (1.0 / 362_880.0
-                            + x2 * (-1.0 / 39_916_800.0
-                                + x2 * (1.0 / 6_227_020_800.0 + x2 * (-1.0 / 1_307_674_368_000.0))))))));
-    let c = 1.0
-        + x2 * (-0.5
-            + x2 * (1.0 / 24.0
-                + x2 * (-1.0 / 720.0
-                    + x2 * (1.0 / 40_320.0
-                        + x2 * (-1.0 / 3_628_800.0
-                            + x2 * (1.0 / 479_001_600.0
-                                + x2 * (-1.0 / 87_178_291_200.0 + x2 * (1.0 / 20_922_789_888_000.0))))))));
+    let s = x * horner::<FMA>(
+        x2,
+        &[
+            -1.0 / 1_307_674_368_000.0,
+            1.0 / 6_227_020_800.0,
+            -1.0 / 39_916_800.0,
+            1.0 / 362_880.0,
+            -1.0 / 5040.0,
+            1.0 / 120.0,
+            -1.0 / 6.0,
+            1.0,
+        ],
+    );
+    let c = horner::<FMA>(
+        x2,
+        &[
+            1.0 / 20_922_789_888_000.0,
+            -1.0 / 87_178_291_200.0,
+            1.0 / 479_001_600.0,
+            -1.0 / 3_628_800.0,
+            1.0 / 40_320.0,
+            -1.0 / 720.0,
+            1.0 / 24.0,
+            -0.5,
+            1.0,
+        ],
+    );
     // quadrant k = q mod 4 in {0, 1, 2, 3}
     let k = q - 4.0 * (0.25 * q).floor();
     let swap = k == 1.0 || k == 3.0;
@@ -134,18 +197,20 @@ pub fn fill_normals<R: rand::RngCore + ?Sized>(rng: &mut R, out: &mut [f64]) {
 
 #[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn box_muller(u1: &[f64], u2: &[f64], out: &mut [f64]) {
+    const FMA: bool = target_cfg_f!(target_feature = "fma");
     let pairs = u1.len();
     let mut a = [0.0f64; 128];
     let mut b = [0.0f64; 128];
     for j in 0..pairs {
-        let r = (-2.0 * fast_ln(u1[j])).sqrt();
-        let (s, c) = fast_sin_cos_turns(u2[j]);
+        let r = (-2.0 * fast_ln::<FMA>(u1[j])).sqrt();
+        let (s, c) = fast_sin_cos_turns::<FMA>(u2[j]);
         a[j] = r * c;
         b[j] = r * s;
     }
-    for (i, o) in out.iter_mut().enumerate() {
-        *o = if i % 2 == 0 { a[i / 2] } else { b[i / 2] };
-    }
+    // the cosine half, then the sine half (two contiguous copies)
+    let (first, second) = out.split_at_mut(pairs.min(out.len()));
+    first.copy_from_slice(&a[..first.len()]);
+    second.copy_from_slice(&b[..second.len()]);
 }
 
 /// `out[i] += log p(d | particle i)` for the amplitude likelihood with a
@@ -153,6 +218,7 @@ fn box_muller(u1: &[f64], u2: &[f64], out: &mut [f64]) {
 /// log p = -(|d| - a)^2 / (2 (r a)^2) - ln(r a) - ln(2 pi)/2, a = scale / dist.
 #[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn add_amplitude(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64], z: &[f64], out: &mut [f64]) {
+    const FMA: bool = target_cfg_f!(target_feature = "fma");
     let n = out.len();
     let (x, y, z) = (&x[..n], &y[..n], &z[..n]);
     let m_over_scale = s.modulus / scale;
@@ -162,11 +228,11 @@ pub fn add_amplitude(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64
         let dx = x[i] - s.p[0];
         let dy = y[i] - s.p[1];
         let dz = z[i] - s.p[2];
-        let d2 = dx * dx + dy * dy + dz * dz;
+        let d2 = mad::<FMA>(dx, dx, mad::<FMA>(dy, dy, dz * dz));
         let d = d2.sqrt();
         // (|d| - a) / (r a) = (|d| dist / scale - 1) / r
-        let zz = (m_over_scale * d - 1.0) * inv_r;
-        out[i] += -0.5 * zz * zz + c0 + 0.5 * fast_ln(d2);
+        let zz = mad::<FMA>(m_over_scale, d, -1.0) * inv_r;
+        out[i] += mad::<FMA>(-0.5 * zz, zz, mad::<FMA>(0.5, fast_ln::<FMA>(d2), c0));
     }
 }
 
@@ -174,6 +240,7 @@ pub fn add_amplitude(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64
 /// a known emitter strength `scale` = k |s|.
 #[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn add_complex(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64], z: &[f64], out: &mut [f64]) {
+    const FMA: bool = target_cfg_f!(target_feature = "fma");
     let n = out.len();
     let (x, y, z) = (&x[..n], &y[..n], &z[..n]);
     let inv_scale = 1.0 / scale;
@@ -187,21 +254,22 @@ pub fn add_complex(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64],
         let dx = x[i] - s.p[0];
         let dy = y[i] - s.p[1];
         let dz = z[i] - s.p[2];
-        let d2 = dx * dx + dy * dy + dz * dz;
+        let d2 = mad::<FMA>(dx, dx, mad::<FMA>(dy, dy, dz * dz));
         let d = d2.sqrt();
         let inv_d = 1.0 / d;
         // delay in turns, reduced mod 1 with an exact two-product
         let p = k * d;
         let e = k.mul_add(d, -p);
         let delay = (p - p.floor()) + e;
-        let vcos = -(dx * vx + dy * vy + dz * vz) * inv_d;
-        let turns = s.const_turns - delay + vcos * s.doppler_factor;
+        let vcos = -mad::<FMA>(dx, vx, mad::<FMA>(dy, vy, dz * vz)) * inv_d;
+        let turns = mad::<FMA>(vcos, s.doppler_factor, s.const_turns - delay);
         let t = turns - turns.round_ties_even();
-        let (sin, cos) = fast_sin_cos_turns(t);
+        let (sin, cos) = fast_sin_cos_turns::<FMA>(t);
         // |d - a e^{j phi}|^2 / (2 r^2 a^2) with 1/a = dist / scale
         let inv_a = d * inv_scale;
-        let q = (m2 * inv_a * inv_a - 2.0 * (s.re * cos + s.im * sin) * inv_a + 1.0) * inv_2r2;
-        out[i] += -q + c0 + fast_ln(d2);
+        let proj = mad::<FMA>(s.re, cos, s.im * sin);
+        let q = mad::<FMA>(m2 * inv_a - 2.0 * proj, inv_a, 1.0) * inv_2r2;
+        out[i] += (c0 - q) + fast_ln::<FMA>(d2);
     }
 }
 
@@ -267,11 +335,12 @@ pub fn add_pending(logw: &mut [f64], pending: &mut [f64]) -> f64 {
 /// w_i = exp(logw_i - max) (0 for NaN); returns (sum w, sum w^2).
 #[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn exp_shifted2(logw: &[f64], w: &mut [f64], max: f64) -> (f64, f64) {
+    const FMA: bool = target_cfg_f!(target_feature = "fma");
     let n = logw.len();
     let w = &mut w[..n];
     for i in 0..n {
         let l = logw[i];
-        w[i] = if l.is_nan() { 0.0 } else { fast_exp(l - max) };
+        w[i] = if l.is_nan() { 0.0 } else { fast_exp::<FMA>(l - max) };
     }
     let w = &*w;
     (lanes_sum(n, |i| w[i]), lanes_sum(n, |i| w[i] * w[i]))
@@ -280,11 +349,12 @@ pub fn exp_shifted2(logw: &[f64], w: &mut [f64], max: f64) -> (f64, f64) {
 /// w_i = exp(logw_i - max) (0 for NaN), returning their sum.
 #[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn exp_shifted(logw: &[f64], w: &mut [f64], max: f64) -> f64 {
+    const FMA: bool = target_cfg_f!(target_feature = "fma");
     let n = logw.len();
     let w = &mut w[..n];
     for i in 0..n {
         let l = logw[i];
-        w[i] = if l.is_nan() { 0.0 } else { fast_exp(l - max) };
+        w[i] = if l.is_nan() { 0.0 } else { fast_exp::<FMA>(l - max) };
     }
     let w = &*w;
     lanes_sum(n, |i| w[i])
@@ -392,10 +462,13 @@ mod tests {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
         for _ in 0..100_000 {
             let x = 10f64.powf(rng.random_range(-10.0..14.0));
-            let (a, b) = (fast_ln(x), x.ln());
-            assert!((a - b).abs() <= 1e-11 * b.abs().max(1.0), "{x}: {a} vs {b}");
+            for a in [fast_ln::<false>(x), fast_ln::<true>(x)] {
+                let b = x.ln();
+                assert!((a - b).abs() <= 1e-11 * b.abs().max(1.0), "{x}: {a} vs {b}");
+            }
         }
-        assert_eq!(fast_ln(1.0), 0.0);
+        assert_eq!(fast_ln::<false>(1.0), 0.0);
+        assert_eq!(fast_ln::<true>(1.0), 0.0);
     }
 
     #[test]
@@ -403,12 +476,16 @@ mod tests {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(2);
         for _ in 0..100_000 {
             let x: f64 = rng.random_range(-700.0..700.0);
-            let (a, b) = (fast_exp(x), x.exp());
-            assert!((a - b).abs() <= 1e-13 * b, "{x}: {a} vs {b}");
+            for a in [fast_exp::<false>(x), fast_exp::<true>(x)] {
+                let b = x.exp();
+                assert!((a - b).abs() <= 1e-13 * b, "{x}: {a} vs {b}");
+            }
         }
-        assert_eq!(fast_exp(f64::NEG_INFINITY), 0.0);
-        assert_eq!(fast_exp(-1000.0), 0.0);
-        assert_eq!(fast_exp(0.0), 1.0);
+        for f in [fast_exp::<false>, fast_exp::<true>] {
+            assert_eq!(f(f64::NEG_INFINITY), 0.0);
+            assert_eq!(f(-1000.0), 0.0);
+            assert_eq!(f(0.0), 1.0);
+        }
     }
 
     #[test]
@@ -421,9 +498,10 @@ mod tests {
             } else {
                 rng.random_range(-0.5..0.5)
             };
-            let (s, c) = fast_sin_cos_turns(t);
             let (s0, c0) = (TAU * t).sin_cos();
-            worst = worst.max((s - s0).abs()).max((c - c0).abs());
+            for (s, c) in [fast_sin_cos_turns::<false>(t), fast_sin_cos_turns::<true>(t)] {
+                worst = worst.max((s - s0).abs()).max((c - c0).abs());
+            }
         }
         assert!(worst < 1e-13, "worst {worst}");
     }

@@ -1000,28 +1000,58 @@ where
     /// each chunk of particles is read from memory once for all of them.
     /// The result is the same as assimilating them one by one in order.
     pub fn assimilate_batch(&mut self, obs: &[L::Obs]) {
+        self.assimilate_chunks(obs, None);
+    }
+
+    /// [`Filter::assimilate_batch`], optionally after moving each chunk by
+    /// the motion model over `dt` with its stream of `rngs` (the streams
+    /// [`Filter::advance_to`] would draw): one pass over memory for both,
+    /// with the same arithmetic in the same order, so the same result.
+    fn assimilate_chunks(&mut self, obs: &[L::Obs], predict: Option<(f64, Vec<Xoshiro256PlusPlus>)>) {
         let prepared: Vec<L::Prepared> = obs.iter().map(|o| self.model.prepare(o)).collect();
-        let p = &self.state.particles;
+        let n = self.state.particles.len();
+        let particles = &mut self.state.particles;
+        let log_amp = particles.log_amp.as_deref();
+        let chunks = particles::split_state(&mut particles.pos, &mut particles.vel, CHUNK);
+        let (dt, rngs): (f64, Vec<Option<Xoshiro256PlusPlus>>) = match predict {
+            Some((dt, r)) => (dt, r.into_iter().map(Some).collect()),
+            None => (0.0, vec![None; chunks.len()]),
+        };
         let model = &self.model;
-        let run = |(c, out): (usize, &mut [f64])| {
-            let r = c * CHUNK..c * CHUNK + out.len();
-            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
-            for s in &prepared {
-                model.add_log_likelihood(
-                    s,
-                    &p.pos[0][r.clone()],
-                    &p.pos[1][r.clone()],
-                    &p.pos[2][r.clone()],
-                    la,
-                    out,
+        let motion = &self.motion;
+        let run = |((c, mut sc), (out, rng)): ChunkWork<'_, '_>| {
+            if let Some(mut rng) = rng {
+                let [x, y, z] = &mut sc.pos;
+                motion.predict(
+                    particles::StateChunk {
+                        pos: [&mut **x, &mut **y, &mut **z],
+                        vel: sc.vel.as_mut().map(|[a, b, c]| [&mut **a, &mut **b, &mut **c]),
+                    },
+                    dt,
+                    &mut rng,
                 );
+            }
+            let r = c * CHUNK..c * CHUNK + out.len();
+            let la = log_amp.map(|l| &l[r]);
+            for s in &prepared {
+                model.add_log_likelihood(s, sc.pos[0], sc.pos[1], sc.pos[2], la, out);
             }
             crate::kernel::max_of(out)
         };
-        let maxes: Vec<f64> = if p.len() >= PAR_MIN {
-            self.state.pending.par_chunks_mut(CHUNK).enumerate().map(run).collect()
+        let maxes: Vec<f64> = if n >= PAR_MIN {
+            chunks
+                .into_par_iter()
+                .enumerate()
+                .zip(self.state.pending.par_chunks_mut(CHUNK).zip(rngs))
+                .map(run)
+                .collect()
         } else {
-            self.state.pending.chunks_mut(CHUNK).enumerate().map(run).collect()
+            chunks
+                .into_iter()
+                .enumerate()
+                .zip(self.state.pending.chunks_mut(CHUNK).zip(rngs))
+                .map(run)
+                .collect()
         };
         if !prepared.is_empty() {
             self.state.pending_max = maxes.into_iter().fold(f64::NEG_INFINITY, f64::max);
@@ -1037,11 +1067,26 @@ where
 
     /// One whole tick: advance, assimilate every sample, end the tick.
     pub fn step(&mut self, t_s: f64, samples: &[L::Obs]) -> Estimate {
-        self.advance_to(t_s);
-        self.assimilate_batch(samples);
+        let dt = t_s - self.state.t_s;
+        if dt > 0.0 && !self.motion.is_static() && !samples.is_empty() {
+            // advance_to and assimilate_batch in one pass over the cloud
+            let rngs = chunk_rngs(&mut self.state.rng, self.state.particles.len());
+            self.state.t_s = t_s;
+            self.assimilate_chunks(samples, Some((dt, rngs)));
+        } else {
+            self.advance_to(t_s);
+            self.assimilate_batch(samples);
+        }
         self.end_tick()
     }
 }
+
+/// One chunk of [`Filter::assimilate_chunks`]: its index and state, its
+/// slice of pending log-likelihoods and its motion stream (when moving).
+type ChunkWork<'a, 'b> = (
+    (usize, particles::StateChunk<'a>),
+    (&'b mut [f64], Option<Xoshiro256PlusPlus>),
+);
 
 fn neg_inf() -> f64 {
     f64::NEG_INFINITY

@@ -24,24 +24,33 @@ pub struct StateChunk<'a> {
     pub vel: Option<[&'a mut [f64]; 3]>,
 }
 
+/// The position and velocity columns cut into chunks of `size` particles
+/// ([`Particles::state_chunks`], for callers that also borrow other fields).
+pub fn split_state<'a>(
+    pos: &'a mut [Vec<f64>; 3],
+    vel: &'a mut Option<[Vec<f64>; 3]>,
+    size: usize,
+) -> Vec<StateChunk<'a>> {
+    let [x, y, z] = pos;
+    let (mut xs, mut ys, mut zs) = (x.chunks_mut(size), y.chunks_mut(size), z.chunks_mut(size));
+    let mut vs = vel
+        .as_mut()
+        .map(|[a, b, c]| (a.chunks_mut(size), b.chunks_mut(size), c.chunks_mut(size)));
+    let mut out = Vec::new();
+    while let (Some(a), Some(b), Some(c)) = (xs.next(), ys.next(), zs.next()) {
+        let vel = vs
+            .as_mut()
+            .and_then(|(va, vb, vc)| Some([va.next()?, vb.next()?, vc.next()?]));
+        out.push(StateChunk { pos: [a, b, c], vel });
+    }
+    out
+}
+
 impl Particles {
     /// The state columns cut into chunks of `size` particles (the last may
     /// be shorter), so chunks can be moved in parallel.
     pub fn state_chunks(&mut self, size: usize) -> Vec<StateChunk<'_>> {
-        let [x, y, z] = &mut self.pos;
-        let (mut xs, mut ys, mut zs) = (x.chunks_mut(size), y.chunks_mut(size), z.chunks_mut(size));
-        let mut vs = self
-            .vel
-            .as_mut()
-            .map(|[a, b, c]| (a.chunks_mut(size), b.chunks_mut(size), c.chunks_mut(size)));
-        let mut out = Vec::new();
-        while let (Some(a), Some(b), Some(c)) = (xs.next(), ys.next(), zs.next()) {
-            let vel = vs
-                .as_mut()
-                .and_then(|(va, vb, vc)| Some([va.next()?, vb.next()?, vc.next()?]));
-            out.push(StateChunk { pos: [a, b, c], vel });
-        }
-        out
+        split_state(&mut self.pos, &mut self.vel, size)
     }
 
     pub fn len(&self) -> usize {

@@ -148,8 +148,12 @@ pub fn systematic_chunked(w: &[f64], n: usize, u0: f64, out: &mut Vec<u32>) {
     let mut bounds: Vec<usize> = prefix.iter().map(|&c| first(c)).collect();
     *bounds.last_mut().expect("at least one chunk boundary") = n;
     bounds[0] = 0;
-    out.clear();
-    out.resize(n, 0);
+    // every element is written below (each piece is zeroed, then filled):
+    // no fill of the whole vector when it already has the length
+    if out.len() != n {
+        out.clear();
+        out.resize(n, 0);
+    }
     let mut pieces: Vec<&mut [u32]> = Vec::with_capacity(sums.len());
     let mut rest: &mut [u32] = out.as_mut_slice();
     for c in 0..sums.len() {
@@ -172,7 +176,7 @@ pub fn systematic_chunked(w: &[f64], n: usize, u0: f64, out: &mut Vec<u32>) {
         let mut cum = prefix[c];
         for &wi in &w[lo..hi - 1] {
             cum += wi;
-            let end = ((cum * scale - u0).ceil() - base).max(0.0);
+            let end = (ceil_fast(cum * scale - u0) - base).max(0.0);
             if end < len as f64 {
                 piece[end as usize] += 1;
             }
@@ -188,6 +192,19 @@ pub fn systematic_chunked(w: &[f64], n: usize, u0: f64, out: &mut Vec<u32>) {
         pieces.into_par_iter().enumerate().for_each(work);
     } else {
         pieces.into_iter().enumerate().for_each(work);
+    }
+}
+
+/// ceil(x) for |x| < 2^63 by truncation (`f64::ceil` is a libm call on
+/// the x86-64 baseline, which has no rounding instruction): the same value
+/// as `x.ceil()` on that range.
+#[inline(always)]
+fn ceil_fast(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t < x {
+        t + 1.0
+    } else {
+        t
     }
 }
 
@@ -208,6 +225,28 @@ fn multinomial<R: Rng + ?Sized>(w: &[f64], n: usize, rng: &mut R, out: &mut Vec<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ceil_fast_is_ceil() {
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            0.5,
+            -0.5,
+            1e-300,
+            -1e-300,
+            4_095.999_999_999,
+            1e15 + 0.5,
+            -7.25,
+        ];
+        xs.extend((0..1000).map(|k| (k as f64) * 0.37 - 100.0));
+        xs.extend([1.0f64, 2.0, 1e6].iter().flat_map(|&v| [v.next_up(), v.next_down()]));
+        for x in xs {
+            assert_eq!(ceil_fast(x), x.ceil(), "{x}");
+        }
+    }
     use proptest::prelude::*;
     use rand::SeedableRng;
     use rand_xoshiro::Xoshiro256PlusPlus;
