@@ -11,6 +11,12 @@
 //! `log_likelihood_one` of [`crate::measurement::EmitterModel`] to 1e-9).
 //! No crate offers vectorisable `f64` `sin_cos`/`ln`/`exp` of this accuracy on
 //! stable Rust; these are 60 lines of textbook range reduction.
+//!
+//! The AVX2+FMA clones evaluate the polynomials with fused multiply-adds
+//! ([`mad`]), the others with a multiply and an add, so results are
+//! reproducible bit for bit on machines of one kernel class (the class is
+//! printed by `emloc bench`) and for any thread count, and agree across
+//! classes to the polynomials' accuracy.
 
 use multiversion::multiversion;
 use multiversion::target::target_cfg_f;
@@ -174,24 +180,65 @@ pub fn fast_sin_cos_turns<const FMA: bool>(t: f64) -> (f64, f64) {
     (sv, cv)
 }
 
-/// Standard normal draws by Box-Muller: uniforms from the RNG (serial),
-/// then the transform over the block with [`fast_ln`] and
-/// [`fast_sin_cos_turns`] (vectorised). Two normals per pair of uniforms.
+/// Standard normal draws by Box-Muller: uniforms from [`NORMAL_LANES`]
+/// xoshiro256++ streams seeded from `rng` (one set per call, stepped side
+/// by side so the integer work vectorises), then the transform over each
+/// block with [`fast_ln`] and [`fast_sin_cos_turns`] (vectorised). Two
+/// normals per pair of uniforms. Deterministic for a given `rng` state and
+/// `out` length; call it on long slices (a chunk's column), since each call
+/// draws `4 x NORMAL_LANES` words from `rng` for the seeds.
 pub fn fill_normals<R: rand::RngCore + ?Sized>(rng: &mut R, out: &mut [f64]) {
-    const B: usize = 256;
-    let mut u1 = [0.0f64; B / 2];
-    let mut u2 = [0.0f64; B / 2];
-    for block in out.chunks_mut(B) {
-        let pairs = block.len().div_ceil(2);
-        for j in 0..pairs {
-            // one 64-bit draw per pair: u1 in (0, 1] (never ln 0; 32 bits
-            // cap |z| at 6.7 sigma, a tail of probability 2^-32), u2 in
-            // [-1/2, 1/2) turns
-            let r = rng.next_u64();
-            u1[j] = ((r >> 32) + 1) as f64 * (1.0 / 4_294_967_296.0);
-            u2[j] = (r & 0xffff_ffff) as f64 * (1.0 / 4_294_967_296.0) - 0.5;
+    let mut state = [[0u64; NORMAL_LANES]; 4];
+    for word in state.iter_mut() {
+        for lane in word.iter_mut() {
+            *lane = rng.next_u64();
         }
+    }
+    for l in 0..NORMAL_LANES {
+        // xoshiro's only bad state is all zeros
+        if state.iter().all(|w| w[l] == 0) {
+            state[0][l] = 1;
+        }
+    }
+    let mut u1 = [0.0f64; NORMAL_BLOCK / 2];
+    let mut u2 = [0.0f64; NORMAL_BLOCK / 2];
+    for block in out.chunks_mut(NORMAL_BLOCK) {
+        let pairs = block.len().div_ceil(2);
+        uniform_pairs(&mut state, &mut u1, &mut u2);
         box_muller(&u1[..pairs], &u2[..pairs], block);
+    }
+}
+
+/// Independent xoshiro256++ streams of [`fill_normals`].
+pub const NORMAL_LANES: usize = 8;
+/// Normals per Box-Muller block of [`fill_normals`].
+const NORMAL_BLOCK: usize = 256;
+
+/// One pair of uniforms per 64-bit draw of the lane streams, for a whole
+/// block: u1 in (0, 1] (never ln 0; 32 bits cap |z| at 6.7 sigma, a tail of
+/// probability 2^-32), u2 in [-1/2, 1/2) turns. Integers become floats by
+/// the 2^52 trick (exact for 32 bits; a u64 -> f64 conversion does not
+/// vectorise before AVX-512).
+#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn uniform_pairs(s: &mut [[u64; NORMAL_LANES]; 4], u1: &mut [f64; NORMAL_BLOCK / 2], u2: &mut [f64; NORMAL_BLOCK / 2]) {
+    const TWO52: f64 = 4_503_599_627_370_496.0;
+    const SCALE: f64 = 1.0 / 4_294_967_296.0;
+    for (g1, g2) in u1.chunks_exact_mut(NORMAL_LANES).zip(u2.chunks_exact_mut(NORMAL_LANES)) {
+        let [s0, s1, s2, s3] = s;
+        for l in 0..NORMAL_LANES {
+            let r = s0[l].wrapping_add(s3[l]).rotate_left(23).wrapping_add(s0[l]);
+            let t = s1[l] << 17;
+            s2[l] ^= s0[l];
+            s3[l] ^= s1[l];
+            s1[l] ^= s2[l];
+            s0[l] ^= s3[l];
+            s2[l] ^= t;
+            s3[l] = s3[l].rotate_left(45);
+            let hi = f64::from_bits(0x4330_0000_0000_0000 | (r >> 32)) - TWO52;
+            let lo = f64::from_bits(0x4330_0000_0000_0000 | (r & 0xffff_ffff)) - TWO52;
+            g1[l] = (hi + 1.0) * SCALE;
+            g2[l] = lo * SCALE - 0.5;
+        }
     }
 }
 
@@ -276,8 +323,8 @@ pub fn add_complex(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64],
 /// Sum of `f(i)` for i in 0..n, vectorisable: values go to a stack block
 /// (an element-wise loop), the block is added into 8 independent
 /// accumulators (a single accumulator is a serial chain LLVM may not
-/// reorder). The grouping is fixed, so the result is the same on every
-/// machine and thread count.
+/// reorder). The grouping is fixed, so the result does not depend on the
+/// thread count.
 #[inline(always)]
 fn lanes_sum(n: usize, f: impl Fn(usize) -> f64) -> f64 {
     const B: usize = 256;

@@ -17,6 +17,10 @@ pub trait MotionModel: Sync {
     fn is_static(&self) -> bool;
     /// Propagate every particle of a chunk by `dt_s` (> 0).
     fn predict<R: Rng + RngCore + ?Sized>(&self, p: StateChunk<'_>, dt_s: f64, rng: &mut R);
+    /// Whether [`MotionModel::predict`] adds random noise on position axis
+    /// `axis` (0..3), or on its velocity: the only way it makes particles
+    /// that agreed on that axis differ.
+    fn adds_noise(&self, axis: usize) -> bool;
 }
 
 /// The three motion models of `filter.motion`.
@@ -58,12 +62,22 @@ impl MotionModel for Motion {
         matches!(self, Motion::Static)
     }
 
+    fn adds_noise(&self, axis: usize) -> bool {
+        match *self {
+            Motion::Static => false,
+            Motion::RandomWalk { sigma_m } => sigma_m[axis] > 0.0,
+            Motion::ConstantVelocity { q_mps2 } => q_mps2[axis] > 0.0,
+        }
+    }
+
     fn predict<R: Rng + RngCore + ?Sized>(&self, p: StateChunk<'_>, dt_s: f64, rng: &mut R) {
         let StateChunk { pos, vel } = p;
         match *self {
             Motion::Static => {}
             Motion::RandomWalk { sigma_m } => {
-                let mut buf = [0.0f64; 256];
+                // one chunk's column per call (fill_normals seeds its
+                // streams per call)
+                let mut buf = [0.0f64; crate::filter::CHUNK];
                 for (col, &s) in pos.into_iter().zip(&sigma_m) {
                     if s > 0.0 {
                         for block in col.chunks_mut(buf.len()) {

@@ -656,7 +656,10 @@ where
             &mut self.state.rng,
             &mut self.ancestors,
         );
-        self.state.particles.gather(&self.ancestors, &mut self.scratch);
+        let uniform = self.uniform_columns();
+        self.state
+            .particles
+            .gather(&self.ancestors, &mut self.scratch, &uniform);
         // uniform after resampling
         self.weights.clear();
         self.weights.resize(n, 1.0 / n as f64);
@@ -671,6 +674,27 @@ where
             }
         }
         self.state.counters.resamples += 1;
+    }
+
+    /// The state columns whose value every particle shares, now and after
+    /// any tick: a zero-width prior that neither the motion's noise nor (for
+    /// a position) a spread velocity moves. MCMC moves and Liu-West touch
+    /// only the columns with prior width, and a restart draws from the prior.
+    fn uniform_columns(&self) -> Vec<bool> {
+        let b = self.config.prior.bounds();
+        let fixed = |c: usize| b[c].1 <= b[c].0;
+        let has_vel = self.state.particles.vel.is_some();
+        let motion_cols = if has_vel { 6 } else { 3 };
+        (0..b.len())
+            .map(|c| {
+                if c >= motion_cols {
+                    return fixed(c); // ln|s|: no motion
+                }
+                let axis = c % 3;
+                let velocity_fixed = c >= 3 || !has_vel || fixed(3 + axis);
+                fixed(c) && velocity_fixed && !self.motion.adds_noise(axis)
+            })
+            .collect()
     }
 
     /// Liu-West shrinkage: theta <- a theta + (1 - a) mean + h N(0, cov),
@@ -1131,4 +1155,64 @@ fn cholesky_jittered(cov: &[Vec<f64>], bounds: &[(f64, f64)], active: &[usize]) 
                 .collect()
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::scenario::{MethodKind, MotionKind, Scenario};
+
+    fn uniform(edit: impl Fn(&mut Scenario)) -> Vec<bool> {
+        let mut s = Scenario::paper();
+        s.filter.particles = 64;
+        edit(&mut s);
+        crate::twin::build_filter(&s, 1).uniform_columns()
+    }
+
+    /// Only columns that no prior, noise or velocity spreads skip the
+    /// gather; after a run such a column still holds one value.
+    #[test]
+    fn uniform_columns_are_the_unspread_ones() {
+        // the paper: z fixed by the prior and no z noise
+        assert_eq!(uniform(|_| {}), [false, false, true]);
+        assert_eq!(uniform(|s| s.filter.prior_max_m[2] = 500.0), [false, false, false]);
+        assert_eq!(uniform(|s| s.filter.process_noise_m[2] = 1.0), [false, false, false]);
+        let cv = |s: &mut Scenario| {
+            s.filter.method = Some(MethodKind::ResampleMove);
+            s.filter.motion = Some(MotionKind::ConstantVelocity);
+            s.filter.prior_velocity_min_mps = [-10.0, -10.0, 0.0];
+            s.filter.prior_velocity_max_mps = [10.0, 10.0, 0.0];
+        };
+        assert_eq!(uniform(cv), [false, false, true, false, false, true]);
+        assert_eq!(
+            uniform(|s| {
+                cv(s);
+                s.filter.prior_velocity_max_mps[2] = 1.0;
+            }),
+            [false, false, false, false, false, false]
+        );
+        assert_eq!(
+            uniform(|s| {
+                cv(s);
+                s.filter.process_noise_mps2 = [0.1, 0.1, 0.1];
+            }),
+            [false, false, false, false, false, false]
+        );
+        // a known-zero-width log-amplitude prior is uniform too
+        assert_eq!(
+            uniform(|s| {
+                s.filter.method = Some(MethodKind::ResampleMove);
+                s.filter.motion = None;
+                s.filter.estimate_amplitude = true;
+            }),
+            [false, false, true, false]
+        );
+        let s = Scenario::paper();
+        let mut f = crate::twin::build_filter(&s, 3);
+        let data = crate::twin::simulate(&s, 3);
+        for (k, obs) in data.iter().enumerate().take(20) {
+            f.step((k + 1) as f64, obs);
+        }
+        let z = &f.particles().pos[2];
+        assert!(z.iter().all(|v| *v == z[0]));
+    }
 }

@@ -97,11 +97,22 @@ impl Particles {
     /// Replace every column by its values at `ancestors` and reset the
     /// weights to uniform. `scratch` is reused between calls (one column of
     /// extra memory, not a second cloud).
-    pub fn gather(&mut self, ancestors: &[u32], scratch: &mut Vec<f64>) {
+    ///
+    /// Columns flagged in `uniform` (same value in every particle, such as
+    /// a z that neither the prior nor the motion spreads) are left as they
+    /// are: gathering them would copy the value onto itself.
+    pub fn gather(&mut self, ancestors: &[u32], scratch: &mut Vec<f64>, uniform: &[bool]) {
         use rayon::prelude::*;
         scratch.resize(ancestors.len(), 0.0);
         let par = ancestors.len() >= crate::filter::PAR_MIN;
-        for col in self.columns_mut() {
+        for (c, col) in self.columns_mut().into_iter().enumerate() {
+            if uniform.get(c).copied().unwrap_or(false) {
+                debug_assert!(
+                    col.iter().all(|v| v.to_bits() == col[0].to_bits()),
+                    "column {c} is not uniform"
+                );
+                continue;
+            }
             let src: &[f64] = col;
             let fill = |(s, a): (&mut [f64], &[u32])| {
                 for (x, &i) in s.iter_mut().zip(a) {
