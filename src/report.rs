@@ -259,14 +259,14 @@ pub fn markdown(cases: &[Case], results: &[(usize, Vec<Outcome>)], plots: &[Stri
         }
         for o in outs {
             if let Some(v) = o.report.rmse_velocity_mps {
+                let bound = match o.report.crlb_velocity_mps {
+                    Some([bx, by]) => format!("{bx:.2} m/s (x), {by:.2} m/s (y)"),
+                    None => "not computed".to_string(),
+                };
                 let _ = writeln!(
                     s,
-                    "\n{}: velocity RMSE {:.2} m/s (bound after the last step: {:?} m/s).",
-                    o.method,
-                    v,
-                    o.report
-                        .crlb_velocity_mps
-                        .map(|b| [(b[0] * 100.0).round() / 100.0, (b[1] * 100.0).round() / 100.0])
+                    "\n{}: velocity RMSE {:.2} m/s (bound after the last step: {bound}).",
+                    o.method, v
                 );
             }
         }
