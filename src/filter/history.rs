@@ -120,6 +120,59 @@ impl<P: Copy> History<P> {
         (past, cur)
     }
 
+    /// [`History::log_likelihood`] for a block of points given as columns:
+    /// `past[i]`, `cur[i]` for point i, through the model's vectorised
+    /// [`MeasurementModel::add_log_likelihood`] (one pass per sample over
+    /// the block). With `track = Some((velocity columns, t_now))` each
+    /// sample sees point i at pos_i - v_i (t_now - t_j); `shifted` holds
+    /// those positions.
+    #[allow(clippy::too_many_arguments)]
+    pub fn log_likelihood_columns<L: MeasurementModel<Prepared = P>>(
+        &self,
+        model: &L,
+        pos: [&[f64]; 3],
+        log_amp: Option<&[f64]>,
+        track: Option<([&[f64]; 3], f64)>,
+        past: &mut [f64],
+        cur: &mut [f64],
+        shifted: &mut [Vec<f64>; 3],
+    ) {
+        let n = past.len();
+        past.iter_mut().for_each(|v| *v = 0.0);
+        cur.iter_mut().for_each(|v| *v = 0.0);
+        for c in shifted.iter_mut() {
+            c.resize(n, 0.0);
+        }
+        let mut add = |s: &P, out: &mut [f64]| match track {
+            None => model.add_log_likelihood(s, pos[0], pos[1], pos[2], log_amp, out),
+            Some((v, t_now)) => {
+                let back = t_now - model.sample_time(s);
+                for a in 0..3 {
+                    for ((d, &p), &w) in shifted[a].iter_mut().zip(pos[a]).zip(v[a]) {
+                        *d = p - w * back;
+                    }
+                }
+                model.add_log_likelihood(s, &shifted[0], &shifted[1], &shifted[2], log_amp, out);
+            }
+        };
+        for s in &self.raw {
+            add(s, past);
+        }
+        if let Some(sum) = &self.summary {
+            for i in 0..n {
+                let mut t = [0.0; SUMMARY_DIM];
+                t[0] = pos[0][i];
+                t[1] = pos[1][i];
+                t[2] = pos[2][i];
+                t[3] = log_amp.map_or(0.0, |l| l[i]);
+                past[i] += sum.eval(&t);
+            }
+        }
+        for s in &self.pending {
+            add(s, cur);
+        }
+    }
+
     /// Keep at most `window` raw samples, dropping the oldest (models whose
     /// state moves: the moves then target the posterior of the window).
     pub fn drop_beyond(&mut self, window: usize) -> usize {

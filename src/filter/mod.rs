@@ -836,68 +836,85 @@ where
             // log-likelihood was computed on
             self.refresh_ll_past();
         }
+        let moving = self.state.particles.vel.is_some();
+        let has_log_amp = self.state.particles.log_amp.is_some();
+        let dim = self.state.particles.dim();
         for _ in 0..sweeps {
             let (_, chol, active) = self.cloud_gaussian();
             let scale = self.state.mcmc_scale;
-            let mut rngs = chunk_rngs(&mut self.state.rng, n);
-            let mut accepted = 0u64;
-            let dim = self.state.particles.dim();
-            let mut theta = vec![0.0; dim];
-            let mut z = vec![0.0; active.len()];
-            for i in 0..n {
-                let rng = &mut rngs[i / CHUNK];
+            let rngs = chunk_rngs(&mut self.state.rng, n);
+            // Proposals and their log-likelihoods chunk by chunk (each with
+            // its own stream, so in parallel and deterministic), read-only;
+            // then the accepted ones are written back.
+            let cols = self.state.particles.columns();
+            let (ll_past, pending) = (&self.state.ll_past, &self.state.pending);
+            let (history, model) = (&self.state.history, &self.model);
+            let propose = |(c, mut rng): (usize, Xoshiro256PlusPlus)| -> Vec<AcceptedMove> {
+                let lo = c * CHUNK;
+                let hi = (lo + CHUNK).min(n);
+                let len = hi - lo;
+                let mut theta: Vec<Vec<f64>> = (0..dim).map(|k| cols[k][lo..hi].to_vec()).collect();
+                let mut keep = vec![false; len];
+                let mut log_u = vec![0.0; len];
+                let mut z = vec![0.0; active.len()];
+                for j in 0..len {
+                    for v in z.iter_mut() {
+                        *v = StandardNormal.sample(&mut rng);
+                    }
+                    for (r, &k) in active.iter().enumerate() {
+                        let step: f64 = (0..=r).map(|s| chol[r][s] * z[s]).sum();
+                        theta[k][j] += scale * step;
+                    }
+                    // The prior is on the state at t = 0: a moving
+                    // particle's position is checked where its track was
+                    // then (the target follows samples back along the
+                    // track, exact for q = 0), so an emitter that has left
+                    // the initial box is still reachable.
+                    keep[j] = active.iter().all(|&k| {
+                        let v = if moving && k < 3 {
+                            theta[k][j] - theta[3 + k][j] * t_now
+                        } else {
+                            theta[k][j]
+                        };
+                        let (b_lo, b_hi) = bounds[k];
+                        v >= b_lo && v <= b_hi
+                    });
+                    let u: f64 = rng.random();
+                    log_u[j] = u.ln();
+                }
+                let mut past = vec![0.0; len];
+                let mut cur = vec![0.0; len];
+                let mut shifted: [Vec<f64>; 3] = Default::default();
                 {
-                    let cols = self.state.particles.columns();
-                    for (c, t) in theta.iter_mut().enumerate() {
-                        *t = cols[c][i];
-                    }
+                    let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
+                    let la = has_log_amp.then(|| &theta[dim - 1][..]);
+                    let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
+                    history.log_likelihood_columns(model, pos, la, track, &mut past, &mut cur, &mut shifted);
                 }
-                for v in z.iter_mut() {
-                    *v = StandardNormal.sample(rng);
+                (0..len)
+                    .filter_map(|j| {
+                        let i = lo + j;
+                        let old = ll_past[i] + phi * nan_to_neg_inf(pending[i]);
+                        let new = past[j] + phi * cur[j];
+                        (keep[j] && new.is_finite() && log_u[j] < new - old)
+                            .then(|| (i, (0..dim).map(|k| theta[k][j]).collect(), past[j], cur[j]))
+                    })
+                    .collect()
+            };
+            let accepted_moves: Vec<Vec<AcceptedMove>> = if n >= PAR_MIN {
+                rngs.into_par_iter().enumerate().map(propose).collect()
+            } else {
+                rngs.into_iter().enumerate().map(propose).collect()
+            };
+            let mut accepted = 0u64;
+            let mut cols = self.state.particles.columns_mut();
+            for (i, theta, past, cur) in accepted_moves.into_iter().flatten() {
+                for (c, t) in theta.iter().enumerate() {
+                    cols[c][i] = *t;
                 }
-                for (r, &c) in active.iter().enumerate() {
-                    let step: f64 = (0..=r).map(|s| chol[r][s] * z[s]).sum();
-                    theta[c] += scale * step;
-                }
-                // The prior is on the state at t = 0: a moving particle's
-                // position is checked where its track was then (the target
-                // follows samples back along the track, exact for q = 0),
-                // so an emitter that has left the initial box is still
-                // reachable.
-                let moving = self.state.particles.vel.is_some();
-                let inside = active.iter().all(|&c| {
-                    let v = if moving && c < 3 {
-                        theta[c] - theta[3 + c] * t_now
-                    } else {
-                        theta[c]
-                    };
-                    let (lo, hi) = bounds[c];
-                    v >= lo && v <= hi
-                });
-                let u: f64 = rng.random();
-                if !inside {
-                    continue;
-                }
-                let pos = [theta[0], theta[1], theta[2]];
-                let la = self.state.particles.log_amp.as_ref().map(|_| theta[dim - 1]);
-                let track = self
-                    .state
-                    .particles
-                    .vel
-                    .as_ref()
-                    .map(|_| ([theta[3], theta[4], theta[5]], t_now));
-                let (past, cur) = self.state.history.log_likelihood(&self.model, pos, la, track);
-                let old = self.state.ll_past[i] + phi * nan_to_neg_inf(self.state.pending[i]);
-                let new = past + phi * cur;
-                if new.is_finite() && u.ln() < new - old {
-                    let mut cols = self.state.particles.columns_mut();
-                    for (c, t) in theta.iter().enumerate() {
-                        cols[c][i] = *t;
-                    }
-                    self.state.ll_past[i] = past;
-                    self.state.pending[i] = cur;
-                    accepted += 1;
-                }
+                self.state.ll_past[i] = past;
+                self.state.pending[i] = cur;
+                accepted += 1;
             }
             let rate = accepted as f64 / n as f64;
             self.state.counters.mcmc_proposals += n as u64;
@@ -1104,6 +1121,10 @@ where
         self.end_tick()
     }
 }
+
+/// An accepted MCMC move: the particle, its new state (column order), and
+/// its log-likelihoods of the completed ticks and of the open one.
+type AcceptedMove = (usize, Vec<f64>, f64, f64);
 
 /// One chunk of [`Filter::assimilate_chunks`]: its index and state, its
 /// slice of pending log-likelihoods and its motion stream (when moving).
