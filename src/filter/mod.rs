@@ -843,17 +843,21 @@ where
             let (_, chol, active) = self.cloud_gaussian();
             let scale = self.state.mcmc_scale;
             let rngs = chunk_rngs(&mut self.state.rng, n);
-            // Proposals and their log-likelihoods chunk by chunk (each with
-            // its own stream, so in parallel and deterministic), read-only;
-            // then the accepted ones are written back.
-            let cols = self.state.particles.columns();
-            let (ll_past, pending) = (&self.state.ll_past, &self.state.pending);
-            let (history, model) = (&self.state.history, &self.model);
-            let propose = |(c, mut rng): (usize, Xoshiro256PlusPlus)| -> Vec<AcceptedMove> {
-                let lo = c * CHUNK;
-                let hi = (lo + CHUNK).min(n);
-                let len = hi - lo;
-                let mut theta: Vec<Vec<f64>> = (0..dim).map(|k| cols[k][lo..hi].to_vec()).collect();
+            // Proposals, their log-likelihoods and the accept step chunk by
+            // chunk, each chunk with its own stream (in parallel and
+            // deterministic) and its own slices of the columns.
+            let st = &mut self.state;
+            let (history, model) = (&st.history, &self.model);
+            let mut columns = st.particles.columns_mut();
+            let mut per_chunk: Vec<Vec<&mut [f64]>> = (0..rngs.len()).map(|_| Vec::with_capacity(dim)).collect();
+            for col in columns.iter_mut() {
+                for (c, slice) in col.chunks_mut(CHUNK).enumerate() {
+                    per_chunk[c].push(slice);
+                }
+            }
+            let sweep = |(((mut cols, ll_past), pending), mut rng): SweepChunk<'_>| -> u64 {
+                let len = ll_past.len();
+                let mut theta: Vec<Vec<f64>> = cols.iter().map(|c| c.to_vec()).collect();
                 let mut keep = vec![false; len];
                 let mut log_u = vec![0.0; len];
                 let mut z = vec![0.0; active.len()];
@@ -891,31 +895,38 @@ where
                     let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
                     history.log_likelihood_columns(model, pos, la, track, &mut past, &mut cur, &mut shifted);
                 }
-                (0..len)
-                    .filter_map(|j| {
-                        let i = lo + j;
-                        let old = ll_past[i] + phi * nan_to_neg_inf(pending[i]);
-                        let new = past[j] + phi * cur[j];
-                        (keep[j] && new.is_finite() && log_u[j] < new - old)
-                            .then(|| (i, (0..dim).map(|k| theta[k][j]).collect(), past[j], cur[j]))
-                    })
-                    .collect()
-            };
-            let accepted_moves: Vec<Vec<AcceptedMove>> = if n >= PAR_MIN {
-                rngs.into_par_iter().enumerate().map(propose).collect()
-            } else {
-                rngs.into_iter().enumerate().map(propose).collect()
-            };
-            let mut accepted = 0u64;
-            let mut cols = self.state.particles.columns_mut();
-            for (i, theta, past, cur) in accepted_moves.into_iter().flatten() {
-                for (c, t) in theta.iter().enumerate() {
-                    cols[c][i] = *t;
+                let mut accepted = 0;
+                for j in 0..len {
+                    let old = ll_past[j] + phi * nan_to_neg_inf(pending[j]);
+                    let new = past[j] + phi * cur[j];
+                    if keep[j] && new.is_finite() && log_u[j] < new - old {
+                        for (col, t) in cols.iter_mut().zip(&theta) {
+                            col[j] = t[j];
+                        }
+                        ll_past[j] = past[j];
+                        pending[j] = cur[j];
+                        accepted += 1;
+                    }
                 }
-                self.state.ll_past[i] = past;
-                self.state.pending[i] = cur;
-                accepted += 1;
-            }
+                accepted
+            };
+            let accepted: u64 = if n >= PAR_MIN {
+                per_chunk
+                    .into_par_iter()
+                    .zip(st.ll_past.par_chunks_mut(CHUNK))
+                    .zip(st.pending.par_chunks_mut(CHUNK))
+                    .zip(rngs)
+                    .map(sweep)
+                    .sum()
+            } else {
+                per_chunk
+                    .into_iter()
+                    .zip(st.ll_past.chunks_mut(CHUNK))
+                    .zip(st.pending.chunks_mut(CHUNK))
+                    .zip(rngs)
+                    .map(sweep)
+                    .sum()
+            };
             let rate = accepted as f64 / n as f64;
             self.state.counters.mcmc_proposals += n as u64;
             self.state.counters.mcmc_accepts += accepted;
@@ -972,19 +983,24 @@ where
     fn refresh_ll_past(&mut self) {
         let t_now = self.state.t_s;
         let n = self.state.particles.len();
-        let dim = self.state.particles.dim();
-        for i in 0..n {
-            let theta: Vec<f64> = self.state.particles.state(i);
-            let pos = [theta[0], theta[1], theta[2]];
-            let la = self.state.particles.log_amp.as_ref().map(|_| theta[dim - 1]);
-            let track = self
-                .state
-                .particles
+        let st = &mut self.state;
+        let (p, history, model) = (&st.particles, &st.history, &self.model);
+        let run = |(c, past): (usize, &mut [f64])| {
+            let r = c * CHUNK..c * CHUNK + past.len();
+            let pos = [&p.pos[0][r.clone()], &p.pos[1][r.clone()], &p.pos[2][r.clone()]];
+            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
+            let track = p
                 .vel
                 .as_ref()
-                .map(|_| ([theta[3], theta[4], theta[5]], t_now));
-            let (past, _) = self.state.history.log_likelihood(&self.model, pos, la, track);
-            self.state.ll_past[i] = past;
+                .map(|v| ([&v[0][r.clone()], &v[1][r.clone()], &v[2][r.clone()]], t_now));
+            let mut cur = vec![0.0; past.len()];
+            let mut shifted: [Vec<f64>; 3] = Default::default();
+            history.log_likelihood_columns(model, pos, la, track, past, &mut cur, &mut shifted);
+        };
+        if n >= PAR_MIN {
+            st.ll_past.par_chunks_mut(CHUNK).enumerate().for_each(run);
+        } else {
+            st.ll_past.chunks_mut(CHUNK).enumerate().for_each(run);
         }
     }
 
@@ -1122,9 +1138,9 @@ where
     }
 }
 
-/// An accepted MCMC move: the particle, its new state (column order), and
-/// its log-likelihoods of the completed ticks and of the open one.
-type AcceptedMove = (usize, Vec<f64>, f64, f64);
+/// One chunk of an MCMC sweep: its slices of the state columns, of the
+/// completed ticks' and of the open tick's log-likelihoods, and its stream.
+type SweepChunk<'a> = (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus);
 
 /// One chunk of [`Filter::assimilate_chunks`]: its index and state, its
 /// slice of pending log-likelihoods and its motion stream (when moving).
