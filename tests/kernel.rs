@@ -46,3 +46,40 @@ fn fast_pass_matches_scalar_reference() {
 fn thread_count_does_not_change_results() {
     assert!(threads_identical(50_000));
 }
+
+/// The default method's MCMC sweeps run chunk by chunk in parallel, each
+/// chunk with its own stream: 1 and 2 threads give the same estimates, bit
+/// for bit, static and moving, and the moves do happen.
+#[test]
+fn resample_move_is_thread_count_independent() {
+    use emloc::scenario::{MethodKind, MotionKind, Scenario};
+    for motion in [None, Some(MotionKind::ConstantVelocity)] {
+        let mut s = Scenario::paper();
+        s.filter.particles = 20_000;
+        s.filter.method = Some(MethodKind::ResampleMove);
+        s.filter.motion = motion;
+        if motion.is_some() {
+            s.filter.prior_velocity_min_mps = [-10.0, -10.0, 0.0];
+            s.filter.prior_velocity_max_mps = [10.0, 10.0, 0.0];
+        }
+        let data = emloc::twin::simulate(&s, 5);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let mut f = build_filter(&s, 5);
+                let est: Vec<String> = data
+                    .iter()
+                    .take(6)
+                    .enumerate()
+                    .map(|(k, o)| serde_json::to_string(&f.step((k + 1) as f64, o)).unwrap())
+                    .collect();
+                (est, f.particles().pos[0].clone(), f.state.counters.mcmc_accepts)
+            })
+        };
+        let (a, b) = (run(1), run(2));
+        assert_eq!(a.0, b.0, "{motion:?}: estimates differ");
+        assert!(a.1.iter().zip(&b.1).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert_eq!(a.2, b.2);
+        assert!(a.2 > 1000, "{motion:?}: {} MCMC moves accepted", a.2);
+    }
+}
