@@ -2,57 +2,17 @@
 //! `emloc-rx`, and `emloc watch --json` reading the estimates; the daemon
 //! stops cleanly on SIGTERM. The stream equals the offline twin's.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+mod common;
+
+use std::process::{Child, Stdio};
 use std::time::Duration;
 
+use common::{free_endpoint, lines, spawn, Children};
 use emloc::scenario::Scenario;
 use emloc::twin;
 use emloc::wire::EstimateMsg;
 
 const STEPS: u32 = 30;
-
-/// Children killed when the test ends, however it ends.
-struct Children(Vec<(String, Child)>);
-
-impl Drop for Children {
-    fn drop(&mut self) {
-        for (_, c) in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn free_endpoint() -> String {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    format!("tcp/127.0.0.1:{}", l.local_addr().unwrap().port())
-}
-
-fn spawn(bin: &str, args: &[&str], log: &str, stdout: Stdio, stderr: Stdio) -> Child {
-    Command::new(bin)
-        .args(args)
-        .env("RUST_LOG", log)
-        .stdin(Stdio::null())
-        .stdout(stdout)
-        .stderr(stderr)
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start {bin}: {e}"))
-}
-
-/// Lines of a child's pipe, on a channel (a thread reads them).
-fn lines(pipe: impl std::io::Read + Send + 'static) -> mpsc::Receiver<String> {
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    rx
-}
 
 /// Wait for a child to exit, at most `secs`.
 fn wait(child: &mut Child, secs: u64, what: &str) -> std::process::ExitStatus {
@@ -68,7 +28,7 @@ fn wait(child: &mut Child, secs: u64, what: &str) -> std::process::ExitStatus {
 #[test]
 fn the_binaries_stream_estimates_that_watch_prints_as_json() {
     let endpoint = free_endpoint();
-    let mut children = Children(Vec::new());
+    let mut children = Children::default();
     let daemon = spawn(
         env!("CARGO_BIN_EXE_emloc-filterd"),
         &["--listen", &endpoint],

@@ -8,13 +8,12 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, within};
+use common::{free_endpoint, lines, spawn, within, Children};
 use emloc::checkpoint;
 use emloc::daemon::Snapshot;
 use emloc::health::ReceiverState;
@@ -23,63 +22,6 @@ use emloc::scenario::Scenario;
 use emloc::transport::{self, Role, Session, Subscriber, ZenohOptions};
 use emloc::wire::{EstimateMsg, EstimateStatus, HealthMsg};
 use tokio_util::sync::CancellationToken;
-
-/// Children killed when the test ends, however it ends.
-#[derive(Default)]
-struct Children(Vec<(String, Child)>);
-
-impl Children {
-    fn get(&mut self, name: &str) -> &mut Child {
-        &mut self
-            .0
-            .iter_mut()
-            .find(|(n, _)| n == name)
-            .expect("a child of that name")
-            .1
-    }
-
-    fn remove(&mut self, name: &str) -> Child {
-        let i = self
-            .0
-            .iter()
-            .position(|(n, _)| n == name)
-            .expect("a child of that name");
-        self.0.remove(i).1
-    }
-}
-
-impl Drop for Children {
-    fn drop(&mut self) {
-        for (_, c) in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn spawn(bin: &str, args: &[&str], log: &str, stderr: Stdio) -> Child {
-    Command::new(bin)
-        .args(args)
-        .env("RUST_LOG", log)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(stderr)
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start {bin}: {e}"))
-}
-
-/// Lines of a child's pipe, on a channel (a thread reads them).
-fn lines(pipe: impl std::io::Read + Send + 'static) -> mpsc::Receiver<String> {
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    rx
-}
 
 /// The first line containing `what`, within `secs`; the lines before it
 /// are echoed to stderr for the test log.
@@ -147,6 +89,7 @@ fn receiver(config: &str, id: &str, endpoint: &str, rate: &str, first_step: u64)
             endpoint,
         ],
         "warn",
+        Stdio::null(),
         Stdio::inherit(),
     )
 }
@@ -237,6 +180,7 @@ async fn a_killed_receiver_degrades_the_estimates_and_is_used_again_when_it_retu
         env!("CARGO_BIN_EXE_emloc-filterd"),
         &["--config", &config, "--listen", &endpoint],
         "warn",
+        Stdio::null(),
         Stdio::inherit(),
     );
     children.0.push(("daemon".into(), daemon));
@@ -329,6 +273,7 @@ fn start_daemon(config: &str, endpoint: &str, ckpt: &str) -> (Child, mpsc::Recei
         env!("CARGO_BIN_EXE_emloc-filterd"),
         &["--config", config, "--listen", endpoint, "--checkpoint", ckpt],
         "info,zenoh=warn",
+        Stdio::null(),
         Stdio::piped(),
     );
     let err = lines(d.stderr.take().unwrap());

@@ -4,6 +4,9 @@
 #![allow(dead_code)]
 
 use std::future::Future;
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
 use std::time::Duration;
 
 use emloc::daemon::{self, DaemonConfig, DaemonReport};
@@ -18,6 +21,64 @@ use tokio_util::sync::CancellationToken;
 pub fn free_endpoint() -> String {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind port 0");
     transport::loopback_endpoint(l.local_addr().expect("local addr").port())
+}
+
+/// Child processes killed when the test ends, however it ends.
+#[derive(Default)]
+pub struct Children(pub Vec<(String, Child)>);
+
+impl Children {
+    pub fn get(&mut self, name: &str) -> &mut Child {
+        &mut self
+            .0
+            .iter_mut()
+            .find(|(n, _)| n == name)
+            .expect("a child of that name")
+            .1
+    }
+
+    pub fn remove(&mut self, name: &str) -> Child {
+        let i = self
+            .0
+            .iter()
+            .position(|(n, _)| n == name)
+            .expect("a child of that name");
+        self.0.remove(i).1
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, c) in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Start `bin` with `args`, `RUST_LOG=log`, no stdin.
+pub fn spawn(bin: &str, args: &[&str], log: &str, stdout: Stdio, stderr: Stdio) -> Child {
+    Command::new(bin)
+        .args(args)
+        .env("RUST_LOG", log)
+        .stdin(Stdio::null())
+        .stdout(stdout)
+        .stderr(stderr)
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start {bin}: {e}"))
+}
+
+/// Lines of a child's pipe, on a channel (a thread reads them).
+pub fn lines(pipe: impl std::io::Read + Send + 'static) -> mpsc::Receiver<String> {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    rx
 }
 
 /// Await `f`, failing the test after `secs`.
