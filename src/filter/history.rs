@@ -19,7 +19,6 @@ use std::collections::VecDeque;
 use serde::{Deserialize, Serialize};
 
 use crate::measurement::MeasurementModel;
-use crate::propagation::Vec3;
 
 /// State vector of the summary: x, y, z, ln|s|.
 pub const SUMMARY_DIM: usize = 4;
@@ -88,45 +87,13 @@ impl<P: Copy> History<P> {
         self.raw.len()
     }
 
-    /// (log-likelihood of completed ticks, of the open tick) at one point.
-    /// With `track = Some((velocity, t_now))` the emitter is taken to move
-    /// at that constant velocity: a sample of time t_j sees it at
-    /// pos - v (t_now - t_j).
-    pub fn log_likelihood<L: MeasurementModel<Prepared = P>>(
-        &self,
-        model: &L,
-        pos: Vec3,
-        log_amp: Option<f64>,
-        track: Option<(Vec3, f64)>,
-    ) -> (f64, f64) {
-        let at = |s: &P| -> f64 {
-            match track {
-                None => model.log_likelihood_one(s, pos, log_amp),
-                Some((v, t_now)) => {
-                    let back = t_now - model.sample_time(s);
-                    let p = [pos[0] - v[0] * back, pos[1] - v[1] * back, pos[2] - v[2] * back];
-                    model.log_likelihood_one(s, p, log_amp)
-                }
-            }
-        };
-        let mut past: f64 = self.raw.iter().map(at).sum();
-        if let Some(sum) = &self.summary {
-            let mut t = [0.0; SUMMARY_DIM];
-            t[..3].copy_from_slice(&pos);
-            t[3] = log_amp.unwrap_or(0.0);
-            past += sum.eval(&t);
-        }
-        let cur = self.pending.iter().map(at).sum();
-        (past, cur)
-    }
-
-    /// [`History::log_likelihood`] for a block of points given as columns:
-    /// `past[i]`, `cur[i]` for point i, through the model's vectorised
+    /// The log-likelihood of the completed ticks (`past[i]`) and of the
+    /// open tick (`cur[i]`) at each of a block of points given as columns,
+    /// through the model's vectorised
     /// [`MeasurementModel::add_log_likelihood`] (one pass per sample over
-    /// the block). With `track = Some((velocity columns, t_now))` each
-    /// sample sees point i at pos_i - v_i (t_now - t_j); `shifted` holds
-    /// those positions.
-    #[allow(clippy::too_many_arguments)]
+    /// the block). With `track = Some((velocity columns, t_now))` the
+    /// emitter moves at point i's constant velocity: a sample of time t_j
+    /// sees it at pos_i - v_i (t_now - t_j).
     pub fn log_likelihood_columns<L: MeasurementModel<Prepared = P>>(
         &self,
         model: &L,
@@ -135,14 +102,15 @@ impl<P: Copy> History<P> {
         track: Option<([&[f64]; 3], f64)>,
         past: &mut [f64],
         cur: &mut [f64],
-        shifted: &mut [Vec<f64>; 3],
     ) {
         let n = past.len();
         past.iter_mut().for_each(|v| *v = 0.0);
         cur.iter_mut().for_each(|v| *v = 0.0);
-        for c in shifted.iter_mut() {
-            c.resize(n, 0.0);
-        }
+        // positions along the tracks at a sample's time (moving only)
+        let mut shifted: [Vec<f64>; 3] = match track {
+            Some(_) => std::array::from_fn(|_| vec![0.0; n]),
+            None => Default::default(),
+        };
         let mut add = |s: &P, out: &mut [f64]| match track {
             None => model.add_log_likelihood(s, pos[0], pos[1], pos[2], log_amp, out),
             Some((v, t_now)) => {

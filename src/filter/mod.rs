@@ -888,12 +888,11 @@ where
                 }
                 let mut past = vec![0.0; len];
                 let mut cur = vec![0.0; len];
-                let mut shifted: [Vec<f64>; 3] = Default::default();
                 {
                     let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
                     let la = has_log_amp.then(|| &theta[dim - 1][..]);
                     let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
-                    history.log_likelihood_columns(model, pos, la, track, &mut past, &mut cur, &mut shifted);
+                    history.log_likelihood_columns(model, pos, la, track, &mut past, &mut cur);
                 }
                 let mut accepted = 0;
                 for j in 0..len {
@@ -994,8 +993,7 @@ where
                 .as_ref()
                 .map(|v| ([&v[0][r.clone()], &v[1][r.clone()], &v[2][r.clone()]], t_now));
             let mut cur = vec![0.0; past.len()];
-            let mut shifted: [Vec<f64>; 3] = Default::default();
-            history.log_likelihood_columns(model, pos, la, track, past, &mut cur, &mut shifted);
+            history.log_likelihood_columns(model, pos, la, track, past, &mut cur);
         };
         if n >= PAR_MIN {
             st.ll_past.par_chunks_mut(CHUNK).enumerate().for_each(run);
