@@ -379,32 +379,33 @@ pub fn add_pending(logw: &mut [f64], pending: &mut [f64]) -> f64 {
     max_of(logw)
 }
 
-/// w_i = exp(logw_i - max) (0 for NaN); returns (sum w, sum w^2).
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
-pub fn exp_shifted2(logw: &[f64], w: &mut [f64], max: f64) -> (f64, f64) {
-    const FMA: bool = target_cfg_f!(target_feature = "fma");
+/// w_i = exp(logw_i - max) (0 for NaN) over `w[..logw.len()]`, which it
+/// returns; inlined into the kernels below.
+#[inline(always)]
+fn fill_exp_shifted<'w, const FMA: bool>(logw: &[f64], w: &'w mut [f64], max: f64) -> &'w [f64] {
     let n = logw.len();
     let w = &mut w[..n];
     for i in 0..n {
         let l = logw[i];
         w[i] = if l.is_nan() { 0.0 } else { fast_exp::<FMA>(l - max) };
     }
-    let w = &*w;
-    (lanes_sum(n, |i| w[i]), lanes_sum(n, |i| w[i] * w[i]))
+    w
+}
+
+/// w_i = exp(logw_i - max) (0 for NaN); returns (sum w, sum w^2).
+#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+pub fn exp_shifted2(logw: &[f64], w: &mut [f64], max: f64) -> (f64, f64) {
+    const FMA: bool = target_cfg_f!(target_feature = "fma");
+    let w = fill_exp_shifted::<FMA>(logw, w, max);
+    (lanes_sum(w.len(), |i| w[i]), lanes_sum(w.len(), |i| w[i] * w[i]))
 }
 
 /// w_i = exp(logw_i - max) (0 for NaN), returning their sum.
 #[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn exp_shifted(logw: &[f64], w: &mut [f64], max: f64) -> f64 {
     const FMA: bool = target_cfg_f!(target_feature = "fma");
-    let n = logw.len();
-    let w = &mut w[..n];
-    for i in 0..n {
-        let l = logw[i];
-        w[i] = if l.is_nan() { 0.0 } else { fast_exp::<FMA>(l - max) };
-    }
-    let w = &*w;
-    lanes_sum(n, |i| w[i])
+    let w = fill_exp_shifted::<FMA>(logw, w, max);
+    lanes_sum(w.len(), |i| w[i])
 }
 
 /// logw_i -= lse (NaN becomes -inf), w_i *= scale; returns sum w_i^2.
