@@ -260,12 +260,17 @@ async fn a_killed_receiver_degrades_the_estimates_and_is_used_again_when_it_retu
     assert!((last.mean_m[1] - truth[1]).abs() < 12_000.0, "{:?}", last.mean_m);
     assert!(worst_degraded < 20_000.0);
 
+    shut_down(&mut children, &token, w, &dir).await;
+}
+
+/// SIGTERM the daemon (it must exit 0), close the watcher, remove `dir`.
+async fn shut_down(children: &mut Children, token: &CancellationToken, w: Session, dir: &Path) {
     sigterm(children.get("daemon"));
     let status = wait_exit(children.get("daemon"), 10, "emloc-filterd after SIGTERM");
     assert!(status.success(), "{status}");
     token.cancel();
     within(10, "close", transport::close(w)).await;
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(dir);
 }
 
 fn start_daemon(config: &str, endpoint: &str, ckpt: &str) -> (Child, mpsc::Receiver<String>) {
@@ -398,10 +403,5 @@ async fn a_sigkilled_daemon_resumes_from_its_checkpoint_and_refuses_a_corrupt_on
     assert!(h.checkpoint.refused.unwrap().starts_with("corrupt"));
     assert_eq!(h.checkpoint.restored_tick, None);
 
-    sigterm(children.get("daemon"));
-    let status = wait_exit(children.get("daemon"), 10, "emloc-filterd after SIGTERM");
-    assert!(status.success(), "{status}");
-    token.cancel();
-    within(10, "close", transport::close(w)).await;
-    let _ = std::fs::remove_dir_all(&dir);
+    shut_down(&mut children, &token, w, &dir).await;
 }
