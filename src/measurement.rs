@@ -59,6 +59,10 @@ pub struct PreparedSample {
     pub re: f64,
     pub im: f64,
     pub modulus: f64,
+    /// The observed phase, turns in (-0.5, 0.5].
+    pub phase_turns: f64,
+    /// The receiver's phase chain: a stable hash of its id.
+    pub chain: u64,
 }
 
 /// Moments of the Rician modulus |d| / a of a sample whose complex
@@ -193,6 +197,20 @@ pub trait MeasurementModel: Sync {
     fn receiver_position(&self, _s: &Self::Prepared) -> Option<Vec3> {
         None
     }
+    /// The phase chain (receiver) of a sample, for the phase stages; `None`
+    /// when the model has no phase ([`crate::filter::phase`]).
+    fn phase_chain(&self, _s: &Self::Prepared) -> Option<u64> {
+        None
+    }
+    /// wrap(observed phase - predicted phase at `pos`), turns in [-0.5, 0.5].
+    fn phase_residual_turns(&self, _s: &Self::Prepared, _pos: Vec3) -> f64 {
+        0.0
+    }
+    /// The part of the predicted phase that depends on the emitter
+    /// position, unwrapped, turns (for the phase stages' lock test).
+    fn phase_geometry_turns(&self, _s: &Self::Prepared, _pos: Vec3) -> f64 {
+        0.0
+    }
     /// `out[i] += log p(obs | x_i)` over a slice of particles.
     fn add_log_likelihood(
         &self,
@@ -272,6 +290,8 @@ impl MeasurementModel for EmitterModel {
             const_turns: self.propagation.constant_turns(f, &obs.rx, obs.t_s),
             re: obs.value.re,
             im: obs.value.im,
+            phase_turns: obs.value.im.atan2(obs.value.re) / std::f64::consts::TAU,
+            chain: crate::propagation::stable_hash(&obs.receiver),
             // the likelihood's q = |d| / mu (module docs)
             modulus: obs.value.norm() / self.amplitude_moments.mean,
         }
@@ -347,6 +367,30 @@ impl MeasurementModel for EmitterModel {
         s.t_s
     }
 
+    fn phase_chain(&self, s: &PreparedSample) -> Option<u64> {
+        Some(s.chain)
+    }
+
+    #[inline]
+    fn phase_residual_turns(&self, s: &PreparedSample, pos: Vec3) -> f64 {
+        let (_, turns) = self.predict(s, pos, None);
+        crate::filter::phase::wrap(s.phase_turns - turns)
+    }
+
+    #[inline]
+    fn phase_geometry_turns(&self, s: &PreparedSample, pos: Vec3) -> f64 {
+        let dx = pos[0] - s.p[0];
+        let dy = pos[1] - s.p[1];
+        let dz = pos[2] - s.p[2];
+        let d = (dx * dx + dy * dy + dz * dz).sqrt();
+        let vcos = if s.has_speed {
+            -(dx * s.v[0] + dy * s.v[1] + dz * s.v[2]) / d
+        } else {
+            0.0
+        };
+        -s.f_over_c * d + vcos * s.doppler_factor
+    }
+
     fn receiver_position(&self, s: &PreparedSample) -> Option<Vec3> {
         Some(s.p)
     }
@@ -369,6 +413,36 @@ impl MeasurementModel for EmitterModel {
             }
         }
     }
+}
+
+/// Standard deviation of the phase error of one sample, rad: the phase of
+/// 1 + r (n1 + j n2) with n1, n2 independent N(0, 1), the complex Gaussian
+/// noise of Sect. 5.1 relative to the amplitude. About r for small r (first
+/// order), a little more above (r = 0.05: 0.05004; r = 0.2: 0.2027). Computed
+/// by the trapezoidal rule on a Gaussian-weighted grid (spectrally accurate
+/// for this smooth integrand).
+pub fn phase_noise_sd_rad(r: f64) -> f64 {
+    let h = 0.05;
+    let half = 170; // +-8.5 sd
+    let mut acc = 0.0;
+    let mut wsum = 0.0;
+    let weights: Vec<f64> = (-half..=half)
+        .map(|k| {
+            let x = f64::from(k) * h;
+            (-0.5 * x * x).exp()
+        })
+        .collect();
+    for (a, wa) in (-half..=half).zip(&weights) {
+        let n1 = f64::from(a) * h;
+        for (b, wb) in (-half..=half).zip(&weights) {
+            let n2 = f64::from(b) * h;
+            let theta = (r * n2).atan2(1.0 + r * n1);
+            let w = wa * wb;
+            acc += w * theta * theta;
+            wsum += w;
+        }
+    }
+    (acc / wsum).sqrt()
 }
 
 /// Derivatives of the amplitude log-likelihood with respect to

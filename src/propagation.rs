@@ -54,6 +54,14 @@ pub fn frac(x: f64) -> f64 {
     x - x.floor()
 }
 
+/// FNV-1a: a stable 64-bit hash of a name (a receiver id's noise stream,
+/// its phase chain).
+pub fn stable_hash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
 /// The emitter of Table 1.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Emitter {

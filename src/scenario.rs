@@ -78,6 +78,59 @@ pub struct ReceiverSpec {
 pub struct NoiseSpec {
     /// sigma_m divided by the true received amplitude k|s|/d.
     pub relative_sigma: f64,
+    /// A constant phase per receiver that the filter is not told:
+    /// `"none"` (default, the paper's data bit for bit) or `"random"`
+    /// (uniform on [0, 2 pi), drawn per run and receiver).
+    #[serde(default)]
+    pub phase_offset: PhaseOffset,
+    /// Standard deviation S of a constant frequency offset per receiver,
+    /// N(0, S^2) drawn per run, Hz (0: none). The phase gains 2 pi df t.
+    #[serde(default)]
+    pub frequency_offset_hz: f64,
+    /// Standard deviation of the error on the receiver positions that the
+    /// samples report, per axis, m (0: exact positions). The signal is
+    /// computed at the true position.
+    #[serde(default)]
+    pub receiver_position_sigma_m: f64,
+    /// Time constant of that error, s: a stationary AR(1) process per axis
+    /// with correlation exp(-dt / T) between samples; 0 is white noise.
+    #[serde(default)]
+    pub receiver_position_correlation_s: f64,
+}
+
+impl NoiseSpec {
+    /// Whether any receiver nuisance (offsets, position error) is simulated.
+    pub fn has_nuisances(&self) -> bool {
+        self.phase_offset != PhaseOffset::None || self.frequency_offset_hz > 0.0 || self.receiver_position_sigma_m > 0.0
+    }
+}
+
+/// The constant phase offset of each receiver in simulated data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhaseOffset {
+    /// No offset: the phase of Eq. 5 as written.
+    #[default]
+    None,
+    /// Uniform on [0, 2 pi), per receiver and run.
+    Random,
+}
+
+/// Which phase nuisances the filter's phase stages marginalise
+/// (docs/MODEL.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhaseNuisance {
+    /// `offset_and_frequency` when `noise.frequency_offset_hz > 0`,
+    /// `offset` otherwise.
+    #[default]
+    Auto,
+    /// An unknown constant phase per receiver: the stages go on to the
+    /// first-difference stage.
+    Offset,
+    /// An unknown constant phase and frequency offset per receiver: the
+    /// second-difference stage is the finest.
+    OffsetAndFrequency,
 }
 
 /// The measurement model used by the filter.
@@ -204,6 +257,25 @@ pub struct FilterSpec {
     /// (N(a, (r a)^2), biased by r^2 / 2 in amplitude).
     #[serde(default)]
     pub amplitude_model: AmplitudeModel,
+    /// Phase-aided stages (complex data, `resample_move`): which nuisances
+    /// they marginalise (`"auto"`, `"offset"`, `"offset_and_frequency"`).
+    #[serde(default)]
+    pub phase_nuisance: PhaseNuisance,
+    /// Raw samples the phase stages keep per run beyond `history_window`
+    /// (their chains cannot be summarised); the oldest are dropped past it.
+    #[serde(default = "default_phase_window")]
+    pub phase_window: usize,
+    /// A receiver's phase chain breaks (a new unknown offset starts) when
+    /// two of its samples are further apart than this many `dt_s`.
+    #[serde(default = "default_phase_max_gap_ticks")]
+    pub phase_max_gap_ticks: f64,
+}
+
+fn default_phase_window() -> usize {
+    2048
+}
+fn default_phase_max_gap_ticks() -> f64 {
+    1.5
 }
 
 fn default_ess_threshold() -> f64 {
@@ -484,17 +556,41 @@ impl Scenario {
     }
 
     /// Whether the filter weighs the phase of complex samples (explicit or
-    /// default: only `paper` does).
+    /// default: `paper` (Eq. 8) and `resample_move` (the phase stages) do,
+    /// `sir` and `liu_west` weigh the modulus only).
     pub fn uses_phase(&self) -> bool {
-        self.filter.use_phase.unwrap_or(self.method() == MethodKind::Paper)
+        self.filter.likelihood == LikelihoodKind::Complex
+            && self
+                .filter
+                .use_phase
+                .unwrap_or(matches!(self.method(), MethodKind::Paper | MethodKind::ResampleMove))
     }
 
-    /// The likelihood the filter evaluates: `filter.likelihood`, except that
-    /// `complex` without [`Scenario::uses_phase`] is the modulus-only
-    /// `amplitude` likelihood of the same complex Gaussian noise.
+    /// Whether the filter runs the coarse-to-fine phase stages
+    /// (docs/MODEL.md): complex data, the phase used, `resample_move`.
+    pub fn phase_stages(&self) -> bool {
+        self.uses_phase() && self.method() == MethodKind::ResampleMove
+    }
+
+    /// Whether the phase stages also marginalise a frequency offset per
+    /// receiver (`filter.phase_nuisance`).
+    pub fn phase_marginalises_frequency(&self) -> bool {
+        match self.filter.phase_nuisance {
+            PhaseNuisance::Auto => self.noise.frequency_offset_hz > 0.0,
+            PhaseNuisance::Offset => false,
+            PhaseNuisance::OffsetAndFrequency => true,
+        }
+    }
+
+    /// The per-sample likelihood the filter evaluates: `filter.likelihood`,
+    /// except that `complex` is the modulus-only `amplitude` likelihood of
+    /// the same complex Gaussian noise unless Eq. 8 itself is used (`paper`,
+    /// or `use_phase = true` with `sir` / `liu_west`). The phase stages of
+    /// `resample_move` weigh the modulus per sample and the phase through
+    /// their chains ([`Scenario::phase_stages`]).
     pub fn likelihood_used(&self) -> LikelihoodKind {
         match self.filter.likelihood {
-            LikelihoodKind::Complex if !self.uses_phase() => LikelihoodKind::Amplitude,
+            LikelihoodKind::Complex if !self.uses_phase() || self.phase_stages() => LikelihoodKind::Amplitude,
             k => k,
         }
     }
@@ -551,7 +647,33 @@ impl Scenario {
         if !(rs.is_finite() && rs > 0.0 && rs < 1.0) {
             return Err(bad("noise.relative_sigma", format!("must be in (0, 1), got {rs}")));
         }
+        let n = &self.noise;
+        for (name, v, max) in [
+            ("noise.frequency_offset_hz", n.frequency_offset_hz, 1e9),
+            ("noise.receiver_position_sigma_m", n.receiver_position_sigma_m, 1e6),
+            (
+                "noise.receiver_position_correlation_s",
+                n.receiver_position_correlation_s,
+                1e9,
+            ),
+        ] {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return Err(bad(name, format!("must be a number from 0 to {max:e}, got {v}")));
+            }
+        }
         let fl = &self.filter;
+        if fl.phase_window > 1_000_000 {
+            return Err(bad(
+                "filter.phase_window",
+                format!("must be at most 1000000, got {}", fl.phase_window),
+            ));
+        }
+        if !(fl.phase_max_gap_ticks.is_finite() && fl.phase_max_gap_ticks >= 1.0 && fl.phase_max_gap_ticks <= 1e6) {
+            return Err(bad(
+                "filter.phase_max_gap_ticks",
+                format!("must be a number from 1 to 1e6, got {}", fl.phase_max_gap_ticks),
+            ));
+        }
         if fl.particles < 2 || fl.particles > 50_000_000 {
             return Err(bad(
                 "filter.particles",

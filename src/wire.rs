@@ -455,6 +455,8 @@ impl EstimateMsg {
             status: self.status.to_filter(),
             log_evidence: self.log_evidence.unwrap_or(f64::NEG_INFINITY),
             resampled: self.resampled,
+            stage: None,
+            stage_fell_back: false,
         }
     }
 }

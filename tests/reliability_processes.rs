@@ -381,6 +381,14 @@ async fn a_sigkilled_daemon_resumes_from_its_checkpoint_and_refuses_a_corrupt_on
     sigterm(&daemon);
     let status = wait_exit(&mut daemon, 10, "emloc-filterd after SIGTERM");
     assert!(status.success(), "{status}");
+    // The stopped daemon published estimates after `after` until SIGTERM;
+    // drain them (the process is gone, so nothing new comes from it) so that
+    // the next estimate read is the fresh daemon's, not a queued old one.
+    let mut last_old = after.seq;
+    while let Ok(Some(r)) = tokio::time::timeout(Duration::from_millis(300), sub.recv()).await {
+        let e: EstimateMsg = r.decode().unwrap();
+        last_old = last_old.max(e.seq);
+    }
     let mut bytes = std::fs::read(&ckpt).unwrap();
     let mid = bytes.len() / 2;
     bytes[mid] ^= 0xff;
@@ -392,7 +400,7 @@ async fn a_sigkilled_daemon_resumes_from_its_checkpoint_and_refuses_a_corrupt_on
         line.contains("starting fresh") && line.contains("corrupt: body checksum"),
         "{line}"
     );
-    let fresh = first_after(&sub, after.seq).await;
+    let fresh = first_after(&sub, last_old).await;
     eprintln!("corrupt checkpoint: {line}");
     assert!(
         fresh.samples_total <= 8,

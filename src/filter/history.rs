@@ -57,6 +57,10 @@ pub struct History<P> {
     pub pending: Vec<P>,
     pub summary: Option<TaylorSummary>,
     pub dropped: u64,
+    /// Samples that left the raw window but are kept for the phase stages'
+    /// chains (at most their `window`; oldest first).
+    #[serde(default)]
+    pub phase_only: VecDeque<P>,
 }
 
 impl<P> Default for History<P> {
@@ -66,6 +70,7 @@ impl<P> Default for History<P> {
             pending: Vec::new(),
             summary: None,
             dropped: 0,
+            phase_only: VecDeque::new(),
         }
     }
 }
@@ -143,21 +148,35 @@ impl<P: Copy> History<P> {
 
     /// Keep at most `window` raw samples, dropping the oldest (models whose
     /// state moves: the moves then target the posterior of the window).
-    pub fn drop_beyond(&mut self, window: usize) -> usize {
+    pub fn drop_beyond(&mut self, window: usize, phase_keep: usize) -> usize {
         let mut n = 0;
         while self.raw.len() > window {
-            self.raw.pop_front();
+            if let Some(s) = self.raw.pop_front() {
+                self.keep_for_phase(s, phase_keep);
+            }
             self.dropped += 1;
             n += 1;
         }
         n
     }
 
+    /// Keep a sample that left the raw window for the phase chains, at most
+    /// `cap` of them (0: none).
+    fn keep_for_phase(&mut self, s: P, cap: usize) {
+        if cap == 0 {
+            return;
+        }
+        self.phase_only.push_back(s);
+        while self.phase_only.len() > cap {
+            self.phase_only.pop_front();
+        }
+    }
+
     /// Fold raw samples beyond `window` into the summary around `theta0`
     /// when the cloud (rms spread `spread_m`) is concentrated; models without
     /// an expansion drop their oldest samples past 8 windows. Returns the
     /// number of samples folded or dropped.
-    pub fn fold<L>(&mut self, model: &L, window: usize, theta0: &[f64], spread_m: f64) -> usize
+    pub fn fold<L>(&mut self, model: &L, window: usize, theta0: &[f64], spread_m: f64, phase_keep: usize) -> usize
     where
         L: MeasurementModel<Prepared = P>,
     {
@@ -198,6 +217,7 @@ impl<P: Copy> History<P> {
                 None => self.dropped += 1,
             }
             self.raw.pop_front();
+            self.keep_for_phase(s, phase_keep);
             n += 1;
         }
         n

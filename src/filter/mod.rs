@@ -29,6 +29,7 @@
 
 pub mod history;
 pub mod particles;
+pub mod phase;
 pub mod resample;
 
 use rand::{Rng, RngCore, SeedableRng};
@@ -42,6 +43,7 @@ use crate::motion::MotionModel;
 use crate::scenario::{MethodKind, ResamplingKind, Scenario};
 use history::History;
 pub use particles::Particles;
+pub use phase::{PhaseConfig, Stage};
 
 /// Particles per chunk of work: the unit of parallelism and of RNG
 /// streams, so results do not depend on the number of threads.
@@ -89,6 +91,9 @@ pub struct FilterConfig {
     pub mcmc_moves: u32,
     pub history_window: usize,
     pub prior: Prior,
+    /// The phase stages (`resample_move` on complex data), or `None`.
+    #[serde(default)]
+    pub phase: Option<PhaseConfig>,
 }
 
 impl FilterConfig {
@@ -110,6 +115,18 @@ impl FilterConfig {
                     .estimate_amplitude
                     .then(|| [f.amplitude_prior[0].ln(), f.amplitude_prior[1].ln()]),
             },
+            phase: s.phase_stages().then(|| {
+                let mut ladder = vec![Stage::Amplitude, Stage::SecondDifference];
+                if !s.phase_marginalises_frequency() {
+                    ladder.push(Stage::FirstDifference);
+                }
+                PhaseConfig {
+                    ladder,
+                    sigma_turns: crate::measurement::phase_noise_sd_rad(s.noise.relative_sigma) / std::f64::consts::TAU,
+                    max_gap_s: f.phase_max_gap_ticks * s.dt_s,
+                    window: f.phase_window,
+                }
+            }),
         }
     }
 }
@@ -153,6 +170,12 @@ pub struct Estimate {
     /// lost filter shows it far below its usual value.
     pub log_evidence: f64,
     pub resampled: bool,
+    /// The stage in force this tick (phase stages only).
+    #[serde(default)]
+    pub stage: Option<Stage>,
+    /// Whether this tick fell back to a coarser stage (a phase slip).
+    #[serde(default)]
+    pub stage_fell_back: bool,
 }
 
 /// Counters kept in the state (they survive a checkpoint).
@@ -166,6 +189,14 @@ pub struct FilterCounters {
     pub mcmc_accepts: u64,
     pub degenerate_ticks: u64,
     pub folded_samples: u64,
+    /// Phase stages: ticks in force per stage of the ladder.
+    #[serde(default)]
+    pub stage_ticks: Vec<u64>,
+    /// Phase stages: falls back to a coarser stage, and slips found.
+    #[serde(default)]
+    pub stage_fallbacks: u64,
+    #[serde(default)]
+    pub phase_slips: u64,
 }
 
 /// The filter's whole mutable state.
@@ -194,6 +225,12 @@ pub struct FilterState<P, R = Xoshiro256PlusPlus> {
     /// `resample_move`: random-walk scale, adapted to the acceptance rate.
     pub mcmc_scale: f64,
     pub counters: FilterCounters,
+    /// Phase stages: index of the stage in force in the ladder.
+    #[serde(default)]
+    pub stage: usize,
+    /// Phase stages: where receivers' phase chains were broken by a slip.
+    #[serde(default)]
+    pub phase_breaks: Vec<phase::Break>,
 }
 
 /// A particle filter over motion `M`, measurement `L` and RNG `R`.
@@ -207,6 +244,8 @@ pub struct Filter<M, L: MeasurementModel, R = Xoshiro256PlusPlus> {
     weights_valid: bool,
     ancestors: Vec<u32>,
     scratch: Vec<f64>,
+    /// This tick fell back to a coarser phase stage (for its estimate).
+    fell_back: bool,
 }
 
 /// Weighted mean and unbiased covariance of `k` columns (reliability
@@ -474,6 +513,8 @@ where
             history: History::default(),
             mcmc_scale: 2.38 / (config.prior.bounds().iter().filter(|(l, h)| h > l).count().max(1) as f64).sqrt(),
             counters: FilterCounters::default(),
+            stage: 0,
+            phase_breaks: Vec::new(),
         };
         Self::from_state(config, motion, model, state)
     }
@@ -489,6 +530,7 @@ where
             weights_valid: false,
             ancestors: Vec::new(),
             scratch: Vec::new(),
+            fell_back: false,
         }
     }
 
@@ -753,9 +795,213 @@ where
         (mean, cholesky_jittered(&cov, &bounds, &active), active)
     }
 
-    /// `resample_move`: adaptive tempering of the open tick's likelihood,
-    /// each stage followed by resampling and MCMC moves.
+    /// `resample_move`: the phase stage for this tick (switching, with its
+    /// own tempering, when it changes), then adaptive tempering of the open
+    /// tick's likelihood; the history is committed and folded after it.
     fn end_tick_resample_move(&mut self) -> (f64, f64, bool) {
+        self.fell_back = false;
+        let target = if self.config.phase.is_some() {
+            let (target, switched) = self.phase_prelude();
+            let n = self.state.particles.len();
+            let mut cur = vec![0.0; n];
+            if switched {
+                // the cloud moved: the open tick's terms again, whole
+                let mut past = vec![0.0; n];
+                self.target_columns_all(&target, &mut past, &mut cur);
+                self.state.pending = cur;
+            } else {
+                self.phase_increment(&target, &mut cur);
+                for (p, c) in self.state.pending.iter_mut().zip(&cur) {
+                    *p += c;
+                }
+            }
+            target
+        } else {
+            Target::amplitude()
+        };
+        let out = self.temper(&target);
+        self.state.history.commit_pending();
+        self.fold_history();
+        out
+    }
+
+    /// Decide the stage of this tick from the cloud as it stands (module
+    /// [`phase`]): fall back on a slip, lock on when the next finer stage's
+    /// test passes. When the stage or the chains change, the cloud is
+    /// tempered from the old target to the new over the completed ticks (its
+    /// evidence is not the tick's). Returns the tick's target and whether a
+    /// switch happened.
+    fn phase_prelude(&mut self) -> (Target<L::Prepared>, bool) {
+        let cfg = self.config.phase.clone().expect("phase stages");
+        let ladder = &cfg.ladder;
+        self.state.counters.stage_ticks.resize(ladder.len(), 0);
+        let old = self.state.stage.min(ladder.len() - 1);
+        let plan_old = self.phase_plan();
+        let n = self.state.particles.len();
+        let w = self.weights_or(&vec![1.0 / n as f64; n]);
+        let p = &self.state.particles;
+        let (mean, _) = weighted_moments([&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]], &w);
+        let t_now = self.state.t_s;
+        let track_mean = p.vel.as_ref().map(|v| {
+            let (m, _) = weighted_moments([&v[0][..], &v[1][..], &v[2][..]], &w);
+            (m, t_now)
+        });
+        let mut new = old;
+        let mut new_breaks = Vec::new();
+        if let Some(deg) = ladder[old].degree() {
+            let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean);
+            if !slips.is_empty() {
+                new_breaks = slips;
+                new = old - 1;
+                self.fell_back = true;
+                self.state.counters.stage_fallbacks += 1;
+            }
+        }
+        if !self.fell_back && old + 1 < ladder.len() && cfg.usable(ladder[old + 1]) {
+            let deg = ladder[old + 1].degree().expect("a phase stage");
+            let cols = [&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]];
+            let track = p.vel.as_ref().map(|v| ([&v[0][..], &v[1][..], &v[2][..]], t_now));
+            if phase::lockable(&self.model, &plan_old, deg, cols, track, &w) {
+                let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean);
+                if slips.is_empty() {
+                    new = old + 1;
+                } else if ladder[old].degree().is_none() {
+                    // slips seen before any phase is in force: cut there
+                    new_breaks = slips;
+                }
+            }
+        }
+        self.state.counters.phase_slips += new_breaks.len() as u64;
+        let chains_changed = !new_breaks.is_empty();
+        self.state.phase_breaks.extend(new_breaks);
+        self.prune_breaks();
+        self.state.stage = new;
+        self.state.counters.stage_ticks[new] += 1;
+        let plan_new = if chains_changed {
+            self.phase_plan()
+        } else {
+            plan_old.clone()
+        };
+        let (d_old, d_new) = (ladder[old].degree(), ladder[new].degree());
+        let switched = (new != old || chains_changed) && (d_old.is_some() || d_new.is_some());
+        if switched {
+            let sw = Target {
+                from: d_old,
+                to: d_new,
+                plan_from: plan_old,
+                plan_to: plan_new.clone(),
+                same: false,
+                with_pending: false,
+                sigma_turns: cfg.sigma_turns,
+            };
+            let mut inc = vec![0.0; n];
+            self.phase_increment(&sw, &mut inc);
+            let tick = std::mem::replace(&mut self.state.pending, inc);
+            self.temper(&sw);
+            self.state.pending = tick;
+        }
+        let target = Target {
+            from: d_new,
+            to: d_new,
+            plan_from: plan_new.clone(),
+            plan_to: plan_new,
+            same: true,
+            with_pending: true,
+            sigma_turns: cfg.sigma_turns,
+        };
+        (target, switched)
+    }
+
+    /// The chains of every sample the phase stages may read: those kept for
+    /// the phase beyond the window, the raw window, the open tick's.
+    fn phase_plan(&self) -> phase::Plan<L::Prepared> {
+        let h = &self.state.history;
+        let max_gap = self.config.phase.as_ref().map_or(f64::INFINITY, |c| c.max_gap_s);
+        phase::Plan::new(
+            &self.model,
+            h.phase_only
+                .iter()
+                .chain(h.raw.iter())
+                .map(|s| (*s, false))
+                .chain(h.pending.iter().map(|s| (*s, true))),
+            max_gap,
+            &self.state.phase_breaks,
+        )
+    }
+
+    /// Forget breaks older than every sample the chains still hold.
+    fn prune_breaks(&mut self) {
+        let h = &self.state.history;
+        let oldest = h
+            .phase_only
+            .front()
+            .or(h.raw.front())
+            .or(h.pending.first())
+            .map(|s| self.model.sample_time(s));
+        if let Some(t0) = oldest {
+            self.state.phase_breaks.retain(|b| b.t_s >= t0);
+        }
+    }
+
+    /// `out[i] = phase_to(G_i) - phase_from(G_i)` for the current particles:
+    /// the phase part of the target's step beyond the cached past.
+    fn phase_increment(&self, target: &Target<L::Prepared>, out: &mut [f64]) {
+        let n = out.len();
+        out.iter_mut().for_each(|v| *v = 0.0);
+        let p = &self.state.particles;
+        let t_now = self.state.t_s;
+        let model = &self.model;
+        let run = |(c, out): (usize, &mut [f64])| {
+            let r = c * CHUNK..c * CHUNK + out.len();
+            let pos = [&p.pos[0][r.clone()], &p.pos[1][r.clone()], &p.pos[2][r.clone()]];
+            let track = p
+                .vel
+                .as_ref()
+                .map(|v| ([&v[0][r.clone()], &v[1][r.clone()], &v[2][r.clone()]], t_now));
+            let mut past = vec![0.0; out.len()];
+            target.phase_columns(model, pos, track, &mut past, out);
+        };
+        if n >= PAR_MIN {
+            out.par_chunks_mut(CHUNK).enumerate().for_each(run);
+        } else {
+            out.chunks_mut(CHUNK).enumerate().for_each(run);
+        }
+    }
+
+    /// The target's (past, cur) for every current particle.
+    fn target_columns_all(&self, target: &Target<L::Prepared>, past: &mut [f64], cur: &mut [f64]) {
+        let n = past.len();
+        let p = &self.state.particles;
+        let t_now = self.state.t_s;
+        let history = &self.state.history;
+        let model = &self.model;
+        let run = |(c, (past, cur)): (usize, (&mut [f64], &mut [f64]))| {
+            let r = c * CHUNK..c * CHUNK + past.len();
+            let pos = [&p.pos[0][r.clone()], &p.pos[1][r.clone()], &p.pos[2][r.clone()]];
+            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
+            let track = p
+                .vel
+                .as_ref()
+                .map(|v| ([&v[0][r.clone()], &v[1][r.clone()], &v[2][r.clone()]], t_now));
+            target.columns(history, model, pos, la, track, past, cur);
+        };
+        if n >= PAR_MIN {
+            past.par_chunks_mut(CHUNK)
+                .zip(cur.par_chunks_mut(CHUNK))
+                .enumerate()
+                .for_each(run);
+        } else {
+            past.chunks_mut(CHUNK)
+                .zip(cur.chunks_mut(CHUNK))
+                .enumerate()
+                .for_each(run);
+        }
+    }
+
+    /// Adaptive tempering of `pending` onto the cached `ll_past`, each
+    /// stage followed by resampling and MCMC moves towards `target`; at the
+    /// end `pending` is added to `ll_past` and cleared.
+    fn temper(&mut self, target: &Target<L::Prepared>) -> (f64, f64, bool) {
         let n = self.config.particles;
         let target_ess = self.config.ess_threshold * n as f64;
         let mut phi = 0.0f64;
@@ -806,7 +1052,7 @@ where
             if ess < target_ess || phi < 1.0 {
                 self.resample();
                 resampled = true;
-                self.mcmc_moves(phi);
+                self.mcmc_moves(phi, target);
             }
             if phi >= 1.0 {
                 break;
@@ -816,14 +1062,37 @@ where
             *past += nan_to_neg_inf(*cur);
         }
         self.state.pending.iter_mut().for_each(|l| *l = 0.0);
-        self.state.history.commit_pending();
-        self.fold_history();
         (ess_first, log_evidence, resampled)
+    }
+
+    /// The target of the completed ticks as they stand: the stage in force
+    /// over the current chains.
+    fn past_target(&self) -> Target<L::Prepared> {
+        match &self.config.phase {
+            None => Target::amplitude(),
+            Some(cfg) => {
+                let d = cfg.ladder[self.state.stage.min(cfg.ladder.len() - 1)].degree();
+                let plan = if d.is_some() {
+                    self.phase_plan()
+                } else {
+                    phase::Plan::default()
+                };
+                Target {
+                    from: d,
+                    to: d,
+                    plan_from: plan.clone(),
+                    plan_to: plan,
+                    same: true,
+                    with_pending: true,
+                    sigma_turns: cfg.sigma_turns,
+                }
+            }
+        }
     }
 
     /// Random-walk Metropolis sweeps targeting prior x exp(ll_past + phi
     /// ll_open_tick), with a proposal from the cloud's covariance.
-    fn mcmc_moves(&mut self, phi: f64) {
+    fn mcmc_moves(&mut self, phi: f64, target: &Target<L::Prepared>) {
         let sweeps = self.config.mcmc_moves;
         if sweeps == 0 {
             return;
@@ -834,7 +1103,7 @@ where
         if self.state.particles.vel.is_some() {
             // process noise moved the particles off the tracks their cached
             // log-likelihood was computed on
-            self.refresh_ll_past();
+            self.refresh_ll_past(target);
         }
         let moving = self.state.particles.vel.is_some();
         let has_log_amp = self.state.particles.log_amp.is_some();
@@ -892,7 +1161,7 @@ where
                     let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
                     let la = has_log_amp.then(|| &theta[dim - 1][..]);
                     let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
-                    history.log_likelihood_columns(model, pos, la, track, &mut past, &mut cur);
+                    target.columns(history, model, pos, la, track, &mut past, &mut cur);
                 }
                 let mut accepted = 0;
                 for j in 0..len {
@@ -945,11 +1214,12 @@ where
         if self.state.history.raw_len() <= window {
             return;
         }
+        let phase_keep = self.config.phase.as_ref().map_or(0, |c| c.window);
         if self.state.particles.vel.is_some() {
             // a moving state has no fixed-point expansion: keep a window
-            let dropped = self.state.history.drop_beyond(window);
+            let dropped = self.state.history.drop_beyond(window, phase_keep);
             self.state.counters.folded_samples += dropped as u64;
-            self.refresh_ll_past();
+            self.refresh_ll_past(&self.past_target());
             return;
         }
         let w = vec![1.0 / self.state.particles.len() as f64; self.state.particles.len()];
@@ -961,12 +1231,15 @@ where
             let ww = self.weights_or(&w);
             theta0.push(la.iter().zip(ww.iter()).map(|(a, b)| a * b).sum());
         }
-        let folded = self.state.history.fold(&self.model, window, &theta0, spread);
+        let folded = self
+            .state
+            .history
+            .fold(&self.model, window, &theta0, spread, phase_keep);
         if folded > 0 {
             self.state.counters.folded_samples += folded as u64;
             // the summary replaces raw terms: the cached ll_past is refreshed
             // so that moves compare like with like
-            self.refresh_ll_past();
+            self.refresh_ll_past(&self.past_target());
         }
     }
 
@@ -979,7 +1252,9 @@ where
         }
     }
 
-    fn refresh_ll_past(&mut self) {
+    /// Recompute the cached `ll_past` of every particle: the amplitude
+    /// history and the phase of `target`'s past stage.
+    fn refresh_ll_past(&mut self, target: &Target<L::Prepared>) {
         let t_now = self.state.t_s;
         let n = self.state.particles.len();
         let st = &mut self.state;
@@ -993,7 +1268,7 @@ where
                 .as_ref()
                 .map(|v| ([&v[0][r.clone()], &v[1][r.clone()], &v[2][r.clone()]], t_now));
             let mut cur = vec![0.0; past.len()];
-            history.log_likelihood_columns(model, pos, la, track, past, &mut cur);
+            target.columns(history, model, pos, la, track, past, &mut cur);
         };
         if n >= PAR_MIN {
             st.ll_past.par_chunks_mut(CHUNK).enumerate().for_each(run);
@@ -1048,6 +1323,12 @@ where
             status,
             log_evidence,
             resampled,
+            stage: self
+                .config
+                .phase
+                .as_ref()
+                .map(|c| c.ladder[self.state.stage.min(c.ladder.len() - 1)]),
+            stage_fell_back: self.fell_back,
         }
     }
 
@@ -1133,6 +1414,119 @@ where
             self.assimilate_batch(samples);
         }
         self.end_tick()
+    }
+}
+
+/// What the cached `ll_past` and the `pending` column stand for while a
+/// tick (or a stage switch) is tempered: the phase stage of the past
+/// (`from`, a polynomial degree, `None` for amplitude only) over its chains,
+/// and the stage of the target (`to`) over its chains, with or without the
+/// open tick's samples.
+#[derive(Debug, Clone)]
+struct Target<P> {
+    from: Option<usize>,
+    to: Option<usize>,
+    plan_from: phase::Plan<P>,
+    plan_to: phase::Plan<P>,
+    /// `from` and `to` are one stage over one plan: one pass serves both.
+    same: bool,
+    with_pending: bool,
+    sigma_turns: f64,
+}
+
+impl<P: Copy + Sync> Target<P> {
+    /// No phase: the amplitude history and the open tick.
+    fn amplitude() -> Self {
+        Self {
+            from: None,
+            to: None,
+            plan_from: phase::Plan::default(),
+            plan_to: phase::Plan::default(),
+            same: true,
+            with_pending: true,
+            sigma_turns: 1.0,
+        }
+    }
+
+    /// The phase parts: `past += from's past`, `cur += to - from's past`.
+    fn phase_columns<L: MeasurementModel<Prepared = P>>(
+        &self,
+        model: &L,
+        pos: [&[f64]; 3],
+        track: Option<([&[f64]; 3], f64)>,
+        past: &mut [f64],
+        cur: &mut [f64],
+    ) {
+        if self.from.is_none() && self.to.is_none() {
+            return;
+        }
+        let n = past.len();
+        let mut from_past = vec![0.0; n];
+        let mut from_all = vec![0.0; n];
+        if let Some(d) = self.from {
+            phase::add_log_likelihood(
+                model,
+                &self.plan_from,
+                d,
+                self.sigma_turns,
+                pos,
+                track,
+                &mut from_past,
+                &mut from_all,
+            );
+        }
+        let to_val = if self.same {
+            if self.with_pending {
+                from_all
+            } else {
+                from_past.clone()
+            }
+        } else {
+            let mut to_past = vec![0.0; n];
+            let mut to_all = vec![0.0; n];
+            if let Some(d) = self.to {
+                phase::add_log_likelihood(
+                    model,
+                    &self.plan_to,
+                    d,
+                    self.sigma_turns,
+                    pos,
+                    track,
+                    &mut to_past,
+                    &mut to_all,
+                );
+            }
+            if self.with_pending {
+                to_all
+            } else {
+                to_past
+            }
+        };
+        for i in 0..n {
+            past[i] += from_past[i];
+            cur[i] += to_val[i] - from_past[i];
+        }
+    }
+
+    /// The log-likelihood of the target's past (`past`) and of its step
+    /// beyond it (`cur`) at a block of points: the amplitude history
+    /// ([`History::log_likelihood_columns`]) plus the phase parts.
+    #[allow(clippy::too_many_arguments)]
+    fn columns<L: MeasurementModel<Prepared = P>>(
+        &self,
+        history: &History<P>,
+        model: &L,
+        pos: [&[f64]; 3],
+        log_amp: Option<&[f64]>,
+        track: Option<([&[f64]; 3], f64)>,
+        past: &mut [f64],
+        cur: &mut [f64],
+    ) {
+        history.log_likelihood_columns(model, pos, log_amp, track, past, cur);
+        if !self.with_pending {
+            cur.iter_mut().for_each(|v| *v = 0.0);
+        }
+        self.phase_columns(model, pos, track, past, cur);
     }
 }
 

@@ -1,0 +1,441 @@
+//! The phase stages: coarse-to-fine use of the carrier phase of complex
+//! samples with an unknown constant phase (and optionally frequency) offset
+//! per receiver, without the once-per-wavelength ripple of Eq. 8
+//! (docs/MODEL.md, "Phase-aided localization").
+//!
+//! **The model of a stage.** For one receiver's chain of samples k = 1..n,
+//! the wrapped residual r_k = wrap(phi_obs,k - phi(G, t_k)) in turns is
+//! unwrapped against a polynomial extrapolation of degree p of the residuals
+//! before it (p = 0: the previous residual; p = 1: the line through the two
+//! previous ones):
+//!
+//!   e_k = x_k + wrap(r_k - x_k),  x_k the extrapolation of e_{k-1}, e_{k-2}.
+//!
+//! This is correct while the (p+1)-th difference of the residual stays below
+//! half a turn, which is what the stage's lock test asks of the cloud. With
+//! phase noise n_k ~ N(0, sigma^2) independent between samples, the
+//! residuals are e_k = c_0 + c_1 t_k + n_k (c_1 = 0 for p = 0) with the
+//! offsets unknown, and the stage's log-likelihood is that of e with the
+//! polynomial marginalised under a flat prior:
+//!
+//!   l(G) = -RSS_p(e) / (2 sigma^2) - (n - p - 1) ln(sqrt(2 pi) sigma),
+//!
+//! RSS_p the residual sum of squares after a least-squares fit of the
+//! degree-p polynomial in t. This equals the Gaussian log-density of the
+//! (p+1)-th differences of the phases with their true (banded, correlated)
+//! covariance sigma^2 D D' (D the difference operator): D'(D D')^-1 D is the
+//! projector onto the complement of the polynomials, so
+//! y'(sigma^2 D D')^-1 y = RSS_p / sigma^2. emloc uses this whitened form:
+//! three running sums per particle and chain instead of a banded solve.
+//!
+//! - [`Stage::SecondDifference`] (p = 1): survives a constant phase and a
+//!   constant frequency offset (both are in the marginalised line); it
+//!   measures the range's acceleration.
+//! - [`Stage::FirstDifference`] (p = 0): survives a constant phase offset
+//!   only; it measures range changes, the synthetic aperture of the tracks.
+//!
+//! A chain breaks (a new segment with its own offsets) at a gap longer than
+//! `max_gap_s` and wherever a slip was detected ([`slips_at`]).
+
+use serde::{Deserialize, Serialize};
+
+use crate::measurement::MeasurementModel;
+
+/// The information a tick's assimilation uses, coarse to fine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// The modulus of the samples only.
+    Amplitude,
+    /// Modulus plus the phase with an unknown offset and frequency offset
+    /// per receiver marginalised (second differences in time).
+    SecondDifference,
+    /// Modulus plus the phase with an unknown offset per receiver
+    /// marginalised (first differences in time).
+    FirstDifference,
+}
+
+impl Stage {
+    /// Degree of the marginalised polynomial, `None` for the amplitude.
+    pub fn degree(self) -> Option<usize> {
+        match self {
+            Stage::Amplitude => None,
+            Stage::SecondDifference => Some(1),
+            Stage::FirstDifference => Some(0),
+        }
+    }
+
+    /// The name in messages and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Amplitude => "amplitude",
+            Stage::SecondDifference => "phase_second_difference",
+            Stage::FirstDifference => "phase_first_difference",
+        }
+    }
+}
+
+/// How the phase stages are set up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PhaseConfig {
+    /// The stages, coarse to fine; the first is [`Stage::Amplitude`].
+    pub ladder: Vec<Stage>,
+    /// Standard deviation of one sample's phase noise, turns.
+    pub sigma_turns: f64,
+    /// A larger gap between two samples of a receiver breaks its chain, s.
+    pub max_gap_s: f64,
+    /// Raw samples kept for the chains beyond the amplitude's window.
+    pub window: usize,
+}
+
+/// Largest spread (4 sd over the cloud) of the predicted (p+1)-th
+/// difference that a stage locks with, turns.
+pub const LOCK_SPREAD_TURNS: f64 = 0.25;
+/// An innovation (the unwrapping's correction) at the cloud's mean above
+/// this is a slip: the chain breaks there, turns.
+pub const SLIP_TURNS: f64 = 0.3;
+/// Largest noise sd of a (p+1)-th difference a stage is used with, turns
+/// (4 of them stay below [`SLIP_TURNS`]).
+pub const MAX_DIFFERENCE_NOISE_TURNS: f64 = 0.075;
+
+impl PhaseConfig {
+    /// Noise sd of a (p+1)-th difference of independent phases, turns:
+    /// sigma sqrt(2) (p = 0) or sigma sqrt(6) (p = 1).
+    pub fn difference_noise_turns(&self, degree: usize) -> f64 {
+        self.sigma_turns * if degree == 0 { 2f64.sqrt() } else { 6f64.sqrt() }
+    }
+
+    /// Whether the noise allows the stage at all.
+    pub fn usable(&self, stage: Stage) -> bool {
+        stage
+            .degree()
+            .is_none_or(|p| self.difference_noise_turns(p) <= MAX_DIFFERENCE_NOISE_TURNS)
+    }
+}
+
+/// A slip: receiver chain `chain` restarts at its sample of time `t_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Break {
+    pub chain: u64,
+    pub t_s: f64,
+}
+
+/// One sample in a chain, and whether it belongs to the open tick.
+#[derive(Debug, Clone, Copy)]
+pub struct Link<P> {
+    pub sample: P,
+    pub t_s: f64,
+    pub pending: bool,
+}
+
+/// The samples cut into chain segments, each in time order.
+#[derive(Debug, Clone)]
+pub struct Plan<P> {
+    pub segments: Vec<Vec<Link<P>>>,
+}
+
+impl<P> Default for Plan<P> {
+    fn default() -> Self {
+        Self { segments: Vec::new() }
+    }
+}
+
+impl<P: Copy> Plan<P> {
+    /// Sort `samples` (sample, pending) into chains by receiver and time
+    /// and cut them at gaps and at `breaks`.
+    pub fn new<L: MeasurementModel<Prepared = P>>(
+        model: &L,
+        samples: impl Iterator<Item = (P, bool)>,
+        max_gap_s: f64,
+        breaks: &[Break],
+    ) -> Self {
+        let mut keyed: Vec<(u64, Link<P>)> = samples
+            .filter_map(|(s, pending)| {
+                model.phase_chain(&s).map(|c| {
+                    (
+                        c,
+                        Link {
+                            sample: s,
+                            t_s: model.sample_time(&s),
+                            pending,
+                        },
+                    )
+                })
+            })
+            .collect();
+        keyed.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.t_s.total_cmp(&b.1.t_s)));
+        let mut segments: Vec<Vec<Link<P>>> = Vec::new();
+        let mut last: Option<(u64, f64)> = None;
+        for (chain, link) in keyed {
+            let new_segment = match last {
+                Some((c, t)) => {
+                    c != chain
+                        || link.t_s - t > max_gap_s
+                        || link.t_s == t
+                        || breaks.iter().any(|b| b.chain == chain && b.t_s == link.t_s)
+                }
+                None => true,
+            };
+            if new_segment {
+                segments.push(Vec::new());
+            }
+            segments.last_mut().expect("pushed").push(link);
+            last = Some((chain, link.t_s));
+        }
+        Self { segments }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.segments.is_empty()
+    }
+}
+
+/// The emitter position of particle i at time `t_s`: its position, moved
+/// back along its constant velocity for a moving state.
+#[inline]
+fn position_at(pos: [&[f64]; 3], track: Option<([&[f64]; 3], f64)>, i: usize, t_s: f64) -> [f64; 3] {
+    match track {
+        None => [pos[0][i], pos[1][i], pos[2][i]],
+        Some((v, t_now)) => {
+            let back = t_now - t_s;
+            [
+                pos[0][i] - v[0][i] * back,
+                pos[1][i] - v[1][i] * back,
+                pos[2][i] - v[2][i] * back,
+            ]
+        }
+    }
+}
+
+/// x - round(x): a phase difference in turns, in [-0.5, 0.5].
+#[inline]
+pub fn wrap(x: f64) -> f64 {
+    x - x.round()
+}
+
+/// The extrapolation of degree `degree` at `t` from the previous values.
+#[inline]
+fn extrapolate(degree: usize, j: usize, e1: f64, e2: f64, t: f64, t1: f64, t2: f64) -> f64 {
+    if degree == 0 || j < 2 || t1 == t2 {
+        e1
+    } else {
+        e1 + (e1 - e2) * (t - t1) / (t1 - t2)
+    }
+}
+
+/// Running sums of one segment for the polynomial fit: n, sum t, sum t^2
+/// (shared), sum e, sum t e, sum e^2 (per particle).
+#[derive(Debug, Clone, Copy, Default)]
+struct Sums {
+    n: f64,
+    st: f64,
+    stt: f64,
+}
+
+#[inline]
+fn rss(degree: usize, k: &Sums, se: f64, ste: f64, see: f64) -> f64 {
+    let r = if degree == 0 {
+        see - se * se / k.n
+    } else {
+        let det = k.n * k.stt - k.st * k.st;
+        if det <= 0.0 {
+            see - se * se / k.n
+        } else {
+            // [se ste] M^-1 [se ste]', M = [[n, st], [st, stt]]
+            see - (k.stt * se * se - 2.0 * k.st * se * ste + k.n * ste * ste) / det
+        }
+    };
+    r.max(0.0)
+}
+
+/// Add the stage log-likelihood (module docs) of every segment of `plan` to
+/// `past` (completed ticks' samples only) and `all` (with the open tick's)
+/// for each point of a block given as columns.
+#[allow(clippy::too_many_arguments)]
+pub fn add_log_likelihood<L: MeasurementModel>(
+    model: &L,
+    plan: &Plan<L::Prepared>,
+    degree: usize,
+    sigma_turns: f64,
+    pos: [&[f64]; 3],
+    track: Option<([&[f64]; 3], f64)>,
+    past: &mut [f64],
+    all: &mut [f64],
+) {
+    let n = past.len();
+    let inv2s2 = 1.0 / (2.0 * sigma_turns * sigma_turns);
+    let ln_norm = (std::f64::consts::TAU.sqrt() * std::f64::consts::TAU * sigma_turns).ln();
+    let mut e1 = vec![0.0; n];
+    let mut e2 = vec![0.0; n];
+    let mut sums = vec![[0.0f64; 6]; n];
+    for seg in &plan.segments {
+        if seg.len() < degree + 2 {
+            continue;
+        }
+        let t0 = seg[0].t_s;
+        let (mut kp, mut ka) = (Sums::default(), Sums::default());
+        sums.iter_mut().for_each(|s| *s = [0.0; 6]);
+        let (mut t1, mut t2) = (0.0, 0.0);
+        for (j, link) in seg.iter().enumerate() {
+            let t = link.t_s - t0;
+            for i in 0..n {
+                let g = position_at(pos, track, i, link.t_s);
+                let r = model.phase_residual_turns(&link.sample, g);
+                let e = if j == 0 {
+                    r
+                } else {
+                    let x = extrapolate(degree, j, e1[i], e2[i], t, t1, t2);
+                    x + wrap(r - x)
+                };
+                e2[i] = e1[i];
+                e1[i] = e;
+                let s = &mut sums[i];
+                // all: [0..3], past: [3..6]
+                s[0] += e;
+                s[1] += t * e;
+                s[2] += e * e;
+                if !link.pending {
+                    s[3] += e;
+                    s[4] += t * e;
+                    s[5] += e * e;
+                }
+            }
+            ka.n += 1.0;
+            ka.st += t;
+            ka.stt += t * t;
+            if !link.pending {
+                kp.n += 1.0;
+                kp.st += t;
+                kp.stt += t * t;
+            }
+            t2 = t1;
+            t1 = t;
+        }
+        let dof = (degree + 1) as f64;
+        for i in 0..n {
+            let s = &sums[i];
+            if ka.n > dof {
+                all[i] += -rss(degree, &ka, s[0], s[1], s[2]) * inv2s2 - (ka.n - dof) * ln_norm;
+            }
+            if kp.n > dof {
+                past[i] += -rss(degree, &kp, s[3], s[4], s[5]) * inv2s2 - (kp.n - dof) * ln_norm;
+            }
+        }
+    }
+}
+
+/// Whether the cloud (points as columns, normalised weights `w`) is
+/// concentrated enough for the stage of degree `degree`: at the first and
+/// the last transition of every segment, 4 weighted sd of the predicted
+/// extrapolation error of the geometric phase stay below
+/// [`LOCK_SPREAD_TURNS`]. False while no segment is long enough.
+pub fn lockable<L: MeasurementModel>(
+    model: &L,
+    plan: &Plan<L::Prepared>,
+    degree: usize,
+    pos: [&[f64]; 3],
+    track: Option<([&[f64]; 3], f64)>,
+    w: &[f64],
+) -> bool {
+    let need = degree + 2;
+    let mut any = false;
+    for seg in &plan.segments {
+        if seg.len() < need {
+            continue;
+        }
+        any = true;
+        let mut ends = vec![need - 1, seg.len() - 1];
+        ends.dedup();
+        for end in ends {
+            let links = &seg[end + 1 - need..=end];
+            let t0 = links[0].t_s;
+            let (mut m, mut m2) = (0.0, 0.0);
+            for i in 0..w.len() {
+                let mut vals = [0.0; 3];
+                for (q, l) in links.iter().enumerate() {
+                    vals[q] = model.phase_geometry_turns(&l.sample, position_at(pos, track, i, l.t_s));
+                }
+                let last = need - 1;
+                let x = if degree == 0 {
+                    vals[0]
+                } else {
+                    extrapolate(
+                        1,
+                        2,
+                        vals[1],
+                        vals[0],
+                        links[2].t_s - t0,
+                        links[1].t_s - t0,
+                        links[0].t_s - t0,
+                    )
+                };
+                let d = vals[last] - x;
+                m += w[i] * d;
+                m2 += w[i] * d * d;
+            }
+            let sd = (m2 - m * m).max(0.0).sqrt();
+            if !(4.0 * sd <= LOCK_SPREAD_TURNS) {
+                return false;
+            }
+        }
+    }
+    any
+}
+
+/// The transitions of `plan` whose unwrapping innovation at the point `g`
+/// (the cloud's mean) exceeds [`SLIP_TURNS`] under degree `degree`: where
+/// the chain must break. Samples at `t_s <= after_s` are not reported.
+pub fn slips_at<L: MeasurementModel>(
+    model: &L,
+    plan: &Plan<L::Prepared>,
+    degree: usize,
+    g: [f64; 3],
+    track: Option<([f64; 3], f64)>,
+) -> Vec<Break> {
+    let mut out = Vec::new();
+    for seg in &plan.segments {
+        let t0 = match seg.first() {
+            Some(l) => l.t_s,
+            None => continue,
+        };
+        let (mut e1, mut e2, mut t1, mut t2) = (0.0, 0.0, 0.0, 0.0);
+        let mut j = 0;
+        for link in seg {
+            let t = link.t_s - t0;
+            let at = match track {
+                None => g,
+                Some((v, t_now)) => {
+                    let back = t_now - link.t_s;
+                    [g[0] - v[0] * back, g[1] - v[1] * back, g[2] - v[2] * back]
+                }
+            };
+            let r = model.phase_residual_turns(&link.sample, at);
+            let e = if j == 0 {
+                r
+            } else {
+                let x = extrapolate(degree, j, e1, e2, t, t1, t2);
+                let innovation = wrap(r - x);
+                if j > degree && innovation.abs() > SLIP_TURNS {
+                    if let Some(chain) = model.phase_chain(&link.sample) {
+                        out.push(Break { chain, t_s: link.t_s });
+                    }
+                    // the chain restarts here
+                    j = 0;
+                    e1 = r;
+                    e2 = 0.0;
+                    t1 = t;
+                    t2 = 0.0;
+                    j += 1;
+                    continue;
+                }
+                x + innovation
+            };
+            e2 = e1;
+            e1 = e;
+            t2 = t1;
+            t1 = t;
+            j += 1;
+        }
+    }
+    out
+}
