@@ -212,30 +212,36 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             report.runs,
             report.seconds
         );
+        // metres with the digits that matter at their size
+        let m = |v: f64| {
+            if v.abs() >= 100.0 {
+                format!("{v:.1}")
+            } else if v.abs() >= 1.0 {
+                format!("{v:.2}")
+            } else {
+                format!("{v:.3}")
+            }
+        };
+        let row = |name: &str, x: f64, y: f64| println!("{:<28} {:>12} {:>12}", name, m(x), m(y));
         println!("{:<28} {:>12} {:>12}", "", "x (m)", "y (m)");
-        println!(
-            "{:<28} {:>12.1} {:>12.1}",
-            "RMSE, all steps (mean)", report.rmse_x_m, report.rmse_y_m
-        );
-        println!(
-            "{:<28} {:>12.1} {:>12.1}",
-            "  std over runs", report.rmse_x_m_std, report.rmse_y_m_std
-        );
-        println!(
-            "{:<28} {:>12.1} {:>12.1}",
-            "RMSE, second half", report.rmse_x_m_last50, report.rmse_y_m_last50
-        );
-        println!(
-            "{:<28} {:>12.1} {:>12.1}",
-            "final error (RMS)", report.final_error_x_m, report.final_error_y_m
-        );
+        row("RMSE, all steps (mean)", report.rmse_x_m, report.rmse_y_m);
+        row("  std over runs", report.rmse_x_m_std, report.rmse_y_m_std);
+        row("RMSE, second half", report.rmse_x_m_last50, report.rmse_y_m_last50);
+        row("final error (RMS)", report.final_error_x_m, report.final_error_y_m);
         if let Some(v) = report.rmse_velocity_mps {
             println!("{:<28} {:>12.2} m/s", "velocity RMSE", v);
         }
-        println!(
-            "{:<28} {:>12.1} {:>12.1}",
-            "Cramér-Rao bound, last step", report.crlb_x_m, report.crlb_y_m
-        );
+        for st in &report.stages {
+            println!(
+                "{:<28} {:>12} {:>12}   (in force {:.1} steps per run; last stage of {} runs)",
+                format!("bound, {}", st.name),
+                m(st.crlb_x_m),
+                m(st.crlb_y_m),
+                st.steps_in_force,
+                st.final_in_runs
+            );
+        }
+        row("Cramér-Rao bound, last step", report.crlb_x_m, report.crlb_y_m);
         println!(
             "{:<28} {:>12.2} {:>12.2}",
             "final error / bound", report.final_over_crlb[0], report.final_over_crlb[1]
@@ -262,7 +268,9 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             "mean ESS {:.1} of {}; collapsed steps per run {:.1}",
             report.ess_mean, report.particles, report.collapsed_steps_mean
         );
-        println!("paper (one run, Sect. 5.3): RMSE_x 987.76 m, RMSE_y 6476 m");
+        if s == Scenario::paper() {
+            println!("paper (one run, Sect. 5.3): RMSE_x 987.76 m, RMSE_y 6476 m");
+        }
     }
     Ok(())
 }

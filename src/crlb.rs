@@ -325,13 +325,35 @@ pub fn moving_bound(s: &Scenario) -> Bound {
 /// [`FisherForm`] chosen.
 pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool, form: FisherForm) -> Bound {
     let w = information_weights(kind, likelihood_sigma(s, kind), form);
+    let phase = (w.phase > 0.0).then_some((w.phase, 0));
+    moving_bound_channels(
+        s,
+        w.ln_amplitude,
+        phase,
+        estimate_amplitude,
+        s.filter.process_noise_mps2,
+    )
+}
+
+/// The moving bound with amplitude weight `w_u` and, optionally, the phase
+/// with weight `w_psi` and an unknown polynomial of degree 0 (offset) or 1
+/// (offset and frequency) in time per receiver.
+fn moving_bound_channels(
+    s: &Scenario,
+    w_u: f64,
+    phase: Option<(f64, usize)>,
+    estimate_amplitude: bool,
+    q_mps2: [f64; 3],
+) -> Bound {
     let dt = s.dt_s;
     let f = &s.filter;
     let n_rx = s.receivers.len();
-    // Static nuisance parameters c: [ln|s|], then [phase of receiver i].
+    // Static nuisance parameters c: [ln|s|], then per receiver its phase
+    // offset [and its frequency offset, in rad/s].
     let amp_col = estimate_amplitude.then_some(0);
     let phase0 = usize::from(estimate_amplitude);
-    let m = phase0 + if w.phase > 0.0 { n_rx } else { 0 };
+    let per_rx = phase.map_or(0, |(_, d)| d + 1);
+    let m = phase0 + per_rx * n_rx;
 
     // Transition of (x, y, vx, vy) and its process noise.
     let mut tr = Matrix4::<f64>::identity();
@@ -339,7 +361,7 @@ pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude:
     tr[(1, 3)] = dt;
     let mut q = Matrix4::<f64>::zeros();
     for a in 0..2 {
-        let q2 = f.process_noise_mps2[a].powi(2);
+        let q2 = q_mps2[a].powi(2);
         q[(a, a)] = q2 * dt.powi(3) / 3.0;
         q[(a, a + 2)] = q2 * dt.powi(2) / 2.0;
         q[(a + 2, a)] = q2 * dt.powi(2) / 2.0;
@@ -362,20 +384,21 @@ pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude:
         v = tr * &v;
         for (i, (sample, g)) in step.iter().enumerate() {
             let gr = gradients(sample, *g);
-            let mut channels: Vec<(Vector4<f64>, Option<usize>, f64)> = Vec::with_capacity(2);
+            let mut channels: Vec<(Vector4<f64>, Vec<(usize, f64)>, f64)> = Vec::with_capacity(2);
             channels.push((
                 Vector4::new(gr.ln_amplitude[0], gr.ln_amplitude[1], 0.0, 0.0),
-                amp_col,
-                w.ln_amplitude,
+                amp_col.map(|c| (c, 1.0)).into_iter().collect(),
+                w_u,
             ));
-            if w.phase > 0.0 {
-                channels.push((
-                    Vector4::new(gr.phase_rad[0], gr.phase_rad[1], 0.0, 0.0),
-                    Some(phase0 + i),
-                    w.phase,
-                ));
+            if let Some((w_psi, degree)) = phase {
+                let c0 = phase0 + per_rx * i;
+                let mut cols = vec![(c0, 1.0)];
+                if degree >= 1 {
+                    cols.push((c0 + 1, sample.t_s));
+                }
+                channels.push((Vector4::new(gr.phase_rad[0], gr.phase_rad[1], 0.0, 0.0), cols, w_psi));
             }
-            for (h, col, weight) in channels {
+            for (h, cols, weight) in channels {
                 // One scalar measurement h'x + c_col + e with var(e) = 1/weight.
                 let ph = p * h;
                 let innov = h.dot(&ph) + 1.0 / weight;
@@ -384,8 +407,8 @@ pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude:
                 for c in 0..m {
                     u[c] = h.dot(&v.column(c));
                 }
-                if let Some(c) = col {
-                    u[c] += 1.0;
+                for &(c, coef) in &cols {
+                    u[c] += coef;
                 }
                 // Joseph form keeps P symmetric positive semi-definite.
                 let ikh = Matrix4::<f64>::identity() - gain * h.transpose();
@@ -440,6 +463,102 @@ pub fn bound_for(s: &Scenario, kind: LikelihoodKind) -> Bound {
         MotionKind::ConstantVelocity => moving_bound_with(s, kind, s.filter.estimate_amplitude, FisherForm::Likelihood),
         MotionKind::Static | MotionKind::RandomWalk => static_bound(s, kind, s.filter.estimate_amplitude),
     }
+}
+
+/// The bound of what a stage of the phase ladder uses
+/// ([`crate::filter::phase`]): the modulus of every sample (the matched
+/// amplitude likelihood) and, for a phase stage, each receiver's phase with
+/// noise sd [`crate::measurement::phase_noise_sd_rad`] and its unknown
+/// polynomial in time (degree 0: the offset; 1: offset and frequency)
+/// marginalised. ln|s| is marginalised with `estimate_amplitude`; a moving
+/// emitter gets the posterior bound along its track.
+pub fn stage_bound(s: &Scenario, stage: crate::filter::Stage) -> Bound {
+    let r_amp = likelihood_sigma(s, LikelihoodKind::Amplitude);
+    let w_u = information_weights(LikelihoodKind::Amplitude, r_amp, FisherForm::Likelihood).ln_amplitude;
+    let sd = crate::measurement::phase_noise_sd_rad(s.noise.relative_sigma);
+    let phase = stage.degree().map(|d| (1.0 / (sd * sd), d));
+    if s.motion() == MotionKind::ConstantVelocity {
+        // The twin's emitter keeps its velocity exactly: the bound of that
+        // track (q = 0), not of the filter's white-acceleration model, which
+        // the phase's information would otherwise be limited by.
+        return moving_bound_channels(s, w_u, phase, s.filter.estimate_amplitude, [0.0; 3]);
+    }
+    static_stage_bound(s, w_u, phase, s.filter.estimate_amplitude)
+}
+
+/// Running sums of one receiver's phase gradients (x, y) and times,
+/// shifted by its first gradient and time (the large common part cancels
+/// before it is squared): n, t, t^2, g, t g, g g'.
+#[derive(Debug, Clone, Copy, Default)]
+struct PhaseSums {
+    first: Option<(f64, Vector2<f64>)>,
+    n: f64,
+    st: f64,
+    stt: f64,
+    sg: Vector2<f64>,
+    stg: Vector2<f64>,
+    sgg: Matrix2<f64>,
+}
+
+impl PhaseSums {
+    fn push(&mut self, t: f64, g: Vector2<f64>) {
+        let (t0, g0) = *self.first.get_or_insert((t, g));
+        let (t, g) = (t - t0, g - g0);
+        self.n += 1.0;
+        self.st += t;
+        self.stt += t * t;
+        self.sg += g;
+        self.stg += g * t;
+        self.sgg += g * g.transpose();
+    }
+
+    /// The information left once the polynomial of `degree` is
+    /// marginalised: sum g g' minus its projection on the polynomials.
+    fn projected(&self, degree: usize) -> Matrix2<f64> {
+        if self.n <= (degree + 1) as f64 {
+            return Matrix2::zeros();
+        }
+        let mut out = self.sgg - self.sg * self.sg.transpose() / self.n;
+        if degree >= 1 {
+            // remove the centred t component too
+            let ctt = self.stt - self.st * self.st / self.n;
+            if ctt > 0.0 {
+                let ctg = self.stg - self.sg * (self.st / self.n);
+                out -= ctg * ctg.transpose() / ctt;
+            }
+        }
+        out
+    }
+}
+
+fn static_stage_bound(s: &Scenario, w_u: f64, phase: Option<(f64, usize)>, estimate_amplitude: bool) -> Bound {
+    let mut amp = Matrix3::<f64>::zeros(); // over (x, y, ln|s|)
+    let mut sums = vec![PhaseSums::default(); s.receivers.len()];
+    let mut per_step = Vec::with_capacity(s.steps as usize);
+    let mut amplitude_rel = None;
+    for step in truth_samples(s) {
+        for (i, (p, g)) in step.iter().enumerate() {
+            let gr = gradients(p, *g);
+            let hu = Vector3::new(gr.ln_amplitude[0], gr.ln_amplitude[1], 1.0);
+            amp += w_u * hu * hu.transpose();
+            if phase.is_some() {
+                sums[i].push(p.t_s, Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
+            }
+        }
+        let mut j = amp;
+        if let Some((w_psi, degree)) = phase {
+            let projected: Matrix2<f64> = sums.iter().map(|p| p.projected(degree)).sum();
+            j.fixed_view_mut::<2, 2>(0, 0).add_assign(projected * w_psi);
+        }
+        if estimate_amplitude {
+            let b = sqrt_diag_of_inverse(j);
+            per_step.push([b[0], b[1]]);
+            amplitude_rel = Some(b[2]);
+        } else {
+            per_step.push(sqrt_diag_of_inverse(j.fixed_view::<2, 2>(0, 0).into_owned()));
+        }
+    }
+    finish(per_step, amplitude_rel, None)
 }
 
 #[cfg(test)]

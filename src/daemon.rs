@@ -1111,6 +1111,20 @@ impl Assimilator {
                 recovering: self.monitor.recovering,
             },
             checkpoint: CheckpointHealth::default(),
+            phase: self.filter.config.phase.as_ref().map(|c| {
+                let st = &self.filter.state;
+                wire::PhaseHealth {
+                    stage: c.ladder[st.stage.min(c.ladder.len() - 1)],
+                    stage_ticks: c
+                        .ladder
+                        .iter()
+                        .enumerate()
+                        .map(|(i, s)| (*s, st.counters.stage_ticks.get(i).copied().unwrap_or(0)))
+                        .collect(),
+                    fallbacks: st.counters.stage_fallbacks,
+                    slips: st.counters.phase_slips,
+                }
+            }),
         }
     }
 

@@ -169,6 +169,17 @@ const BAND_RUNS: u64 = 20;
 
 /// RMS over `runs` seeds from `seed` of the twin's final error (x, y): the
 /// band a streamed run of the same scenario falls in.
+/// Metres in 9 columns, with the decimals that matter at their size.
+fn m9(v: f64) -> String {
+    if v.abs() >= 100.0 {
+        format!("{v:>9.1}")
+    } else if v.abs() >= 1.0 {
+        format!("{v:>9.2}")
+    } else {
+        format!("{v:>9.3}")
+    }
+}
+
 fn twin_band(s: &Scenario, seed: u64, runs: u64) -> (f64, f64) {
     let finals: Vec<(f64, f64)> = (seed..seed + runs)
         .map(|r| {
@@ -375,7 +386,21 @@ fn summarise(
     )?;
     writeln!(
         out,
-        "final error vs truth:        x {sx:>9.1} m  y {sy:>9.1} m  distance {sd:>9.1} m"
+        "final error vs truth:        x {} m  y {} m  distance {} m",
+        m9(sx),
+        m9(sy),
+        m9(sd)
+    )?;
+    // the bound of what the filter used at the end: the stage in force
+    let (bound, what) = match estimates.last().and_then(|e| e.stage) {
+        Some(st) => (crate::crlb::stage_bound(&s_n, st), format!("stage {}", st.name())),
+        None => (crate::crlb::bound(&s_n), "the filter's likelihood".to_string()),
+    };
+    writeln!(
+        out,
+        "Cramér-Rao bound, last step: x {} m  y {} m  ({what})",
+        m9(bound.x_m),
+        m9(bound.y_m)
     )?;
     writeln!(
         out,
@@ -384,7 +409,10 @@ fn summarise(
     )?;
     writeln!(
         out,
-        "offline twin, same seed:     x {tx:>9.1} m  y {ty:>9.1} m  distance {td:>9.1} m"
+        "offline twin, same seed:     x {} m  y {} m  distance {} m",
+        m9(tx),
+        m9(ty),
+        m9(td)
     )?;
     writeln!(
         out,
@@ -393,9 +421,11 @@ fn summarise(
     let (bx, by) = twin_band(&s_n, cfg.seed, BAND_RUNS);
     writeln!(
         out,
-        "offline twin, seeds {}..{}: final error RMS x {bx:>9.1} m  y {by:>9.1} m",
+        "offline twin, seeds {}..{}: final error RMS x {} m  y {} m",
         cfg.seed,
-        cfg.seed + BAND_RUNS - 1
+        cfg.seed + BAND_RUNS - 1,
+        m9(bx),
+        m9(by)
     )?;
     Ok(DemoReport {
         estimates,

@@ -372,8 +372,27 @@ pub struct TwinReport {
     /// The classical baselines on the same data, summarised over runs.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub baselines: Option<crate::baselines::BaselinesSummary>,
+    /// The phase stages (complex data, `resample_move`), coarse to fine:
+    /// each one's bound after the last step and the steps it was in force
+    /// (mean over runs). The top-level `crlb_*` are those of the stage in
+    /// force at the end (in most runs).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub stages: Vec<StageReport>,
     pub seconds: f64,
     pub per_run: Vec<RunResult>,
+}
+
+/// One phase stage in a [`TwinReport`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageReport {
+    pub name: String,
+    /// The stage's bound after the last step, m ([`crate::crlb::stage_bound`]).
+    pub crlb_x_m: f64,
+    pub crlb_y_m: f64,
+    /// Steps this stage was in force, mean over runs.
+    pub steps_in_force: f64,
+    /// Runs that ended in this stage.
+    pub final_in_runs: usize,
 }
 
 /// The name a value has in scenario files (`"resample_move"`).
@@ -429,7 +448,46 @@ pub fn summarise(s: &Scenario, per_run: Vec<RunResult>, seconds: f64) -> TwinRep
     let (ry, rys) = mean_std(&col(|r| r.rmse_y_m));
     let rms = |v: Vec<f64>| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
     let vel: Vec<f64> = per_run.iter().filter_map(|r| r.rmse_velocity_mps).collect();
-    let bound = crate::crlb::bound(s);
+    let ladder = FilterConfig::from_scenario(s)
+        .phase
+        .map(|p| p.ladder)
+        .unwrap_or_default();
+    let mut stages: Vec<(StageReport, crate::crlb::Bound)> = ladder
+        .iter()
+        .map(|&st| {
+            let b = crate::crlb::stage_bound(s, st);
+            let in_force = per_run
+                .iter()
+                .map(|r| r.estimates.iter().filter(|e| e.stage == Some(st)).count() as f64)
+                .sum::<f64>()
+                / per_run.len().max(1) as f64;
+            let final_in_runs = per_run
+                .iter()
+                .filter(|r| r.estimates.last().and_then(|e| e.stage) == Some(st))
+                .count();
+            (
+                StageReport {
+                    name: st.name().to_string(),
+                    crlb_x_m: b.x_m,
+                    crlb_y_m: b.y_m,
+                    steps_in_force: in_force,
+                    final_in_runs,
+                },
+                b,
+            )
+        })
+        .collect();
+    // the bound of what the filter used at the end: the final stage of most
+    // runs (the finer on a tie)
+    let bound = match stages
+        .iter()
+        .enumerate()
+        .max_by_key(|(i, (r, _))| (r.final_in_runs, *i))
+    {
+        Some((_, (_, b))) => b.clone(),
+        None => crate::crlb::bound(s),
+    };
+    let stages: Vec<StageReport> = stages.drain(..).map(|(r, _)| r).collect();
     let final_x = rms(col(|r| r.final_error_x_m));
     let final_y = rms(col(|r| r.final_error_y_m));
     let base: Vec<crate::baselines::Baselines> = per_run.iter().filter_map(|r| r.baselines.clone()).collect();
@@ -458,12 +516,13 @@ pub fn summarise(s: &Scenario, per_run: Vec<RunResult>, seconds: f64) -> TwinRep
         crlb_per_step: bound.per_step,
         crlb_velocity_mps: bound.velocity_mps,
         crlb_amplitude_rel: bound.amplitude_rel,
-        phase_used: s.likelihood_used() == LikelihoodKind::Complex,
+        phase_used: s.uses_phase(),
         crlb_with_phase_m: (s.filter.likelihood == LikelihoodKind::Complex && !s.uses_phase()).then(|| {
             let b = crate::crlb::bound_for(s, LikelihoodKind::Complex);
             [b.x_m, b.y_m]
         }),
         baselines: (!base.is_empty()).then(|| crate::baselines::summarise(&base)),
+        stages,
         seconds,
         per_run,
     }

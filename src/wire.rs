@@ -405,6 +405,13 @@ pub struct EstimateMsg {
     pub velocity_cov_m2ps2: Option<[[f64; 3]; 3]>,
     /// Emitter strength |s| when it is estimated.
     pub amplitude: Option<AmplitudeEstimate>,
+    /// The phase stage in force this tick (complex data with the phase
+    /// stages; docs/MODEL.md), absent otherwise.
+    #[serde(default)]
+    pub stage: Option<crate::filter::Stage>,
+    /// This tick fell back to a coarser stage: a receiver's phase slipped.
+    #[serde(default)]
+    pub stage_fell_back: bool,
 }
 
 impl EstimateMsg {
@@ -436,6 +443,8 @@ impl EstimateMsg {
             velocity_mps: estimate.velocity_mps,
             velocity_cov_m2ps2: estimate.velocity_cov,
             amplitude: estimate.amplitude.map(|[mean, std]| AmplitudeEstimate { mean, std }),
+            stage: estimate.stage,
+            stage_fell_back: estimate.stage_fell_back,
         }
     }
 
@@ -455,8 +464,8 @@ impl EstimateMsg {
             status: self.status.to_filter(),
             log_evidence: self.log_evidence.unwrap_or(f64::NEG_INFINITY),
             resampled: self.resampled,
-            stage: None,
-            stage_fell_back: false,
+            stage: self.stage,
+            stage_fell_back: self.stage_fell_back,
         }
     }
 }
@@ -661,6 +670,21 @@ pub struct HealthMsg {
     pub receivers: Vec<ReceiverHealth>,
     pub divergence: DivergenceHealth,
     pub checkpoint: CheckpointHealth,
+    /// The phase stages, when the filter runs them.
+    #[serde(default)]
+    pub phase: Option<PhaseHealth>,
+}
+
+/// The phase stages in the health message.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PhaseHealth {
+    /// The stage in force.
+    pub stage: crate::filter::Stage,
+    /// Ticks each stage of the ladder was in force, coarse to fine.
+    pub stage_ticks: Vec<(crate::filter::Stage, u64)>,
+    /// Falls back to a coarser stage, and receivers' phase slips found.
+    pub fallbacks: u64,
+    pub slips: u64,
 }
 
 impl Message for HealthMsg {

@@ -95,6 +95,18 @@ fn decode_estimate_by_hand(b: &[u8]) -> EstimateMsg {
         let [mean, std] = r.f64s::<2>();
         wire::AmplitudeEstimate { mean, std }
     });
+    let stage = r.option(|r| {
+        [
+            emloc::filter::Stage::Amplitude,
+            emloc::filter::Stage::SecondDifference,
+            emloc::filter::Stage::FirstDifference,
+        ][r.u32() as usize]
+    });
+    let stage_fell_back = match r.u8() {
+        0 => false,
+        1 => true,
+        v => panic!("bad bool {v}"),
+    };
     assert!(r.done(), "nothing follows the last field");
     EstimateMsg {
         version,
@@ -114,6 +126,8 @@ fn decode_estimate_by_hand(b: &[u8]) -> EstimateMsg {
         velocity_mps,
         velocity_cov_m2ps2,
         amplitude,
+        stage,
+        stage_fell_back,
     }
 }
 
@@ -129,9 +143,11 @@ async fn published_estimates_decode_by_the_wire_document() {
         let hand = decode_estimate_by_hand(&raw.payload);
         assert_eq!(&hand, lib, "tick {}", lib.seq);
         // the fixed part: 2 + (8 + 5) + 8 + 8 + 24 + 72 + 8 + 8 + 4 + 8, then
-        // the receivers (8 + 4 * (8 + 6)), status 4, bool 1, four options
+        // the receivers (8 + 4 * (8 + 6)), status 4, bool 1, four options,
+        // the stage option (absent: Algorithm 1) and a bool
         let options = 1 + hand.log_evidence.map_or(0, |_| 8) + 3;
-        assert_eq!(raw.payload.len(), 155 + 8 + 4 * 14 + 4 + 1 + options);
+        assert_eq!(hand.stage, None);
+        assert_eq!(raw.payload.len(), 155 + 8 + 4 * 14 + 4 + 1 + options + 1 + 1);
     }
 }
 

@@ -22,6 +22,7 @@ import zenoh
 
 BINCODE = "application/octet-stream;emloc-v1-bincode"
 STATUS = ["ok", "degraded", "lost", "collapsed", "degenerate", "no_data"]
+STAGES = ["amplitude", "phase_second_difference", "phase_first_difference"]
 
 
 class Reader:
@@ -63,6 +64,8 @@ def decode_estimate(b):
     e["velocity_mps"] = r.option(lambda: list(r.take("3d")))
     e["velocity_cov_m2ps2"] = r.option(lambda: list(r.take("9d")))
     e["amplitude"] = r.option(lambda: dict(zip(("mean", "std"), r.take("2d"))))
+    e["stage"] = r.option(lambda: STAGES[r.take("I")])
+    e["stage_fell_back"] = r.take("B") == 1
     if r.at != len(b):
         raise ValueError("trailing bytes")
     return e

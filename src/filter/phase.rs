@@ -49,9 +49,11 @@ pub enum Stage {
     Amplitude,
     /// Modulus plus the phase with an unknown offset and frequency offset
     /// per receiver marginalised (second differences in time).
+    #[serde(rename = "phase_second_difference")]
     SecondDifference,
     /// Modulus plus the phase with an unknown offset per receiver
     /// marginalised (first differences in time).
+    #[serde(rename = "phase_first_difference")]
     FirstDifference,
 }
 
