@@ -967,4 +967,233 @@ mod tests {
         let json = serde_json::to_string(&static_bound(&s, LikelihoodKind::Amplitude, true)).unwrap();
         assert!(json.contains("null"), "{json}");
     }
+
+    /// Paper geometry, `steps` steps, with the phase stages' nuisances: the
+    /// observations of every receiver with a constant phase offset and a
+    /// frequency offset, noise-free or with the complex noise of Sect. 5.1
+    /// (`noise_seed`).
+    fn phase_data(steps: u32, noise_seed: Option<u64>) -> (Scenario, Vec<Observation>) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut s = short(steps);
+        s.filter.method = Some(MethodKind::ResampleMove);
+        s.filter.motion = None;
+        s.filter.likelihood = LikelihoodKind::Complex;
+        s.noise.phase_offset = crate::scenario::PhaseOffset::Random;
+        s.noise.frequency_offset_hz = 20.0;
+        let truth = Truth::from_scenario(&s);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(noise_seed.unwrap_or(0));
+        let mut out = Vec::new();
+        for k in 1..=steps {
+            let t = truth.time_of_step(k);
+            for i in 0..truth.receivers.len() {
+                let (rx, mut r) = truth.received(i, t);
+                // offsets 0.1 i turns and (3 - i) x 7 Hz
+                r.phase_turns = crate::propagation::frac(
+                    r.phase_turns + 0.1 * i as f64 + crate::propagation::frac_product(7.0 * (3.0 - i as f64), t),
+                );
+                let mut value = r.complex();
+                if noise_seed.is_some() {
+                    let sd = s.noise.relative_sigma * r.amplitude;
+                    let a: f64 = StandardNormal.sample(&mut rng);
+                    let b: f64 = StandardNormal.sample(&mut rng);
+                    value.re += sd * a;
+                    value.im += sd * b;
+                }
+                out.push(Observation {
+                    receiver: truth.receivers[i].id.clone(),
+                    seq: u64::from(k),
+                    t_s: t,
+                    rx,
+                    value,
+                });
+            }
+        }
+        (s, out)
+    }
+
+    /// The phase stage's log-likelihood at one point (x, y, z known).
+    fn stage_ll(
+        model: &EmitterModel,
+        plan: &crate::filter::phase::Plan<PreparedSample>,
+        degree: usize,
+        sigma: f64,
+        g: [f64; 3],
+    ) -> f64 {
+        let (mut past, mut all) = ([0.0], [0.0]);
+        crate::filter::phase::add_log_likelihood(
+            model,
+            plan,
+            degree,
+            sigma,
+            [&[g[0]], &[g[1]], &[g[2]]],
+            None,
+            &mut past,
+            &mut all,
+        );
+        assert_eq!(past, all, "no open tick");
+        past[0]
+    }
+
+    /// Each phase stage's log-likelihood on noise-free data with unknown
+    /// offsets: its gradient vanishes at the truth and its negative Hessian
+    /// (finite differences) is the information `stage_bound` uses, the
+    /// projected phase gradients over sigma^2 (the data are noise-free, so
+    /// the Hessian is the Fisher information exactly).
+    #[test]
+    fn stage_information_is_the_hessian_of_the_stage_likelihood() {
+        let (s, obs) = phase_data(30, None);
+        let model = EmitterModel::from_scenario(&s);
+        let prepared: Vec<PreparedSample> = obs.iter().map(|o| model.prepare(o)).collect();
+        let plan = crate::filter::phase::Plan::new(&model, prepared.iter().map(|p| (*p, false)), 1.5, &[]);
+        assert_eq!(plan.segments.len(), 4);
+        let sd = crate::measurement::phase_noise_sd_rad(s.noise.relative_sigma);
+        let sigma_turns = sd / std::f64::consts::TAU;
+        let g0 = s.emitter.position_m;
+        // degree 1 on data with both offsets; degree 0 (below) on data with
+        // a phase offset only, which is all its model has
+        {
+            let degree = 1;
+            let f = |x: [f64; 2]| stage_ll(&model, &plan, degree, sigma_turns, [x[0], x[1], g0[2]]);
+            let h = [0.02, 0.02];
+            let at = [g0[0], g0[1]];
+            let hess = minus_hessian(f, at, h);
+            let mut sums = vec![PhaseSums::default(); s.receivers.len()];
+            for (o, p) in obs.iter().zip(&prepared) {
+                let i = s.receivers.iter().position(|r| r.id == o.receiver).unwrap();
+                let gr = gradients(p, g0);
+                sums[i].push(p.t_s, Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
+            }
+            let info: Matrix2<f64> = sums.iter().map(|p| p.projected(degree)).sum::<Matrix2<f64>>() / (sd * sd);
+            let info = [[info[(0, 0)], info[(0, 1)]], [info[(1, 0)], info[(1, 1)]]];
+            assert!(rel_diff(&info, &hess) < 1e-3, "degree {degree}: {info:?} vs {hess:?}");
+            // the gradient at the truth is zero (to the differencing error)
+            for a in 0..2 {
+                let (mut p, mut m) = (at, at);
+                p[a] += h[a];
+                m[a] -= h[a];
+                let grad = (f(p) - f(m)) / (2.0 * h[a]);
+                // the maximum is off the truth by grad / hess, in units of
+                // the bound 1 / sqrt(hess): negligible
+                assert!(
+                    grad.abs() / hess[a][a].sqrt() < 1e-4,
+                    "degree {degree} axis {a}: gradient {grad}"
+                );
+            }
+        }
+        // degree 0 on data with a phase offset only
+        let (mut s0, _) = phase_data(30, None);
+        s0.noise.frequency_offset_hz = 0.0;
+        let truth = Truth::from_scenario(&s0);
+        let mut prepared = Vec::new();
+        let mut sums = vec![PhaseSums::default(); s0.receivers.len()];
+        for k in 1..=30u32 {
+            let t = truth.time_of_step(k);
+            for i in 0..truth.receivers.len() {
+                let (rx, mut r) = truth.received(i, t);
+                r.phase_turns = crate::propagation::frac(r.phase_turns + 0.1 * i as f64 + 0.3);
+                let o = Observation {
+                    receiver: truth.receivers[i].id.clone(),
+                    seq: u64::from(k),
+                    t_s: t,
+                    rx,
+                    value: r.complex(),
+                };
+                let p = model.prepare(&o);
+                let gr = gradients(&p, g0);
+                sums[i].push(p.t_s, Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
+                prepared.push(p);
+            }
+        }
+        let plan = crate::filter::phase::Plan::new(&model, prepared.iter().map(|p| (*p, false)), 1.5, &[]);
+        let f = |x: [f64; 2]| stage_ll(&model, &plan, 0, sigma_turns, [x[0], x[1], g0[2]]);
+        let hess = minus_hessian(f, [g0[0], g0[1]], [0.002, 0.002]);
+        let info: Matrix2<f64> = sums.iter().map(|p| p.projected(0)).sum::<Matrix2<f64>>() / (sd * sd);
+        let info = [[info[(0, 0)], info[(0, 1)]], [info[(1, 0)], info[(1, 1)]]];
+        assert!(rel_diff(&info, &hess) < 1e-3, "degree 0: {info:?} vs {hess:?}");
+    }
+
+    /// The second-difference stage's estimator (its maximum, by Newton steps
+    /// from the truth) over 300 noisy data sets has the spread the stage's
+    /// bound says: the projected phase information over the exact phase
+    /// noise.
+    #[test]
+    fn the_second_difference_bound_is_its_estimators_spread() {
+        let sd = crate::measurement::phase_noise_sd_rad(0.05);
+        let sigma_turns = sd / std::f64::consts::TAU;
+        let (s, _) = phase_data(30, Some(0));
+        let model = EmitterModel::from_scenario(&s);
+        let g0 = s.emitter.position_m;
+        let mut errs = Vec::new();
+        let mut bound = None;
+        for seed in 0..300 {
+            let (_, obs) = phase_data(30, Some(seed + 1));
+            let prepared: Vec<PreparedSample> = obs.iter().map(|o| model.prepare(o)).collect();
+            let plan = crate::filter::phase::Plan::new(&model, prepared.iter().map(|p| (*p, false)), 1.5, &[]);
+            if bound.is_none() {
+                let mut sums = vec![PhaseSums::default(); s.receivers.len()];
+                for (o, p) in obs.iter().zip(&prepared) {
+                    let i = s.receivers.iter().position(|r| r.id == o.receiver).unwrap();
+                    let gr = gradients(p, g0);
+                    sums[i].push(p.t_s, Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
+                }
+                let j: Matrix2<f64> = sums.iter().map(|p| p.projected(1)).sum::<Matrix2<f64>>() / (sd * sd);
+                bound = Some(sqrt_diag_of_inverse(j));
+            }
+            let f = |x: [f64; 2]| stage_ll(&model, &plan, 1, sigma_turns, [x[0], x[1], g0[2]]);
+            let mut x = [g0[0], g0[1]];
+            let h = [0.05, 0.05];
+            for _ in 0..4 {
+                let hm = minus_hessian(f, x, h);
+                let mut grad = [0.0; 2];
+                for a in 0..2 {
+                    let (mut p, mut m) = (x, x);
+                    p[a] += h[a];
+                    m[a] -= h[a];
+                    grad[a] = (f(p) - f(m)) / (2.0 * h[a]);
+                }
+                let hmat = Matrix2::new(hm[0][0], hm[0][1], hm[1][0], hm[1][1]);
+                let step = hmat.try_inverse().unwrap() * Vector2::new(grad[0], grad[1]);
+                x[0] += step[0];
+                x[1] += step[1];
+            }
+            errs.push([x[0] - g0[0], x[1] - g0[1]]);
+        }
+        let bound = bound.unwrap();
+        for a in 0..2 {
+            let rms = (errs.iter().map(|e| e[a] * e[a]).sum::<f64>() / errs.len() as f64).sqrt();
+            // 300 draws: the rms is within about 4 % (1 sd) of the truth's
+            assert!(
+                (rms / bound[a] - 1.0).abs() < 0.2,
+                "axis {a}: rms {rms:.3} m vs bound {:.3} m",
+                bound[a]
+            );
+        }
+    }
+
+    /// The stage bounds of the paper scenario: the figures of issue 9 and
+    /// the order coarse > second difference > first difference.
+    #[test]
+    fn stage_bounds_of_the_paper_scenario() {
+        use crate::filter::Stage;
+        let (mut s, _) = phase_data(100, None);
+        s.noise.frequency_offset_hz = 0.0;
+        let a = stage_bound(&s, Stage::Amplitude);
+        let d2 = stage_bound(&s, Stage::SecondDifference);
+        let d1 = stage_bound(&s, Stage::FirstDifference);
+        assert!((a.x_m - 218.2).abs() < 1.0 && (a.y_m - 1085.8).abs() < 5.0, "{a:?}");
+        assert!(
+            (d2.x_m - 6.62).abs() < 0.05 && (d2.y_m - 5.82).abs() < 0.05,
+            "{:?}",
+            (d2.x_m, d2.y_m)
+        );
+        assert!(
+            (d1.x_m - 0.239).abs() < 0.005 && (d1.y_m - 0.0595).abs() < 0.002,
+            "{:?}",
+            (d1.x_m, d1.y_m)
+        );
+        // the first-difference stage is the complex bound with a phase per receiver
+        let c = static_bound(&s, LikelihoodKind::Complex, false);
+        assert!((c.x_m / d1.x_m - 1.0).abs() < 0.01 && (c.y_m / d1.y_m - 1.0).abs() < 0.01);
+    }
 }

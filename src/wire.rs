@@ -746,6 +746,8 @@ mod tests {
             velocity_mps: None,
             velocity_cov_m2ps2: None,
             amplitude: Some(AmplitudeEstimate { mean: 200.0, std: 3.0 }),
+            stage: Some(crate::filter::Stage::SecondDifference),
+            stage_fell_back: false,
         }
     }
 
@@ -878,7 +880,8 @@ mod tests {
                           receivers in prop::collection::vec(name(), 0..6), status in 0usize..6,
                           resampled in any::<bool>(), le in prop::option::of(finite_f64()),
                           vel in prop::option::of(prop::array::uniform3(finite_f64())),
-                          amp in prop::option::of((finite_f64(), finite_f64()))) -> EstimateMsg {
+                          amp in prop::option::of((finite_f64(), finite_f64())),
+                          stage in prop::option::of(0usize..3), fell_back in any::<bool>()) -> EstimateMsg {
             let statuses = [EstimateStatus::Ok, EstimateStatus::Degraded, EstimateStatus::Lost,
                             EstimateStatus::Collapsed, EstimateStatus::Degenerate, EstimateStatus::NoData];
             EstimateMsg {
@@ -888,6 +891,9 @@ mod tests {
                 receivers, status: statuses[status], resampled, log_evidence: le,
                 velocity_mps: vel, velocity_cov_m2ps2: vel.map(|x| [x, x, x]),
                 amplitude: amp.map(|(mean, std)| AmplitudeEstimate { mean, std }),
+                stage: stage.map(|i| [crate::filter::Stage::Amplitude, crate::filter::Stage::SecondDifference,
+                                      crate::filter::Stage::FirstDifference][i]),
+                stage_fell_back: fell_back,
             }
         }
     }

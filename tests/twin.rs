@@ -62,35 +62,50 @@ fn complex_likelihood_collapses_without_nan() {
     }
 }
 
-/// The default method on complex data weighs their modulus only (the phase
-/// would collapse it as above): the same estimates as the amplitude
-/// likelihood, near the modulus bound, and the report names the tighter
-/// bound the phase would allow. `use_phase = true` restores Eq. 8.
+/// The default method on complex data runs the phase stages (far below
+/// the modulus bound); `use_phase = false` keeps the modulus-only filter:
+/// the same estimates as the amplitude likelihood, and the report names the
+/// tighter bound the phase would allow. Algorithm 1 (`paper`) with complex
+/// data is Eq. 8 and collapses.
 #[test]
-fn default_method_on_complex_data_uses_the_modulus_and_says_so() {
+fn complex_data_use_the_phase_stages_unless_told_not_to() {
     let mut s = paper_with(None, 500);
     s.steps = 40;
     s.filter.likelihood = LikelihoodKind::Complex;
-    assert!(!s.uses_phase());
-    let complex = twin::run_twin(&s, 2, &|_| {});
-    assert!(!complex.phase_used);
-    let [px, py] = complex.crlb_with_phase_m.expect("the phase's bound is reported");
-    assert!(px < 0.01 * complex.crlb_x_m && py < 0.01 * complex.crlb_y_m);
-    let mut a = s.clone();
+    assert!(s.uses_phase() && s.phase_stages());
+    let phase = twin::run_twin(&s, 2, &|_| {});
+    assert!(phase.phase_used);
+    assert!(phase.crlb_with_phase_m.is_none());
+    assert_eq!(phase.stages.len(), 3, "{:?}", phase.stages);
+    let last = phase.stages.iter().max_by_key(|st| st.final_in_runs).unwrap();
+    assert_eq!(last.name, "phase_first_difference");
+    assert_eq!((phase.crlb_x_m, phase.crlb_y_m), (last.crlb_x_m, last.crlb_y_m));
+    assert!(
+        phase.final_error_x_m < 3.0 * phase.crlb_x_m,
+        "{}",
+        phase.final_error_x_m
+    );
+
+    let mut m = s.clone();
+    m.filter.use_phase = Some(false);
+    assert!(!m.uses_phase());
+    let modulus = twin::run_twin(&m, 2, &|_| {});
+    assert!(!modulus.phase_used && modulus.stages.is_empty());
+    let [px, py] = modulus.crlb_with_phase_m.expect("the phase's bound is reported");
+    assert!(px < 0.01 * modulus.crlb_x_m && py < 0.01 * modulus.crlb_y_m);
+    let mut a = m.clone();
     a.filter.likelihood = LikelihoodKind::Amplitude;
     let amplitude = twin::run_twin(&a, 2, &|_| {});
-    assert_eq!(complex.rmse_x_m, amplitude.rmse_x_m);
-    assert_eq!(complex.crlb_x_m, amplitude.crlb_x_m);
+    assert_eq!(modulus.rmse_x_m, amplitude.rmse_x_m);
+    assert_eq!(modulus.crlb_x_m, amplitude.crlb_x_m);
     assert!(amplitude.crlb_with_phase_m.is_none());
-    assert!(
-        complex.final_error_x_m < 4.0 * complex.crlb_x_m,
-        "{}",
-        complex.final_error_x_m
-    );
-    let mut p = s.clone();
-    p.filter.use_phase = Some(true);
+    assert!(phase.final_error_x_m < 0.01 * modulus.final_error_x_m);
+
+    let mut p = paper_with(Some(MethodKind::Paper), 500);
+    p.steps = 40;
+    p.filter.likelihood = LikelihoodKind::Complex;
     assert_eq!(p.likelihood_used(), LikelihoodKind::Complex);
-    assert!(twin::run_once(&p, 1).ess_mean < 0.5 * twin::run_once(&s, 1).ess_mean);
+    assert!(twin::run_once(&p, 1).ess_mean < 0.5 * twin::run_once(&m, 1).ess_mean);
 }
 
 /// Same seed, same output, bit for bit; another seed, another output.
