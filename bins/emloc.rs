@@ -91,6 +91,13 @@ struct ReportArgs {
     /// Where to write the report (plots go to a folder beside it).
     #[arg(long, default_value = "docs/ACCURACY.md")]
     out: PathBuf,
+    /// Seeds per point of the receiver-position-error study.
+    #[arg(long, default_value_t = 10)]
+    position_runs: usize,
+    /// Leave out the phase section (the phase stages on every case and the
+    /// position-error study, most of the report's time).
+    #[arg(long)]
+    no_phase: bool,
 }
 
 #[derive(Args)]
@@ -298,9 +305,27 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
     if a.runs != 20 || a.paper_runs != 100 {
         command.push_str(&format!(" --runs {} --paper-runs {}", a.runs, a.paper_runs));
     }
-    let md = emloc::report::markdown(&cases, &results, &plots, &command);
-    print!("{md}");
+    if a.position_runs != 10 {
+        command.push_str(&format!(" --position-runs {}", a.position_runs));
+    }
+    let mut md = emloc::report::markdown(&cases, &results, &plots, &command);
+    if !a.no_phase {
+        let rows = emloc::report::run_phase(&cases, a.runs, &|line| eprintln!("{line}"))?;
+        let study =
+            emloc::report::run_position_study(&cases[0].scenario, a.position_runs, &|line| eprintln!("{line}"))?;
+        let file = dir.join("position_error.svg");
+        emloc::report::plot_position_study(&file, &study)?;
+        let rel = file
+            .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
+            .unwrap_or(&file);
+        md.push_str(&emloc::report::phase_markdown(
+            &rows,
+            &study,
+            &rel.display().to_string(),
+        ));
+    }
     std::fs::write(&a.out, &md).with_context(|| format!("writing {}", a.out.display()))?;
+    eprintln!("wrote {}", a.out.display());
     Ok(())
 }
 

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::scenario::{MethodKind, Scenario};
+use crate::scenario::{LikelihoodKind, MethodKind, PhaseOffset, Scenario};
 use crate::twin::{self, TwinReport};
 
 /// One scenario of the report and the methods run on it.
@@ -193,7 +193,10 @@ const METHODS: &str = "## Methods\n\n\
 /// The report as Markdown; `plots` names the SVG of each case.
 pub fn markdown(cases: &[Case], results: &[(usize, Vec<Outcome>)], plots: &[String], command: &str) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "# Accuracy\n\nRegenerate with `{command}`; it prints this file.\n");
+    let _ = writeln!(
+        s,
+        "# Accuracy\n\nRegenerate with `{command}` from the repository root; it writes this file and its plots.\n"
+    );
     let _ = writeln!(
         s,
         "Each method runs on the same seeds (data stream per receiver, filter stream separate). \
@@ -276,4 +279,259 @@ pub fn markdown(cases: &[Case], results: &[(usize, Vec<Outcome>)], plots: &[Stri
         let _ = writeln!(s, "\n![error and bound per step, {}]({})\n", case.label, plots[k]);
     }
     s
+}
+
+/// The two nuisance settings of the phase rows: a random phase offset per
+/// receiver, and that plus a 20 Hz (sd) frequency offset.
+pub const PHASE_SETTINGS: [(&str, f64); 2] = [("phase offset", 0.0), ("phase + 20 Hz frequency offset", 20.0)];
+
+/// Case `s` with complex data, the default method (the phase stages) and
+/// the nuisances of a [`PHASE_SETTINGS`] entry.
+pub fn phase_variant(s: &Scenario, frequency_offset_hz: f64) -> anyhow::Result<Scenario> {
+    let mut s = s.clone();
+    if s.filter.method == Some(MethodKind::Paper) {
+        s.filter.motion = None;
+    }
+    s.filter.method = None;
+    s.filter.likelihood = LikelihoodKind::Complex;
+    s.filter.use_phase = None;
+    s.noise.phase_offset = PhaseOffset::Random;
+    s.noise.frequency_offset_hz = frequency_offset_hz;
+    Ok(Scenario::from_toml_str(&s.to_toml_string(), "report, phase")?)
+}
+
+/// One row of the phase section: a case, a nuisance setting, its run.
+pub struct PhaseRow {
+    pub label: &'static str,
+    pub setting: &'static str,
+    pub report: TwinReport,
+}
+
+/// The phase stages on every case under both nuisance settings, `runs`
+/// seeds each (half of them, at least 4, for a moving emitter, whose run
+/// costs more).
+pub fn run_phase(cases: &[Case], runs: usize, progress: &dyn Fn(&str)) -> anyhow::Result<Vec<PhaseRow>> {
+    let mut rows = Vec::new();
+    for case in cases {
+        for (setting, df) in PHASE_SETTINGS {
+            let s = phase_variant(&case.scenario, df)?;
+            let n = if s.motion() == crate::scenario::MotionKind::ConstantVelocity {
+                (runs / 2).max(4)
+            } else {
+                runs
+            };
+            let report = twin::run_twin_with(&s, n, false, &|_| {});
+            progress(&format!(
+                "{}: phase stages, {setting} ({} runs, {:.1} s)",
+                case.label, report.runs, report.seconds
+            ));
+            rows.push(PhaseRow {
+                label: case.label,
+                setting,
+                report,
+            });
+        }
+    }
+    Ok(rows)
+}
+
+/// Receiver position errors of the study: sd S, m.
+pub const POSITION_SIGMAS_M: [f64; 7] = [0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0];
+/// Their time constants: white, and correlated over a minute (GNSS-like).
+pub const POSITION_CORRELATIONS_S: [f64; 2] = [0.0, 60.0];
+
+/// One point of the position-error study.
+pub struct PositionRow {
+    pub setting: &'static str,
+    pub sigma_m: f64,
+    pub correlation_s: f64,
+    pub report: TwinReport,
+}
+
+/// The paper scenario under both nuisance settings with receiver position
+/// errors of every [`POSITION_SIGMAS_M`] and [`POSITION_CORRELATIONS_S`].
+pub fn run_position_study(paper: &Scenario, runs: usize, progress: &dyn Fn(&str)) -> anyhow::Result<Vec<PositionRow>> {
+    let mut rows = Vec::new();
+    for (setting, df) in PHASE_SETTINGS {
+        for corr in POSITION_CORRELATIONS_S {
+            for sigma in POSITION_SIGMAS_M {
+                let mut s = phase_variant(paper, df)?;
+                s.noise.receiver_position_sigma_m = sigma;
+                s.noise.receiver_position_correlation_s = corr;
+                let report = twin::run_twin_with(&s, runs, false, &|_| {});
+                progress(&format!(
+                    "position study: {setting}, S {sigma} m, T {corr} s: final {:.3} / {:.3} m ({:.1} s)",
+                    report.final_error_x_m, report.final_error_y_m, report.seconds
+                ));
+                rows.push(PositionRow {
+                    setting,
+                    sigma_m: sigma,
+                    correlation_s: corr,
+                    report,
+                });
+            }
+        }
+    }
+    Ok(rows)
+}
+
+/// Final error (the larger axis's RMS) against the position error, log-log,
+/// one line per setting and correlation, with the stage bounds (SVG).
+pub fn plot_position_study(path: &Path, rows: &[PositionRow]) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (900, 520)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let err = |r: &TwinReport| r.final_error_x_m.max(r.final_error_y_m).max(1e-3);
+    let hi = rows.iter().map(|r| err(&r.report)).fold(1.0, f64::max) * 2.0;
+    let lo = rows
+        .iter()
+        .map(|r| err(&r.report).min(r.report.crlb_x_m.min(r.report.crlb_y_m)))
+        .fold(f64::INFINITY, f64::min)
+        .max(1e-3)
+        * 0.5;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "paper scenario: final error vs receiver position error",
+            ("sans-serif", 20),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d((0.005f64..20.0).log_scale(), (lo..hi).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("receiver position error S per axis (m)")
+        .y_desc("final error, worse axis (m, RMS over runs)")
+        .x_label_formatter(&|v| format!("{v}"))
+        .y_label_formatter(&|v| format!("{v}"))
+        .draw()?;
+    let colors = [RED, BLUE, GREEN, MAGENTA];
+    let mut k = 0;
+    for (setting, _) in PHASE_SETTINGS {
+        for corr in POSITION_CORRELATIONS_S {
+            let c = colors[k % colors.len()];
+            k += 1;
+            let pts: Vec<(f64, f64)> = rows
+                .iter()
+                .filter(|r| r.setting == setting && r.correlation_s == corr)
+                .map(|r| (r.sigma_m, err(&r.report)))
+                .collect();
+            let label = if corr > 0.0 {
+                format!("{setting}, correlated (T = {corr} s)")
+            } else {
+                format!("{setting}, white")
+            };
+            chart
+                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], c.stroke_width(2)));
+            chart.draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))?;
+        }
+    }
+    // the stage bounds (no position error), dashed
+    if let Some(first) = rows.first() {
+        for st in &first.report.stages {
+            let b = st.crlb_x_m.max(st.crlb_y_m);
+            if b > lo && b < hi {
+                chart
+                    .draw_series(DashedLineSeries::new(vec![(0.005, b), (20.0, b)], 6, 4, BLACK.into()))?
+                    .label(format!("bound, {} ({:.3} m)", st.name, b))
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// The phase section of the report: the rows of every case and the
+/// position-error study (table and `plot`).
+pub fn phase_markdown(rows: &[PhaseRow], study: &[PositionRow], plot: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "## Phase-aided localization\n\n\
+         Complex data, the default method, and nuisances the filter is not told: a random constant \
+         phase per receiver, and also a frequency offset N(0, (20 Hz)^2) per receiver. The filter runs \
+         its phase stages (docs/MODEL.md): the modulus, then the phase with offset and frequency \
+         marginalised (second differences), then, when no frequency offset is expected, with the \
+         offset only (first differences). The bound is that of the stage in force at the end \
+         (`crlb::stage_bound`: the information of the data that stage uses, nuisances \
+         marginalised; for the moving emitter along its exact track). \"steps\" is the mean number \
+         of steps each stage was in force: amplitude / second difference / first difference.\n"
+    );
+    let _ = writeln!(s, "| scenario | nuisances | runs | final x | final y | bound x | bound y | final x / bound | final y / bound | steps per stage |");
+    let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|---:|---:|---|");
+    for r in rows {
+        let t = &r.report;
+        let steps: Vec<String> = t.stages.iter().map(|st| format!("{:.0}", st.steps_in_force)).collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {:.2} | {:.2} | {} |",
+            r.label,
+            r.setting,
+            t.runs,
+            metres(t.final_error_x_m),
+            metres(t.final_error_y_m),
+            metres(t.crlb_x_m),
+            metres(t.crlb_y_m),
+            t.final_over_crlb[0],
+            t.final_over_crlb[1],
+            steps.join(" / ")
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n### Receiver position error\n\n\
+         The paper scenario with an error on the receiver positions that the samples report \
+         (`noise.receiver_position_sigma_m` S per axis, white or AR(1) with a 60 s time constant), \
+         which the filter does not model. The phase stages read range to a fraction of the 3 m \
+         wavelength, so position errors of that order break them; the final error is the RMS over \
+         runs, and \"last stage\" the stage most runs ended in.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| nuisances | T (s) | S (m) | final x | final y | last stage | runs ending there |"
+    );
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---|---:|");
+    for r in study {
+        let t = &r.report;
+        let last = t
+            .stages
+            .iter()
+            .enumerate()
+            .max_by_key(|(i, st)| (st.final_in_runs, *i))
+            .map(|(_, st)| (st.name.clone(), st.final_in_runs))
+            .unwrap_or_default();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} of {} |",
+            r.setting,
+            r.correlation_s,
+            r.sigma_m,
+            metres(t.final_error_x_m),
+            metres(t.final_error_y_m),
+            last.0,
+            last.1,
+            t.runs
+        );
+    }
+    let _ = writeln!(s, "\n![final error against receiver position error]({plot})\n");
+    s
+}
+
+/// Metres with the digits that matter at their size.
+fn metres(v: f64) -> String {
+    if v.abs() >= 100.0 {
+        format!("{v:.1}")
+    } else if v.abs() >= 1.0 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    }
 }
