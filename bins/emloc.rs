@@ -136,9 +136,10 @@ struct TwinArgs {
     /// Method (overrides filter.method).
     #[arg(long, value_enum)]
     method: Option<MethodArg>,
-    /// With the complex likelihood, weigh the samples' phase (true: Eq. 8 as
-    /// written) or only their modulus (false); overrides filter.use_phase.
-    /// Default: only the paper method uses it.
+    /// With the complex likelihood, use the samples' phase (true) or only
+    /// their modulus (false); overrides filter.use_phase. Default: true for
+    /// resample_move (the phase stages, docs/MODEL.md) and paper (Eq. 8 as
+    /// written), false for sir and liu_west.
     #[arg(long, value_name = "BOOL")]
     use_phase: Option<bool>,
     /// Print exactly one JSON object on stdout.

@@ -54,6 +54,71 @@ pub struct BenchReport {
     pub threads_identical: bool,
     pub latency: serde_json::Value,
     pub memory: serde_json::Value,
+    /// The phase stages' cost (default method on complex data).
+    #[serde(default)]
+    pub phase: Vec<PhaseRow>,
+}
+
+/// The default method's whole 100-step run on the paper scenario with
+/// complex data and unknown offsets, one thread: the mean step with the
+/// phase stages and with the modulus only (`use_phase = false`), same run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PhaseRow {
+    pub particles: usize,
+    pub nuisances: String,
+    pub threads: usize,
+    /// Mean wall time per step over the run, phase stages, ms.
+    pub step_ms: f64,
+    /// The same with the modulus only, ms.
+    pub modulus_step_ms: f64,
+    /// The stage in force at the end.
+    pub final_stage: String,
+    /// Final error, m (x, y), and the final stage's bound.
+    pub final_error_m: [f64; 2],
+    pub bound_m: [f64; 2],
+}
+
+/// Time one [`PhaseRow`].
+pub fn measure_phase(n: usize, frequency_offset_hz: f64) -> PhaseRow {
+    let text = crate::scenario::PAPER_TOML
+        .replace("method = \"paper\"", "")
+        .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"");
+    let mut s = Scenario::from_toml_str(&text, "bench, phase").expect("the paper scenario parses");
+    s.filter.particles = n;
+    s.noise.phase_offset = crate::scenario::PhaseOffset::Random;
+    s.noise.frequency_offset_hz = frequency_offset_hz;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("thread pool");
+    let data = twin::simulate(&s, s.seed);
+    let timed = |s: &Scenario| {
+        pool.install(|| {
+            let t = Instant::now();
+            let r = twin::run_on_data(s, s.seed, &data);
+            (t.elapsed().as_secs_f64() * 1e3 / f64::from(s.steps), r)
+        })
+    };
+    let (step_ms, r) = timed(&s);
+    let mut m = s.clone();
+    m.filter.use_phase = Some(false);
+    let (modulus_step_ms, _) = timed(&m);
+    let stage = r.estimates.last().and_then(|e| e.stage);
+    let bound = stage.map(|st| crate::crlb::stage_bound(&s, st));
+    PhaseRow {
+        particles: n,
+        nuisances: if frequency_offset_hz > 0.0 {
+            format!("phase + {frequency_offset_hz} Hz frequency offset")
+        } else {
+            "phase offset".into()
+        },
+        threads: 1,
+        step_ms,
+        modulus_step_ms,
+        final_stage: stage.map_or("none".into(), |st| st.name().to_string()),
+        final_error_m: [r.final_error_x_m, r.final_error_y_m],
+        bound_m: bound.map_or([f64::NAN; 2], |b| [b.x_m, b.y_m]),
+    }
 }
 
 /// What to run.
@@ -247,6 +312,12 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
             }
         }
     }
+    let mut phase = Vec::new();
+    for &n in opts.sizes.iter().filter(|n| **n <= 10_000) {
+        for df in [0.0, 20.0] {
+            phase.push(measure_phase(n, df));
+        }
+    }
     let (latency, memory) = match &opts.processes {
         Some(suite) => crate::loadtest::bench_figures(suite),
         None => (serde_json::Value::Null, serde_json::Value::Null),
@@ -257,6 +328,7 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
         threads_identical: threads_identical(50_000),
         latency,
         memory,
+        phase,
     }
 }
 
@@ -287,6 +359,24 @@ pub fn markdown(r: &BenchReport) -> String {
         "\n1 and 2 threads give bit-identical estimates: **{}**.\n",
         r.threads_identical
     ));
+    if !r.phase.is_empty() {
+        s.push_str("\n## Phase stages\n\nThe default method (`resample_move`) on the paper scenario with complex data and unknown offsets per receiver, one thread: the mean step over a whole 100-step run (amortised: stage switches, tempering and MCMC moves included), next to the same run weighing the modulus only (`use_phase = false`).\n\n| particles | nuisances | step, phase stages (ms) | step, modulus only (ms) | ratio | final stage | final error x / y (m) | its bound x / y (m) |\n|---:|---|---:|---:|---:|---|---:|---:|\n");
+        for p in &r.phase {
+            s.push_str(&format!(
+                "| {} | {} | {:.2} | {:.2} | {:.1}x | {} | {:.3} / {:.3} | {:.3} / {:.3} |\n",
+                p.particles,
+                p.nuisances,
+                p.step_ms,
+                p.modulus_step_ms,
+                p.step_ms / p.modulus_step_ms,
+                p.final_stage,
+                p.final_error_m[0],
+                p.final_error_m[1],
+                p.bound_m[0],
+                p.bound_m[1]
+            ));
+        }
+    }
     s.push_str(&crate::loadtest::bench_markdown(&r.latency, &r.memory));
     s
 }

@@ -335,6 +335,10 @@ pub fn moving_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude:
     )
 }
 
+/// One scalar information channel of a sample: its gradient in the state,
+/// the nuisance columns it loads (with their coefficients), its weight.
+type Channel = (Vector4<f64>, Vec<(usize, f64)>, f64);
+
 /// The moving bound with amplitude weight `w_u` and, optionally, the phase
 /// with weight `w_psi` and an unknown polynomial of degree 0 (offset) or 1
 /// (offset and frequency) in time per receiver.
@@ -384,7 +388,7 @@ fn moving_bound_channels(
         v = tr * &v;
         for (i, (sample, g)) in step.iter().enumerate() {
             let gr = gradients(sample, *g);
-            let mut channels: Vec<(Vector4<f64>, Vec<(usize, f64)>, f64)> = Vec::with_capacity(2);
+            let mut channels: Vec<Channel> = Vec::with_capacity(2);
             channels.push((
                 Vector4::new(gr.ln_amplitude[0], gr.ln_amplitude[1], 0.0, 0.0),
                 amp_col.map(|c| (c, 1.0)).into_iter().collect(),

@@ -304,17 +304,17 @@ impl Receivers {
             let Some(r) = self.records.get_mut(id) else {
                 continue;
             };
-            if r.excluded_until.is_some_and(|u| now < u) {
-                r.last_deficit_nats = Some(median - score);
-                continue;
-            }
-            // a non-finite score: no particle explains the sample at all
+            // a non-finite score: no particle explains the sample at all;
+            // reported as f64::MAX so that the health message stays finite
             let deficit = if score.is_finite() {
                 median - score
             } else {
                 f64::INFINITY
             };
             r.last_deficit_nats = Some(if deficit.is_finite() { deficit } else { f64::MAX });
+            if r.excluded_until.is_some_and(|u| now < u) {
+                continue;
+            }
             if deficit <= self.policy.bad_residual_nats {
                 r.bad_run = 0;
                 continue;
@@ -537,6 +537,17 @@ mod tests {
             ];
             assert!(r.judge(&scores, t0).exclusions.is_empty());
         }
+        // an excluded receiver's sample that no particle explains (-inf):
+        // its deficit stays finite, so the health message can be published
+        let scores = vec![
+            ("drone1".into(), -10.0),
+            ("drone2".into(), -10.0),
+            ("drone3".into(), -10.5),
+            ("drone4".into(), f64::NEG_INFINITY),
+        ];
+        r.judge(&scores, t0);
+        assert!(r.is_excluded("drone4", t0));
+        assert_eq!(r.records()["drone4"].last_deficit_nats, Some(f64::MAX));
         // the exclusion ends: used again, judged afresh
         let after = t0 + Duration::from_secs(11);
         for id in ["drone1", "drone2", "drone3", "drone4"] {

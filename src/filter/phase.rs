@@ -376,7 +376,7 @@ pub fn lockable<L: MeasurementModel>(
                 m2 += w[i] * d * d;
             }
             let sd = (m2 - m * m).max(0.0).sqrt();
-            if !(4.0 * sd <= LOCK_SPREAD_TURNS) {
+            if sd.is_nan() || 4.0 * sd > LOCK_SPREAD_TURNS {
                 return false;
             }
         }
