@@ -21,6 +21,10 @@ pub trait MotionModel: Sync {
     /// `axis` (0..3), or on its velocity: the only way it makes particles
     /// that agreed on that axis differ.
     fn adds_noise(&self, axis: usize) -> bool;
+    /// The same motion without its process noise (deterministic).
+    fn quiet(&self) -> Self
+    where
+        Self: Sized;
 }
 
 /// The three motion models of `filter.motion`.
@@ -60,6 +64,14 @@ impl MotionModel for Motion {
 
     fn is_static(&self) -> bool {
         matches!(self, Motion::Static)
+    }
+
+    fn quiet(&self) -> Self {
+        match *self {
+            Motion::Static => Motion::Static,
+            Motion::RandomWalk { .. } => Motion::RandomWalk { sigma_m: [0.0; 3] },
+            Motion::ConstantVelocity { .. } => Motion::ConstantVelocity { q_mps2: [0.0; 3] },
+        }
     }
 
     fn adds_noise(&self, axis: usize) -> bool {

@@ -455,7 +455,7 @@ fn chunk_rngs<R: RngCore>(master: &mut R, n: usize) -> Vec<Xoshiro256PlusPlus> {
 
 impl<M, L, R> Filter<M, L, R>
 where
-    M: MotionModel,
+    M: MotionModel + Clone,
     L: MeasurementModel,
     L::Prepared: Serialize,
     R: RngCore + Clone,
@@ -538,6 +538,26 @@ where
         &self.state.particles
     }
 
+    /// The motion of the next prediction. While a phase stage is in force a
+    /// moving emitter's tracks follow the exact constant-velocity model that
+    /// the MCMC moves target (their diversity comes from the moves): the
+    /// white acceleration's kicks, harmless next to the modulus's
+    /// information, would blur a posterior of decimetres at every tick. A
+    /// manoeuvre then shows as a phase slip, the filter falls back to a
+    /// coarser stage and the kicks resume (docs/MODEL.md).
+    fn motion_now(&self) -> M {
+        let phase_in_force = self
+            .config
+            .phase
+            .as_ref()
+            .is_some_and(|c| c.ladder[self.state.stage.min(c.ladder.len() - 1)].degree().is_some());
+        if phase_in_force && self.motion.has_velocity() {
+            self.motion.quiet()
+        } else {
+            self.motion.clone()
+        }
+    }
+
     /// Apply the motion model from the filter's time to `t_s`. Earlier or
     /// equal times do nothing (a static emitter takes old data as they are).
     pub fn advance_to(&mut self, t_s: f64) {
@@ -546,7 +566,7 @@ where
             if !self.motion.is_static() {
                 let n = self.state.particles.len();
                 let rngs = chunk_rngs(&mut self.state.rng, n);
-                let motion = &self.motion;
+                let motion = &self.motion_now();
                 let chunks = self.state.particles.state_chunks(CHUNK);
                 if n >= PAR_MIN {
                     chunks
@@ -1346,6 +1366,7 @@ where
     fn assimilate_chunks(&mut self, obs: &[L::Obs], predict: Option<(f64, Vec<Xoshiro256PlusPlus>)>) {
         let prepared: Vec<L::Prepared> = obs.iter().map(|o| self.model.prepare(o)).collect();
         let n = self.state.particles.len();
+        let motion_now = self.motion_now();
         let particles = &mut self.state.particles;
         let log_amp = particles.log_amp.as_deref();
         let chunks = particles::split_state(&mut particles.pos, &mut particles.vel, CHUNK);
@@ -1354,7 +1375,7 @@ where
             None => (0.0, vec![None; chunks.len()]),
         };
         let model = &self.model;
-        let motion = &self.motion;
+        let motion = &motion_now;
         let run = |((c, mut sc), (out, rng)): ChunkWork<'_, '_>| {
             if let Some(mut rng) = rng {
                 let [x, y, z] = &mut sc.pos;
