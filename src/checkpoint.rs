@@ -35,8 +35,9 @@ use crate::scenario::Scenario;
 /// The first eight bytes of every checkpoint.
 pub const MAGIC: [u8; 8] = *b"EMLOCCKP";
 
-/// The layout version this build writes and reads.
-pub const CHECKPOINT_VERSION: u16 = 1;
+/// The layout version this build writes and reads (2: the filter state
+/// carries the phase stages and each prepared sample its phase and chain).
+pub const CHECKPOINT_VERSION: u16 = 2;
 
 /// Largest body the decoder accepts, bytes (a length beyond it is refused
 /// before anything is allocated).

@@ -1123,6 +1123,7 @@ impl Assimilator {
                         .collect(),
                     fallbacks: st.counters.stage_fallbacks,
                     slips: st.counters.phase_slips,
+                    segments: self.filter.phase_segments() as u64,
                 }
             }),
         }

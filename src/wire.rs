@@ -685,6 +685,9 @@ pub struct PhaseHealth {
     /// Falls back to a coarser stage, and receivers' phase slips found.
     pub fallbacks: u64,
     pub slips: u64,
+    /// Phase chain segments over the samples the filter holds: one per
+    /// receiver plus one per gap or slip that broke its chain.
+    pub segments: u64,
 }
 
 impl Message for HealthMsg {

@@ -932,6 +932,16 @@ where
         (target, switched)
     }
 
+    /// Phase stages: the chain segments over the samples the filter holds
+    /// (one per receiver, plus one per gap or slip that broke a chain), for
+    /// health; 0 without phase stages.
+    pub fn phase_segments(&self) -> usize {
+        if self.config.phase.is_none() {
+            return 0;
+        }
+        self.phase_plan().segments.len()
+    }
+
     /// The chains of every sample the phase stages may read: those kept for
     /// the phase beyond the window, the raw window, the open tick's.
     fn phase_plan(&self) -> phase::Plan<L::Prepared> {

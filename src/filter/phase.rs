@@ -441,3 +441,109 @@ pub fn slips_at<L: MeasurementModel>(
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::measurement::{EmitterModel, Observation};
+    use crate::propagation::Truth;
+    use crate::scenario::Scenario;
+
+    fn obs(s: &Scenario, i: usize, t: f64) -> Observation {
+        let truth = Truth::from_scenario(s);
+        let (rx, r) = truth.received(i, t);
+        Observation {
+            receiver: s.receivers[i].id.clone(),
+            seq: t as u64,
+            t_s: t,
+            rx,
+            value: r.complex(),
+        }
+    }
+
+    /// Chains are per receiver and in time order whatever the arrival
+    /// order; a gap, a repeated time or a slip cuts only that receiver's
+    /// chain, only there.
+    #[test]
+    fn chains_break_only_where_they_must() {
+        let s = Scenario::paper();
+        let model = EmitterModel::from_scenario(&s);
+        // receiver 0 at 1..=6 except 4 (a gap of 2 ticks), receiver 1 at
+        // 1..=6 delivered backwards, receiver 2 at 1, 2, 2 (a repeat)
+        let mut samples = Vec::new();
+        for t in [1.0, 2.0, 3.0, 5.0, 6.0] {
+            samples.push(model.prepare(&obs(&s, 0, t)));
+        }
+        for t in [6.0, 5.0, 4.0, 3.0, 2.0, 1.0] {
+            samples.push(model.prepare(&obs(&s, 1, t)));
+        }
+        for t in [1.0, 2.0, 2.0] {
+            samples.push(model.prepare(&obs(&s, 2, t)));
+        }
+        let lens = |plan: &Plan<_>| -> Vec<usize> { plan.segments.iter().map(|g| g.len()).collect() };
+        let plan = Plan::new(&model, samples.iter().map(|p| (*p, false)), 1.5, &[]);
+        let mut l = lens(&plan);
+        l.sort_unstable();
+        assert_eq!(l, vec![1, 2, 2, 3, 6], "{l:?}");
+        for seg in &plan.segments {
+            assert!(seg.windows(2).all(|w| w[0].t_s < w[1].t_s));
+        }
+        // a wider gap tolerance joins receiver 0's chain
+        let plan = Plan::new(&model, samples.iter().map(|p| (*p, false)), 2.5, &[]);
+        let mut l = lens(&plan);
+        l.sort_unstable();
+        assert_eq!(l, vec![1, 2, 5, 6]);
+        // a slip at receiver 1, t = 4 cuts its chain there
+        let chain = model.phase_chain(&samples[5]).unwrap();
+        let plan = Plan::new(
+            &model,
+            samples.iter().map(|p| (*p, false)),
+            2.5,
+            &[Break { chain, t_s: 4.0 }],
+        );
+        let mut l = lens(&plan);
+        l.sort_unstable();
+        assert_eq!(l, vec![1, 2, 3, 3, 5]);
+    }
+
+    /// A half-turn jump in one receiver is found by `slips_at` exactly
+    /// there, under both degrees, and nowhere in clean chains; the stage
+    /// log-likelihood on noise-free data peaks at the truth.
+    #[test]
+    fn slips_are_found_where_the_phase_jumps() {
+        let s = Scenario::paper();
+        let model = EmitterModel::from_scenario(&s);
+        let mut samples = Vec::new();
+        for i in 0..s.receivers.len() {
+            for k in 1..=20 {
+                let mut o = obs(&s, i, f64::from(k));
+                if i == 2 && k >= 12 {
+                    o.value = -o.value; // half a turn
+                }
+                samples.push(model.prepare(&o));
+            }
+        }
+        let plan = Plan::new(&model, samples.iter().map(|p| (*p, false)), 1.5, &[]);
+        let g = s.emitter.position_m;
+        for degree in [0, 1] {
+            let slips = slips_at(&model, &plan, degree, g, None);
+            assert_eq!(slips.len(), 1, "degree {degree}: {slips:?}");
+            assert_eq!(slips[0].t_s, 12.0);
+            assert_eq!(Some(slips[0].chain), model.phase_chain(&samples[2 * 20]));
+        }
+        let clean: Vec<_> = samples
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| j / 20 != 2)
+            .map(|(_, p)| (*p, false))
+            .collect();
+        let plan = Plan::new(&model, clean.into_iter(), 1.5, &[]);
+        assert!(slips_at(&model, &plan, 1, g, None).is_empty());
+        let ll = |x: f64| {
+            let (mut p, mut a) = ([0.0], [0.0]);
+            add_log_likelihood(&model, &plan, 1, 0.008, [&[x], &[g[1]], &[g[2]]], None, &mut p, &mut a);
+            p[0]
+        };
+        assert!(ll(g[0]) > ll(g[0] + 5.0) && ll(g[0]) > ll(g[0] - 5.0));
+    }
+}
