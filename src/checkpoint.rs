@@ -285,7 +285,7 @@ mod tests {
         let s = Scenario::paper();
         let b = encode(&s, &body()).unwrap();
         assert_eq!(&b[..8], b"EMLOCCKP");
-        assert_eq!(&b[8..10], &1u16.to_le_bytes());
+        assert_eq!(&b[8..10], &2u16.to_le_bytes());
         assert_eq!(&b[10..18], &scenario_hash(&s).to_le_bytes());
         assert_eq!(&b[18..20], &5u16.to_le_bytes());
         assert_eq!(&b[20..25], b"paper");

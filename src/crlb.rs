@@ -1030,6 +1030,7 @@ mod tests {
             plan,
             degree,
             sigma,
+            f64::INFINITY,
             [&[g[0]], &[g[1]], &[g[2]]],
             None,
             &mut past,

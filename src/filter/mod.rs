@@ -123,6 +123,7 @@ impl FilterConfig {
                 PhaseConfig {
                     ladder,
                     sigma_turns: crate::measurement::phase_noise_sd_rad(s.noise.relative_sigma) / std::f64::consts::TAU,
+                    noise_dof: phase::NOISE_PRIOR_DOF,
                     max_gap_s: f.phase_max_gap_ticks * s.dt_s,
                     window: f.phase_window,
                 }
@@ -197,6 +198,10 @@ pub struct FilterCounters {
     pub stage_fallbacks: u64,
     #[serde(default)]
     pub phase_slips: u64,
+    /// Phase stages: falls back because the phase was noisier than the
+    /// stage can use.
+    #[serde(default)]
+    pub phase_noisy: u64,
 }
 
 /// The filter's whole mutable state.
@@ -231,6 +236,9 @@ pub struct FilterState<P, R = Xoshiro256PlusPlus> {
     /// Phase stages: where receivers' phase chains were broken by a slip.
     #[serde(default)]
     pub phase_breaks: Vec<phase::Break>,
+    /// Phase stages: no finer stage locks before this step (after noise).
+    #[serde(default)]
+    pub phase_hold_until: u64,
 }
 
 /// A particle filter over motion `M`, measurement `L` and RNG `R`.
@@ -515,6 +523,7 @@ where
             counters: FilterCounters::default(),
             stage: 0,
             phase_breaks: Vec::new(),
+            phase_hold_until: 0,
         };
         Self::from_state(config, motion, model, state)
     }
@@ -869,20 +878,41 @@ where
         let mut new = old;
         let mut new_breaks = Vec::new();
         if let Some(deg) = ladder[old].degree() {
-            let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean);
-            if !slips.is_empty() {
-                new_breaks = slips;
+            // the noise the chains show under the stage in force: more than
+            // the stage can unwrap (an error on the receiver positions, a
+            // drifting oscillator) sends it back, and keeps it out for a
+            // while (doubling at each repeat)
+            let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, mean, track_mean);
+            let diff_sd = sd * cfg.difference_noise_turns(deg) / cfg.sigma_turns;
+            if nu >= 20.0 && diff_sd > phase::MAX_DIFFERENCE_NOISE_TURNS {
                 new = old - 1;
                 self.fell_back = true;
                 self.state.counters.stage_fallbacks += 1;
+                self.state.counters.phase_noisy += 1;
+                let doublings = (self.state.counters.phase_noisy - 1).min(10) as u32;
+                self.state.phase_hold_until = self.state.step + (phase::NOISY_HOLD_TICKS << doublings);
+            } else {
+                let threshold = phase::slip_threshold(if nu >= 20.0 { diff_sd } else { 0.0 });
+                let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean, threshold);
+                if !slips.is_empty() {
+                    new_breaks = slips;
+                    new = old - 1;
+                    self.fell_back = true;
+                    self.state.counters.stage_fallbacks += 1;
+                }
             }
         }
-        if !self.fell_back && old + 1 < ladder.len() && cfg.usable(ladder[old + 1]) {
+        if !self.fell_back
+            && old + 1 < ladder.len()
+            && cfg.usable(ladder[old + 1])
+            && self.state.step >= self.state.phase_hold_until
+        {
             let deg = ladder[old + 1].degree().expect("a phase stage");
             let cols = [&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]];
             let track = p.vel.as_ref().map(|v| ([&v[0][..], &v[1][..], &v[2][..]], t_now));
             if phase::lockable(&self.model, &plan_old, deg, cols, track, &w) {
-                let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean);
+                let threshold = phase::slip_threshold(cfg.difference_noise_turns(deg));
+                let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean, threshold);
                 if slips.is_empty() {
                     new = old + 1;
                 } else if ladder[old].degree().is_none() {
@@ -913,6 +943,7 @@ where
                 same: false,
                 with_pending: false,
                 sigma_turns: cfg.sigma_turns,
+                noise_dof: cfg.noise_dof,
             };
             let mut inc = vec![0.0; n];
             self.phase_increment(&sw, &mut inc);
@@ -928,6 +959,7 @@ where
             same: true,
             with_pending: true,
             sigma_turns: cfg.sigma_turns,
+            noise_dof: cfg.noise_dof,
         };
         (target, switched)
     }
@@ -1115,6 +1147,7 @@ where
                     same: true,
                     with_pending: true,
                     sigma_turns: cfg.sigma_turns,
+                    noise_dof: cfg.noise_dof,
                 }
             }
         }
@@ -1463,6 +1496,7 @@ struct Target<P> {
     same: bool,
     with_pending: bool,
     sigma_turns: f64,
+    noise_dof: f64,
 }
 
 impl<P: Copy + Sync> Target<P> {
@@ -1476,6 +1510,7 @@ impl<P: Copy + Sync> Target<P> {
             same: true,
             with_pending: true,
             sigma_turns: 1.0,
+            noise_dof: f64::INFINITY,
         }
     }
 
@@ -1500,6 +1535,7 @@ impl<P: Copy + Sync> Target<P> {
                 &self.plan_from,
                 d,
                 self.sigma_turns,
+                self.noise_dof,
                 pos,
                 track,
                 &mut from_past,
@@ -1521,6 +1557,7 @@ impl<P: Copy + Sync> Target<P> {
                     &self.plan_to,
                     d,
                     self.sigma_turns,
+                    self.noise_dof,
                     pos,
                     track,
                     &mut to_past,

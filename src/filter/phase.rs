@@ -84,21 +84,43 @@ pub struct PhaseConfig {
     pub ladder: Vec<Stage>,
     /// Standard deviation of one sample's phase noise, turns.
     pub sigma_turns: f64,
+    /// Pseudo-samples of the prior on each segment's phase noise variance
+    /// ([`add_log_likelihood`]); infinite: the noise is known.
+    #[serde(default = "default_noise_dof")]
+    pub noise_dof: f64,
     /// A larger gap between two samples of a receiver breaks its chain, s.
     pub max_gap_s: f64,
     /// Raw samples kept for the chains beyond the amplitude's window.
     pub window: usize,
 }
 
+/// The default prior weight on each segment's phase noise variance.
+pub const NOISE_PRIOR_DOF: f64 = 10.0;
+
+fn default_noise_dof() -> f64 {
+    NOISE_PRIOR_DOF
+}
+
+/// Ticks a stage stays out after the phase showed more noise than it can
+/// use; doubled at each repeat.
+pub const NOISY_HOLD_TICKS: u64 = 10;
+
 /// Largest spread (4 sd over the cloud) of the predicted (p+1)-th
 /// difference that a stage locks with, turns.
 pub const LOCK_SPREAD_TURNS: f64 = 0.25;
 /// An innovation (the unwrapping's correction) at the cloud's mean above
-/// this is a slip: the chain breaks there, turns.
+/// this is a slip: the chain breaks there, turns ([`slip_threshold`]: more
+/// where the phase shows more noise).
 pub const SLIP_TURNS: f64 = 0.3;
 /// Largest noise sd of a (p+1)-th difference a stage is used with, turns
-/// (4 of them stay below [`SLIP_TURNS`]).
-pub const MAX_DIFFERENCE_NOISE_TURNS: f64 = 0.075;
+/// (5 of them stay below half a turn, where the unwrapping fails).
+pub const MAX_DIFFERENCE_NOISE_TURNS: f64 = 0.1;
+
+/// The slip threshold for a difference noise sd `diff_sd` (turns):
+/// [`SLIP_TURNS`], or 4 sd when that is more, at most 0.45 turn.
+pub fn slip_threshold(diff_sd: f64) -> f64 {
+    (4.0 * diff_sd).clamp(SLIP_TURNS, 0.45)
+}
 
 impl PhaseConfig {
     /// Noise sd of a (p+1)-th difference of independent phases, turns:
@@ -253,12 +275,22 @@ fn rss(degree: usize, k: &Sums, se: f64, ste: f64, see: f64) -> f64 {
 /// Add the stage log-likelihood (module docs) of every segment of `plan` to
 /// `past` (completed ticks' samples only) and `all` (with the open tick's)
 /// for each point of a block given as columns.
+///
+/// With `noise_dof` finite, the phase noise variance of each segment is
+/// itself unknown, with an inverse-gamma prior of `noise_dof` pseudo-samples
+/// at sigma^2, marginalised: l = -((n' + nu0) / 2) ln(1 + RSS / (nu0
+/// sigma^2)) + const (a Student-t form, n' = n - p - 1). Where the data fit
+/// the nominal noise (RSS ~ n' sigma^2) its curvature is that of the
+/// known-sigma form; where they are noisier (an error on the receiver
+/// positions, a drifting oscillator) the phase is weighed by the noise it
+/// shows. `f64::INFINITY` is the known-sigma form.
 #[allow(clippy::too_many_arguments)]
 pub fn add_log_likelihood<L: MeasurementModel>(
     model: &L,
     plan: &Plan<L::Prepared>,
     degree: usize,
     sigma_turns: f64,
+    noise_dof: f64,
     pos: [&[f64]; 3],
     track: Option<([&[f64]; 3], f64)>,
     past: &mut [f64],
@@ -314,15 +346,69 @@ pub fn add_log_likelihood<L: MeasurementModel>(
             t1 = t;
         }
         let dof = (degree + 1) as f64;
+        let term = |r: f64, nu: f64| {
+            if noise_dof.is_finite() {
+                -0.5 * (nu + noise_dof) * (r * inv2s2 * 2.0 / noise_dof).ln_1p() - nu * ln_norm
+            } else {
+                -r * inv2s2 - nu * ln_norm
+            }
+        };
         for i in 0..n {
             let s = &sums[i];
             if ka.n > dof {
-                all[i] += -rss(degree, &ka, s[0], s[1], s[2]) * inv2s2 - (ka.n - dof) * ln_norm;
+                all[i] += term(rss(degree, &ka, s[0], s[1], s[2]), ka.n - dof);
             }
             if kp.n > dof {
-                past[i] += -rss(degree, &kp, s[3], s[4], s[5]) * inv2s2 - (kp.n - dof) * ln_norm;
+                past[i] += term(rss(degree, &kp, s[3], s[4], s[5]), kp.n - dof);
             }
         }
+    }
+}
+
+/// The phase noise the chains show at the point `g` (the cloud's mean)
+/// under degree `degree`: sqrt(sum RSS / sum (n - p - 1)) over the
+/// segments, turns, and that number of degrees of freedom.
+pub fn noise_at<L: MeasurementModel>(
+    model: &L,
+    plan: &Plan<L::Prepared>,
+    degree: usize,
+    g: [f64; 3],
+    track: Option<([f64; 3], f64)>,
+) -> (f64, f64) {
+    let (mut rss_sum, mut nu) = (0.0, 0.0);
+    let (x, y, z) = ([g[0]], [g[1]], [g[2]]);
+    let v = track.map(|(v, t)| ([v[0]], [v[1]], [v[2]], t));
+    for seg in &plan.segments {
+        if seg.len() < degree + 2 {
+            continue;
+        }
+        // one segment at a time: its RSS from the known-sigma form with sigma^2 = 1/2
+        let one = Plan {
+            segments: vec![seg.clone()],
+        };
+        let (mut past, mut all) = ([0.0], [0.0]);
+        let tr = v.as_ref().map(|(a, b, c, t)| ([&a[..], &b[..], &c[..]], *t));
+        let unit = (0.5f64).sqrt();
+        add_log_likelihood(
+            model,
+            &one,
+            degree,
+            unit,
+            f64::INFINITY,
+            [&x, &y, &z],
+            tr,
+            &mut past,
+            &mut all,
+        );
+        let n = (seg.len() - degree - 1) as f64;
+        let ln_norm = (std::f64::consts::TAU.sqrt() * std::f64::consts::TAU * unit).ln();
+        rss_sum += -(all[0] + n * ln_norm);
+        nu += n;
+    }
+    if nu > 0.0 {
+        ((rss_sum / nu).max(0.0).sqrt(), nu)
+    } else {
+        (0.0, 0.0)
     }
 }
 
@@ -385,7 +471,7 @@ pub fn lockable<L: MeasurementModel>(
 }
 
 /// The transitions of `plan` whose unwrapping innovation at the point `g`
-/// (the cloud's mean) exceeds [`SLIP_TURNS`] under degree `degree`: where
+/// (the cloud's mean) exceeds `threshold` turns under degree `degree`: where
 /// the chain must break. Samples at `t_s <= after_s` are not reported.
 pub fn slips_at<L: MeasurementModel>(
     model: &L,
@@ -393,6 +479,7 @@ pub fn slips_at<L: MeasurementModel>(
     degree: usize,
     g: [f64; 3],
     track: Option<([f64; 3], f64)>,
+    threshold: f64,
 ) -> Vec<Break> {
     let mut out = Vec::new();
     for seg in &plan.segments {
@@ -417,7 +504,7 @@ pub fn slips_at<L: MeasurementModel>(
             } else {
                 let x = extrapolate(degree, j, e1, e2, t, t1, t2);
                 let innovation = wrap(r - x);
-                if j > degree && innovation.abs() > SLIP_TURNS {
+                if j > degree && innovation.abs() > threshold {
                     if let Some(chain) = model.phase_chain(&link.sample) {
                         out.push(Break { chain, t_s: link.t_s });
                     }
@@ -526,7 +613,7 @@ mod tests {
         let plan = Plan::new(&model, samples.iter().map(|p| (*p, false)), 1.5, &[]);
         let g = s.emitter.position_m;
         for degree in [0, 1] {
-            let slips = slips_at(&model, &plan, degree, g, None);
+            let slips = slips_at(&model, &plan, degree, g, None, SLIP_TURNS);
             assert_eq!(slips.len(), 1, "degree {degree}: {slips:?}");
             assert_eq!(slips[0].t_s, 12.0);
             assert_eq!(Some(slips[0].chain), model.phase_chain(&samples[2 * 20]));
@@ -538,10 +625,20 @@ mod tests {
             .map(|(_, p)| (*p, false))
             .collect();
         let plan = Plan::new(&model, clean.into_iter(), 1.5, &[]);
-        assert!(slips_at(&model, &plan, 1, g, None).is_empty());
+        assert!(slips_at(&model, &plan, 1, g, None, SLIP_TURNS).is_empty());
         let ll = |x: f64| {
             let (mut p, mut a) = ([0.0], [0.0]);
-            add_log_likelihood(&model, &plan, 1, 0.008, [&[x], &[g[1]], &[g[2]]], None, &mut p, &mut a);
+            add_log_likelihood(
+                &model,
+                &plan,
+                1,
+                0.008,
+                10.0,
+                [&[x], &[g[1]], &[g[2]]],
+                None,
+                &mut p,
+                &mut a,
+            );
             p[0]
         };
         assert!(ll(g[0]) > ll(g[0] + 5.0) && ll(g[0]) > ll(g[0] - 5.0));
