@@ -124,3 +124,31 @@ async fn json_samples_and_a_static_filter_stream_the_twin_estimates() {
         "{score:?}"
     );
 }
+
+/// The phase stages streamed: complex samples with unknown phase and
+/// frequency offsets, the daemon's estimates equal to the twin's exactly
+/// (every f64 and the stage in force), the stage reported in each message.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn phase_stages_stream_the_twin_estimates_exactly() {
+    let text = emloc::scenario::PAPER_TOML
+        .replace("method = \"paper\"", "")
+        .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"")
+        .replace("steps = 100", "steps = 40")
+        .replace(
+            "relative_sigma = 0.05",
+            "relative_sigma = 0.05\nphase_offset = \"random\"\nfrequency_offset_hz = 20.0",
+        );
+    let s = Scenario::from_toml_str(&text, "phase paper").unwrap();
+    assert!(s.phase_stages());
+    let run = run_pipeline(&s, 3, Format::Bincode, 100.0).await;
+    check_against_twin(&s, 3, &run);
+    let offline = twin::run_once(&s, 3);
+    for ((e, _), w) in run.estimates.iter().zip(&offline.estimates) {
+        assert_eq!(e.mean_m, w.mean_m, "tick {}", e.seq);
+        assert_eq!(e.cov_m2, w.cov_m2, "tick {}", e.seq);
+        assert_eq!(e.stage, w.stage, "tick {}", e.seq);
+        assert!(e.stage.is_some());
+    }
+    let last = &run.estimates.last().unwrap().0;
+    assert_eq!(last.stage, Some(emloc::filter::Stage::SecondDifference));
+}
