@@ -911,9 +911,16 @@ where
             let cols = [&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]];
             let track = p.vel.as_ref().map(|v| ([&v[0][..], &v[1][..], &v[2][..]], t_now));
             if phase::lockable(&self.model, &plan_old, deg, cols, track, &w) {
+                // the chains must not show more noise than the stage can
+                // unwrap (a cloud still wide inflates this a little)
+                let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, mean, track_mean);
+                let diff_sd = sd * cfg.difference_noise_turns(deg) / cfg.sigma_turns;
+                let quiet = nu < 20.0 || diff_sd <= phase::MAX_DIFFERENCE_NOISE_TURNS;
                 let threshold = phase::slip_threshold(cfg.difference_noise_turns(deg));
                 let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean, threshold);
-                if slips.is_empty() {
+                if !quiet {
+                    // stays coarser this tick
+                } else if slips.is_empty() {
                     new = old + 1;
                 } else if ladder[old].degree().is_none() {
                     // slips seen before any phase is in force: cut there
