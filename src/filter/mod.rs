@@ -911,11 +911,15 @@ where
             let cols = [&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]];
             let track = p.vel.as_ref().map(|v| ([&v[0][..], &v[1][..], &v[2][..]], t_now));
             if phase::lockable(&self.model, &plan_old, deg, cols, track, &w) {
-                // the chains must not show more noise than the stage can
-                // unwrap (a cloud still wide inflates this a little)
-                let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, mean, track_mean);
-                let diff_sd = sd * cfg.difference_noise_turns(deg) / cfg.sigma_turns;
-                let quiet = nu < 20.0 || diff_sd <= phase::MAX_DIFFERENCE_NOISE_TURNS;
+                // the first lock from the modulus: the chains must not show
+                // more noise than the stage can unwrap (finer locks follow a
+                // stage whose noise is already watched; from its cloud the
+                // finer stage's noise at the mean would read high)
+                let quiet = ladder[old].degree().is_some() || {
+                    let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, mean, track_mean);
+                    nu < 20.0
+                        || sd * cfg.difference_noise_turns(deg) / cfg.sigma_turns <= phase::MAX_DIFFERENCE_NOISE_TURNS
+                };
                 let threshold = phase::slip_threshold(cfg.difference_noise_turns(deg));
                 let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean, threshold);
                 if !quiet {
