@@ -220,16 +220,7 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             report.runs,
             report.seconds
         );
-        // metres with the digits that matter at their size
-        let m = |v: f64| {
-            if v.abs() >= 100.0 {
-                format!("{v:.1}")
-            } else if v.abs() >= 1.0 {
-                format!("{v:.2}")
-            } else {
-                format!("{v:.3}")
-            }
-        };
+        let m = emloc::report::metres;
         let row = |name: &str, x: f64, y: f64| println!("{:<28} {:>12} {:>12}", name, m(x), m(y));
         println!("{:<28} {:>12} {:>12}", "", "x (m)", "y (m)");
         row("RMSE, all steps (mean)", report.rmse_x_m, report.rmse_y_m);

@@ -39,8 +39,10 @@
 //! receiver (dpsi / dphi_i = 1). The per-receiver phase leaves, of that
 //! receiver's phase information, the scatter of its phase gradients about
 //! their mean: the change of direction to the emitter as the receiver flies
-//! (a synthetic aperture at wavelength c/f = 3 m), computed with Welford
-//! updates so the large common part cancels exactly. Even so the complex
+//! (a synthetic aperture at wavelength c/f = 3 m), computed from sums
+//! shifted by the receiver's first gradient so the large common part
+//! cancels before it is squared ([`stage_bound`] does the same with a line
+//! in time removed as well). Even so the complex
 //! bound is decimetres, three orders below the amplitude bound: the phase
 //! carries range-rate information that the amplitude does not. Paper
 //! scenario, 100 steps: `complex` 0.24 m / 0.06 m; `amplitude` with ln|s|
@@ -211,25 +213,6 @@ fn truth_samples(s: &Scenario) -> Vec<Vec<(PreparedSample, Vec3)>> {
         .collect()
 }
 
-/// Running mean and scatter matrix of one receiver's (x, y) phase
-/// gradients (Welford): what is left of its phase information once its
-/// unknown constant phase is marginalised.
-#[derive(Debug, Clone, Copy, Default)]
-struct Scatter {
-    n: f64,
-    mean: Vector2<f64>,
-    m2: Matrix2<f64>,
-}
-
-impl Scatter {
-    fn push(&mut self, g: Vector2<f64>) {
-        self.n += 1.0;
-        let before = g - self.mean;
-        self.mean += before / self.n;
-        self.m2 += before * (g - self.mean).transpose();
-    }
-}
-
 /// Square roots of the diagonal of the inverse of a symmetric information
 /// matrix; `INFINITY` everywhere if it is not positive definite.
 fn sqrt_diag_of_inverse<const D: usize>(j: nalgebra::SMatrix<f64, D, D>) -> [f64; D] {
@@ -263,32 +246,9 @@ pub fn static_bound(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool
 /// [`static_bound`] with a chosen [`FisherForm`].
 pub fn static_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude: bool, form: FisherForm) -> Bound {
     let w = information_weights(kind, likelihood_sigma(s, kind), form);
-    let mut amp = Matrix3::<f64>::zeros(); // over (x, y, ln|s|)
-    let mut phase = vec![Scatter::default(); s.receivers.len()];
-    let mut per_step = Vec::with_capacity(s.steps as usize);
-    let mut amplitude_rel = None;
-    for step in truth_samples(s) {
-        for (i, (p, g)) in step.iter().enumerate() {
-            let gr = gradients(p, *g);
-            let hu = Vector3::new(gr.ln_amplitude[0], gr.ln_amplitude[1], 1.0);
-            amp += w.ln_amplitude * hu * hu.transpose();
-            if w.phase > 0.0 {
-                phase[i].push(Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
-            }
-        }
-        let mut j = amp;
-        let scatter: Matrix2<f64> = phase.iter().map(|p| p.m2).sum();
-        j.fixed_view_mut::<2, 2>(0, 0).add_assign(scatter * w.phase);
-        if estimate_amplitude {
-            let b = sqrt_diag_of_inverse(j);
-            per_step.push([b[0], b[1]]);
-            amplitude_rel = Some(b[2]);
-        } else {
-            let b = sqrt_diag_of_inverse(j.fixed_view::<2, 2>(0, 0).into_owned());
-            per_step.push(b);
-        }
-    }
-    finish(per_step, amplitude_rel, None)
+    // the complex model's constant phase per receiver is the degree-0 stage
+    let phase = (w.phase > 0.0).then_some((w.phase, 0));
+    static_stage_bound(s, w.ln_amplitude, phase, estimate_amplitude)
 }
 
 fn finish(per_step: Vec<[f64; 2]>, amplitude_rel: Option<f64>, velocity_mps: Option<[f64; 2]>) -> Bound {

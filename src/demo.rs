@@ -171,13 +171,7 @@ const BAND_RUNS: u64 = 20;
 /// band a streamed run of the same scenario falls in.
 /// Metres in 9 columns, with the decimals that matter at their size.
 fn m9(v: f64) -> String {
-    if v.abs() >= 100.0 {
-        format!("{v:>9.1}")
-    } else if v.abs() >= 1.0 {
-        format!("{v:>9.2}")
-    } else {
-        format!("{v:>9.3}")
-    }
+    format!("{:>9}", crate::report::metres(v))
 }
 
 fn twin_band(s: &Scenario, seed: u64, runs: u64) -> (f64, f64) {

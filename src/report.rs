@@ -525,8 +525,9 @@ pub fn phase_markdown(rows: &[PhaseRow], study: &[PositionRow], plot: &str) -> S
     s
 }
 
-/// Metres with the digits that matter at their size.
-fn metres(v: f64) -> String {
+/// Metres with the digits that matter at their size (one decimal from
+/// 100 m, two from 1 m, three below).
+pub fn metres(v: f64) -> String {
     if v.abs() >= 100.0 {
         format!("{v:.1}")
     } else if v.abs() >= 1.0 {

@@ -1538,49 +1538,31 @@ impl<P: Copy + Sync> Target<P> {
             return;
         }
         let n = past.len();
-        let mut from_past = vec![0.0; n];
-        let mut from_all = vec![0.0; n];
-        if let Some(d) = self.from {
-            phase::add_log_likelihood(
-                model,
-                &self.plan_from,
-                d,
-                self.sigma_turns,
-                self.noise_dof,
-                pos,
-                track,
-                &mut from_past,
-                &mut from_all,
-            );
-        }
-        let to_val = if self.same {
-            if self.with_pending {
-                from_all
-            } else {
-                from_past.clone()
-            }
-        } else {
-            let mut to_past = vec![0.0; n];
-            let mut to_all = vec![0.0; n];
-            if let Some(d) = self.to {
+        // (past, all) of a stage over a plan; zero for the amplitude
+        let eval = |degree: Option<usize>, plan: &phase::Plan<P>| {
+            let (mut p, mut a) = (vec![0.0; n], vec![0.0; n]);
+            if let Some(d) = degree {
                 phase::add_log_likelihood(
                     model,
-                    &self.plan_to,
+                    plan,
                     d,
                     self.sigma_turns,
                     self.noise_dof,
                     pos,
                     track,
-                    &mut to_past,
-                    &mut to_all,
+                    &mut p,
+                    &mut a,
                 );
             }
-            if self.with_pending {
-                to_all
-            } else {
-                to_past
-            }
+            (p, a)
         };
+        let (from_past, from_all) = eval(self.from, &self.plan_from);
+        let (to_past, to_all) = if self.same {
+            (from_past.clone(), from_all)
+        } else {
+            eval(self.to, &self.plan_to)
+        };
+        let to_val = if self.with_pending { to_all } else { to_past };
         for i in 0..n {
             past[i] += from_past[i];
             cur[i] += to_val[i] - from_past[i];
