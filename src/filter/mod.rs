@@ -1329,26 +1329,10 @@ where
     /// Recompute the cached `ll_past` of every particle: the amplitude
     /// history and the phase of `target`'s past stage.
     fn refresh_ll_past(&mut self, target: &Target<L::Prepared>) {
-        let t_now = self.state.t_s;
-        let n = self.state.particles.len();
-        let st = &mut self.state;
-        let (p, history, model) = (&st.particles, &st.history, &self.model);
-        let run = |(c, past): (usize, &mut [f64])| {
-            let r = c * CHUNK..c * CHUNK + past.len();
-            let pos = [&p.pos[0][r.clone()], &p.pos[1][r.clone()], &p.pos[2][r.clone()]];
-            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
-            let track = p
-                .vel
-                .as_ref()
-                .map(|v| ([&v[0][r.clone()], &v[1][r.clone()], &v[2][r.clone()]], t_now));
-            let mut cur = vec![0.0; past.len()];
-            target.columns(history, model, pos, la, track, past, &mut cur);
-        };
-        if n >= PAR_MIN {
-            st.ll_past.par_chunks_mut(CHUNK).enumerate().for_each(run);
-        } else {
-            st.ll_past.chunks_mut(CHUNK).enumerate().for_each(run);
-        }
+        let mut past = std::mem::take(&mut self.state.ll_past);
+        let mut cur = vec![0.0; past.len()];
+        self.target_columns_all(target, &mut past, &mut cur);
+        self.state.ll_past = past;
     }
 
     fn estimate(
