@@ -7,9 +7,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Parser;
 
-use emloc::cli::{self, EncodingArg, ZenohArgs};
-use emloc::daemon::{self, DaemonConfig};
-use emloc::transport::{self, Role};
+use emloc::service::daemon::{self, DaemonConfig};
+use emloc::service::transport::{self, Role};
+use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
 
 #[derive(Parser)]
 #[command(

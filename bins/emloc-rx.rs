@@ -8,9 +8,9 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::Parser;
 
-use emloc::cli::{self, EncodingArg, ZenohArgs};
-use emloc::receiver::{self, ReceiverConfig, TruthPolicy};
-use emloc::transport::{self, Role};
+use emloc::service::receiver::{self, ReceiverConfig, TruthPolicy};
+use emloc::service::transport::{self, Role};
+use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
 
 #[derive(Parser)]
 #[command(

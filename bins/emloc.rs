@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use emloc::scenario::{LikelihoodKind, MethodKind, Scenario};
-use emloc::twin;
+use emloc::eval::twin;
+use emloc::model::scenario::{LikelihoodKind, MethodKind, Scenario};
 
 #[derive(Parser)]
 #[command(
@@ -63,7 +63,7 @@ enum Command {
     /// a tick to its estimate, p50/p99/max) and the daemon's RSS at start,
     /// end and peak. The soak of issue 5: --receivers 32 --rate 50
     /// --duration-s 30. --mode suite runs what emloc bench reports.
-    Loadtest(emloc::loadtest::LoadtestArgs),
+    Loadtest(emloc::tools::loadtest::LoadtestArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -220,7 +220,7 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             report.runs,
             report.seconds
         );
-        let m = emloc::report::metres;
+        let m = emloc::eval::report::metres;
         let row = |name: &str, x: f64, y: f64| println!("{:<28} {:>12} {:>12}", name, m(x), m(y));
         println!("{:<28} {:>12} {:>12}", "", "x (m)", "y (m)");
         row("RMSE, all steps (mean)", report.rmse_x_m, report.rmse_y_m);
@@ -279,15 +279,15 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
         a.runs >= 2 && a.paper_runs >= 2,
         "--runs and --paper-runs must be at least 2"
     );
-    let cases = emloc::report::cases(std::path::Path::new("."), a.runs, a.paper_runs)
+    let cases = emloc::eval::report::cases(std::path::Path::new("."), a.runs, a.paper_runs)
         .context("reading the report's scenarios (run from the repository root)")?;
-    let results = emloc::report::run(&cases, &|line| eprintln!("{line}"))?;
+    let results = emloc::eval::report::run(&cases, &|line| eprintln!("{line}"))?;
     let dir = a.out.with_extension("");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut plots = Vec::new();
     for (ci, outs) in &results {
         let file = dir.join(format!("{}.svg", cases[*ci].label));
-        emloc::report::plot(&file, cases[*ci].label, outs)?;
+        emloc::eval::report::plot(&file, cases[*ci].label, outs)?;
         let rel = file
             .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
             .unwrap_or(&file);
@@ -300,17 +300,17 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
     if a.position_runs != 10 {
         command.push_str(&format!(" --position-runs {}", a.position_runs));
     }
-    let mut md = emloc::report::markdown(&cases, &results, &plots, &command);
+    let mut md = emloc::eval::report::markdown(&cases, &results, &plots, &command);
     if !a.no_phase {
-        let rows = emloc::report::run_phase(&cases, a.runs, &|line| eprintln!("{line}"))?;
+        let rows = emloc::eval::report::run_phase(&cases, a.runs, &|line| eprintln!("{line}"))?;
         let study =
-            emloc::report::run_position_study(&cases[0].scenario, a.position_runs, &|line| eprintln!("{line}"))?;
+            emloc::eval::report::run_position_study(&cases[0].scenario, a.position_runs, &|line| eprintln!("{line}"))?;
         let file = dir.join("position_error.svg");
-        emloc::report::plot_position_study(&file, &study)?;
+        emloc::eval::report::plot_position_study(&file, &study)?;
         let rel = file
             .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
             .unwrap_or(&file);
-        md.push_str(&emloc::report::phase_markdown(
+        md.push_str(&emloc::eval::report::phase_markdown(
             &rows,
             &study,
             &rel.display().to_string(),
@@ -323,9 +323,9 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
 
 fn bench_cmd(a: BenchArgs) -> Result<()> {
     let mut opts = if a.quick {
-        emloc::bench::BenchOptions::quick()
+        emloc::tools::bench::BenchOptions::quick()
     } else {
-        emloc::bench::BenchOptions::full()
+        emloc::tools::bench::BenchOptions::full()
     };
     if let Some(sizes) = a.sizes {
         anyhow::ensure!(
@@ -341,7 +341,7 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
             "particles", "likelihood", "thr", "pass_ms", "step_ms", "scalar_ms", "evals/s", "scalar/step"
         );
     }
-    let report = emloc::bench::run(&opts, &|r| {
+    let report = emloc::tools::bench::run(&opts, &|r| {
         let line = format!(
             "{:>9} {:>10} {:>3} {:>10.3} {:>10.3} {:>12.3} {:>12.3e} {:>9.1}x",
             r.particles,
@@ -369,7 +369,7 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
         println!("1 and 2 threads give identical estimates: {}", report.threads_identical);
     }
     if let Some(path) = a.write_doc {
-        std::fs::write(&path, emloc::bench::markdown(&report))
+        std::fs::write(&path, emloc::tools::bench::markdown(&report))
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
@@ -390,7 +390,7 @@ struct WatchArgs {
     #[arg(long, value_name = "T")]
     timeout_s: Option<f64>,
     #[command(flatten)]
-    zenoh: emloc::cli::ZenohArgs,
+    zenoh: emloc::tools::cli::ZenohArgs,
 }
 
 #[derive(Args)]
@@ -408,39 +408,41 @@ struct DemoArgs {
     #[arg(long)]
     seed: Option<u64>,
     /// Encoding of every message.
-    #[arg(long, value_enum, default_value_t = emloc::cli::EncodingArg::Bincode)]
-    encoding: emloc::cli::EncodingArg,
+    #[arg(long, value_enum, default_value_t = emloc::tools::cli::EncodingArg::Bincode)]
+    encoding: emloc::tools::cli::EncodingArg,
     /// Print only the summary, not a line per estimate.
     #[arg(long)]
     quiet: bool,
 }
 
 fn watch_cmd(a: WatchArgs) -> Result<()> {
-    emloc::cli::init_tracing("warn");
+    emloc::tools::cli::init_tracing("warn");
     let timeout = a
         .timeout_s
         .map(std::time::Duration::try_from_secs_f64)
         .transpose()
         .context("--timeout-s must be a number of seconds >= 0")?;
-    let cfg = emloc::watch::WatchConfig {
+    let cfg = emloc::service::watch::WatchConfig {
         scenario: a.scenario,
         json: a.json,
         count: a.count,
         timeout,
     };
-    emloc::cli::runtime().context("starting the runtime")?.block_on(async {
-        let token = emloc::cli::shutdown_token().context("installing the signal handlers")?;
-        let opts = (&a.zenoh).into();
-        let session = emloc::transport::open(&opts, emloc::transport::Role::Connector)
-            .await
-            .context("opening the zenoh session")?;
-        emloc::watch::run(session, cfg, token, &mut std::io::stdout()).await?;
-        Ok(())
-    })
+    emloc::tools::cli::runtime()
+        .context("starting the runtime")?
+        .block_on(async {
+            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
+            let opts = (&a.zenoh).into();
+            let session = emloc::service::transport::open(&opts, emloc::service::transport::Role::Connector)
+                .await
+                .context("opening the zenoh session")?;
+            emloc::service::watch::run(session, cfg, token, &mut std::io::stdout()).await?;
+            Ok(())
+        })
 }
 
 fn demo_cmd(a: DemoArgs) -> Result<()> {
-    emloc::cli::init_tracing("warn");
+    emloc::tools::cli::init_tracing("warn");
     let scenario = load_scenario(a.config.as_ref())?;
     anyhow::ensure!(a.steps != Some(0), "--steps must be at least 1");
     anyhow::ensure!(
@@ -450,7 +452,7 @@ fn demo_cmd(a: DemoArgs) -> Result<()> {
     );
     let exe = std::env::current_exe().context("locating the emloc binary")?;
     let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
-    let cfg = emloc::demo::DemoConfig {
+    let cfg = emloc::tools::demo::DemoConfig {
         bin_dir,
         scenario_file: a.config,
         steps: a.steps.unwrap_or(scenario.steps),
@@ -460,27 +462,31 @@ fn demo_cmd(a: DemoArgs) -> Result<()> {
         format: a.encoding.into(),
         live: !a.quiet,
     };
-    emloc::cli::runtime().context("starting the runtime")?.block_on(async {
-        let token = emloc::cli::shutdown_token().context("installing the signal handlers")?;
-        emloc::demo::run(cfg, token, &mut std::io::stdout()).await?;
-        Ok(())
-    })
+    emloc::tools::cli::runtime()
+        .context("starting the runtime")?
+        .block_on(async {
+            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
+            emloc::tools::demo::run(cfg, token, &mut std::io::stdout()).await?;
+            Ok(())
+        })
 }
 
-fn loadtest_cmd(a: emloc::loadtest::LoadtestArgs) -> Result<()> {
-    emloc::cli::init_tracing("warn");
+fn loadtest_cmd(a: emloc::tools::loadtest::LoadtestArgs) -> Result<()> {
+    emloc::tools::cli::init_tracing("warn");
     let exe = std::env::current_exe().context("locating the emloc binary")?;
     let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
-    emloc::cli::runtime().context("starting the runtime")?.block_on(async {
-        let token = emloc::cli::shutdown_token().context("installing the signal handlers")?;
-        let (json, text) = emloc::loadtest::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
-        if a.json {
-            println!("{json}");
-        } else {
-            println!("{text}");
-        }
-        Ok(())
-    })
+    emloc::tools::cli::runtime()
+        .context("starting the runtime")?
+        .block_on(async {
+            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
+            let (json, text) = emloc::tools::loadtest::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
+            if a.json {
+                println!("{json}");
+            } else {
+                println!("{text}");
+            }
+            Ok(())
+        })
 }
 
 fn main() {
@@ -488,7 +494,7 @@ fn main() {
     if !matches!(cli.command, Command::Demo(_) | Command::Loadtest(_)) {
         // the commands with children keep EPIPE as an error, so they still
         // clean up; the others end quietly when their reader goes away
-        emloc::cli::default_sigpipe();
+        emloc::tools::cli::default_sigpipe();
     }
     let result = match cli.command {
         Command::Twin(a) => twin_cmd(a),

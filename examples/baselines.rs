@@ -5,7 +5,8 @@
 //!
 //! (default: the built-in paper scenario, 20 runs, seeds seed..seed+RUNS-1).
 
-use emloc::{baselines, crlb, scenario::Scenario, twin};
+use emloc::eval::{baselines, crlb, twin};
+use emloc::model::scenario::Scenario;
 use rayon::prelude::*;
 
 fn main() -> anyhow::Result<()> {

@@ -1,8 +1,9 @@
 //! One filter run of Algorithm 1 with the complex likelihood, for profiling:
 //! `cargo build --release --example profile_step && perf record -g target/release/examples/profile_step 1000000`.
-use emloc::bench::bench_scenario;
-use emloc::scenario::LikelihoodKind;
-use emloc::twin::{build_filter, SimulatedReceiver};
+use emloc::eval::setup::build_filter;
+use emloc::model::scenario::LikelihoodKind;
+use emloc::model::simulate::SimulatedReceiver;
+use emloc::tools::bench::bench_scenario;
 fn main() {
     let n: usize = std::env::args().nth(1).map(|s| s.parse().unwrap()).unwrap_or(1_000_000);
     let kind = if std::env::args().nth(2).as_deref() == Some("amplitude") {

@@ -2,57 +2,45 @@
 //! that moving receivers record, with a particle filter, offline or as a
 //! streaming service over zenoh.
 //!
-//! The crate follows the paper (`../shared/paper.md`); data flow one way:
+//! The crate follows the paper (`../shared/paper.md`). Its folders are
+//! layers, and imports go down only: `tools -> service -> eval -> filter
+//! -> model` (`tests/layers.rs` checks the `use` lines; `filter` also
+//! never names the file schema, [`model::scenario`]).
 //!
-//! | module | what it holds | paper |
-//! |---|---|---|
-//! | [`scenario`] | the TOML schema, validation, one-line errors | Tables 1-2, Sect. 5.1 |
-//! | [`propagation`] | emitter, receiver tracks, the received sample | Eq. 1-5 |
-//! | [`measurement`] | the measurement model and its log-likelihoods | Eq. 7-8 |
-//! | [`motion`] | still, random walk, constant velocity | Eq. 6 |
-//! | [`filter`] | particles (struct of arrays), resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
-//! | [`baselines`] | classical RSS baselines: least squares (snapshot, stacked), ML grid | Sect. 1, Eq. 9 |
-//! | [`crlb`] | the Cramér-Rao bound of a scenario's geometry (static, moving) | Sect. 5.1 noise |
-//! | [`kernel`] | the vectorised likelihood pass and log-sum-exp (runtime SIMD dispatch) | Eq. 8 |
-//! | [`bench`](mod@bench) | `emloc bench`: fast pass vs scalar reference, threads, latency, memory | |
-//! | [`loadtest`] | `emloc loadtest`: the daemon process under load on loopback: soak, latency, rate, memory | |
-//! | [`report`] | `emloc report`: docs/ACCURACY.md, methods vs bound vs baselines, plots | Eq. 9 |
-//! | [`twin`] | the identical-twin experiment and its scores | Sect. 5, Eq. 9 |
-//! | [`wire`] | sample, estimate and truth messages; bincode and JSON (docs/WIRE.md) | Eq. 5 samples, Sect. 4.3 estimates |
-//! | [`keys`] | every zenoh key expression, in one place | |
-//! | [`transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
-//! | [`receiver`] | a simulated drone receiver task: `run(session, cfg, token)` | Eq. 5 + noise, Sect. 5.1 |
-//! | [`daemon`] | the filter daemon: tick policy, validation, `run(session, cfg, token)` | Algorithm 1, streaming |
-//! | [`health`] | receiver liveness and residual scores, divergence detection (pure) | |
-//! | [`checkpoint`] | the daemon's checkpoint file: layout, atomic write, refusal | |
-//! | [`watch`] | printing live estimates (`emloc watch`) | |
-//! | [`demo`] | the five-process loopback demo (`emloc demo`) | Sect. 5, streamed |
-//! | [`cli`] | what the binaries share: flags, tracing, runtime, signals | |
+//! | layer | module | what it holds | paper |
+//! |---|---|---|---|
+//! | model | [`model::scenario`] | the TOML schema, validation, one-line errors | Tables 1-2, Sect. 5.1 |
+//! | | [`model::propagation`] | emitter, receiver tracks, the received sample | Eq. 1-5 |
+//! | | [`model::measurement`] | the measurement model and its log-likelihoods | Eq. 7-8 |
+//! | | [`model::motion`] | still, random walk, constant velocity | Eq. 6 |
+//! | | [`model::simulate`] | simulated receivers: noise, phase and frequency offsets, position errors; the seeds | Eq. 5, Sect. 5.1 |
+//! | filter | [`filter`] | particles (struct of arrays), prediction, resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
+//! | | [`filter::kernel`] | vector reductions, and the vectorised Eq. 8 pass (runtime SIMD dispatch) | Eq. 8 |
+//! | | [`filter::phase`] | the phase stages' likelihood (differences, nuisances marginalised) | |
+//! | eval | [`eval::setup`] | a scenario made into a filter: the one path of twin and daemon | |
+//! | | [`eval::twin`] | the identical-twin experiment | Sect. 5 |
+//! | | [`eval::metrics`] | RMSE and the final-error statistics | Eq. 9 |
+//! | | [`eval::crlb`] | the Cramér-Rao bound of a geometry (static, moving, per stage) | |
+//! | | [`eval::baselines`] | classical RSS baselines: least squares, ML grid | Sect. 1 |
+//! | | [`eval::report`] | `emloc report`: docs/ACCURACY.md | Eq. 9 |
+//! | service | [`service::wire`] | sample, estimate, health and truth messages; bincode and JSON (docs/WIRE.md) | |
+//! | | [`service::keys`] | every zenoh key expression, in one place | |
+//! | | [`service::transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
+//! | | [`service::daemon`] | the filter daemon: admission, ticks, receiver judgement, the filter thread | Algorithm 1, streaming |
+//! | | [`service::receiver`] | a simulated drone receiver task | Eq. 5 + noise |
+//! | | [`service::watch`] | printing live estimates (`emloc watch`) | |
+//! | tools | [`tools::cli`] | what the binaries share: flags, tracing, runtime, signals | |
+//! | | [`tools::demo`] | the five-process loopback demo (`emloc demo`) | Sect. 5, streamed |
+//! | | [`tools::loadtest`] | `emloc loadtest`: the daemon process under load | |
+//! | | [`tools::bench`](mod@tools::bench) | `emloc bench`: speed, threads, latency, memory | |
 //!
 //! The filter is a pure function of its inputs: no I/O, no clock, an
 //! injected seeded RNG, and a state that serialises whole.
 
 #![allow(clippy::needless_range_loop)] // numeric code indexes several arrays at once
 
-pub mod baselines;
-pub mod bench;
-pub mod checkpoint;
-pub mod cli;
-pub mod crlb;
-pub mod daemon;
-pub mod demo;
+pub mod eval;
 pub mod filter;
-pub mod health;
-pub mod kernel;
-pub mod keys;
-pub mod loadtest;
-pub mod measurement;
-pub mod motion;
-pub mod propagation;
-pub mod receiver;
-pub mod report;
-pub mod scenario;
-pub mod transport;
-pub mod twin;
-pub mod watch;
-pub mod wire;
+pub mod model;
+pub mod service;
+pub mod tools;

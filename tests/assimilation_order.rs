@@ -6,11 +6,11 @@
 
 use std::time::Instant;
 
-use emloc::daemon::Assimilator;
-use emloc::measurement::Observation;
-use emloc::scenario::{MotionKind, Scenario};
-use emloc::twin;
-use emloc::wire::EstimateMsg;
+use emloc::eval::twin;
+use emloc::model::measurement::Observation;
+use emloc::model::scenario::{MotionKind, Scenario};
+use emloc::service::daemon::Assimilator;
+use emloc::service::wire::EstimateMsg;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -103,7 +103,7 @@ fn check_order_independence(s: &Scenario, seed: u64) {
 #[test]
 fn shuffled_samples_give_the_same_estimates_static_model() {
     // the paper's geometry and data with the default static method
-    let text = emloc::scenario::PAPER_TOML.replace("method = \"paper\"", "");
+    let text = emloc::model::scenario::PAPER_TOML.replace("method = \"paper\"", "");
     let s = Scenario::from_toml_str(&text, "static paper").unwrap();
     assert_eq!(s.motion(), MotionKind::Static);
     check_order_independence(&s, 1);

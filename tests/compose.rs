@@ -49,7 +49,7 @@ fn compose_services_run_real_binaries_with_real_flags() {
     let services = services();
     let router = services.get("router").expect("a router service");
     assert!(router["image"].as_str().unwrap().starts_with("eclipse/zenoh"));
-    let paper = emloc::scenario::Scenario::paper();
+    let paper = emloc::model::scenario::Scenario::paper();
 
     let mut receivers = Vec::new();
     let mut kinds = BTreeMap::new();

@@ -10,12 +10,13 @@
 
 use std::time::{Duration, Instant};
 
-use emloc::checkpoint;
-use emloc::daemon::{Assimilator, Snapshot};
-use emloc::keys::Topics;
-use emloc::scenario::{Scenario, PAPER_TOML};
-use emloc::twin::{self, SimulatedReceiver};
-use emloc::wire::{
+use emloc::eval::twin;
+use emloc::model::scenario::{Scenario, PAPER_TOML};
+use emloc::model::simulate::SimulatedReceiver;
+use emloc::service::daemon::checkpoint;
+use emloc::service::daemon::{Assimilator, Snapshot};
+use emloc::service::keys::Topics;
+use emloc::service::wire::{
     self, EstimateMsg, Format, HealthMsg, Message, SampleMsg, TruthMsg, BINCODE_ENCODING, JSON_ENCODING,
 };
 use proptest::prelude::*;

@@ -1,10 +1,11 @@
 //! The fast likelihood pass against the scalar reference, and results
 //! independent of the thread count.
 
-use emloc::bench::{bench_scenario, scalar_pass, threads_identical};
-use emloc::measurement::{EmitterModel, MeasurementModel};
-use emloc::scenario::LikelihoodKind;
-use emloc::twin::{build_filter, SimulatedReceiver};
+use emloc::eval::setup::build_filter;
+use emloc::model::measurement::{EmitterModel, MeasurementModel};
+use emloc::model::scenario::LikelihoodKind;
+use emloc::model::simulate::SimulatedReceiver;
+use emloc::tools::bench::{bench_scenario, scalar_pass, threads_identical};
 
 /// Log-weights of the vectorised pass agree with the per-particle libm
 /// reference to 1e-9 relative, over a cloud spread across the prior box and
@@ -52,7 +53,7 @@ fn thread_count_does_not_change_results() {
 /// for bit, static and moving, and the moves do happen.
 #[test]
 fn resample_move_is_thread_count_independent() {
-    use emloc::scenario::{MethodKind, MotionKind, Scenario};
+    use emloc::model::scenario::{MethodKind, MotionKind, Scenario};
     for motion in [None, Some(MotionKind::ConstantVelocity)] {
         let mut s = Scenario::paper();
         s.filter.particles = 20_000;
@@ -62,7 +63,7 @@ fn resample_move_is_thread_count_independent() {
             s.filter.prior_velocity_min_mps = [-10.0, -10.0, 0.0];
             s.filter.prior_velocity_max_mps = [10.0, 10.0, 0.0];
         }
-        let data = emloc::twin::simulate(&s, 5);
+        let data = emloc::eval::twin::simulate(&s, 5);
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             pool.install(|| {

@@ -1,8 +1,8 @@
 //! Each method on a reduced twin, with bounds that a broken method would
 //! miss, and the bounded-history summary of resample_move.
 
-use emloc::scenario::{MethodKind, Scenario};
-use emloc::twin;
+use emloc::eval::twin;
+use emloc::model::scenario::{MethodKind, Scenario};
 
 fn load(path: &str, edit: impl Fn(&mut Scenario)) -> Scenario {
     let mut s = Scenario::from_file(path).unwrap();
@@ -49,7 +49,7 @@ fn folded_history_matches_the_full_history() {
     ] {
         assert!((x - y).abs() < 0.25 * x.max(y), "full {x} vs folded {y}");
     }
-    let mut f = twin::build_filter(&folded, 1);
+    let mut f = emloc::eval::setup::build_filter(&folded, 1);
     for (k, tick) in twin::simulate(&folded, 1).iter().enumerate() {
         f.step((k + 1) as f64, tick);
     }

@@ -3,14 +3,16 @@
 //! filter falls back from and relocks after, determinism and thread-count
 //! independence.
 
+use emloc::eval::setup::build_filter;
+use emloc::eval::twin;
 use emloc::filter::{FilterStatus, Stage};
-use emloc::scenario::{LikelihoodKind, PhaseOffset, Scenario};
-use emloc::twin::{self, build_filter, SimulatedReceiver};
+use emloc::model::scenario::{LikelihoodKind, PhaseOffset, Scenario};
+use emloc::model::simulate::SimulatedReceiver;
 
 /// The paper scenario with complex data, the default method and a random
 /// phase offset per receiver (plus a frequency offset of sd `df` Hz).
 fn paper_offsets(df: f64, particles: usize) -> Scenario {
-    let text = emloc::scenario::PAPER_TOML
+    let text = emloc::model::scenario::PAPER_TOML
         .replace("method = \"paper\"", "")
         .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"");
     let mut s = Scenario::from_toml_str(&text, "paper, complex").unwrap();
@@ -82,8 +84,8 @@ fn a_phase_jump_falls_back_and_relocks() {
         assert!(e.mean_m.iter().chain(e.cov_m2.iter().flatten()).all(|v| v.is_finite()));
         assert!(matches!(e.status, FilterStatus::Ok | FilterStatus::Collapsed));
     }
-    let r = twin::score(&s, s.seed, est);
-    let bound = emloc::crlb::stage_bound(&s, Stage::FirstDifference);
+    let r = emloc::eval::metrics::score(&s, s.seed, est);
+    let bound = emloc::eval::crlb::stage_bound(&s, Stage::FirstDifference);
     eprintln!(
         "after a slip: final error {:.3} / {:.3} m, bound {:.3} / {:.3} m",
         r.final_error_x_m, r.final_error_y_m, bound.x_m, bound.y_m
@@ -136,7 +138,7 @@ fn no_nuisances_keep_the_data_and_offsets_change_only_the_phase() {
     // with offsets: the same noise added to the truth turned by each
     // receiver's offset
     let c = twin::simulate(&base, 3);
-    let truth = emloc::propagation::Truth::from_scenario(&base);
+    let truth = emloc::model::propagation::Truth::from_scenario(&base);
     for i in 0..base.receivers.len() {
         let offset = SimulatedReceiver::new(&base, i, 3).nuisances().phase_offset_turns;
         assert!((0.0..1.0).contains(&offset));

@@ -5,14 +5,14 @@
 mod common;
 
 use common::{close_rel, run_pipeline, Pipeline};
-use emloc::scenario::Scenario;
-use emloc::twin;
-use emloc::wire::{EstimateStatus, Format, JSON_ENCODING};
+use emloc::eval::twin;
+use emloc::model::scenario::Scenario;
+use emloc::service::wire::{EstimateStatus, Format, JSON_ENCODING};
 use nalgebra::Matrix3;
 
 /// Checks every streamed run must pass, and the comparison with the
 /// offline twin for the same scenario and seed (one code path).
-fn check_against_twin(s: &Scenario, seed: u64, run: &Pipeline) -> twin::RunResult {
+fn check_against_twin(s: &Scenario, seed: u64, run: &Pipeline) -> emloc::eval::metrics::RunResult {
     let n = s.steps as usize;
     let offline = twin::run_once(s, seed);
     assert_eq!(run.estimates.len(), n);
@@ -68,7 +68,7 @@ fn check_against_twin(s: &Scenario, seed: u64, run: &Pipeline) -> twin::RunResul
     assert_eq!(c.rejected_total(), 0, "{c:?}");
     assert_eq!(run.daemon.estimates, n as u64);
     let streamed: Vec<_> = run.estimates.iter().map(|(e, _)| e.to_estimate()).collect();
-    twin::score(s, seed, streamed)
+    emloc::eval::metrics::score(s, seed, streamed)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -77,7 +77,7 @@ async fn four_receivers_and_the_daemon_stream_the_twin_estimates() {
     let run = run_pipeline(&s, 1, Format::Bincode, 200.0).await;
     let score = check_against_twin(&s, 1, &run);
     for (e, raw) in &run.estimates {
-        assert_eq!(raw.encoding, emloc::wire::BINCODE_ENCODING, "tick {}", e.seq);
+        assert_eq!(raw.encoding, emloc::service::wire::BINCODE_ENCODING, "tick {}", e.seq);
     }
     // Bounds a broken pipeline would miss. With no data the filter stays at
     // the prior: mean 15 km off in x, sd ~70 km; Algorithm 1 with these
@@ -108,11 +108,11 @@ async fn four_receivers_and_the_daemon_stream_the_twin_estimates() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn json_samples_and_a_static_filter_stream_the_twin_estimates() {
     // the paper's geometry with the default static method (resample_move)
-    let text = emloc::scenario::PAPER_TOML
+    let text = emloc::model::scenario::PAPER_TOML
         .replace("method = \"paper\"", "")
         .replace("steps = 100", "steps = 40");
     let s = Scenario::from_toml_str(&text, "static paper").unwrap();
-    assert_eq!(s.motion(), emloc::scenario::MotionKind::Static);
+    assert_eq!(s.motion(), emloc::model::scenario::MotionKind::Static);
     let run = run_pipeline(&s, 7, Format::Json, 200.0).await;
     let score = check_against_twin(&s, 7, &run);
     for (e, raw) in &run.estimates {
@@ -130,7 +130,7 @@ async fn json_samples_and_a_static_filter_stream_the_twin_estimates() {
 /// (every f64 and the stage in force), the stage reported in each message.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn phase_stages_stream_the_twin_estimates_exactly() {
-    let text = emloc::scenario::PAPER_TOML
+    let text = emloc::model::scenario::PAPER_TOML
         .replace("method = \"paper\"", "")
         .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"")
         .replace("steps = 100", "steps = 40")

@@ -8,9 +8,9 @@ use std::process::{Child, Stdio};
 use std::time::Duration;
 
 use common::{free_endpoint, lines, spawn, Children};
-use emloc::scenario::Scenario;
-use emloc::twin;
-use emloc::wire::EstimateMsg;
+use emloc::eval::twin;
+use emloc::model::scenario::Scenario;
+use emloc::service::wire::EstimateMsg;
 
 const STEPS: u32 = 30;
 

@@ -12,9 +12,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
 
-use emloc::scenario::Scenario;
-use emloc::twin;
-use emloc::wire::{self, Format, SampleMsg};
+use emloc::eval::twin;
+use emloc::model::scenario::Scenario;
+use emloc::service::wire::{self, Format, SampleMsg};
 
 const STEPS: u32 = 25;
 

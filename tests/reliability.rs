@@ -10,15 +10,16 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::{close_rel, free_endpoint, within};
-use emloc::checkpoint;
-use emloc::daemon::{self, DaemonConfig, DaemonReport, Snapshot};
-use emloc::health::ReceiverState;
-use emloc::keys::Topics;
-use emloc::receiver::{self, ReceiverConfig, TruthPolicy};
-use emloc::scenario::Scenario;
-use emloc::transport::{self, Publisher, Role, Session, ZenohOptions};
-use emloc::twin::{self, SimulatedReceiver};
-use emloc::wire::{
+use emloc::eval::twin;
+use emloc::model::scenario::Scenario;
+use emloc::model::simulate::SimulatedReceiver;
+use emloc::service::daemon::checkpoint;
+use emloc::service::daemon::health::ReceiverState;
+use emloc::service::daemon::{self, DaemonConfig, DaemonReport, Snapshot};
+use emloc::service::keys::Topics;
+use emloc::service::receiver::{self, ReceiverConfig, TruthPolicy};
+use emloc::service::transport::{self, Publisher, Role, Session, ZenohOptions};
+use emloc::service::wire::{
     self, EstimateMsg, EstimateStatus, Format, HealthMsg, HealthStatus, SampleMsg, BINCODE_ENCODING, JSON_ENCODING,
 };
 use tokio::task::JoinHandle;
@@ -391,7 +392,7 @@ async fn a_checkpoint_resumes_exactly_and_a_corrupt_or_foreign_one_is_refused() 
     // a checkpoint of another scenario: refused, named
     let mut other = s.clone();
     other.name = "other".into();
-    let foreign = emloc::daemon::Assimilator::new(&other, SEED).snapshot();
+    let foreign = emloc::service::daemon::Assimilator::new(&other, SEED).snapshot();
     checkpoint::write_atomic(&path, &checkpoint::encode(&other, &foreign).unwrap()).unwrap();
     let (_, report) = run_with_checkpoint(&s, &path, 1, 2).await;
     let refused = report.checkpoint.refused.expect("refused");

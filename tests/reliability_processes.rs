@@ -14,13 +14,13 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use common::{free_endpoint, lines, spawn, within, Children};
-use emloc::checkpoint;
-use emloc::daemon::Snapshot;
-use emloc::health::ReceiverState;
-use emloc::keys::Topics;
-use emloc::scenario::Scenario;
-use emloc::transport::{self, Role, Session, Subscriber, ZenohOptions};
-use emloc::wire::{EstimateMsg, EstimateStatus, HealthMsg};
+use emloc::model::scenario::Scenario;
+use emloc::service::daemon::checkpoint;
+use emloc::service::daemon::health::ReceiverState;
+use emloc::service::daemon::Snapshot;
+use emloc::service::keys::Topics;
+use emloc::service::transport::{self, Role, Session, Subscriber, ZenohOptions};
+use emloc::service::wire::{EstimateMsg, EstimateStatus, HealthMsg};
 use tokio_util::sync::CancellationToken;
 
 /// The first line containing `what`, within `secs`; the lines before it
@@ -300,7 +300,7 @@ async fn first_after(sub: &Subscriber, after: u64) -> EstimateMsg {
 async fn a_sigkilled_daemon_resumes_from_its_checkpoint_and_refuses_a_corrupt_one() {
     // the default static method on the paper's geometry, 20 ticks per
     // second, a checkpoint every 0.3 s
-    let text = emloc::scenario::PAPER_TOML.replace("method = \"paper\"", "");
+    let text = emloc::model::scenario::PAPER_TOML.replace("method = \"paper\"", "");
     let mut s = Scenario::from_toml_str(&text, "static paper").unwrap();
     s.daemon.checkpoint_every_s = 0.3;
     s.daemon.tick_timeout_s = 0.3;

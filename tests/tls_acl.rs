@@ -15,13 +15,13 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::within;
-use emloc::daemon::{self, DaemonConfig, DaemonReport};
-use emloc::keys::Topics;
-use emloc::receiver::{self, ReceiverConfig, TruthPolicy};
-use emloc::scenario::{Scenario, PAPER_TOML};
-use emloc::transport::{self, Received, Role, Session, TlsFiles, ZenohOptions, DAEMON_COMMON_NAME};
-use emloc::twin;
-use emloc::wire::{EstimateMsg, Format, SampleMsg, BINCODE_ENCODING, JSON_ENCODING};
+use emloc::eval::twin;
+use emloc::model::scenario::{Scenario, PAPER_TOML};
+use emloc::service::daemon::{self, DaemonConfig, DaemonReport};
+use emloc::service::keys::Topics;
+use emloc::service::receiver::{self, ReceiverConfig, TruthPolicy};
+use emloc::service::transport::{self, Received, Role, Session, TlsFiles, ZenohOptions, DAEMON_COMMON_NAME};
+use emloc::service::wire::{EstimateMsg, Format, SampleMsg, BINCODE_ENCODING, JSON_ENCODING};
 use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose,
 };

@@ -4,9 +4,9 @@
 
 use std::process::Command;
 
+use emloc::eval::twin;
 use emloc::filter::FilterStatus;
-use emloc::scenario::{LikelihoodKind, MethodKind, Scenario};
-use emloc::twin;
+use emloc::model::scenario::{LikelihoodKind, MethodKind, Scenario};
 
 fn paper_with(method: Option<MethodKind>, particles: usize) -> Scenario {
     let mut s = Scenario::paper();
@@ -117,7 +117,7 @@ fn twin_is_deterministic() {
         let a = twin::run_once(&s, 3);
         let b = twin::run_once(&s, 3);
         let c = twin::run_once(&s, 4);
-        let bits = |r: &twin::RunResult| -> Vec<u64> {
+        let bits = |r: &emloc::eval::metrics::RunResult| -> Vec<u64> {
             r.estimates
                 .iter()
                 .flat_map(|e| {
@@ -200,7 +200,7 @@ fn cli_twin_json_has_the_contract_fields() {
 fn cli_rejects_bad_scenarios_in_one_line() {
     let dir = std::env::temp_dir().join(format!("emloc-bad-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let paper = emloc::scenario::PAPER_TOML;
+    let paper = emloc::model::scenario::PAPER_TOML;
     let no_receivers = {
         let cut = paper.find("[[receivers]]").unwrap();
         let noise = paper.find("[noise]").unwrap();

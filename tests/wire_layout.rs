@@ -6,8 +6,8 @@
 mod common;
 
 use common::run_pipeline;
-use emloc::scenario::Scenario;
-use emloc::wire::{self, EstimateMsg, EstimateStatus, Format, Iq, SampleMsg, BINCODE_ENCODING, WIRE_VERSION};
+use emloc::model::scenario::Scenario;
+use emloc::service::wire::{self, EstimateMsg, EstimateStatus, Format, Iq, SampleMsg, BINCODE_ENCODING, WIRE_VERSION};
 
 /// The rules of docs/WIRE.md: little-endian fixed-width integers, f64 LE,
 /// strings and sequences = u64 length + items, Option = u8 tag, enum = u32.
@@ -133,7 +133,7 @@ fn decode_estimate_by_hand(b: &[u8]) -> EstimateMsg {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn published_estimates_decode_by_the_wire_document() {
-    let text = emloc::scenario::PAPER_TOML.replace("steps = 100", "steps = 6");
+    let text = emloc::model::scenario::PAPER_TOML.replace("steps = 100", "steps = 6");
     let s = Scenario::from_toml_str(&text, "short paper").unwrap();
     let run = run_pipeline(&s, 1, Format::Bincode, 100.0).await;
     assert_eq!(run.estimates.len(), 6);

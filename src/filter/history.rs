@@ -18,7 +18,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
-use crate::measurement::MeasurementModel;
+use crate::model::measurement::MeasurementModel;
 
 /// State vector of the summary: x, y, z, ln|s|.
 pub const SUMMARY_DIM: usize = 4;
@@ -117,7 +117,9 @@ impl<P: Copy> History<P> {
             None => Default::default(),
         };
         let mut add = |s: &P, out: &mut [f64]| match track {
-            None => model.add_log_likelihood(s, pos[0], pos[1], pos[2], log_amp, out),
+            None => {
+                crate::filter::kernel::likelihood::add_log_likelihood(model, s, pos[0], pos[1], pos[2], log_amp, out)
+            }
             Some((v, t_now)) => {
                 let back = t_now - model.sample_time(s);
                 for a in 0..3 {
@@ -125,7 +127,15 @@ impl<P: Copy> History<P> {
                         *d = p - w * back;
                     }
                 }
-                model.add_log_likelihood(s, &shifted[0], &shifted[1], &shifted[2], log_amp, out);
+                crate::filter::kernel::likelihood::add_log_likelihood(
+                    model,
+                    s,
+                    &shifted[0],
+                    &shifted[1],
+                    &shifted[2],
+                    log_amp,
+                    out,
+                );
             }
         };
         for s in &self.raw {
@@ -192,7 +202,9 @@ impl<P: Copy> History<P> {
             let s = *self.raw.front().expect("non-empty");
             let concentrated = match model.receiver_position(&s) {
                 Some(rp) => {
-                    spread_m < 0.02 * crate::propagation::norm(crate::propagation::sub([t0[0], t0[1], t0[2]], rp))
+                    spread_m
+                        < 0.02
+                            * crate::model::propagation::norm(crate::model::propagation::sub([t0[0], t0[1], t0[2]], rp))
                 }
                 None => false,
             };

@@ -28,6 +28,8 @@
 //!   summary of older ones ([`history`]).
 
 pub mod history;
+pub mod kernel;
+pub mod motion;
 pub mod particles;
 pub mod phase;
 pub mod resample;
@@ -38,12 +40,12 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::measurement::MeasurementModel;
-use crate::motion::MotionModel;
-use crate::scenario::{MethodKind, ResamplingKind, Scenario};
+use crate::model::measurement::MeasurementModel;
 use history::History;
+use motion::MotionModel;
 pub use particles::Particles;
 pub use phase::{PhaseConfig, Stage};
+pub use resample::Resampling;
 
 /// Particles per chunk of work: the unit of parallelism and of RNG
 /// streams, so results do not depend on the number of threads.
@@ -81,12 +83,28 @@ impl Prior {
     }
 }
 
-/// What the filter is set up with.
+/// Assimilation method (the file's `filter.method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Algorithm 1 exactly: random walk (Eq. 6), weight, resample every step.
+    Paper,
+    /// Bootstrap filter with ESS-triggered resampling (for moving emitters).
+    Sir,
+    /// Liu-West kernel shrinkage for a static emitter.
+    LiuWest,
+    /// Adaptive tempering, ESS-triggered resampling and MCMC moves that keep
+    /// the posterior of all data so far invariant (IBIS / SMC sampler).
+    ResampleMove,
+}
+
+/// What the filter is set up with: its own types, built from a scenario
+/// by [`crate::eval::setup`] (the filter knows nothing of the file).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FilterConfig {
-    pub method: MethodKind,
+    pub method: Method,
     pub particles: usize,
-    pub resampling: ResamplingKind,
+    pub resampling: Resampling,
     pub ess_threshold: f64,
     pub mcmc_moves: u32,
     pub history_window: usize,
@@ -94,42 +112,6 @@ pub struct FilterConfig {
     /// The phase stages (`resample_move` on complex data), or `None`.
     #[serde(default)]
     pub phase: Option<PhaseConfig>,
-}
-
-impl FilterConfig {
-    pub fn from_scenario(s: &Scenario) -> Self {
-        let f = &s.filter;
-        let has_vel = s.motion() == crate::scenario::MotionKind::ConstantVelocity;
-        Self {
-            method: s.method(),
-            particles: f.particles,
-            resampling: f.resampling,
-            ess_threshold: f.ess_threshold,
-            mcmc_moves: f.mcmc_moves,
-            history_window: f.history_window,
-            prior: Prior {
-                min_m: f.prior_min_m,
-                max_m: f.prior_max_m,
-                velocity_mps: has_vel.then_some((f.prior_velocity_min_mps, f.prior_velocity_max_mps)),
-                log_amp: f
-                    .estimate_amplitude
-                    .then(|| [f.amplitude_prior[0].ln(), f.amplitude_prior[1].ln()]),
-            },
-            phase: s.phase_stages().then(|| {
-                let mut ladder = vec![Stage::Amplitude, Stage::SecondDifference];
-                if !s.phase_marginalises_frequency() {
-                    ladder.push(Stage::FirstDifference);
-                }
-                PhaseConfig {
-                    ladder,
-                    sigma_turns: crate::measurement::phase_noise_sd_rad(s.noise.relative_sigma) / std::f64::consts::TAU,
-                    noise_dof: phase::NOISE_PRIOR_DOF,
-                    max_gap_s: f.phase_max_gap_ticks * s.dt_s,
-                    window: f.phase_window,
-                }
-            }),
-        }
-    }
 }
 
 /// How a tick ended.
@@ -282,9 +264,9 @@ fn weighted_moments<const K: usize>(cols: [&[f64]; K], w: &[f64]) -> ([f64; K], 
         let r = c * CHUNK..((c + 1) * CHUNK).min(n);
         let mut m = [0.0; K];
         for a in 0..K {
-            m[a] = crate::kernel::weighted_sum(&cols[a][r.clone()], &w[r.clone()]);
+            m[a] = crate::filter::kernel::weighted_sum(&cols[a][r.clone()], &w[r.clone()]);
         }
-        let s2 = crate::kernel::weighted_sum(&w[r.clone()], &w[r]);
+        let s2 = crate::filter::kernel::weighted_sum(&w[r.clone()], &w[r]);
         (m, s2)
     };
     let parts: Vec<([f64; K], f64)> = if n >= PAR_MIN {
@@ -310,7 +292,7 @@ fn weighted_moments<const K: usize>(cols: [&[f64]; K], w: &[f64]) -> ([f64; K], 
         let mut cc = [[0.0; K]; K];
         for a in 0..K {
             for b in a..K {
-                cc[a][b] = crate::kernel::weighted_cross(
+                cc[a][b] = crate::filter::kernel::weighted_cross(
                     &cols[a][r.clone()],
                     mean[a],
                     &cols[b][r.clone()],
@@ -370,7 +352,7 @@ fn shifted_moments(cols: [&[f64]; 3], w: &[f64], shift: [f64; 3]) -> ([f64; 3], 
     let chunks = n.div_ceil(CHUNK);
     let part = |c: usize| {
         let r = c * CHUNK..((c + 1) * CHUNK).min(n);
-        crate::kernel::moments3(
+        crate::filter::kernel::moments3(
             &cols[0][r.clone()],
             &cols[1][r.clone()],
             &cols[2][r.clone()],
@@ -411,7 +393,7 @@ fn shifted_moments(cols: [&[f64]; 3], w: &[f64], shift: [f64; 3]) -> ([f64; 3], 
 /// weights; returns (the log-sum-exp before, ESS), or `None` when no weight
 /// is finite. Chunked and combined in a fixed order.
 pub fn normalise(logw: &mut [f64], w: &mut Vec<f64>) -> Option<(f64, f64)> {
-    use crate::kernel::{exp_shifted, max_of, rescale};
+    use crate::filter::kernel::{exp_shifted, max_of, rescale};
     let n = logw.len();
     w.resize(n, 0.0);
     let par = n >= PAR_MIN;
@@ -513,7 +495,7 @@ where
             pending: vec![0.0; n],
             pending_samples: 0,
             pending_max: f64::NEG_INFINITY,
-            ll_past: if method == MethodKind::ResampleMove {
+            ll_past: if method == Method::ResampleMove {
                 vec![0.0; n]
             } else {
                 Vec::new()
@@ -621,7 +603,7 @@ where
             return self.estimate(ess, samples, FilterStatus::Degenerate, f64::NEG_INFINITY, false);
         }
         let (ess, log_evidence, resampled) = match self.config.method {
-            MethodKind::ResampleMove => self.end_tick_resample_move(),
+            Method::ResampleMove => self.end_tick_resample_move(),
             method => self.end_tick_reweight(method),
         };
         self.state.pending_max = f64::NEG_INFINITY;
@@ -634,8 +616,8 @@ where
     }
 
     /// `paper`, `sir` and `liu_west`: w_k = w_{k-1} p(d | m).
-    fn end_tick_reweight(&mut self, method: MethodKind) -> (f64, f64, bool) {
-        use crate::kernel::{add_pending, exp_shifted2, rescale};
+    fn end_tick_reweight(&mut self, method: Method) -> (f64, f64, bool) {
+        use crate::filter::kernel::{add_pending, exp_shifted2, rescale};
         let p = &mut self.state.particles;
         let n = p.len();
         let par = n >= PAR_MIN;
@@ -681,14 +663,14 @@ where
         let log_evidence = max + sum.ln();
         let ess = sum * sum / sum2;
         let must = match method {
-            MethodKind::Paper => true,
+            Method::Paper => true,
             _ => ess < self.config.ess_threshold * n as f64,
         };
         let scale = 1.0 / sum;
         if must {
             // systematic resampling takes unnormalised weights; the others
             // want them normalised
-            if self.config.resampling != ResamplingKind::Systematic {
+            if self.config.resampling != Resampling::Systematic {
                 if par {
                     w.par_chunks_mut(CHUNK)
                         .for_each(|c| c.iter_mut().for_each(|x| *x *= scale));
@@ -697,7 +679,7 @@ where
                 }
             }
             self.resample();
-            if method == MethodKind::LiuWest {
+            if method == Method::LiuWest {
                 self.liu_west_jitter();
             }
         } else {
@@ -1429,9 +1411,11 @@ where
             let r = c * CHUNK..c * CHUNK + out.len();
             let la = log_amp.map(|l| &l[r]);
             for s in &prepared {
-                model.add_log_likelihood(s, sc.pos[0], sc.pos[1], sc.pos[2], la, out);
+                crate::filter::kernel::likelihood::add_log_likelihood(
+                    model, s, sc.pos[0], sc.pos[1], sc.pos[2], la, out,
+                );
             }
-            crate::kernel::max_of(out)
+            crate::filter::kernel::max_of(out)
         };
         let maxes: Vec<f64> = if n >= PAR_MIN {
             chunks
@@ -1453,7 +1437,7 @@ where
         }
         self.state.pending_samples += prepared.len() as u32;
         self.state.counters.samples += prepared.len() as u64;
-        if self.config.method == MethodKind::ResampleMove {
+        if self.config.method == Method::ResampleMove {
             for s in prepared {
                 self.state.history.push_pending(s);
             }
@@ -1633,13 +1617,13 @@ fn cholesky_jittered(cov: &[Vec<f64>], bounds: &[(f64, f64)], active: &[usize]) 
 
 #[cfg(test)]
 mod tests {
-    use crate::scenario::{MethodKind, MotionKind, Scenario};
+    use crate::model::scenario::{MethodKind, MotionKind, Scenario};
 
     fn uniform(edit: impl Fn(&mut Scenario)) -> Vec<bool> {
         let mut s = Scenario::paper();
         s.filter.particles = 64;
         edit(&mut s);
-        crate::twin::build_filter(&s, 1).uniform_columns()
+        crate::eval::setup::build_filter(&s, 1).uniform_columns()
     }
 
     /// Only columns that no prior, noise or velocity spreads skip the
@@ -1681,8 +1665,8 @@ mod tests {
             [false, false, true, false]
         );
         let s = Scenario::paper();
-        let mut f = crate::twin::build_filter(&s, 3);
-        let data = crate::twin::simulate(&s, 3);
+        let mut f = crate::eval::setup::build_filter(&s, 3);
+        let data = crate::eval::twin::simulate(&s, 3);
         for (k, obs) in data.iter().enumerate().take(20) {
             f.step((k + 1) as f64, obs);
         }

@@ -39,7 +39,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::measurement::MeasurementModel;
+use crate::model::measurement::MeasurementModel;
 
 /// The information a tick's assimilation uses, coarse to fine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -231,11 +231,7 @@ fn position_at(pos: [&[f64]; 3], track: Option<([&[f64]; 3], f64)>, i: usize, t_
     }
 }
 
-/// x - round(x): a phase difference in turns, in [-0.5, 0.5].
-#[inline]
-pub fn wrap(x: f64) -> f64 {
-    x - x.round()
-}
+pub use crate::model::propagation::wrap_turns as wrap;
 
 /// The extrapolation of degree `degree` at `t` from the previous values.
 #[inline]
@@ -532,9 +528,9 @@ pub fn slips_at<L: MeasurementModel>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::measurement::{EmitterModel, Observation};
-    use crate::propagation::Truth;
-    use crate::scenario::Scenario;
+    use crate::model::measurement::{EmitterModel, Observation};
+    use crate::model::propagation::Truth;
+    use crate::model::scenario::Scenario;
 
     fn obs(s: &Scenario, i: usize, t: f64) -> Observation {
         let truth = Truth::from_scenario(s);

@@ -7,8 +7,7 @@
 
 use rand::Rng;
 use rand_distr::{Distribution, Exp1};
-
-use crate::scenario::ResamplingKind;
+use serde::{Deserialize, Serialize};
 
 /// log(sum(exp(v))), robust to -inf entries; `-inf` when every entry is
 /// -inf or the slice is empty, NaN never (NaN entries are ignored).
@@ -71,26 +70,37 @@ fn walk(w: &[f64], sorted_points: impl Iterator<Item = f64>, out: &mut Vec<u32>)
     }
 }
 
+/// Resampling scheme (Algorithm 1, line 14).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Resampling {
+    /// The paper's "standard" scheme: N independent draws.
+    Multinomial,
+    Systematic,
+    Stratified,
+    Residual,
+}
+
 /// Draw `n` ancestor indices from normalised weights `w` with `kind`.
 ///
 /// # Panics
 /// If `w` is empty.
-pub fn resample<R: Rng + ?Sized>(kind: ResamplingKind, w: &[f64], n: usize, rng: &mut R, out: &mut Vec<u32>) {
+pub fn resample<R: Rng + ?Sized>(kind: Resampling, w: &[f64], n: usize, rng: &mut R, out: &mut Vec<u32>) {
     assert!(!w.is_empty(), "resampling needs at least one weight");
     out.clear();
     out.reserve(n);
     let nf = n as f64;
     match kind {
-        ResamplingKind::Systematic => {
+        Resampling::Systematic => {
             let u0: f64 = rng.random::<f64>();
             systematic_chunked(w, n, u0, out);
         }
-        ResamplingKind::Stratified => {
+        Resampling::Stratified => {
             let pts: Vec<f64> = (0..n).map(|k| (k as f64 + rng.random::<f64>()) / nf).collect();
             walk(w, pts.into_iter(), out);
         }
-        ResamplingKind::Multinomial => multinomial(w, n, rng, out),
-        ResamplingKind::Residual => {
+        Resampling::Multinomial => multinomial(w, n, rng, out),
+        Resampling::Residual => {
             let mut residual = Vec::with_capacity(w.len());
             for (i, &wi) in w.iter().enumerate() {
                 let copies = (wi * nf).floor();
@@ -251,11 +261,11 @@ mod tests {
     use rand::SeedableRng;
     use rand_xoshiro::Xoshiro256PlusPlus;
 
-    const KINDS: [ResamplingKind; 4] = [
-        ResamplingKind::Multinomial,
-        ResamplingKind::Systematic,
-        ResamplingKind::Stratified,
-        ResamplingKind::Residual,
+    const KINDS: [Resampling; 4] = [
+        Resampling::Multinomial,
+        Resampling::Systematic,
+        Resampling::Stratified,
+        Resampling::Residual,
     ];
 
     #[test]
@@ -281,7 +291,7 @@ mod tests {
         // a single non-zero weight at the end
         let mut w = vec![0.0; 5];
         w[4] = 1.0 - 1e-16;
-        resample(ResamplingKind::Systematic, &w, 5, &mut rng, &mut out);
+        resample(Resampling::Systematic, &w, 5, &mut rng, &mut out);
         assert_eq!(out, vec![4; 5]);
     }
 

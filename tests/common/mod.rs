@@ -9,12 +9,12 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
 
-use emloc::daemon::{self, DaemonConfig, DaemonReport};
-use emloc::keys::Topics;
-use emloc::receiver::{self, ReceiverConfig};
-use emloc::scenario::Scenario;
-use emloc::transport::{self, Received, Role, ZenohOptions};
-use emloc::wire::{EstimateMsg, Format};
+use emloc::model::scenario::Scenario;
+use emloc::service::daemon::{self, DaemonConfig, DaemonReport};
+use emloc::service::keys::Topics;
+use emloc::service::receiver::{self, ReceiverConfig};
+use emloc::service::transport::{self, Received, Role, ZenohOptions};
+use emloc::service::wire::{EstimateMsg, Format};
 use tokio_util::sync::CancellationToken;
 
 /// `tcp/127.0.0.1:<port>` with a port the OS just handed out.

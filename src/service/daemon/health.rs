@@ -1,7 +1,7 @@
 //! The daemon's judgement of its inputs and of itself (issue 5): which
 //! receivers are live, which are left out for bad residuals, and whether
 //! the filter has lost the emitter. Pure state machines like the
-//! [`crate::daemon::Assimilator`] that owns them: no I/O, and the caller
+//! [`crate::service::daemon::Assimilator`] that owns them: no I/O, and the caller
 //! passes the wall-clock `Instant`.
 //!
 //! # Receivers
@@ -42,7 +42,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::scenario::Scenario;
+use crate::model::scenario::Scenario;
 
 /// Sound ticks whose log-evidence per sample the divergence monitor keeps.
 pub const EVIDENCE_WINDOW: usize = 64;

@@ -3,7 +3,7 @@
 //! comes from the scenario) and publishes both on
 //! `emloc/v1/<scenario>/rx/<receiver>/sample`.
 //!
-//! The samples are [`crate::twin::SimulatedReceiver`]'s: the noise stream of
+//! The samples are [`crate::model::simulate::SimulatedReceiver`]'s: the noise stream of
 //! receiver `id` in run seed `seed` is the one `emloc twin` uses, so the
 //! daemon fed by these processes sees exactly the twin's data.
 //!
@@ -22,12 +22,12 @@ use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
-use crate::keys::Topics;
-use crate::propagation::Truth;
-use crate::scenario::Scenario;
-use crate::transport::{self, Session, TransportError};
-use crate::twin::SimulatedReceiver;
-use crate::wire::{Format, SampleMsg, TruthMsg};
+use crate::model::propagation::Truth;
+use crate::model::scenario::Scenario;
+use crate::model::simulate::SimulatedReceiver;
+use crate::service::keys::Topics;
+use crate::service::transport::{self, Session, TransportError};
+use crate::service::wire::{Format, SampleMsg, TruthMsg};
 
 /// Who publishes the truth topic.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

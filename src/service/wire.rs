@@ -1,5 +1,5 @@
 //! Wire messages and their two encodings. No zenoh here: bytes in, bytes
-//! out; [`crate::transport`] carries them.
+//! out; [`crate::service::transport`] carries them.
 //!
 //! Four messages, each a plain serde struct whose first field is
 //! `version: u16` ([`WIRE_VERSION`]):
@@ -28,8 +28,8 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::filter::{Estimate, FilterStatus};
-use crate::measurement::Observation;
-use crate::propagation::ReceiverState;
+use crate::model::measurement::Observation;
+use crate::model::propagation::ReceiverState;
 
 /// The message version this build writes and reads.
 pub const WIRE_VERSION: u16 = 1;
@@ -508,7 +508,7 @@ pub struct TruthMsg {
 
 impl TruthMsg {
     /// The truth of `emitter` at step `seq`, time `t_s`.
-    pub fn new(scenario: &str, seq: u64, t_s: f64, emitter: &crate::propagation::Emitter) -> Self {
+    pub fn new(scenario: &str, seq: u64, t_s: f64, emitter: &crate::model::propagation::Emitter) -> Self {
         Self {
             version: WIRE_VERSION,
             scenario: scenario.to_string(),
@@ -595,7 +595,7 @@ pub struct ReceiverHealth {
     pub id: String,
     /// One of the scenario's receivers (else admitted by policy).
     pub expected: bool,
-    pub state: crate::health::ReceiverState,
+    pub state: crate::service::daemon::health::ReceiverState,
     /// Highest step delivered.
     pub last_seq: Option<u64>,
     /// Seconds since its last valid sample (none since this start: null).

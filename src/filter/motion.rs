@@ -1,12 +1,12 @@
-//! Motion models of the emitter: still, the paper's random walk (Eq. 6)
-//! and a nearly-constant-velocity model for a moving emitter.
+//! The prediction step: a motion model moves the particle columns from t
+//! to t + dt (Eq. 6). The filter is generic over [`MotionModel`];
+//! [`Motion`] is the scenario's.
 
 use rand::{Rng, RngCore};
 use rand_distr::{Distribution, StandardNormal};
-use serde::{Deserialize, Serialize};
 
 use crate::filter::particles::StateChunk;
-use crate::scenario::{MotionKind, Scenario};
+use crate::model::motion::Motion;
 
 /// A motion model moves every particle from t to t + dt. The filter is
 /// generic over it.
@@ -25,36 +25,6 @@ pub trait MotionModel: Sync {
     fn quiet(&self) -> Self
     where
         Self: Sized;
-}
-
-/// The three motion models of `filter.motion`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub enum Motion {
-    Static,
-    /// Eq. 6: s_k = s_{k-1} + nu, nu ~ N(0, diag(sigma^2)), per step
-    /// (the paper's sigma is per step of dt; it is not scaled with dt).
-    RandomWalk {
-        sigma_m: [f64; 3],
-    },
-    /// Position and velocity; white acceleration with spectral sigma q
-    /// (m/s^2) per axis: the discrete NCV model.
-    ConstantVelocity {
-        q_mps2: [f64; 3],
-    },
-}
-
-impl Motion {
-    pub fn from_scenario(s: &Scenario) -> Self {
-        match s.motion() {
-            MotionKind::Static => Motion::Static,
-            MotionKind::RandomWalk => Motion::RandomWalk {
-                sigma_m: s.filter.process_noise_m,
-            },
-            MotionKind::ConstantVelocity => Motion::ConstantVelocity {
-                q_mps2: s.filter.process_noise_mps2,
-            },
-        }
-    }
 }
 
 impl MotionModel for Motion {
@@ -94,7 +64,7 @@ impl MotionModel for Motion {
                     if s > 0.0 {
                         for block in col.chunks_mut(buf.len()) {
                             let noise = &mut buf[..block.len()];
-                            crate::kernel::fill_normals(rng, noise);
+                            crate::filter::kernel::fill_normals(rng, noise);
                             block.iter_mut().zip(noise.iter()).for_each(|(x, n)| *x += s * n);
                         }
                     }

@@ -9,15 +9,16 @@
 //!   [`EmitterModel::log_likelihood_one`] (libm `sin_cos`, `ln`), one thread.
 //!
 //! End-to-end latency and the daemon's memory are measured over real
-//! processes by [`crate::loadtest`] and folded into the same report.
+//! processes by [`crate::tools::loadtest`] and folded into the same report.
 
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::measurement::{EmitterModel, MeasurementModel, Observation};
-use crate::scenario::{LikelihoodKind, MethodKind, ResamplingKind, Scenario};
-use crate::twin::{self, SimulatedReceiver};
+use crate::eval::twin;
+use crate::model::measurement::{EmitterModel, MeasurementModel, Observation};
+use crate::model::scenario::{LikelihoodKind, MethodKind, ResamplingKind, Scenario};
+use crate::model::simulate::SimulatedReceiver;
 
 /// One row of the table.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -80,12 +81,12 @@ pub struct PhaseRow {
 
 /// Time one [`PhaseRow`].
 pub fn measure_phase(n: usize, frequency_offset_hz: f64) -> PhaseRow {
-    let text = crate::scenario::PAPER_TOML
+    let text = crate::model::scenario::PAPER_TOML
         .replace("method = \"paper\"", "")
         .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"");
     let mut s = Scenario::from_toml_str(&text, "bench, phase").expect("the paper scenario parses");
     s.filter.particles = n;
-    s.noise.phase_offset = crate::scenario::PhaseOffset::Random;
+    s.noise.phase_offset = crate::model::scenario::PhaseOffset::Random;
     s.noise.frequency_offset_hz = frequency_offset_hz;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
@@ -104,7 +105,7 @@ pub fn measure_phase(n: usize, frequency_offset_hz: f64) -> PhaseRow {
     m.filter.use_phase = Some(false);
     let (modulus_step_ms, _) = timed(&m);
     let stage = r.estimates.last().and_then(|e| e.stage);
-    let bound = stage.map(|st| crate::crlb::stage_bound(&s, st));
+    let bound = stage.map(|st| crate::eval::crlb::stage_bound(&s, st));
     PhaseRow {
         particles: n,
         nuisances: if frequency_offset_hz > 0.0 {
@@ -129,8 +130,8 @@ pub struct BenchOptions {
     /// Target wall time per measurement, s (reps adapt to it).
     pub budget_s: f64,
     /// The process-level runs (latency, sustained rate, memory of the real
-    /// daemon, [`crate::loadtest`]); `None` skips them.
-    pub processes: Option<crate::loadtest::Suite>,
+    /// daemon, [`crate::tools::loadtest`]); `None` skips them.
+    pub processes: Option<crate::tools::loadtest::Suite>,
 }
 
 impl BenchOptions {
@@ -139,14 +140,14 @@ impl BenchOptions {
             sizes: vec![1_000, 10_000, 100_000, 1_000_000],
             threads: vec![1, 2],
             budget_s: 1.5,
-            processes: Some(crate::loadtest::Suite::full()),
+            processes: Some(crate::tools::loadtest::Suite::full()),
         }
     }
 
     pub fn quick() -> Self {
         Self {
             budget_s: 0.3,
-            processes: Some(crate::loadtest::Suite::quick()),
+            processes: Some(crate::tools::loadtest::Suite::quick()),
             ..Self::full()
         }
     }
@@ -183,7 +184,7 @@ fn time_it(budget_s: f64, mut f: impl FnMut()) -> (f64, usize) {
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let n = times.len();
-    (crate::health::median(&times), n)
+    (crate::service::daemon::health::median(&times), n)
 }
 
 /// The scalar reference pass: per particle, per receiver, libm math.
@@ -208,7 +209,7 @@ fn measure(n: usize, kind: LikelihoodKind, threads: usize, budget_s: f64) -> Row
         .build()
         .expect("thread pool");
     pool.install(|| {
-        let mut filter = twin::build_filter(&s, 1);
+        let mut filter = crate::eval::setup::build_filter(&s, 1);
         // warm up: converge a little so the cloud is realistic
         for (k, o) in obs.iter().take(3).enumerate() {
             filter.step((k + 1) as f64, o);
@@ -260,7 +261,7 @@ pub fn threads_identical(n: usize) -> bool {
             .build()
             .expect("thread pool");
         pool.install(|| {
-            let mut f = twin::build_filter(&s, 9);
+            let mut f = crate::eval::setup::build_filter(&s, 9);
             obs.iter()
                 .enumerate()
                 .map(|(k, o)| serde_json::to_string(&f.step((k + 1) as f64, o)).expect("estimate serialises"))
@@ -319,7 +320,7 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
         }
     }
     let (latency, memory) = match &opts.processes {
-        Some(suite) => crate::loadtest::bench_figures(suite),
+        Some(suite) => crate::tools::loadtest::bench_figures(suite),
         None => (serde_json::Value::Null, serde_json::Value::Null),
     };
     BenchReport {
@@ -377,6 +378,6 @@ pub fn markdown(r: &BenchReport) -> String {
             ));
         }
     }
-    s.push_str(&crate::loadtest::bench_markdown(&r.latency, &r.memory));
+    s.push_str(&crate::tools::loadtest::bench_markdown(&r.latency, &r.memory));
     s
 }

@@ -1,5 +1,7 @@
-//! The filter's hot loops: the likelihood pass over a struct-of-arrays
-//! particle cloud, and the log-sum-exp of the weights.
+//! The filter's hot loops, generic part: vectorisable `ln`, `exp`,
+//! `sin_cos`, normal draws and the reductions over the weights and the
+//! particle columns. The Eq. 8 likelihood pass over the particle cloud is
+//! [`likelihood`], built on these.
 //!
 //! The loops are plain, branch-free `f64` code that LLVM vectorises; the
 //! `multiversion` crate compiles each for AVX2+FMA and SSE4.1 as well as the
@@ -8,7 +10,7 @@
 //! `sin_cos` are calls that stop vectorisation, so this module has its own
 //! polynomial versions, accurate to ~1e-14 (tests below check them against
 //! libm to 1e-12 and the whole pass against the scalar reference
-//! `log_likelihood_one` of [`crate::measurement::EmitterModel`] to 1e-9).
+//! `log_likelihood_one` of [`crate::model::measurement::EmitterModel`] to 1e-9).
 //! No crate offers vectorisable `f64` `sin_cos`/`ln`/`exp` of this accuracy on
 //! stable Rust; these are 60 lines of textbook range reduction.
 //!
@@ -21,10 +23,10 @@
 use multiversion::multiversion;
 use multiversion::target::target_cfg_f;
 
-use crate::measurement::PreparedSample;
+pub mod likelihood;
 
 const LN2: f64 = std::f64::consts::LN_2;
-const LN_2PI: f64 = 1.837_877_066_409_345_3;
+pub(crate) const LN_2PI: f64 = 1.837_877_066_409_345_3;
 const TAU: f64 = std::f64::consts::TAU;
 
 /// ln(x) for positive, normal x. Exponent from the bits (as a float, by the
@@ -258,66 +260,6 @@ fn box_muller(u1: &[f64], u2: &[f64], out: &mut [f64]) {
     let (first, second) = out.split_at_mut(pairs.min(out.len()));
     first.copy_from_slice(&a[..first.len()]);
     second.copy_from_slice(&b[..second.len()]);
-}
-
-/// `out[i] += log p(d | particle i)` for the amplitude likelihood with a
-/// known emitter strength `scale` = k |s| (see `measurement.rs`):
-/// log p = -(|d| - a)^2 / (2 (r a)^2) - ln(r a) - ln(2 pi)/2, a = scale / dist.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
-pub fn add_amplitude(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64], z: &[f64], out: &mut [f64]) {
-    const FMA: bool = target_cfg_f!(target_feature = "fma");
-    let n = out.len();
-    let (x, y, z) = (&x[..n], &y[..n], &z[..n]);
-    let m_over_scale = s.modulus / scale;
-    let inv_r = 1.0 / r;
-    let c0 = -(r * scale).ln() - 0.5 * LN_2PI;
-    for i in 0..n {
-        let dx = x[i] - s.p[0];
-        let dy = y[i] - s.p[1];
-        let dz = z[i] - s.p[2];
-        let d2 = mad::<FMA>(dx, dx, mad::<FMA>(dy, dy, dz * dz));
-        let d = d2.sqrt();
-        // (|d| - a) / (r a) = (|d| dist / scale - 1) / r
-        let zz = mad::<FMA>(m_over_scale, d, -1.0) * inv_r;
-        out[i] += mad::<FMA>(-0.5 * zz, zz, mad::<FMA>(0.5, fast_ln::<FMA>(d2), c0));
-    }
-}
-
-/// `out[i] += log p(d | particle i)` for Eq. 8 (the complex likelihood) with
-/// a known emitter strength `scale` = k |s|.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
-pub fn add_complex(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64], z: &[f64], out: &mut [f64]) {
-    const FMA: bool = target_cfg_f!(target_feature = "fma");
-    let n = out.len();
-    let (x, y, z) = (&x[..n], &y[..n], &z[..n]);
-    let inv_scale = 1.0 / scale;
-    let inv_2r2 = 1.0 / (2.0 * r * r);
-    let m2 = s.re * s.re + s.im * s.im;
-    let c0 = -LN_2PI - 2.0 * (r * scale).ln();
-    let speed = if s.has_speed { 1.0 } else { 0.0 };
-    let (vx, vy, vz) = (s.v[0] * speed, s.v[1] * speed, s.v[2] * speed);
-    let k = s.f_over_c;
-    for i in 0..n {
-        let dx = x[i] - s.p[0];
-        let dy = y[i] - s.p[1];
-        let dz = z[i] - s.p[2];
-        let d2 = mad::<FMA>(dx, dx, mad::<FMA>(dy, dy, dz * dz));
-        let d = d2.sqrt();
-        let inv_d = 1.0 / d;
-        // delay in turns, reduced mod 1 with an exact two-product
-        let p = k * d;
-        let e = k.mul_add(d, -p);
-        let delay = (p - p.floor()) + e;
-        let vcos = -mad::<FMA>(dx, vx, mad::<FMA>(dy, vy, dz * vz)) * inv_d;
-        let turns = mad::<FMA>(vcos, s.doppler_factor, s.const_turns - delay);
-        let t = turns - turns.round_ties_even();
-        let (sin, cos) = fast_sin_cos_turns::<FMA>(t);
-        // |d - a e^{j phi}|^2 / (2 r^2 a^2) with 1/a = dist / scale
-        let inv_a = d * inv_scale;
-        let proj = mad::<FMA>(s.re, cos, s.im * sin);
-        let q = mad::<FMA>(m2 * inv_a - 2.0 * proj, inv_a, 1.0) * inv_2r2;
-        out[i] += (c0 - q) + fast_ln::<FMA>(d2);
-    }
 }
 
 /// Sum of `f(i)` for i in 0..n, vectorisable: values go to a stack block

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 
 use tokio_util::sync::CancellationToken;
 
-use crate::scenario::{Scenario, ScenarioError};
-use crate::transport::{Mode, ZenohOptions};
-use crate::wire::Format;
+use crate::model::scenario::{Scenario, ScenarioError};
+use crate::service::transport::{Mode, ZenohOptions};
+use crate::service::wire::Format;
 
 /// The zenoh flags of every networked command.
 #[derive(Debug, Clone, Default, clap::Args)]

@@ -16,13 +16,13 @@ use std::time::{Duration, Instant};
 use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
-use crate::keys::Topics;
-use crate::propagation::Truth;
-use crate::scenario::Scenario;
-use crate::transport::{self, Role, TransportError, ZenohOptions};
-use crate::twin;
-use crate::watch::format_estimate;
-use crate::wire::{EstimateMsg, Format};
+use crate::eval::twin;
+use crate::model::propagation::Truth;
+use crate::model::scenario::Scenario;
+use crate::service::keys::Topics;
+use crate::service::transport::{self, Role, TransportError, ZenohOptions};
+use crate::service::watch::format_estimate;
+use crate::service::wire::{EstimateMsg, Format};
 
 /// What the demo runs.
 #[derive(Debug, Clone)]
@@ -74,9 +74,9 @@ pub struct DemoReport {
     pub estimates: Vec<EstimateMsg>,
     pub seconds: f64,
     /// The streamed run scored against the truth (Eq. 9).
-    pub streamed: twin::RunResult,
+    pub streamed: crate::eval::metrics::RunResult,
     /// The offline twin, same scenario and seed.
-    pub twin: twin::RunResult,
+    pub twin: crate::eval::metrics::RunResult,
     /// Largest relative difference of mean and covariance between the two.
     pub max_relative_difference: f64,
 }
@@ -99,7 +99,7 @@ impl Children {
             .stderr(Stdio::inherit())
             .kill_on_drop(true);
         if std::env::var_os("RUST_LOG").is_none() {
-            cmd.env("RUST_LOG", format!("warn,{}", crate::cli::QUIET_ZENOH));
+            cmd.env("RUST_LOG", format!("warn,{}", crate::tools::cli::QUIET_ZENOH));
         }
         let child = cmd.spawn().map_err(|source| DemoError::Spawn {
             name: name.clone(),
@@ -171,7 +171,7 @@ const BAND_RUNS: u64 = 20;
 /// band a streamed run of the same scenario falls in.
 /// Metres in 9 columns, with the decimals that matter at their size.
 fn m9(v: f64) -> String {
-    format!("{:>9}", crate::report::metres(v))
+    format!("{:>9}", crate::eval::report::metres(v))
 }
 
 fn twin_band(s: &Scenario, seed: u64, runs: u64) -> (f64, f64) {
@@ -340,7 +340,8 @@ fn summarise(
     let s = &cfg.scenario;
     let mut s_n = s.clone();
     s_n.steps = cfg.steps;
-    let streamed = twin::score(&s_n, cfg.seed, estimates.iter().map(EstimateMsg::to_estimate).collect());
+    let streamed =
+        crate::eval::metrics::score(&s_n, cfg.seed, estimates.iter().map(EstimateMsg::to_estimate).collect());
     let offline = twin::run_once(&s_n, cfg.seed);
     let mut max_rel: f64 = 0.0;
     for e in &estimates {
@@ -355,7 +356,7 @@ fn summarise(
             }
         }
     }
-    let last = |r: &twin::RunResult| {
+    let last = |r: &crate::eval::metrics::RunResult| {
         (
             r.final_error_x_m,
             r.final_error_y_m,
@@ -387,8 +388,8 @@ fn summarise(
     )?;
     // the bound of what the filter used at the end: the stage in force
     let (bound, what) = match estimates.last().and_then(|e| e.stage) {
-        Some(st) => (crate::crlb::stage_bound(&s_n, st), format!("stage {}", st.name())),
-        None => (crate::crlb::bound(&s_n), "the filter's likelihood".to_string()),
+        Some(st) => (crate::eval::crlb::stage_bound(&s_n, st), format!("stage {}", st.name())),
+        None => (crate::eval::crlb::bound(&s_n), "the filter's likelihood".to_string()),
     };
     writeln!(
         out,

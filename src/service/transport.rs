@@ -46,8 +46,8 @@ use zenoh::handlers::FifoChannelHandler;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
-use crate::keys;
-use crate::wire::{self, Format, Message, WireError};
+use crate::service::keys;
+use crate::service::wire::{self, Format, Message, WireError};
 
 /// The session type the library's entry points take.
 pub use zenoh::Session;
@@ -75,7 +75,7 @@ pub enum TransportError {
     #[error(transparent)]
     Wire(#[from] WireError),
     #[error(transparent)]
-    Key(#[from] crate::keys::KeyError),
+    Key(#[from] crate::service::keys::KeyError),
 }
 
 fn zerr(e: zenoh::Error) -> TransportError {
@@ -558,9 +558,9 @@ impl PublishPolicy {
     /// else, no estimates, no truth.
     ///
     /// # Errors
-    /// [`crate::keys::KeyError`] when a receiver id is not one key chunk (so
+    /// [`crate::service::keys::KeyError`] when a receiver id is not one key chunk (so
     /// no id can widen a rule with a wildcard).
-    pub fn daemon_rules(&self) -> Result<serde_json::Value, crate::keys::KeyError> {
+    pub fn daemon_rules(&self) -> Result<serde_json::Value, crate::service::keys::KeyError> {
         let mut rules = common_rules();
         rules.extend([
             acl_rule(

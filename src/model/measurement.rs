@@ -2,7 +2,7 @@
 //!
 //! A sample d is one receiver's complex value at time t. Given an emitter
 //! hypothesis G (a particle), Eq. 7 predicts m = g(G) (see
-//! [`crate::propagation`]); the noise has sigma_m = `relative_sigma` times the
+//! [`crate::model::propagation`]); the noise has sigma_m = `relative_sigma` times the
 //! predicted amplitude on the real and the imaginary part each (Sect. 5.1).
 //!
 //! - `complex`: Eq. 8 as written, per complex sample
@@ -23,8 +23,8 @@
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 
-use crate::propagation::{frac, frac_product, gain_linear, norm, Propagation, ReceiverState, Vec3};
-use crate::scenario::{AmplitudeModel, LikelihoodKind, Scenario};
+use crate::model::propagation::{frac, frac_product, gain_linear, norm, Propagation, ReceiverState, Vec3};
+use crate::model::scenario::{AmplitudeModel, LikelihoodKind, Scenario};
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
@@ -211,7 +211,14 @@ pub trait MeasurementModel: Sync {
     fn phase_geometry_turns(&self, _s: &Self::Prepared, _pos: Vec3) -> f64 {
         0.0
     }
-    /// `out[i] += log p(obs | x_i)` over a slice of particles.
+    /// The closed form of this sample's log-likelihood for a known emitter
+    /// strength, when the model has one: the filter evaluates it with its
+    /// vectorised kernels (`filter::kernel::likelihood`).
+    fn kernel_form<'a>(&self, _s: &'a Self::Prepared) -> Option<KernelForm<'a>> {
+        None
+    }
+    /// `out[i] += log p(obs | x_i)` over a slice of particles, one particle
+    /// at a time: the reference the vectorised kernels are tested against.
     fn add_log_likelihood(
         &self,
         s: &Self::Prepared,
@@ -234,6 +241,24 @@ pub trait MeasurementModel: Sync {
             }
         }
     }
+}
+
+/// A sample's log-likelihood in a closed form the filter's vectorised
+/// kernels evaluate: the amplitude likelihood with relative sd `rel_sd`
+/// of the modulus, or Eq. 8 with relative sigma `sigma` per part, both with
+/// the amplitude scale k |s| known.
+#[derive(Debug, Clone, Copy)]
+pub enum KernelForm<'a> {
+    Amplitude {
+        s: &'a PreparedSample,
+        scale: f64,
+        rel_sd: f64,
+    },
+    Complex {
+        s: &'a PreparedSample,
+        scale: f64,
+        sigma: f64,
+    },
 }
 
 /// (value, gradient, Hessian) of a log-likelihood term in (x, y, z, ln|s|).
@@ -291,7 +316,7 @@ impl MeasurementModel for EmitterModel {
             re: obs.value.re,
             im: obs.value.im,
             phase_turns: obs.value.im.atan2(obs.value.re) / std::f64::consts::TAU,
-            chain: crate::propagation::stable_hash(&obs.receiver),
+            chain: crate::model::propagation::stable_hash(&obs.receiver),
             // the likelihood's q = |d| / mu (module docs)
             modulus: obs.value.norm() / self.amplitude_moments.mean,
         }
@@ -302,7 +327,7 @@ impl MeasurementModel for EmitterModel {
             return None;
         }
         let rel = [theta[0] - s.p[0], theta[1] - s.p[1], theta[2] - s.p[2]];
-        let d2 = crate::propagation::dot(rel, rel);
+        let d2 = crate::model::propagation::dot(rel, rel);
         let ln_amp = if amplitude_is_state {
             theta[3]
         } else {
@@ -337,30 +362,20 @@ impl MeasurementModel for EmitterModel {
         Some((l, g, h))
     }
 
-    /// The vectorised kernels of [`crate::kernel`] for a known emitter
-    /// strength; the per-particle reference otherwise.
-    fn add_log_likelihood(
-        &self,
-        s: &PreparedSample,
-        x: &[f64],
-        y: &[f64],
-        z: &[f64],
-        log_amp: Option<&[f64]>,
-        out: &mut [f64],
-    ) {
-        match (log_amp, self.kind) {
-            (None, LikelihoodKind::Amplitude) => {
-                crate::kernel::add_amplitude(s, s.gain * self.amplitude, self.amplitude_moments.rel_sd, x, y, z, out)
-            }
-            (None, LikelihoodKind::Complex) => {
-                crate::kernel::add_complex(s, s.gain * self.amplitude, self.relative_sigma, x, y, z, out)
-            }
-            (Some(la), _) => {
-                for i in 0..out.len() {
-                    out[i] += self.log_likelihood_one(s, [x[i], y[i], z[i]], Some(la[i]));
-                }
-            }
-        }
+    fn kernel_form<'a>(&self, s: &'a PreparedSample) -> Option<KernelForm<'a>> {
+        let scale = s.gain * self.amplitude;
+        Some(match self.kind {
+            LikelihoodKind::Amplitude => KernelForm::Amplitude {
+                s,
+                scale,
+                rel_sd: self.amplitude_moments.rel_sd,
+            },
+            LikelihoodKind::Complex => KernelForm::Complex {
+                s,
+                scale,
+                sigma: self.relative_sigma,
+            },
+        })
     }
 
     fn sample_time(&self, s: &PreparedSample) -> f64 {
@@ -374,7 +389,7 @@ impl MeasurementModel for EmitterModel {
     #[inline]
     fn phase_residual_turns(&self, s: &PreparedSample, pos: Vec3) -> f64 {
         let (_, turns) = self.predict(s, pos, None);
-        crate::filter::phase::wrap(s.phase_turns - turns)
+        crate::model::propagation::wrap_turns(s.phase_turns - turns)
     }
 
     #[inline]
@@ -462,7 +477,7 @@ pub fn amplitude_ll_in_u(modulus: f64, u: f64, r: f64) -> (f64, f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::propagation::Truth;
+    use crate::model::propagation::Truth;
 
     fn paper_obs(model: &EmitterModel, i: usize, t: f64) -> (Observation, Truth) {
         let s = Scenario::paper();
@@ -515,7 +530,7 @@ mod tests {
         // = 400 per receiver (1600 for the four of a tick).
         m.kind = LikelihoodKind::Complex;
         let p = m.prepare(&obs);
-        let rel = crate::propagation::sub(g, obs.rx.position_m);
+        let rel = crate::model::propagation::sub(g, obs.rx.position_m);
         let d = norm(rel);
         let shifted = [
             g[0] + rel[0] / d * 0.75,

@@ -10,10 +10,10 @@
 //! `v1` is the version of this key space, independent of the message
 //! version inside the payloads (`wire::WIRE_VERSION`). A scenario name and
 //! a receiver id are each one chunk (`[A-Za-z0-9_-]{1,64}`, the rule of
-//! [`crate::scenario::check_key_chunk`]), so no name can smuggle a `/`, a
+//! [`crate::model::scenario::check_key_chunk`]), so no name can smuggle a `/`, a
 //! wildcard or a `$` into a key.
 
-use crate::scenario::check_key_chunk;
+use crate::model::scenario::check_key_chunk;
 
 /// First chunk of every key.
 pub const ROOT: &str = "emloc";

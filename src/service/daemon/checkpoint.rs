@@ -30,7 +30,7 @@ use std::path::{Path, PathBuf};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use crate::scenario::Scenario;
+use crate::model::scenario::Scenario;
 
 /// The first eight bytes of every checkpoint.
 pub const MAGIC: [u8; 8] = *b"EMLOCCKP";

@@ -12,7 +12,7 @@
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 
-use crate::scenario::{DopplerReading, ReceiverSpec, Scenario};
+use crate::model::scenario::{DopplerReading, ReceiverSpec, Scenario};
 
 /// Speed of light in vacuum, m/s (the paper gives none).
 pub const SPEED_OF_LIGHT_MPS: f64 = 299_792_458.0;
@@ -250,6 +250,12 @@ impl Truth {
         );
         (rx, r)
     }
+}
+
+/// x - round(x): a phase difference in turns, in [-0.5, 0.5].
+#[inline]
+pub fn wrap_turns(x: f64) -> f64 {
+    x - x.round()
 }
 
 #[cfg(test)]

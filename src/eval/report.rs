@@ -7,8 +7,8 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::scenario::{LikelihoodKind, MethodKind, PhaseOffset, Scenario};
-use crate::twin::{self, TwinReport};
+use crate::eval::twin::{self, TwinReport};
+use crate::model::scenario::{LikelihoodKind, MethodKind, PhaseOffset, Scenario};
 
 /// One scenario of the report and the methods run on it.
 pub struct Case {
@@ -85,7 +85,7 @@ fn with_method(s: &Scenario, m: Option<MethodKind>) -> anyhow::Result<Scenario> 
         s.filter.method = m;
     }
     if m == Some(MethodKind::Paper) {
-        s.filter.motion = Some(crate::scenario::MotionKind::RandomWalk);
+        s.filter.motion = Some(crate::model::scenario::MotionKind::RandomWalk);
     }
     Ok(Scenario::from_toml_str(&s.to_toml_string(), "report")?)
 }
@@ -315,7 +315,7 @@ pub fn run_phase(cases: &[Case], runs: usize, progress: &dyn Fn(&str)) -> anyhow
     for case in cases {
         for (setting, df) in PHASE_SETTINGS {
             let s = phase_variant(&case.scenario, df)?;
-            let n = if s.motion() == crate::scenario::MotionKind::ConstantVelocity {
+            let n = if s.motion() == crate::model::scenario::MotionKind::ConstantVelocity {
                 (runs / 2).max(4)
             } else {
                 runs

@@ -34,7 +34,7 @@
 //! these holds:
 //!
 //! 1. every awaited receiver (the scenario's that are pending or active,
-//!    see [`crate::health`]) has delivered it;
+//!    see [`crate::service::daemon::health`]) has delivered it;
 //! 2. every awaited receiver that has not delivered it has delivered a
 //!    later tick (so its sample of this tick is lost or will come late);
 //! 3. `daemon.tick_timeout_s` (wall clock) has passed since the tick's
@@ -90,9 +90,9 @@
 //! Each sample of the open tick is scored against the cloud; receivers
 //! with persistently bad scores are left out for a while, and a tick whose
 //! evidence stays far below expectation re-initialises the filter from the
-//! prior and the tick's data ([`crate::health`]). [`Assimilator::snapshot`]
+//! prior and the tick's data ([`crate::service::daemon::health`]). [`Assimilator::snapshot`]
 //! and [`Assimilator::restore`] carry the whole state through a
-//! [`crate::checkpoint`] file.
+//! [`crate::service::daemon::checkpoint`] file.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
@@ -104,21 +104,23 @@ use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
-use crate::checkpoint::{self, CheckpointError};
+pub mod checkpoint;
+pub mod health;
+
+use crate::eval::setup::EmitterFilter;
+use crate::filter::motion::MotionModel;
 use crate::filter::{Estimate, Filter, FilterConfig, FilterState};
-use crate::health::{
-    DivergenceMonitor, DivergencePolicy, Judgement, ReceiverRecord, ReceiverState, Receivers, Verdict,
-};
-use crate::keys::{self, Topic, Topics};
-use crate::measurement::{MeasurementModel, Observation, PreparedSample};
-use crate::motion::{Motion, MotionModel};
-use crate::scenario::{MethodKind, Scenario};
-use crate::transport::{self, Session, TransportError};
-use crate::twin::{self, EmitterFilter};
-use crate::wire::{
+use crate::model::measurement::{MeasurementModel, Observation, PreparedSample};
+use crate::model::motion::Motion;
+use crate::model::scenario::Scenario;
+use crate::service::keys::{self, Topic, Topics};
+use crate::service::transport::{self, Session, TransportError};
+use crate::service::wire::{
     self, CheckpointHealth, DivergenceHealth, EstimateMsg, EstimateStatus, Format, HealthCounters, HealthMsg,
     HealthStatus, Message, ReceiverHealth, SampleMsg, WireError,
 };
+use checkpoint::CheckpointError;
+use health::{DivergenceMonitor, DivergencePolicy, Judgement, ReceiverRecord, ReceiverState, Receivers, Verdict};
 
 /// Most samples of later ticks held while a tick is open.
 pub const MAX_BUFFERED_SAMPLES: usize = 65_536;
@@ -371,9 +373,9 @@ pub struct Assimilator {
 
 impl Assimilator {
     /// The scenario's filter seeded for run `run_seed` (the twin's
-    /// [`twin::build_filter`]), expecting the scenario's receivers.
+    /// [`crate::eval::setup::build_filter`]), expecting the scenario's receivers.
     pub fn new(scenario: &Scenario, run_seed: u64) -> Self {
-        Self::with_filter(scenario, twin::build_filter(scenario, run_seed))
+        Self::with_filter(scenario, crate::eval::setup::build_filter(scenario, run_seed))
     }
 
     /// Around a given filter.
@@ -681,7 +683,7 @@ impl Assimilator {
                 ),
             ));
         }
-        let speed = crate::propagation::norm(rx.velocity_mps);
+        let speed = crate::model::propagation::norm(rx.velocity_mps);
         if speed > l.max_speed_mps {
             return Err((
                 Reject::OutOfRange,
@@ -715,7 +717,7 @@ impl Assimilator {
                 format!("{} receivers tracked (daemon.max_receivers)", self.receivers.len()),
             ));
         }
-        if crate::scenario::check_key_chunk(&obs.receiver).is_err() {
+        if crate::model::scenario::check_key_chunk(&obs.receiver).is_err() {
             return Err((Reject::UnknownReceiver, "receiver id is not a key chunk".into()));
         }
         self.check_values(obs)?;
@@ -792,9 +794,15 @@ impl Assimilator {
         };
         s.ll.clear();
         s.ll.extend_from_slice(logw); // ln w_i + ln p(obs | x_i)
-        self.filter
-            .model
-            .add_log_likelihood(&prepared, cols[0], cols[1], cols[2], la, &mut s.ll);
+        crate::filter::kernel::likelihood::add_log_likelihood(
+            &self.filter.model,
+            &prepared,
+            cols[0],
+            cols[1],
+            cols[2],
+            la,
+            &mut s.ll,
+        );
         let joint = log_sum_exp(&s.ll, &mut s.w);
         let norm = log_sum_exp(logw, &mut s.w);
         let score = joint - norm;
@@ -974,7 +982,7 @@ impl Assimilator {
             && self
                 .monitor
                 .expectation()
-                .is_some_and(|m| crate::health::median(&finite) < m - self.monitor.policy.nats);
+                .is_some_and(|m| crate::service::daemon::health::median(&finite) < m - self.monitor.policy.nats);
         let judgement = if cloud_wrong {
             Judgement::default()
         } else {
@@ -1170,10 +1178,10 @@ impl Assimilator {
     /// [`CheckpointError::Inconsistent`] when the snapshot does not fit the
     /// scenario's filter (particle count, state columns, non-finite values).
     pub fn restore(scenario: &Scenario, snap: Snapshot, now: Instant) -> Result<Self, CheckpointError> {
-        let config = FilterConfig::from_scenario(scenario);
+        let config = crate::eval::setup::filter_config(scenario);
         let motion = Motion::from_scenario(scenario);
         check_state(&config, &motion, &snap.filter).map_err(CheckpointError::Inconsistent)?;
-        let model = crate::measurement::EmitterModel::from_scenario(scenario);
+        let model = crate::model::measurement::EmitterModel::from_scenario(scenario);
         let filter = Filter::from_state(config, motion, model, snap.filter);
         let mut a = Self::with_filter(scenario, filter);
         a.open = snap.open.map(|o| {
@@ -1223,12 +1231,12 @@ impl Assimilator {
 /// ln sum exp of `v` with the vectorised kernels (`buf`: scratch for the
 /// terms); -inf when empty or all -inf; a NaN entry counts as -inf.
 fn log_sum_exp(v: &[f64], buf: &mut Vec<f64>) -> f64 {
-    let max = crate::kernel::max_of(v);
+    let max = crate::filter::kernel::max_of(v);
     if !max.is_finite() {
         return max;
     }
     buf.resize(v.len(), 0.0);
-    max + crate::kernel::exp_shifted(v, buf, max).ln()
+    max + crate::filter::kernel::exp_shifted(v, buf, max).ln()
 }
 
 /// A restored filter state fits the scenario's filter.
@@ -1281,7 +1289,7 @@ fn check_state(
         return Err("particles.logw holds NaN or no finite weight".into());
     }
     len("pending", &st.pending, n)?;
-    let past = if config.method == MethodKind::ResampleMove {
+    let past = if config.method == crate::filter::Method::ResampleMove {
         n
     } else {
         0
@@ -1623,10 +1631,10 @@ async fn sleep_until(deadline: Option<tokio::time::Instant>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::twin;
+    use crate::eval::twin;
 
     fn scenario(static_model: bool) -> Scenario {
-        let mut text = crate::scenario::PAPER_TOML.to_string();
+        let mut text = crate::model::scenario::PAPER_TOML.to_string();
         if static_model {
             text = text.replace("method = \"paper\"", "method = \"sir\"");
         }
@@ -2053,7 +2061,7 @@ mod tests {
     #[test]
     fn sound_runs_never_diverge_nor_leave_a_receiver_out() {
         for (method, seeds) in [("paper", 1..6), ("sir", 1..3), ("liu_west", 1..3), ("", 1..3)] {
-            let text = crate::scenario::PAPER_TOML.replace(
+            let text = crate::model::scenario::PAPER_TOML.replace(
                 "method = \"paper\"",
                 &if method.is_empty() {
                     String::new()

@@ -49,11 +49,11 @@ use serde::{Deserialize, Serialize};
 use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
-use crate::keys::Topics;
-use crate::scenario::{LikelihoodKind, MethodKind, ReceiverSpec, ResamplingKind, Scenario, ScenarioError};
-use crate::transport::{self, Publisher, Role, Session, Subscriber, TransportError, ZenohOptions};
-use crate::twin::SimulatedReceiver;
-use crate::wire::{EstimateMsg, Format, SampleMsg};
+use crate::model::scenario::{LikelihoodKind, MethodKind, ReceiverSpec, ResamplingKind, Scenario, ScenarioError};
+use crate::model::simulate::SimulatedReceiver;
+use crate::service::keys::Topics;
+use crate::service::transport::{self, Publisher, Role, Session, Subscriber, TransportError, ZenohOptions};
+use crate::service::wire::{EstimateMsg, Format, SampleMsg};
 
 /// Name of the generated scenario (its key chunk).
 pub const SCENARIO_NAME: &str = "loadtest";
@@ -397,7 +397,7 @@ impl Daemon {
             .stderr(Stdio::inherit())
             .kill_on_drop(true);
         if std::env::var_os("RUST_LOG").is_none() {
-            cmd.env("RUST_LOG", format!("warn,{}", crate::cli::QUIET_ZENOH));
+            cmd.env("RUST_LOG", format!("warn,{}", crate::tools::cli::QUIET_ZENOH));
         }
         let child = cmd.spawn().map_err(LoadError::Spawn)?;
         let pid = child
@@ -857,8 +857,8 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
         in_flight: cfg.in_flight,
         particles: s.filter.particles,
         method: cfg.method,
-        filter_method: crate::twin::serde_name(&s.method()),
-        likelihood: crate::twin::serde_name(&s.likelihood_used()),
+        filter_method: crate::eval::twin::serde_name(&s.method()),
+        likelihood: crate::eval::twin::serde_name(&s.likelihood_used()),
         publish_s,
         ticks_published: ticks,
         samples_published,
@@ -1024,7 +1024,7 @@ pub struct SuiteReport {
 /// # Errors
 /// The first run's [`LoadError`].
 pub fn run_suite(bin_dir: &Path, suite: &Suite, progress: &dyn Fn(&str)) -> Result<SuiteReport, LoadError> {
-    let rt = crate::cli::runtime().map_err(io("starting the runtime"))?;
+    let rt = crate::tools::cli::runtime().map_err(io("starting the runtime"))?;
     rt.block_on(run_suite_async(bin_dir, suite, &CancellationToken::new(), progress))
 }
 

@@ -18,7 +18,7 @@
 //! +2 (+4) is the information in the variance's dependence on G, because
 //! sigma = r a(G) moves with the hypothesis: for a Gaussian,
 //! (1/2) tr(S^-1 dS S^-1 dS) = 2 du^2 per real dimension. That is the
-//! likelihood the filter uses ([`crate::measurement`]), so it is the
+//! likelihood the filter uses ([`crate::model::measurement`]), so it is the
 //! default ([`FisherForm::Likelihood`]); [`FisherForm::MeanOnly`] keeps the
 //! mean term only. At r = 0.05 the two differ by 0.5 % in information,
 //! 0.25 % in the bound. On the paper scenario after 100 steps:
@@ -72,9 +72,9 @@ use std::ops::AddAssign;
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix4, Matrix4xX, Vector2, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
 
-use crate::measurement::{EmitterModel, MeasurementModel, Observation, PreparedSample};
-use crate::propagation::{dot, sub, Truth, Vec3};
-use crate::scenario::{LikelihoodKind, MotionKind, Scenario};
+use crate::model::measurement::{EmitterModel, MeasurementModel, Observation, PreparedSample};
+use crate::model::propagation::{dot, sub, Truth, Vec3};
+use crate::model::scenario::{LikelihoodKind, MotionKind, Scenario};
 
 /// The bound on the estimation error: square roots of the diagonal of the
 /// inverse Fisher (or posterior) information, m, m/s.
@@ -117,13 +117,13 @@ pub struct InformationWeights {
 
 /// The relative sigma of likelihood `kind` on the scenario: r for
 /// `complex`, the matched r' = sd / mean of the modulus for `amplitude`
-/// ([`crate::measurement::AmplitudeMoments`]; r' = r with
+/// ([`crate::model::measurement::AmplitudeMoments`]; r' = r with
 /// `filter.amplitude_model = "gaussian"`).
 pub fn likelihood_sigma(s: &Scenario, kind: LikelihoodKind) -> f64 {
     match kind {
         LikelihoodKind::Complex => s.noise.relative_sigma,
         LikelihoodKind::Amplitude => {
-            crate::measurement::AmplitudeMoments::of(s.noise.relative_sigma, s.filter.amplitude_model).rel_sd
+            crate::model::measurement::AmplitudeMoments::of(s.noise.relative_sigma, s.filter.amplitude_model).rel_sd
         }
     }
 }
@@ -432,14 +432,14 @@ pub fn bound_for(s: &Scenario, kind: LikelihoodKind) -> Bound {
 /// The bound of what a stage of the phase ladder uses
 /// ([`crate::filter::phase`]): the modulus of every sample (the matched
 /// amplitude likelihood) and, for a phase stage, each receiver's phase with
-/// noise sd [`crate::measurement::phase_noise_sd_rad`] and its unknown
+/// noise sd [`crate::model::measurement::phase_noise_sd_rad`] and its unknown
 /// polynomial in time (degree 0: the offset; 1: offset and frequency)
 /// marginalised. ln|s| is marginalised with `estimate_amplitude`; a moving
 /// emitter gets the posterior bound along its track.
 pub fn stage_bound(s: &Scenario, stage: crate::filter::Stage) -> Bound {
     let r_amp = likelihood_sigma(s, LikelihoodKind::Amplitude);
     let w_u = information_weights(LikelihoodKind::Amplitude, r_amp, FisherForm::Likelihood).ln_amplitude;
-    let sd = crate::measurement::phase_noise_sd_rad(s.noise.relative_sigma);
+    let sd = crate::model::measurement::phase_noise_sd_rad(s.noise.relative_sigma);
     let phase = stage.degree().map(|d| (1.0 / (sd * sd), d));
     if s.motion() == MotionKind::ConstantVelocity {
         // The twin's emitter keeps its velocity exactly: the bound of that
@@ -528,7 +528,7 @@ fn static_stage_bound(s: &Scenario, w_u: f64, phase: Option<(f64, usize)>, estim
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scenario::MethodKind;
+    use crate::model::scenario::MethodKind;
     use approx::assert_relative_eq;
 
     fn short(steps: u32) -> Scenario {
@@ -582,8 +582,8 @@ mod tests {
     #[test]
     fn gradients_match_finite_differences_of_the_model() {
         for doppler in [
-            crate::scenario::DopplerReading::Eq5,
-            crate::scenario::DopplerReading::Eq1,
+            crate::model::scenario::DopplerReading::Eq5,
+            crate::model::scenario::DopplerReading::Eq1,
         ] {
             let mut s = short(40);
             s.model.doppler = doppler;
@@ -709,7 +709,7 @@ mod tests {
             FisherForm::Likelihood,
         );
         for seed in 0..8 {
-            let data = crate::twin::simulate(&s, 100 + seed);
+            let data = crate::eval::twin::simulate(&s, 100 + seed);
             let prepared: Vec<PreparedSample> = data.iter().flatten().map(|o| model.prepare(o)).collect();
             let ll = |x: [f64; 2]| {
                 prepared
@@ -744,7 +744,7 @@ mod tests {
     fn paper_bound_matches_the_reference() {
         // the reference is for the naive N(a, (r a)^2) likelihood
         let mut s = Scenario::paper();
-        s.filter.amplitude_model = crate::scenario::AmplitudeModel::Gaussian;
+        s.filter.amplitude_model = crate::model::scenario::AmplitudeModel::Gaussian;
         let b = static_bound(&s, LikelihoodKind::Amplitude, false);
         assert_eq!(b.per_step.len(), 100);
         assert_relative_eq!(b.x_m, 219.0, max_relative = 0.005);
@@ -943,7 +943,7 @@ mod tests {
         s.filter.method = Some(MethodKind::ResampleMove);
         s.filter.motion = None;
         s.filter.likelihood = LikelihoodKind::Complex;
-        s.noise.phase_offset = crate::scenario::PhaseOffset::Random;
+        s.noise.phase_offset = crate::model::scenario::PhaseOffset::Random;
         s.noise.frequency_offset_hz = 20.0;
         let truth = Truth::from_scenario(&s);
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(noise_seed.unwrap_or(0));
@@ -953,8 +953,8 @@ mod tests {
             for i in 0..truth.receivers.len() {
                 let (rx, mut r) = truth.received(i, t);
                 // offsets 0.1 i turns and (3 - i) x 7 Hz
-                r.phase_turns = crate::propagation::frac(
-                    r.phase_turns + 0.1 * i as f64 + crate::propagation::frac_product(7.0 * (3.0 - i as f64), t),
+                r.phase_turns = crate::model::propagation::frac(
+                    r.phase_turns + 0.1 * i as f64 + crate::model::propagation::frac_product(7.0 * (3.0 - i as f64), t),
                 );
                 let mut value = r.complex();
                 if noise_seed.is_some() {
@@ -1012,7 +1012,7 @@ mod tests {
         let prepared: Vec<PreparedSample> = obs.iter().map(|o| model.prepare(o)).collect();
         let plan = crate::filter::phase::Plan::new(&model, prepared.iter().map(|p| (*p, false)), 1.5, &[]);
         assert_eq!(plan.segments.len(), 4);
-        let sd = crate::measurement::phase_noise_sd_rad(s.noise.relative_sigma);
+        let sd = crate::model::measurement::phase_noise_sd_rad(s.noise.relative_sigma);
         let sigma_turns = sd / std::f64::consts::TAU;
         let g0 = s.emitter.position_m;
         // degree 1 on data with both offsets; degree 0 (below) on data with
@@ -1056,7 +1056,7 @@ mod tests {
             let t = truth.time_of_step(k);
             for i in 0..truth.receivers.len() {
                 let (rx, mut r) = truth.received(i, t);
-                r.phase_turns = crate::propagation::frac(r.phase_turns + 0.1 * i as f64 + 0.3);
+                r.phase_turns = crate::model::propagation::frac(r.phase_turns + 0.1 * i as f64 + 0.3);
                 let o = Observation {
                     receiver: truth.receivers[i].id.clone(),
                     seq: u64::from(k),
@@ -1084,7 +1084,7 @@ mod tests {
     /// noise.
     #[test]
     fn the_second_difference_bound_is_its_estimators_spread() {
-        let sd = crate::measurement::phase_noise_sd_rad(0.05);
+        let sd = crate::model::measurement::phase_noise_sd_rad(0.05);
         let sigma_turns = sd / std::f64::consts::TAU;
         let (s, _) = phase_data(30, Some(0));
         let model = EmitterModel::from_scenario(&s);

@@ -11,11 +11,11 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::propagation::SPEED_OF_LIGHT_MPS;
+use crate::model::propagation::SPEED_OF_LIGHT_MPS;
 
 /// The built-in paper scenario (Tables 1-2, Sect. 5.1), as shipped in
 /// `config/paper.toml`.
-pub const PAPER_TOML: &str = include_str!("../config/paper.toml");
+pub const PAPER_TOML: &str = include_str!("../../config/paper.toml");
 
 /// A whole scenario: truth for the twin experiment plus the filter set-up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

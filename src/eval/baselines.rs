@@ -18,7 +18,7 @@
 //!   previous step's estimate and from the stacked linear solution, keeping
 //!   the lower cost.
 //! - `ml_grid`: the maximum of the amplitude log-likelihood of all data so
-//!   far ([`crate::measurement`]) over the prior box: a 64 x 64 grid of the
+//!   far ([`crate::model::measurement`]) over the prior box: a 64 x 64 grid of the
 //!   box at steps 1-3 and every 10th step, then a 5 x 5 pattern refined by
 //!   halving (re-centred while the best point is on its edge) down to a
 //!   spacing under 2 m. At the other steps only the refinement runs, warm
@@ -38,10 +38,10 @@ use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::measurement::{EmitterModel, MeasurementModel, Observation, PreparedSample};
-use crate::propagation::{gain_linear, Truth, Vec3};
-use crate::scenario::{LikelihoodKind, Scenario};
-use crate::twin::rmse;
+use crate::eval::metrics::rmse;
+use crate::model::measurement::{EmitterModel, MeasurementModel, Observation, PreparedSample};
+use crate::model::propagation::{gain_linear, Truth, Vec3};
+use crate::model::scenario::{LikelihoodKind, Scenario};
 
 /// One baseline's estimate at one step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -99,7 +99,7 @@ fn box_centre(s: &Scenario) -> [f64; 2] {
 }
 
 /// Run the three baselines on `data` (`data[k-1][i]`, as
-/// [`crate::twin::simulate`] returns it) and score them against the truth
+/// [`crate::eval::twin::simulate`] returns it) and score them against the truth
 /// of `s`.
 pub fn run_all(s: &Scenario, data: &[Vec<Observation>]) -> Baselines {
     let ((snapshot, stacked), ml) = rayon::join(
@@ -622,7 +622,7 @@ mod tests {
     fn stacked_beats_snapshot_on_the_paper_scenario() {
         let s = Scenario::paper();
         let runs: Vec<Baselines> = (0..4)
-            .map(|r| run_all(&s, &crate::twin::simulate(&s, s.seed + r)))
+            .map(|r| run_all(&s, &crate::eval::twin::simulate(&s, s.seed + r)))
             .collect();
         let m = summarise(&runs);
         let (snap, stack, ml) = (&m.rss_ls_snapshot, &m.rss_ls_stacked, &m.ml_grid);
@@ -648,7 +648,7 @@ mod tests {
             r.position_m = [0.0, 100000.0, 12000.0];
             r.velocity_mps = [0.0, 0.0, 0.0];
         }
-        let data = crate::twin::simulate(&s, 7);
+        let data = crate::eval::twin::simulate(&s, 7);
         let b = run_all(&s, &data);
         for sc in [&b.rss_ls_snapshot, &b.rss_ls_stacked, &b.ml_grid] {
             assert!(all_finite(&sc.fixes));
@@ -669,7 +669,7 @@ mod tests {
     fn bad_samples_do_not_panic_or_nan() {
         let mut s = Scenario::paper();
         s.steps = 10;
-        let mut data = crate::twin::simulate(&s, 3);
+        let mut data = crate::eval::twin::simulate(&s, 3);
         data[0][1].value = Complex64::new(0.0, 0.0);
         for o in &mut data[2] {
             o.value = Complex64::new(0.0, 0.0);
@@ -700,7 +700,7 @@ mod tests {
     fn serialises_scores_without_the_fixes() {
         let mut s = Scenario::paper();
         s.steps = 4;
-        let b = run_all(&s, &crate::twin::simulate(&s, 1));
+        let b = run_all(&s, &crate::eval::twin::simulate(&s, 1));
         let v: serde_json::Value = serde_json::to_value(&b).unwrap();
         for name in ["rss_ls_snapshot", "rss_ls_stacked", "ml_grid"] {
             let o = v[name].as_object().unwrap();

@@ -3,7 +3,7 @@
 //! line per estimate: human-readable with the error against the truth when
 //! the truth of that step has been seen, or (`--json`) the estimate message
 //! as one JSON object per line, exactly the fields of
-//! [`crate::wire::EstimateMsg`] (docs/WIRE.md).
+//! [`crate::service::wire::EstimateMsg`] (docs/WIRE.md).
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -12,9 +12,9 @@ use std::time::Duration;
 use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
-use crate::keys::{self, Topics};
-use crate::transport::{self, Session, TransportError};
-use crate::wire::{EstimateMsg, TruthMsg};
+use crate::service::keys::{self, Topics};
+use crate::service::transport::{self, Session, TransportError};
+use crate::service::wire::{EstimateMsg, TruthMsg};
 
 /// What to watch and when to stop.
 #[derive(Debug, Clone, Default)]

@@ -1,0 +1,86 @@
+//! The scores of a run: Eq. 9 (RMSE over steps) and the final errors,
+//! once, for the twin, the report and the benchmark.
+
+use serde::{Deserialize, Serialize};
+
+use crate::filter::{Estimate, FilterStatus};
+use crate::model::propagation::Truth;
+use crate::model::scenario::Scenario;
+
+/// Scores of one run (Eq. 9 and more).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunResult {
+    pub seed: u64,
+    pub rmse_x_m: f64,
+    pub rmse_y_m: f64,
+    pub rmse_x_m_last50: f64,
+    pub rmse_y_m_last50: f64,
+    pub final_error_x_m: f64,
+    pub final_error_y_m: f64,
+    /// For a moving emitter: velocity RMSE over steps, m/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rmse_velocity_mps: Option<f64>,
+    pub ess_mean: f64,
+    pub collapsed_steps: u32,
+    pub degenerate_steps: u32,
+    /// Per-step errors (x, y), m.
+    /// The classical baselines on the same data.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baselines: Option<crate::eval::baselines::Baselines>,
+    #[serde(skip)]
+    pub errors: Vec<[f64; 2]>,
+    #[serde(skip)]
+    pub estimates: Vec<Estimate>,
+}
+
+/// Eq. 9 over a slice of errors.
+pub fn rmse(e: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = e.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        (s / n as f64).sqrt()
+    }
+}
+
+/// Score a sequence of estimates against the truth of scenario `s`.
+pub fn score(s: &Scenario, seed: u64, estimates: Vec<Estimate>) -> RunResult {
+    let truth = Truth::from_scenario(s);
+    let errors: Vec<[f64; 2]> = estimates
+        .iter()
+        .map(|e| {
+            let g = truth.emitter.position_at(e.t_s);
+            [e.mean_m[0] - g[0], e.mean_m[1] - g[1]]
+        })
+        .collect();
+    let n = errors.len();
+    let half = n / 2;
+    let vel_err = estimates
+        .iter()
+        .filter_map(|e| e.velocity_mps)
+        .map(|v| {
+            let t = truth.emitter.velocity_mps;
+            ((v[0] - t[0]).powi(2) + (v[1] - t[1]).powi(2)).sqrt()
+        })
+        .collect::<Vec<_>>();
+    let last = errors.last().copied().unwrap_or([0.0, 0.0]);
+    RunResult {
+        seed,
+        rmse_x_m: rmse(errors.iter().map(|e| e[0])),
+        rmse_y_m: rmse(errors.iter().map(|e| e[1])),
+        rmse_x_m_last50: rmse(errors[half..].iter().map(|e| e[0])),
+        rmse_y_m_last50: rmse(errors[half..].iter().map(|e| e[1])),
+        final_error_x_m: last[0],
+        final_error_y_m: last[1],
+        rmse_velocity_mps: (!vel_err.is_empty()).then(|| rmse(vel_err.into_iter())),
+        ess_mean: estimates.iter().map(|e| e.ess).sum::<f64>() / n.max(1) as f64,
+        collapsed_steps: estimates.iter().filter(|e| e.status == FilterStatus::Collapsed).count() as u32,
+        degenerate_steps: estimates
+            .iter()
+            .filter(|e| e.status == FilterStatus::Degenerate)
+            .count() as u32,
+        baselines: None,
+        errors,
+        estimates,
+    }
+}
