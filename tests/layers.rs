@@ -52,12 +52,20 @@ fn violations(layer: &str, file: &str, text: &str) -> Vec<String> {
                 }
             }
             if layer == "filter" && rest.starts_with("model::scenario") {
-                found.push(format!("src/{file}:{}: filter names the file schema: {}", n + 1, line.trim()));
+                found.push(format!(
+                    "src/{file}:{}: filter names the file schema: {}",
+                    n + 1,
+                    line.trim()
+                ));
             }
         }
         let names_zenoh = line.contains("zenoh::") || line.trim_start().starts_with("use zenoh");
         if names_zenoh && file != "service/transport.rs" {
-            found.push(format!("src/{file}:{}: only service/transport.rs may use zenoh: {}", n + 1, line.trim()));
+            found.push(format!(
+                "src/{file}:{}: only service/transport.rs may use zenoh: {}",
+                n + 1,
+                line.trim()
+            ));
         }
     }
     found

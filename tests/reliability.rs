@@ -383,7 +383,10 @@ async fn a_checkpoint_resumes_exactly_and_a_corrupt_or_foreign_one_is_refused() 
     assert!(refused.starts_with("corrupt: body checksum"), "{refused}");
     assert!(!refused.contains('\n'));
     assert_eq!(report.checkpoint.restored_tick, None);
-    assert!(dir.join("paper.refused").exists(), "the refused file is kept aside");
+    assert!(
+        dir.join("paper.ckpt.refused").exists(),
+        "the refused file is kept aside as PATH.refused"
+    );
     assert_eq!(third[0].samples_total, 4, "a fresh start");
     for e in &third {
         assert_same_as_twin(e, &offline[e.seq as usize - 1]);

@@ -396,6 +396,24 @@ pub struct DaemonSpec {
     /// Period of the health summary in the log (wall clock, s); 0 disables.
     #[serde(default = "default_health_log_every")]
     pub health_log_every_s: f64,
+    /// Samples the daemon holds between its zenoh side and its filter
+    /// thread; one more is refused as `overflow` (counted, logged, in
+    /// health), never held without bound.
+    #[serde(default = "default_queue_samples")]
+    pub queue_samples: usize,
+    /// The overload threshold (wall clock, s): when the oldest sample not
+    /// yet assimilated is older than this, health says `overloaded` and the
+    /// filter merges ticks (one weighting and rejuvenation for several
+    /// ticks' samples) until it has caught up (docs/OPERATIONS.md).
+    #[serde(default = "default_max_lag")]
+    pub max_lag_s: f64,
+}
+
+fn default_queue_samples() -> usize {
+    65_536
+}
+fn default_max_lag() -> f64 {
+    5.0
 }
 
 fn default_tick_timeout() -> f64 {
@@ -471,6 +489,8 @@ impl Default for DaemonSpec {
             divergence_warmup_ticks: default_divergence_warmup(),
             health_every_s: default_health_every(),
             health_log_every_s: default_health_log_every(),
+            queue_samples: default_queue_samples(),
+            max_lag_s: default_max_lag(),
         }
     }
 }
@@ -773,6 +793,7 @@ impl Scenario {
             ("daemon.exclude_for_s", d.exclude_for_s, MAX_DAEMON_SECONDS),
             ("daemon.health_every_s", d.health_every_s, MAX_DAEMON_SECONDS),
             ("daemon.health_log_every_s", d.health_log_every_s, MAX_DAEMON_SECONDS),
+            ("daemon.max_lag_s", d.max_lag_s, MAX_DAEMON_SECONDS),
         ] {
             if !(v.is_finite() && v >= 0.0 && v <= max) {
                 return Err(bad(name, format!("must be finite, >= 0 and <= {max:e}, got {v}")));
@@ -795,6 +816,12 @@ impl Scenario {
                     self.receivers.len(),
                     d.max_receivers
                 ),
+            ));
+        }
+        if !(1..=10_000_000).contains(&d.queue_samples) {
+            return Err(bad(
+                "daemon.queue_samples",
+                format!("must be between 1 and 10000000, got {}", d.queue_samples),
             ));
         }
         if d.divergence_warmup_ticks > 100_000 {

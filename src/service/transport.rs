@@ -30,9 +30,11 @@
 //! only listed receivers may publish samples, each under its own id, and
 //! only the daemon's estimates and health are accepted by the others.
 //!
-//! Publishers block on congestion (`CongestionControl::Block`: no silent
-//! loss; zenoh closes a link that stays blocked for its 5 s timeout) and are
-//! express (no batching delay). Every put carries its zenoh encoding
+//! Sample publishers block on congestion (`CongestionControl::Block`: no
+//! silent loss; zenoh closes a link that stays blocked for its 5 s
+//! timeout); the daemon's estimates and health drop on a congested link
+//! only ([`Congestion::Drop`]), so a stalled viewer holds back no one.
+//! Publishers are express (no batching delay). Every put carries its zenoh encoding
 //! ([`wire::Format::encoding`]); subscribers decode by the encoding they
 //! receive.
 
@@ -62,6 +64,9 @@ pub const BATCH_SIZE: u16 = 8192;
 /// Capacity of a subscriber's queue, samples. When it is full zenoh waits,
 /// and with blocking publishers the back-pressure reaches the senders.
 pub const SUBSCRIBER_QUEUE: usize = 1024;
+
+/// Capacity of a queryable's queue, queries.
+pub const QUERY_QUEUE: usize = 256;
 
 /// A session or a declaration failed.
 #[derive(Debug, thiserror::Error)]
@@ -323,15 +328,45 @@ pub struct Publisher {
     key: String,
 }
 
+/// What a publisher does when a link to a subscriber is congested.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Congestion {
+    /// Wait for room (zenoh's `Block`): nothing is lost, and a slow
+    /// subscriber slows the publisher. Samples use it.
+    Block,
+    /// Drop the message for the congested link only (zenoh's `Drop`):
+    /// other subscribers get it, the publisher never waits. Estimates and
+    /// health use it: each one supersedes the last, and a stalled viewer
+    /// must not hold back the filter or the other viewers.
+    Drop,
+}
+
 /// Declare a publisher on `key`: blocking congestion control, express,
 /// `format`'s encoding.
 ///
 /// # Errors
 /// [`TransportError::Zenoh`] for an invalid key or a closed session.
 pub async fn publisher(session: &Session, key: String, format: Format) -> Result<Publisher, TransportError> {
+    publisher_with(session, key, format, Congestion::Block).await
+}
+
+/// [`publisher`] with the congestion policy `congestion`.
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key or a closed session.
+pub async fn publisher_with(
+    session: &Session,
+    key: String,
+    format: Format,
+    congestion: Congestion,
+) -> Result<Publisher, TransportError> {
+    let cc = match congestion {
+        Congestion::Block => CongestionControl::Block,
+        Congestion::Drop => CongestionControl::Drop,
+    };
     let inner = session
         .declare_publisher(key.clone())
-        .congestion_control(CongestionControl::Block)
+        .congestion_control(cc)
         .express(true)
         .encoding(Encoding::from(format.encoding()))
         .await
@@ -683,7 +718,7 @@ pub struct Queryable {
 pub async fn queryable(session: &Session, key: String) -> Result<Queryable, TransportError> {
     let inner = session
         .declare_queryable(key.clone())
-        .with(zenoh::handlers::FifoChannel::new(64))
+        .with(zenoh::handlers::FifoChannel::new(QUERY_QUEUE))
         .await
         .map_err(zerr)?;
     Ok(Queryable { inner, key })

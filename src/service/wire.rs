@@ -542,6 +542,9 @@ pub enum HealthStatus {
     /// The filter was found lost and is re-converging, or no receiver is
     /// live.
     Lost,
+    /// Samples arrive faster than the filter takes them: the oldest one not
+    /// yet assimilated is older than `daemon.max_lag_s` (see `overload`).
+    Overloaded,
 }
 
 impl HealthStatus {
@@ -550,6 +553,7 @@ impl HealthStatus {
             HealthStatus::Ok => "ok",
             HealthStatus::Degraded => "degraded",
             HealthStatus::Lost => "lost",
+            HealthStatus::Overloaded => "overloaded",
         }
     }
 }
@@ -673,6 +677,32 @@ pub struct HealthMsg {
     /// The phase stages, when the filter runs them.
     #[serde(default)]
     pub phase: Option<PhaseHealth>,
+    /// The load on the filter thread and the publishers.
+    #[serde(default)]
+    pub overload: OverloadHealth,
+}
+
+/// Load in [`HealthMsg`]: how far the filter is behind real time, the
+/// queue between the zenoh side and the filter thread, and what the
+/// overload policy did (docs/OPERATIONS.md).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OverloadHealth {
+    /// Age of the oldest sample not yet assimilated, s (0 when the filter
+    /// is idle with nothing queued).
+    pub lag_s: f64,
+    /// The same in ticks of `dt_s`.
+    pub lag_ticks: u64,
+    /// Samples waiting for the filter thread now, and the queue's size.
+    pub queued_samples: u64,
+    pub queue_capacity: u64,
+    /// Samples refused because the queue was full (also in
+    /// `counters.rejected.overflow`).
+    pub overflowed: u64,
+    /// Ticks whose samples were merged into a later tick's update.
+    pub merged_ticks: u64,
+    /// Puts of estimates or health that failed (logged; the daemon goes on).
+    pub publish_failures: u64,
 }
 
 /// The phase stages in the health message.
@@ -697,6 +727,7 @@ impl Message for HealthMsg {
     fn check_finite(&self) -> Result<(), WireError> {
         finite("uptime_s", &[self.uptime_s])?;
         finite("filter_t_s", &[self.filter_t_s])?;
+        finite("overload.lag_s", &[self.overload.lag_s])?;
         finite("ess", self.ess.as_slice())?;
         for r in &self.receivers {
             finite("receivers.last_seen_s_ago", r.last_seen_s_ago.as_slice())?;

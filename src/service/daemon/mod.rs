@@ -95,17 +95,18 @@
 //! [`crate::service::daemon::checkpoint`] file.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::path::PathBuf;
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 
 use rand::{RngCore, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
-use tokio_util::sync::CancellationToken;
-use tracing::{debug, info, warn};
+use tracing::{debug, warn};
 
 pub mod checkpoint;
 pub mod health;
+pub mod run;
+
+pub use run::{run, DaemonConfig, DaemonReport};
 
 use crate::eval::setup::EmitterFilter;
 use crate::filter::motion::MotionModel;
@@ -113,11 +114,10 @@ use crate::filter::{Estimate, Filter, FilterConfig, FilterState};
 use crate::model::measurement::{MeasurementModel, Observation, PreparedSample};
 use crate::model::motion::Motion;
 use crate::model::scenario::Scenario;
-use crate::service::keys::{self, Topic, Topics};
-use crate::service::transport::{self, Session, TransportError};
+use crate::service::keys::{self, Topic};
 use crate::service::wire::{
-    self, CheckpointHealth, DivergenceHealth, EstimateMsg, EstimateStatus, Format, HealthCounters, HealthMsg,
-    HealthStatus, Message, ReceiverHealth, SampleMsg, WireError,
+    self, CheckpointHealth, DivergenceHealth, EstimateMsg, EstimateStatus, HealthCounters, HealthMsg, HealthStatus,
+    Message, ReceiverHealth, SampleMsg, WireError,
 };
 use checkpoint::CheckpointError;
 use health::{DivergenceMonitor, DivergencePolicy, Judgement, ReceiverRecord, ReceiverState, Receivers, Verdict};
@@ -173,6 +173,8 @@ pub enum Reject {
     ReceiverLimit,
     /// The receiver is left out for bad residuals.
     Excluded,
+    /// The queue to the filter thread was full (`daemon.queue_samples`).
+    Overflow,
 }
 
 impl Reject {
@@ -192,6 +194,7 @@ impl Reject {
             Reject::OutOfRange => "out_of_range",
             Reject::ReceiverLimit => "receiver_limit",
             Reject::Excluded => "excluded",
+            Reject::Overflow => "overflow",
         }
     }
 
@@ -241,6 +244,8 @@ pub struct Counters {
     pub recoveries: u64,
     /// Times a receiver was left out for bad residuals.
     pub exclusions: u64,
+    /// Ticks merged into a later tick's update (overload policy).
+    pub merged_ticks: u64,
 }
 
 impl Counters {
@@ -369,6 +374,25 @@ pub struct Assimilator {
     /// Per reason: when it was last logged, and how many since.
     warned: HashMap<Reject, (Instant, u64)>,
     scratch: ScoreScratch,
+    /// Overload policy: merge ticks into one update while set.
+    catch_up: bool,
+    /// Ticks closed into the next one's update, not yet weighted.
+    merged: Option<Merged>,
+}
+
+/// Most ticks one merged update takes (overload policy).
+pub const MAX_MERGED_TICKS: u32 = 64;
+
+/// Ticks closed without their own update while the filter catches up:
+/// their samples are assimilated (each at its own time, the weights on the
+/// particles' paths) and weighted with the next tick's.
+#[derive(Debug, Clone, Default)]
+struct Merged {
+    ticks: u32,
+    all_delivered: bool,
+    contributors: BTreeSet<String>,
+    scores: Vec<(String, f64)>,
+    samples: Vec<Observation>,
 }
 
 impl Assimilator {
@@ -418,6 +442,37 @@ impl Assimilator {
             last_ess: None,
             warned: HashMap::new(),
             scratch: ScoreScratch::default(),
+            catch_up: false,
+            merged: None,
+        }
+    }
+
+    /// Overload policy: while `on`, a tick that closes with a later one
+    /// already waiting is merged into it (one weighting, resampling and
+    /// rejuvenation for both, at most [`MAX_MERGED_TICKS`]), so the cost
+    /// per tick falls until the filter has caught up. The merged estimate
+    /// carries the last tick's number and all the ticks' samples.
+    pub fn set_catch_up(&mut self, on: bool) {
+        self.catch_up = on;
+    }
+
+    /// Whether ticks are being merged.
+    pub fn catching_up(&self) -> bool {
+        self.catch_up
+    }
+
+    /// Whether the state can be checkpointed now: not in the middle of a
+    /// merged update (the snapshot does not hold one).
+    pub fn checkpointable(&self) -> bool {
+        self.merged.is_none()
+    }
+
+    /// Count `n` samples refused before they reached the daemon's logic
+    /// (the queue to the filter thread was full).
+    pub fn count_overflow(&mut self, n: u64) {
+        if n > 0 {
+            self.counters.received += n;
+            *self.counters.rejected.entry(Reject::Overflow).or_insert(0) += n;
         }
     }
 
@@ -971,8 +1026,38 @@ impl Assimilator {
             .chain(std::mem::take(&mut self.carried))
             .collect();
         o.samples.append(&mut self.carried_samples);
+        let mut receivers = receivers;
+        let mut all = self.expected.iter().all(|r| o.delivered.contains(r));
+        let merge_more = self.catch_up
+            && reason != CloseReason::Shutdown
+            && !self.buffer.is_empty()
+            && self.merged.as_ref().map_or(0, |m| m.ticks) + 1 < MAX_MERGED_TICKS;
+        if merge_more {
+            let m = self.merged.get_or_insert_with(|| Merged {
+                all_delivered: true,
+                ..Merged::default()
+            });
+            m.ticks += 1;
+            m.all_delivered &= all;
+            m.contributors.extend(receivers);
+            m.scores.append(&mut o.scores);
+            m.samples.append(&mut o.samples);
+            self.counters.merged_ticks += 1;
+            self.last_closed = Some(self.last_closed.map_or(o.seq, |c| c.max(o.seq)));
+            let key = format!("{reason:?}").to_lowercase();
+            *self.counters.ticks.entry(key).or_insert(0) += 1;
+            debug!(seq = o.seq, close = ?reason, "tick merged into the next (catching up)");
+            return None;
+        }
+        if let Some(mut m) = self.merged.take() {
+            all &= m.all_delivered;
+            receivers.append(&mut m.contributors);
+            m.scores.append(&mut o.scores);
+            o.scores = m.scores;
+            m.samples.append(&mut o.samples);
+            o.samples = m.samples;
+        }
         let mut estimate = self.filter.end_tick();
-        let all = self.expected.iter().all(|r| o.delivered.contains(r));
         let mut status = EstimateStatus::from_filter(estimate.status, all);
         // When the tick's median residual score is itself far below the
         // expected evidence per sample, the cloud is wrong, not a receiver:
@@ -1134,6 +1219,11 @@ impl Assimilator {
                     segments: self.filter.phase_segments() as u64,
                 }
             }),
+            overload: wire::OverloadHealth {
+                merged_ticks: self.counters.merged_ticks,
+                overflowed: self.counters.rejected_for(Reject::Overflow),
+                ..Default::default()
+            },
         }
     }
 
@@ -1333,305 +1423,12 @@ pub struct Snapshot {
     pub last_ess: Option<f64>,
 }
 
-/// What the daemon does.
-#[derive(Debug, Clone)]
-pub struct DaemonConfig {
-    pub scenario: Scenario,
-    /// Run seed of the filter (the twin's run r uses `scenario.seed + r`).
-    pub seed: u64,
-    /// Encoding of the published estimates (samples are decoded by theirs;
-    /// health is always JSON).
-    pub format: Format,
-    /// Checkpoint file: restored on start if it is there and valid, written
-    /// every `daemon.checkpoint_every_s` and on shutdown.
-    pub checkpoint: Option<PathBuf>,
-}
-
-impl DaemonConfig {
-    pub fn new(scenario: Scenario) -> Self {
-        Self {
-            seed: scenario.seed,
-            scenario,
-            format: Format::Bincode,
-            checkpoint: None,
-        }
-    }
-}
-
-/// What the daemon did, returned when it stops.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct DaemonReport {
-    pub estimates: u64,
-    pub counters: Counters,
-    /// Checkpoints: written, restored, refused.
-    pub checkpoint: CheckpointHealth,
-}
-
-/// Run the daemon until `token` is cancelled (or the session closes):
-/// restore the checkpoint if there is one, subscribe to
-/// `emloc/v1/<scenario>/rx/*/sample`, feed an [`Assimilator`], publish its
-/// estimates, publish and answer queries for its health on
-/// `emloc/v1/<scenario>/health`, checkpoint periodically; on the way out
-/// close the remaining ticks, publish them, write a last checkpoint, and
-/// close `session`. Estimates are published whether or not anyone
-/// subscribes: a watcher that joins late sees the estimates from then on.
-///
-/// # Errors
-/// [`TransportError`] when the subscriber, publisher or queryable cannot be
-/// declared or a put fails (the session is closed in every case). A
-/// checkpoint that cannot be read or written is not an error: it is logged,
-/// counted, and the daemon goes on.
-pub async fn run(
-    session: Session,
-    cfg: DaemonConfig,
-    token: CancellationToken,
-) -> Result<DaemonReport, TransportError> {
-    let result = serve(&session, &cfg, &token).await;
-    transport::close(session).await;
-    result
-}
-
-/// Checkpoint bookkeeping of the run loop.
-struct Checkpoints {
-    path: Option<PathBuf>,
-    every: Option<Duration>,
-    next_due: Option<Instant>,
-    /// `received` at the last write: nothing new, no write.
-    received_at_last: Option<u64>,
-    health: CheckpointHealth,
-}
-
-impl Checkpoints {
-    fn new(cfg: &DaemonConfig, now: Instant) -> Self {
-        let every = (cfg.scenario.daemon.checkpoint_every_s > 0.0)
-            .then(|| Duration::from_secs_f64(cfg.scenario.daemon.checkpoint_every_s));
-        Self {
-            path: cfg.checkpoint.clone(),
-            every,
-            next_due: cfg.checkpoint.as_ref().and(every).map(|e| now + e),
-            received_at_last: None,
-            health: CheckpointHealth {
-                path: cfg.checkpoint.as_ref().map(|p| p.display().to_string()),
-                ..Default::default()
-            },
-        }
-    }
-
-    /// The assimilator: restored from the checkpoint if there is a valid
-    /// one, else fresh.
-    fn start(&mut self, cfg: &DaemonConfig, now: Instant) -> Assimilator {
-        let fresh = || Assimilator::new(&cfg.scenario, cfg.seed);
-        let Some(path) = &self.path else {
-            return fresh();
-        };
-        let restored = checkpoint::read::<Snapshot>(&cfg.scenario, path)
-            .and_then(|snap| snap.map(|s| Assimilator::restore(&cfg.scenario, s, now)).transpose());
-        match restored {
-            Ok(Some(a)) => {
-                info!(path = %path.display(), tick = ?a.last_closed(), samples = a.samples_total(),
-                      "restored checkpoint");
-                self.health.restored_tick = a.last_closed();
-                self.received_at_last = Some(a.counters().received);
-                a
-            }
-            Ok(None) => {
-                info!(path = %path.display(), "no checkpoint yet; starting fresh");
-                fresh()
-            }
-            Err(e) => {
-                let reason = e.to_string();
-                let aside = path.with_extension("refused");
-                let moved = std::fs::rename(path, &aside).is_ok();
-                warn!(path = %path.display(), reason = %reason, kept_as = %if moved { aside.display().to_string() } else { "-".into() },
-                      "checkpoint refused; starting fresh");
-                self.health.refused = Some(reason);
-                fresh()
-            }
-        }
-    }
-
-    fn due(&self, now: Instant) -> bool {
-        self.next_due.is_some_and(|d| now >= d)
-    }
-
-    async fn write(&mut self, a: &Assimilator, scenario: &Scenario, now: Instant, force: bool) {
-        let Some(path) = self.path.clone() else {
-            return;
-        };
-        self.next_due = self.every.map(|e| now + e);
-        let received = a.counters().received;
-        if !force && self.received_at_last == Some(received) {
-            return;
-        }
-        let tick = a.last_closed();
-        let result = match checkpoint::encode(scenario, &a.snapshot()) {
-            Ok(bytes) => {
-                let p = path.clone();
-                tokio::task::spawn_blocking(move || checkpoint::write_atomic(&p, &bytes))
-                    .await
-                    .unwrap_or_else(|e| {
-                        Err(CheckpointError::Write {
-                            path: path.display().to_string(),
-                            source: std::io::Error::other(e.to_string()),
-                        })
-                    })
-            }
-            Err(e) => Err(e),
-        };
-        match result {
-            Ok(()) => {
-                self.received_at_last = Some(received);
-                self.health.writes += 1;
-                self.health.last_unix_s = Some(unix_now_s());
-                self.health.last_tick = tick;
-                debug!(path = %path.display(), tick = ?tick, "checkpoint written");
-            }
-            Err(e) => {
-                self.health.failures += 1;
-                warn!(path = %path.display(), reason = %e, "checkpoint not written");
-                self.health.last_error = Some(e.to_string());
-            }
-        }
-    }
-}
-
-fn unix_now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
-}
-
-/// The next multiple of `every` after `now`, if periodic.
-fn next_period(every_s: f64, now: Instant) -> Option<Instant> {
-    (every_s > 0.0).then(|| now + Duration::from_secs_f64(every_s))
-}
-
-async fn serve(
-    session: &Session,
-    cfg: &DaemonConfig,
-    token: &CancellationToken,
-) -> Result<DaemonReport, TransportError> {
-    let started = Instant::now();
-    let topics = Topics::new(&cfg.scenario.name)?;
-    let mut checkpoints = Checkpoints::new(cfg, started);
-    let mut assimilator = checkpoints.start(cfg, started);
-    let estimates = transport::publisher(session, topics.estimate(), cfg.format).await?;
-    let health_pub = transport::publisher(session, topics.health(), Format::Json).await?;
-    let health_queries = transport::queryable(session, topics.health()).await?;
-    let samples = transport::subscribe(session, topics.all_samples()).await?;
-    let d = &cfg.scenario.daemon;
-    let mut next_health = next_period(d.health_every_s, started);
-    let mut next_log = next_period(d.health_log_every_s, started);
-    let mut published = 0u64;
-    let health = |a: &Assimilator, c: &Checkpoints, published: u64, now: Instant| {
-        let mut h = a.health(now);
-        h.uptime_s = now.saturating_duration_since(started).as_secs_f64();
-        h.estimates = published;
-        h.checkpoint = c.health.clone();
-        h
-    };
-    info!(scenario = %cfg.scenario.name, key = %topics.all_samples(), method = ?cfg.scenario.method(),
-          particles = cfg.scenario.filter.particles, seed = cfg.seed,
-          checkpoint = %cfg.checkpoint.as_ref().map_or("-".into(), |p| p.display().to_string()), "daemon listening");
-    loop {
-        let now = Instant::now();
-        let wake = [assimilator.deadline(now), next_health, next_log, checkpoints.next_due]
-            .into_iter()
-            .flatten()
-            .min()
-            .map(tokio::time::Instant::from_std);
-        let out = tokio::select! {
-            biased;
-            _ = token.cancelled() => break,
-            received = samples.recv() => match received {
-                Some(r) => assimilator.offer_payload(&r.key, &r.encoding, &r.payload, Instant::now()),
-                None => {
-                    warn!("subscriber closed");
-                    break;
-                }
-            },
-            query = health_queries.recv() => {
-                if let Some(q) = query {
-                    let h = health(&assimilator, &checkpoints, published, Instant::now());
-                    if let Err(e) = q.reply(&topics.health(), &h, Format::Json).await {
-                        warn!(reason = %e, "health query not answered");
-                    }
-                }
-                Vec::new()
-            },
-            _ = sleep_until(wake) => assimilator.poll(Instant::now()),
-        };
-        for msg in &out {
-            estimates.put(msg).await?;
-            published += 1;
-        }
-        let now = Instant::now();
-        if next_health.is_some_and(|t| now >= t) {
-            health_pub
-                .put(&health(&assimilator, &checkpoints, published, now))
-                .await?;
-            next_health = next_period(d.health_every_s, now);
-        }
-        if next_log.is_some_and(|t| now >= t) {
-            log_health(&health(&assimilator, &checkpoints, published, now));
-            next_log = next_period(d.health_log_every_s, now);
-        }
-        if checkpoints.due(now) {
-            checkpoints.write(&assimilator, &cfg.scenario, now, false).await;
-        }
-    }
-    for msg in assimilator.flush(Instant::now()) {
-        estimates.put(&msg).await?;
-        published += 1;
-    }
-    checkpoints
-        .write(&assimilator, &cfg.scenario, Instant::now(), true)
-        .await;
-    let last = health(&assimilator, &checkpoints, published, Instant::now());
-    health_pub.put(&last).await?;
-    log_health(&last);
-    let counters = assimilator.counters().clone();
-    info!(
-        estimates = published,
-        received = counters.received,
-        assimilated = counters.assimilated,
-        late = counters.late_assimilated,
-        rejected = counters.rejected_total(),
-        checkpoints = checkpoints.health.writes,
-        "daemon stopped"
-    );
-    Ok(DaemonReport {
-        estimates: published,
-        counters,
-        checkpoint: checkpoints.health,
-    })
-}
-
-fn log_health(h: &HealthMsg) {
-    let active = h.receivers.iter().filter(|r| r.state == ReceiverState::Active).count();
-    let states: Vec<String> = h
-        .receivers
-        .iter()
-        .filter(|r| r.state != ReceiverState::Active)
-        .map(|r| format!("{}={}", r.id, r.state))
-        .collect();
-    let c = &h.counters;
-    info!(status = %h.status, tick = ?h.last_tick, ess = ?h.ess, received = c.received, used = c.used,
-          late = c.late_used, dropped = c.dropped, rejected = c.rejected_total, recoveries = c.recoveries,
-          receivers_active = active, others = %states.join(","), checkpoints = h.checkpoint.writes, "health");
-}
-
-async fn sleep_until(deadline: Option<tokio::time::Instant>) {
-    match deadline {
-        Some(d) => tokio::time::sleep_until(d).await,
-        None => std::future::pending().await,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::eval::twin;
+    use crate::service::keys::Topics;
+    use crate::service::wire::Format;
 
     fn scenario(static_model: bool) -> Scenario {
         let mut text = crate::model::scenario::PAPER_TOML.to_string();
