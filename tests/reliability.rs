@@ -402,3 +402,99 @@ async fn a_checkpoint_resumes_exactly_and_a_corrupt_or_foreign_one_is_refused() 
     assert_eq!(refused, "checkpoint of scenario \"other\", not \"paper\"");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The next estimate whose tick is at least `seq` (puts made to fail leave
+/// holes in the stream).
+async fn estimate_from(sub: &transport::Subscriber, seq: u64) -> EstimateMsg {
+    loop {
+        let e = next_estimate(sub).await;
+        if e.seq >= seq {
+            return e;
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_unexplainable_sample_from_an_excluded_receiver_and_failing_puts_do_not_stop_the_daemon() {
+    let mut s = scenario(40);
+    // let a value through that no particle can explain: its likelihood
+    // underflows to 0 (score -inf) for every particle
+    s.daemon.max_abs_value = 1e300;
+    let opts = ZenohOptions::loopback(&free_endpoint());
+    let token = CancellationToken::new();
+    let mut cfg = DaemonConfig::new(s.clone());
+    cfg.seed = SEED;
+    let fail_puts = cfg.fail_puts.clone();
+    let daemon = tokio::spawn(daemon::run(session(&opts, Role::Listener).await, cfg, token.clone()));
+    let (w, sub) = watcher(&s, &opts, &token).await;
+    let topics = Topics::new(&s.name).unwrap();
+    let health_sub = within(10, "subscribe health", transport::subscribe(&w, topics.health()))
+        .await
+        .unwrap();
+    let sender = session(&opts, Role::Connector).await;
+    let mut pubs = Vec::new();
+    let mut rxs = Vec::new();
+    for (i, r) in s.receivers.iter().enumerate() {
+        pubs.push(publisher(&sender, topics.sample(&r.id).unwrap(), &token).await);
+        rxs.push(SimulatedReceiver::new(&s, i, SEED));
+    }
+    let mut last = 0;
+    for k in 1..=s.steps {
+        for (i, rx) in rxs.iter_mut().enumerate() {
+            let mut m = SampleMsg::from_observation(&s.name, &rx.sample(k));
+            if i == 0 && k >= 5 {
+                // drone1's gain is wrong by a factor of 100: persistently
+                // bad residuals, so it is left out
+                m.value.re *= 100.0;
+                m.value.im *= 100.0;
+            }
+            if i == 0 && k == 20 {
+                m.value.re = 1e300;
+            }
+            within(5, "put", pubs[i].put(&m)).await.unwrap();
+        }
+        if k == 25 {
+            fail_puts.store(3, std::sync::atomic::Ordering::SeqCst);
+        }
+        // one tick at a time: wait for its estimate (or a later one)
+        if k < 25 || k > 28 {
+            last = estimate_from(&sub, u64::from(k)).await.seq;
+        }
+    }
+    assert_eq!(last, u64::from(s.steps), "estimates go on after the failed puts");
+    let h: HealthMsg = within(
+        10,
+        "health query",
+        transport::get(&w, topics.health(), Duration::from_secs(5)),
+    )
+    .await
+    .unwrap()[0]
+        .decode()
+        .expect("health decodes: every number finite");
+    let d1 = h.receivers.iter().find(|r| r.id == "drone1").unwrap();
+    assert_eq!(d1.state, ReceiverState::Excluded, "{d1:?}");
+    assert!(d1.last_deficit_nats.is_some_and(f64::is_finite), "{d1:?}");
+    assert!(h.counters.rejected["excluded"] >= 1);
+    assert_eq!(h.overload.publish_failures, 3);
+    // the periodic health keeps coming, and decodes
+    for _ in 0..2 {
+        let r = within(5, "periodic health", health_sub.recv()).await.unwrap();
+        let p: HealthMsg = r.decode().expect("periodic health decodes");
+        assert!(p
+            .receivers
+            .iter()
+            .all(|r| r.last_deficit_nats.is_none_or(f64::is_finite)));
+    }
+    assert!(!daemon.is_finished(), "the daemon keeps running");
+    token.cancel();
+    let report = within(10, "daemon stops", daemon).await.unwrap().unwrap();
+    assert_eq!(report.overload.publish_failures, 3);
+    // every tick got its estimate; at most the three failed puts are missing
+    assert!(
+        (u64::from(s.steps) - 3..=u64::from(s.steps)).contains(&report.estimates),
+        "{}",
+        report.estimates
+    );
+    within(10, "close", transport::close(w)).await;
+    within(10, "close", transport::close(sender)).await;
+}

@@ -699,6 +699,43 @@ where
         (ess, log_evidence, must)
     }
 
+    /// Resample the cloud to `n` particles between ticks: systematic draws
+    /// from the current weights, equal weights after, every per-particle
+    /// cache carried by its ancestor. The daemon's overload policy sheds
+    /// particles with it and restores them. Returns false (and does
+    /// nothing) while a tick is open, for `n == 0`, or when the cloud has
+    /// `n` particles already, or no particle has a finite weight.
+    pub fn resize(&mut self, n: usize) -> bool {
+        let old = self.state.particles.len();
+        if n == 0 || n == old || self.state.pending_samples > 0 {
+            return false;
+        }
+        let logw = &self.state.particles.logw;
+        let max = crate::filter::kernel::max_of(logw);
+        if !max.is_finite() {
+            return false;
+        }
+        let mut w = vec![0.0; old];
+        let sum = crate::filter::kernel::exp_shifted(logw, &mut w, max);
+        w.iter_mut().for_each(|x| *x /= sum);
+        resample::resample(Resampling::Systematic, &w, n, &mut self.state.rng, &mut self.ancestors);
+        self.state.particles.gather(&self.ancestors, &mut self.scratch, &[]);
+        if !self.state.ll_past.is_empty() {
+            self.scratch.clear();
+            self.scratch
+                .extend(self.ancestors.iter().map(|&a| self.state.ll_past[a as usize]));
+            std::mem::swap(&mut self.state.ll_past, &mut self.scratch);
+        }
+        self.state.pending.clear();
+        self.state.pending.resize(n, 0.0);
+        self.state.pending_max = f64::NEG_INFINITY;
+        self.config.particles = n;
+        self.weights.clear();
+        self.weights.resize(n, 1.0 / n as f64);
+        self.weights_valid = true;
+        true
+    }
+
     /// Resample the cloud from `self.weights` (already normalised).
     fn resample(&mut self) {
         let n = self.config.particles;
@@ -1624,6 +1661,46 @@ mod tests {
         s.filter.particles = 64;
         edit(&mut s);
         crate::eval::setup::build_filter(&s, 1).uniform_columns()
+    }
+
+    #[test]
+    fn resize_carries_every_per_particle_column_and_keeps_the_cloud() {
+        for method in [MethodKind::Paper, MethodKind::ResampleMove] {
+            let mut s = Scenario::paper();
+            s.filter.method = Some(method);
+            s.filter.particles = 4000;
+            let data = crate::eval::twin::simulate(&s, 2);
+            let mut f = crate::eval::setup::build_filter(&s, 2);
+            for (k, obs) in data[..10].iter().enumerate() {
+                f.step(s.dt_s * (k + 1) as f64, obs);
+            }
+            let before = f.step(11.0 * s.dt_s, &data[10]);
+            f.advance_to(12.0 * s.dt_s);
+            f.assimilate(&data[11][0]);
+            assert!(!f.resize(1000), "not while a tick is open");
+            f.end_tick();
+            assert!(f.resize(1000));
+            assert!(!f.resize(1000), "already that size");
+            let st = &f.state;
+            assert_eq!(st.particles.len(), 1000);
+            assert!(st.particles.columns().iter().all(|c| c.len() == 1000));
+            assert_eq!(st.pending.len(), 1000);
+            if method == MethodKind::ResampleMove {
+                assert_eq!(st.ll_past.len(), 1000);
+            }
+            assert_eq!(f.config.particles, 1000);
+            let e = f.step(13.0 * s.dt_s, &data[12]);
+            assert_eq!(e.particles, 1000);
+            // the smaller cloud is drawn from the larger one's weights
+            for a in 0..2 {
+                let sd = before.cov_m2[a][a].sqrt();
+                assert!((e.mean_m[a] - before.mean_m[a]).abs() < 2.0 * sd, "{method:?} axis {a}");
+            }
+            assert!(f.resize(4000));
+            let e = f.step(14.0 * s.dt_s, &data[13]);
+            assert_eq!(e.particles, 4000);
+            assert!(e.cov_m2[0][0].is_finite());
+        }
     }
 
     /// Only columns that no prior, noise or velocity spreads skip the

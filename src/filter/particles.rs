@@ -103,9 +103,11 @@ impl Particles {
     /// are: gathering them would copy the value onto itself.
     pub fn gather(&mut self, ancestors: &[u32], scratch: &mut Vec<f64>, uniform: &[bool]) {
         use rayon::prelude::*;
-        scratch.resize(ancestors.len(), 0.0);
         let par = ancestors.len() >= crate::filter::PAR_MIN;
         for (c, col) in self.columns_mut().into_iter().enumerate() {
+            // the swap below leaves the previous column in `scratch`: its
+            // length is the old cloud's when the cloud is resized
+            scratch.resize(ancestors.len(), 0.0);
             if uniform.get(c).copied().unwrap_or(false) {
                 debug_assert!(
                     col.iter().all(|v| v.to_bits() == col[0].to_bits()),

@@ -628,7 +628,12 @@ impl Scenario {
         self.emitter.velocity_mps.iter().any(|v| *v != 0.0)
     }
 
-    fn validate(&self, origin: &str) -> Result<(), ScenarioError> {
+    /// Check a scenario built or edited in code with the rules a file
+    /// gets (errors name `origin`).
+    ///
+    /// # Errors
+    /// [`ScenarioError::Invalid`] naming the first field that is wrong.
+    pub fn validate(&self, origin: &str) -> Result<(), ScenarioError> {
         let bad = |field: &str, message: String| ScenarioError::Invalid {
             origin: origin.to_string(),
             field: field.to_string(),

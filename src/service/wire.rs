@@ -701,6 +701,11 @@ pub struct OverloadHealth {
     pub overflowed: u64,
     /// Ticks whose samples were merged into a later tick's update.
     pub merged_ticks: u64,
+    /// The scenario's particle count (`particles` is the count in use),
+    /// and how often the policy cut it and restored it.
+    pub particles_configured: u64,
+    pub particle_cuts: u64,
+    pub particle_restores: u64,
     /// Puts of estimates or health that failed (logged; the daemon goes on).
     pub publish_failures: u64,
 }

@@ -100,7 +100,7 @@ use std::time::{Duration, Instant};
 use rand::{RngCore, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
-use tracing::{debug, warn};
+use tracing::{debug, info, warn};
 
 pub mod checkpoint;
 pub mod health;
@@ -246,6 +246,9 @@ pub struct Counters {
     pub exclusions: u64,
     /// Ticks merged into a later tick's update (overload policy).
     pub merged_ticks: u64,
+    /// Times the overload policy cut the particle count, and restored it.
+    pub particle_cuts: u64,
+    pub particle_restores: u64,
 }
 
 impl Counters {
@@ -378,10 +381,14 @@ pub struct Assimilator {
     catch_up: bool,
     /// Ticks closed into the next one's update, not yet weighted.
     merged: Option<Merged>,
+    /// The scenario's particle count, and the count the overload policy
+    /// asks for (applied between ticks).
+    configured_particles: usize,
+    particle_target: Option<usize>,
 }
 
 /// Most ticks one merged update takes (overload policy).
-pub const MAX_MERGED_TICKS: u32 = 64;
+pub const MAX_MERGED_TICKS: u32 = 8;
 
 /// Ticks closed without their own update while the filter catches up:
 /// their samples are assimilated (each at its own time, the weights on the
@@ -444,11 +451,45 @@ impl Assimilator {
             scratch: ScoreScratch::default(),
             catch_up: false,
             merged: None,
+            configured_particles: scenario.filter.particles,
+            particle_target: None,
         }
     }
 
-    /// Overload policy: while `on`, a tick that closes with a later one
-    /// already waiting is merged into it (one weighting, resampling and
+    /// Overload policy: run the filter with `n` particles from the next
+    /// tick boundary on (clamped to 1..= the scenario's count): fewer
+    /// while one update alone takes too long, the scenario's again once
+    /// the filter keeps up. The cloud is resampled to the new size
+    /// ([`Filter::resize`]).
+    pub fn set_particles(&mut self, n: usize) {
+        let n = n.clamp(1, self.configured_particles);
+        self.particle_target = (n != self.filter.state.particles.len()).then_some(n);
+    }
+
+    /// The particles the filter runs with now, and the scenario's count.
+    pub fn particles(&self) -> (usize, usize) {
+        (self.filter.state.particles.len(), self.configured_particles)
+    }
+
+    /// Apply a pending particle count (between ticks only).
+    fn apply_particle_target(&mut self) {
+        if let Some(n) = self.particle_target {
+            let from = self.filter.state.particles.len();
+            if self.filter.resize(n) {
+                self.particle_target = None;
+                if n < from {
+                    self.counters.particle_cuts += 1;
+                } else {
+                    self.counters.particle_restores += 1;
+                }
+                info!(from, to = n, "particle count changed (overload policy)");
+            }
+        }
+    }
+
+    /// Overload policy: while `on` (the driver sets it while the filter is
+    /// behind and more samples are queued), a closing tick is merged into
+    /// the next (one weighting, resampling and
     /// rejuvenation for both, at most [`MAX_MERGED_TICKS`]), so the cost
     /// per tick falls until the filter has caught up. The merged estimate
     /// carries the last tick's number and all the ticks' samples.
@@ -1028,9 +1069,9 @@ impl Assimilator {
         o.samples.append(&mut self.carried_samples);
         let mut receivers = receivers;
         let mut all = self.expected.iter().all(|r| o.delivered.contains(r));
+        // the driver sets catch_up only while more samples are queued
         let merge_more = self.catch_up
             && reason != CloseReason::Shutdown
-            && !self.buffer.is_empty()
             && self.merged.as_ref().map_or(0, |m| m.ticks) + 1 < MAX_MERGED_TICKS;
         if merge_more {
             let m = self.merged.get_or_insert_with(|| Merged {
@@ -1058,6 +1099,7 @@ impl Assimilator {
             o.samples = m.samples;
         }
         let mut estimate = self.filter.end_tick();
+        self.apply_particle_target();
         let mut status = EstimateStatus::from_filter(estimate.status, all);
         // When the tick's median residual score is itself far below the
         // expected evidence per sample, the cloud is wrong, not a receiver:
@@ -1221,6 +1263,9 @@ impl Assimilator {
             }),
             overload: wire::OverloadHealth {
                 merged_ticks: self.counters.merged_ticks,
+                particles_configured: self.configured_particles as u64,
+                particle_cuts: self.counters.particle_cuts,
+                particle_restores: self.counters.particle_restores,
                 overflowed: self.counters.rejected_for(Reject::Overflow),
                 ..Default::default()
             },
@@ -1268,7 +1313,12 @@ impl Assimilator {
     /// [`CheckpointError::Inconsistent`] when the snapshot does not fit the
     /// scenario's filter (particle count, state columns, non-finite values).
     pub fn restore(scenario: &Scenario, snap: Snapshot, now: Instant) -> Result<Self, CheckpointError> {
-        let config = crate::eval::setup::filter_config(scenario);
+        let mut config = crate::eval::setup::filter_config(scenario);
+        // a cloud shed by the overload policy has fewer particles
+        let held = snap.filter.particles.len();
+        if (1..config.particles).contains(&held) {
+            config.particles = held;
+        }
         let motion = Motion::from_scenario(scenario);
         check_state(&config, &motion, &snap.filter).map_err(CheckpointError::Inconsistent)?;
         let model = crate::model::measurement::EmitterModel::from_scenario(scenario);
@@ -1688,6 +1738,94 @@ mod tests {
         let out = a.flush(now);
         assert_eq!(out.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2]);
         assert!(out.iter().all(|e| e.status == EstimateStatus::Degraded));
+    }
+
+    #[test]
+    fn merged_ticks_assimilate_every_sample_into_one_estimate_per_group() {
+        let s = scenario(false);
+        let data = twin::simulate(&s, 1);
+        let now = Instant::now();
+        let mut a = Assimilator::new(&s, 1);
+        a.set_catch_up(true);
+        let mut out = Vec::new();
+        for obs in data[..20].iter().flatten() {
+            out.extend(a.offer(obs.clone(), now));
+        }
+        // groups of MAX_MERGED_TICKS ticks: one estimate each, for the last
+        let m = MAX_MERGED_TICKS as u64;
+        assert_eq!(out.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![m, 2 * m]);
+        assert!(out.iter().all(|e| e.samples_tick == 4 * MAX_MERGED_TICKS));
+        assert!(
+            out.iter()
+                .all(|e| e.receivers.len() == 4 && e.status != EstimateStatus::Degraded),
+            "{out:?}"
+        );
+        assert_eq!(a.counters().merged_ticks, 2 * (m - 1) + 4);
+        assert!(!a.checkpointable(), "ticks 17-20 wait for their group's update");
+        // caught up: the next tick closes the group
+        a.set_catch_up(false);
+        for obs in &data[20] {
+            out.extend(a.offer(obs.clone(), now));
+        }
+        let last = out.last().unwrap();
+        assert_eq!((last.seq, last.samples_tick), (21, 20));
+        assert_eq!(a.counters().assimilated, 84);
+        assert_eq!(last.samples_total, 84);
+        assert!(a.checkpointable());
+        // a merged update is still an update of the same filter: the cloud
+        // is where the twin's is, at 21 ticks of data
+        let twin_at_21 = &twin::run_on_data(&s, 1, &data[..21]).estimates[20];
+        for k in 0..2 {
+            let sd = twin_at_21.cov_m2[k][k].sqrt();
+            assert!((last.mean_m[k] - twin_at_21.mean_m[k]).abs() < 3.0 * sd + 3.0 * last.cov_m2[k][k].sqrt());
+        }
+    }
+
+    #[test]
+    fn the_particle_count_changes_between_ticks_only() {
+        let s = scenario(false);
+        let data = twin::simulate(&s, 1);
+        let now = Instant::now();
+        let mut a = Assimilator::new(&s, 1);
+        let n = s.filter.particles;
+        for obs in data[..3].iter().flatten() {
+            a.offer(obs.clone(), now);
+        }
+        a.set_particles(n / 4);
+        a.offer(data[3][0].clone(), now);
+        assert_eq!(a.particles(), (n, n), "tick 4 is open: not yet");
+        let mut out = Vec::new();
+        for obs in &data[3][1..] {
+            out.extend(a.offer(obs.clone(), now));
+        }
+        assert_eq!(
+            out[0].particles, n as u64,
+            "the tick that applies it ran with the old count"
+        );
+        assert_eq!(a.particles(), (n / 4, n));
+        for obs in &data[4] {
+            out.extend(a.offer(obs.clone(), now));
+        }
+        assert_eq!(out[1].particles, (n / 4) as u64);
+        assert!(out[1].cov_m2[0][0].is_finite() && out[1].cov_m2[0][0] > 0.0);
+        assert_eq!(a.counters().particle_cuts, 1);
+        a.set_particles(10 * n);
+        for obs in data[5..7].iter().flatten() {
+            a.offer(obs.clone(), now);
+        }
+        assert_eq!(a.particles(), (n, n), "clamped to the scenario's count");
+        assert_eq!(a.counters().particle_restores, 1);
+        // a shed cloud checkpoints and restores
+        let snap = a.snapshot();
+        a.set_particles(n / 8);
+        for obs in data[7..9].iter().flatten() {
+            a.offer(obs.clone(), now);
+        }
+        let shed = a.snapshot();
+        assert_eq!(shed.filter.particles.len(), n / 8);
+        let b = Assimilator::restore(&s, shed, now).expect("a shed cloud restores");
+        assert_eq!(b.particles(), (n / 8, n));
+        assert!(Assimilator::restore(&s, snap, now).is_ok());
     }
 
     #[test]

@@ -511,6 +511,11 @@ fn filter_thread(
             Err(RecvTimeoutError::Timeout) => a.poll(now),
             Err(RecvTimeoutError::Disconnected) => break,
         };
+        if !out.is_empty() {
+            let update = now.elapsed();
+            let queued = shared.queued.load(Ordering::Acquire);
+            shed_or_restore(&mut a, update, shared.max_lag, lagging, queued);
+        }
         let overflowed = shared.overflowed.load(Ordering::Acquire);
         a.count_overflow(overflowed - overflow_seen);
         overflow_seen = overflowed;
@@ -539,6 +544,38 @@ fn filter_thread(
     FilterExit {
         counters: a.counters().clone(),
         checkpoint: checkpoints.health,
+    }
+}
+
+/// The fewest particles the overload policy cuts to: 1/64 of the
+/// scenario's count, and not below 1000 (or the scenario's count if less).
+pub fn particle_floor(configured: usize) -> usize {
+    (configured / 64).max(configured.min(1000))
+}
+
+/// Overload policy, second lever: an update (the call that closed a tick)
+/// that alone takes more than half of `daemon.max_lag_s` (the filter is
+/// about to fall behind, or is) cuts the particle count to what should take a quarter of it
+/// (at least halving it, down to [`particle_floor`]);
+/// updates under an eighth of it with nothing queued double it back up to
+/// the scenario's count. The gap between the two thresholds keeps the
+/// count from oscillating.
+fn shed_or_restore(a: &mut Assimilator, update: Duration, max_lag: Duration, lagging: bool, queued: usize) {
+    let (n, configured) = a.particles();
+    if update > max_lag / 2 && n > particle_floor(configured) {
+        // the cost of an update is about linear in the particles: aim at a
+        // quarter of max_lag_s at once, at least halving
+        let aim = (max_lag.as_secs_f64() / 4.0) / update.as_secs_f64();
+        let to = ((n as f64 * aim.min(0.5)) as usize).max(particle_floor(configured));
+        warn!(
+            update_s = update.as_secs_f64(),
+            from = n,
+            to,
+            "overloaded: one update takes too long; fewer particles"
+        );
+        a.set_particles(to);
+    } else if !lagging && queued == 0 && update < max_lag / 8 && n < configured {
+        a.set_particles((n * 2).min(configured));
     }
 }
 
