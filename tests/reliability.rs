@@ -457,7 +457,7 @@ async fn an_unexplainable_sample_from_an_excluded_receiver_and_failing_puts_do_n
             fail_puts.store(3, std::sync::atomic::Ordering::SeqCst);
         }
         // one tick at a time: wait for its estimate (or a later one)
-        if k < 25 || k > 28 {
+        if !(25..=28).contains(&k) {
             last = estimate_from(&sub, u64::from(k)).await.seq;
         }
     }
