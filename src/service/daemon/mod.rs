@@ -835,7 +835,8 @@ impl Assimilator {
         }
         let seen = self.seen.entry(obs.receiver.clone()).or_default();
         if !seen.insert(obs.seq) {
-            return Err((Reject::Duplicate, format!("seq {}", obs.seq)));
+            let top = seen.last().copied().unwrap_or(obs.seq);
+            return Err((Reject::Duplicate, duplicate_hint(obs.seq, top)));
         }
         let top = *seen.last().expect("just inserted");
         while seen.first().is_some_and(|&f| f + DEDUP_WINDOW < top) {
@@ -1444,6 +1445,17 @@ fn check_state(
     Ok(())
 }
 
+/// What a duplicate's warning says: the step, what the daemon holds, and
+/// the usual cause (a receiver re-run from its first step against a daemon
+/// that already has those steps) with its two remedies.
+fn duplicate_hint(seq: u64, top: u64) -> String {
+    format!(
+        "seq {seq} again (this receiver is at seq {top}): a receiver restarted from its first step? \
+         restart the daemon (removing its checkpoint), or start the receiver with --first-step {}",
+        top + 1
+    )
+}
+
 /// The open tick in a [`Snapshot`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OpenTickSnapshot {
@@ -1738,6 +1750,27 @@ mod tests {
         let out = a.flush(now);
         assert_eq!(out.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2]);
         assert!(out.iter().all(|e| e.status == EstimateStatus::Degraded));
+    }
+
+    #[test]
+    fn a_rerun_receiver_gets_a_duplicate_hint_naming_the_step_to_start_from() {
+        let s = scenario(false);
+        let data = twin::simulate(&s, 1);
+        let now = Instant::now();
+        let mut a = Assimilator::new(&s, 1);
+        for obs in data[..3].iter().flatten() {
+            a.offer(obs.clone(), now);
+        }
+        let again = data[0][0].clone();
+        assert_eq!(
+            a.admit(&again, now).unwrap_err(),
+            (
+                Reject::Duplicate,
+                "seq 1 again (this receiver is at seq 3): a receiver restarted from its first step? \
+                 restart the daemon (removing its checkpoint), or start the receiver with --first-step 4"
+                    .to_string()
+            )
+        );
     }
 
     #[test]
