@@ -2,7 +2,8 @@
 //! samples arrive: the same data through the daemon's pure assimilator in
 //! receiver order, shuffled within each tick, and interleaved across ticks
 //! (each receiver's own stream kept in order, as zenoh delivers it) give
-//! the same estimates to 1e-9 relative, and the same as the offline twin.
+//! the same estimates exactly (every field, every f64 bit for bit), and
+//! exactly the offline twin's.
 
 use std::time::Instant;
 
@@ -26,28 +27,46 @@ fn feed(s: &Scenario, seed: u64, arrivals: &[Observation]) -> Vec<EstimateMsg> {
     out
 }
 
-fn rel(a: f64, b: f64, floor: f64) -> f64 {
-    (a - b).abs() / a.abs().max(b.abs()).max(floor)
+/// The bits of every f64 of an estimate that the filter computes, so that
+/// a signed zero or a NaN payload counts as a difference too.
+fn bits(e: &EstimateMsg) -> Vec<u64> {
+    let mut v = vec![e.t_s.to_bits(), e.ess.to_bits()];
+    v.extend(e.mean_m.iter().chain(e.cov_m2.as_flattened()).map(|x| x.to_bits()));
+    v.extend(e.log_evidence.map(f64::to_bits));
+    v.extend(e.amplitude.iter().flat_map(|a| [a.mean.to_bits(), a.std.to_bits()]));
+    v
 }
 
-/// Largest relative difference between two estimate streams.
-fn max_difference(x: &[EstimateMsg], y: &[EstimateMsg]) -> f64 {
-    assert_eq!(x.len(), y.len());
-    let mut worst: f64 = 0.0;
+/// Two estimate streams are the same, message for message and bit for bit.
+fn assert_same(x: &[EstimateMsg], y: &[EstimateMsg], what: &str) {
+    assert_eq!(x.len(), y.len(), "{what}: number of estimates");
     for (a, b) in x.iter().zip(y) {
-        assert_eq!(a.seq, b.seq);
-        assert_eq!(a.samples_tick, b.samples_tick);
-        assert_eq!(a.receivers, b.receivers);
-        for i in 0..3 {
-            worst = worst.max(rel(a.mean_m[i], b.mean_m[i], 1.0));
-            for j in 0..3 {
-                let floor = a.cov_m2[i][i].abs().max(a.cov_m2[j][j].abs()).max(1e-12);
-                worst = worst.max(rel(a.cov_m2[i][j], b.cov_m2[i][j], floor));
-            }
-        }
-        worst = worst.max(rel(a.ess, b.ess, 1.0));
+        assert_eq!(a, b, "{what}: tick {}", a.seq);
+        assert_eq!(bits(a), bits(b), "{what}: tick {} bits", a.seq);
     }
-    worst
+}
+
+/// A streamed estimate is the offline twin's, exactly.
+fn assert_twin(e: &EstimateMsg, w: &emloc::filter::Estimate) {
+    let tick = e.seq;
+    assert_eq!(e.seq, w.step);
+    assert_eq!(e.t_s, w.t_s, "tick {tick} time");
+    assert_eq!(e.mean_m, w.mean_m, "tick {tick} mean");
+    assert_eq!(e.cov_m2, w.cov_m2, "tick {tick} covariance");
+    assert_eq!(e.ess, w.ess, "tick {tick} ess");
+    assert_eq!(e.samples_tick, w.samples, "tick {tick} samples");
+    assert_eq!(e.resampled, w.resampled, "tick {tick} resampled");
+    let le = w.log_evidence.is_finite().then_some(w.log_evidence);
+    assert_eq!(e.log_evidence, le, "tick {tick} log evidence");
+    assert_eq!(e.velocity_mps, w.velocity_mps, "tick {tick} velocity");
+    assert_eq!(e.velocity_cov_m2ps2, w.velocity_cov, "tick {tick} velocity covariance");
+    assert_eq!(
+        e.amplitude.map(|a| [a.mean, a.std]),
+        w.amplitude,
+        "tick {tick} amplitude"
+    );
+    assert_eq!(e.stage, w.stage, "tick {tick} stage");
+    assert_eq!(e.status.to_filter(), w.status, "tick {tick} status");
 }
 
 /// Each tick's samples in a random order, ticks in sequence.
@@ -85,19 +104,19 @@ fn check_order_independence(s: &Scenario, seed: u64) {
 
     // the reference is the offline twin's stream
     let offline = twin::run_on_data(s, seed, &data).estimates;
+    assert_eq!(offline.len(), reference.len());
     for (e, w) in reference.iter().zip(&offline) {
-        assert_eq!(e.mean_m, w.mean_m, "tick {}", e.seq);
+        assert_twin(e, w);
     }
 
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(0xD1CE);
     let shuffled = shuffled_within_ticks(&data, &mut rng);
     assert_ne!(shuffled, in_order, "the shuffle moved something");
-    let d = max_difference(&reference, &feed(s, seed, &shuffled));
-    assert!(d <= 1e-9, "shuffled within ticks: max relative difference {d:e}");
+    assert_same(&reference, &feed(s, seed, &shuffled), "shuffled within ticks");
 
     let merged = interleaved(&data, &mut rng);
-    let d = max_difference(&reference, &feed(s, seed, &merged));
-    assert!(d <= 1e-9, "interleaved across ticks: max relative difference {d:e}");
+    assert_ne!(merged, in_order, "the merge moved something");
+    assert_same(&reference, &feed(s, seed, &merged), "interleaved across ticks");
 }
 
 #[test]

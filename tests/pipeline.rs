@@ -4,10 +4,10 @@
 
 mod common;
 
-use common::{close_rel, run_pipeline, Pipeline};
+use common::{run_pipeline, Pipeline};
 use emloc::eval::twin;
 use emloc::model::scenario::Scenario;
-use emloc::service::wire::{EstimateStatus, Format, JSON_ENCODING};
+use emloc::service::wire::{self, EstimateMsg, EstimateStatus, Format, JSON_ENCODING};
 use nalgebra::Matrix3;
 
 /// Checks every streamed run must pass, and the comparison with the
@@ -16,7 +16,7 @@ fn check_against_twin(s: &Scenario, seed: u64, run: &Pipeline) -> emloc::eval::m
     let n = s.steps as usize;
     let offline = twin::run_once(s, seed);
     assert_eq!(run.estimates.len(), n);
-    for (k, (e, _)) in run.estimates.iter().enumerate() {
+    for (k, (e, raw)) in run.estimates.iter().enumerate() {
         // one estimate per tick, in order, from all four receivers
         assert_eq!(e.seq, k as u64 + 1, "estimates arrive each tick, in order");
         assert_eq!(e.scenario, s.name);
@@ -35,33 +35,55 @@ fn check_against_twin(s: &Scenario, seed: u64, run: &Pipeline) -> emloc::eval::m
         let w = &offline.estimates[k];
         assert_eq!(w.step, e.seq);
         assert_eq!(w.t_s, e.t_s);
-        for a in 0..3 {
-            assert!(
-                close_rel(e.mean_m[a], w.mean_m[a], 1e-9, 1.0),
-                "tick {} mean {a}: {:?} vs {:?}",
-                e.seq,
-                e.mean_m,
-                w.mean_m
-            );
-            for b in 0..3 {
-                let floor = w.cov_m2[a][a].abs().max(w.cov_m2[b][b].abs()).max(1e-12);
-                assert!(
-                    close_rel(e.cov_m2[a][b], w.cov_m2[a][b], 1e-9, floor),
-                    "tick {} cov {a}{b}: {} vs {}",
-                    e.seq,
-                    e.cov_m2[a][b],
-                    w.cov_m2[a][b]
-                );
-            }
-        }
-        assert!(
-            close_rel(e.ess, w.ess, 1e-9, 1.0),
-            "tick {} ess {} vs {}",
-            e.seq,
-            e.ess,
-            w.ess
+        // exactly: the same filter on the same data in the same order, and
+        // both encodings carry an f64 bit for bit (bincode as its 8 bytes,
+        // JSON through serde_json's `float_roundtrip`)
+        assert_eq!(e.mean_m, w.mean_m, "tick {} mean", e.seq);
+        assert_eq!(e.cov_m2, w.cov_m2, "tick {} covariance", e.seq);
+        // and bit for bit (a signed zero too)
+        assert_eq!(
+            e.mean_m.map(f64::to_bits),
+            w.mean_m.map(f64::to_bits),
+            "tick {} mean bits",
+            e.seq
         );
+        assert_eq!(
+            e.cov_m2.as_flattened().iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            w.cov_m2.as_flattened().iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            "tick {} covariance bits",
+            e.seq
+        );
+        assert_eq!(e.ess, w.ess, "tick {} ess", e.seq);
+        assert_eq!(e.t_s, w.t_s, "tick {} time", e.seq);
+        assert_eq!(e.resampled, w.resampled, "tick {} resampled", e.seq);
+        assert_eq!(e.samples_tick, w.samples, "tick {} samples", e.seq);
+        let le = w.log_evidence.is_finite().then_some(w.log_evidence);
+        assert_eq!(e.log_evidence, le, "tick {} log evidence", e.seq);
+        assert_eq!(e.velocity_mps, w.velocity_mps, "tick {} velocity", e.seq);
+        assert_eq!(
+            e.velocity_cov_m2ps2, w.velocity_cov,
+            "tick {} velocity covariance",
+            e.seq
+        );
+        assert_eq!(
+            e.amplitude.map(|a| [a.mean, a.std]),
+            w.amplitude,
+            "tick {} amplitude",
+            e.seq
+        );
+        assert_eq!(e.stage, w.stage, "tick {} stage", e.seq);
+        assert_eq!(e.stage_fell_back, w.stage_fell_back, "tick {} stage fell back", e.seq);
         assert_eq!(EstimateStatus::from_filter(w.status, true), e.status);
+        // the payload is byte for byte the encoding of the twin's estimate
+        let twin_msg = EstimateMsg::from_estimate(&s.name, w.step, w, e.samples_total, e.receivers.clone(), e.status);
+        assert_eq!(&twin_msg, e, "tick {}", e.seq);
+        let format = raw.format().expect("a known encoding");
+        assert_eq!(
+            wire::encode(&twin_msg, format).expect("the twin's estimate encodes"),
+            raw.payload,
+            "tick {}: {format} payload",
+            e.seq
+        );
     }
     let c = &run.daemon.counters;
     assert_eq!(c.assimilated, 4 * n as u64);

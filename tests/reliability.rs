@@ -9,7 +9,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use common::{close_rel, free_endpoint, within};
+use common::{free_endpoint, within};
 use emloc::eval::twin;
 use emloc::model::scenario::Scenario;
 use emloc::model::simulate::SimulatedReceiver;
@@ -107,16 +107,23 @@ fn twin_estimates(s: &Scenario) -> Vec<emloc::filter::Estimate> {
 }
 
 fn assert_same_as_twin(e: &EstimateMsg, w: &emloc::filter::Estimate) {
+    // exactly (docs/OPERATIONS.md): the same filter on the same data in the
+    // same order, and bincode carries each f64 as its 8 bytes
+    let tick = e.seq;
     assert_eq!(e.seq, w.step);
-    for a in 0..3 {
-        assert!(
-            close_rel(e.mean_m[a], w.mean_m[a], 1e-9, 1.0),
-            "tick {} axis {a}: {:?} vs {:?}",
-            e.seq,
-            e.mean_m,
-            w.mean_m
-        );
-    }
+    assert_eq!(e.t_s, w.t_s, "tick {tick} time");
+    assert_eq!(e.mean_m, w.mean_m, "tick {tick} mean");
+    assert_eq!(e.cov_m2, w.cov_m2, "tick {tick} covariance");
+    assert_eq!(e.ess, w.ess, "tick {tick} ess");
+    assert_eq!(e.samples_tick, w.samples, "tick {tick} samples");
+    assert_eq!(e.resampled, w.resampled, "tick {tick} resampled");
+    let le = w.log_evidence.is_finite().then_some(w.log_evidence);
+    assert_eq!(e.log_evidence, le, "tick {tick} log evidence");
+    assert_eq!(
+        e.amplitude.map(|a| [a.mean, a.std]),
+        w.amplitude,
+        "tick {tick} amplitude"
+    );
 }
 
 /// A publisher on `key` that has found the daemon's subscriber.
