@@ -407,6 +407,21 @@ pub struct DaemonSpec {
     /// ticks' samples) until it has caught up (docs/OPERATIONS.md).
     #[serde(default = "default_max_lag")]
     pub max_lag_s: f64,
+    /// Particles in the subsample published on `emloc/v1/<scenario>/cloud`;
+    /// 0 publishes no cloud.
+    #[serde(default = "default_cloud_particles")]
+    pub cloud_particles: usize,
+    /// Least time between two cloud messages (wall clock, s); 0: one with
+    /// every estimate.
+    #[serde(default = "default_cloud_every")]
+    pub cloud_every_s: f64,
+}
+
+fn default_cloud_particles() -> usize {
+    500
+}
+fn default_cloud_every() -> f64 {
+    0.5
 }
 
 fn default_queue_samples() -> usize {
@@ -491,6 +506,8 @@ impl Default for DaemonSpec {
             health_log_every_s: default_health_log_every(),
             queue_samples: default_queue_samples(),
             max_lag_s: default_max_lag(),
+            cloud_particles: default_cloud_particles(),
+            cloud_every_s: default_cloud_every(),
         }
     }
 }
@@ -799,6 +816,7 @@ impl Scenario {
             ("daemon.health_every_s", d.health_every_s, MAX_DAEMON_SECONDS),
             ("daemon.health_log_every_s", d.health_log_every_s, MAX_DAEMON_SECONDS),
             ("daemon.max_lag_s", d.max_lag_s, MAX_DAEMON_SECONDS),
+            ("daemon.cloud_every_s", d.cloud_every_s, MAX_DAEMON_SECONDS),
         ] {
             if !(v.is_finite() && v >= 0.0 && v <= max) {
                 return Err(bad(name, format!("must be finite, >= 0 and <= {max:e}, got {v}")));
@@ -821,6 +839,12 @@ impl Scenario {
                     self.receivers.len(),
                     d.max_receivers
                 ),
+            ));
+        }
+        if d.cloud_particles > 100_000 {
+            return Err(bad(
+                "daemon.cloud_particles",
+                format!("must be at most 100000, got {}", d.cloud_particles),
             ));
         }
         if !(1..=10_000_000).contains(&d.queue_samples) {

@@ -5,6 +5,7 @@
 //! emloc/v1/<scenario>/estimate               the daemon's estimates (EstimateMsg)
 //! emloc/v1/<scenario>/truth                  simulated truth, for scoring only (TruthMsg)
 //! emloc/v1/<scenario>/health                 the daemon's health, JSON (HealthMsg); also a queryable
+//! emloc/v1/<scenario>/cloud                  a weighted subsample of the particle cloud (CloudMsg)
 //! ```
 //!
 //! `v1` is the version of this key space, independent of the message
@@ -86,6 +87,11 @@ impl Topics {
     pub fn health(&self) -> String {
         format!("{ROOT}/{KEY_VERSION}/{}/health", self.scenario)
     }
+
+    /// `emloc/v1/<scenario>/cloud`: a weighted subsample of the particles.
+    pub fn cloud(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/cloud", self.scenario)
+    }
 }
 
 /// `emloc/v1/*/estimate`: the estimates of every scenario.
@@ -130,6 +136,7 @@ pub enum Topic {
     Estimate { scenario: String },
     Truth { scenario: String },
     Health { scenario: String },
+    Cloud { scenario: String },
 }
 
 /// Parse a concrete key (as received with a sample); `None` for anything
@@ -151,6 +158,9 @@ pub fn parse(key: &str) -> Option<Topic> {
         [ROOT, KEY_VERSION, s, "health"] if ok(s) => Some(Topic::Health {
             scenario: (*s).to_string(),
         }),
+        [ROOT, KEY_VERSION, s, "cloud"] if ok(s) => Some(Topic::Cloud {
+            scenario: (*s).to_string(),
+        }),
         _ => None,
     }
 }
@@ -166,6 +176,13 @@ mod tests {
         assert_eq!(t.all_samples(), "emloc/v1/paper/rx/*/sample");
         assert_eq!(t.estimate(), "emloc/v1/paper/estimate");
         assert_eq!(t.truth(), "emloc/v1/paper/truth");
+        assert_eq!(t.cloud(), "emloc/v1/paper/cloud");
+        assert_eq!(
+            parse("emloc/v1/paper/cloud"),
+            Some(Topic::Cloud {
+                scenario: "paper".into()
+            })
+        );
         assert_eq!(t.health(), "emloc/v1/paper/health");
         assert_eq!(all_estimates(), "emloc/v1/*/estimate");
         assert_eq!(all_health(), "emloc/v1/*/health");

@@ -45,7 +45,7 @@ use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 use zenoh::bytes::Encoding;
 use zenoh::handlers::FifoChannelHandler;
-use zenoh::qos::CongestionControl;
+use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::Sample;
 
 use crate::service::keys;
@@ -64,6 +64,11 @@ pub const BATCH_SIZE: u16 = 8192;
 /// Capacity of a subscriber's queue, samples. When it is full zenoh waits,
 /// and with blocking publishers the back-pressure reaches the senders.
 pub const SUBSCRIBER_QUEUE: usize = 1024;
+
+/// How long a droppable message waits for room on a congested link, us.
+pub const DROP_WAIT_US: u32 = 100;
+/// The same for a fragmented droppable message (a large cloud), us.
+pub const DROP_WAIT_FRAGMENTS_US: u32 = 2000;
 
 /// Capacity of a queryable's queue, queries.
 pub const QUERY_QUEUE: usize = 256;
@@ -230,6 +235,15 @@ pub fn build_config(opts: &ZenohOptions, role: Role) -> Result<zenoh::Config, Tr
         "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 1.5 }",
     )?;
     insert(&mut c, "transport/link/tx/batch_size", &BATCH_SIZE.to_string())?;
+    // a droppable message waits this long (us) for room on a congested
+    // link before it is dropped for that link (zenoh: 1 ms, and 50 ms for a
+    // fragmented one such as a cloud): short, so that a stalled viewer
+    // costs the other viewers' messages next to nothing
+    insert(
+        &mut c,
+        "transport/link/tx/queue/congestion_control/drop",
+        &format!("{{ wait_before_drop: {DROP_WAIT_US}, max_wait_before_drop_fragments: {DROP_WAIT_FRAGMENTS_US} }}"),
+    )?;
     insert(&mut c, "listen/endpoints", &json_list(&listen))?;
     insert(&mut c, "connect/endpoints", &json_list(&connect))?;
     Ok(c)
@@ -335,10 +349,14 @@ pub enum Congestion {
     /// subscriber slows the publisher. Samples use it.
     Block,
     /// Drop the message for the congested link only (zenoh's `Drop`):
-    /// other subscribers get it, the publisher never waits. Estimates and
-    /// health use it: each one supersedes the last, and a stalled viewer
-    /// must not hold back the filter or the other viewers.
+    /// other subscribers get it, the publisher waits at most
+    /// [`DROP_WAIT_US`]. Estimates and health use it: each one supersedes
+    /// the last, and a stalled viewer must not hold back the filter or the
+    /// other viewers.
     Drop,
+    /// [`Congestion::Drop`] on zenoh's low-priority data queue: bulky
+    /// messages (the cloud) never delay estimates and health on a slow link.
+    DropBulk,
 }
 
 /// Declare a publisher on `key`: blocking congestion control, express,
@@ -360,13 +378,15 @@ pub async fn publisher_with(
     format: Format,
     congestion: Congestion,
 ) -> Result<Publisher, TransportError> {
-    let cc = match congestion {
-        Congestion::Block => CongestionControl::Block,
-        Congestion::Drop => CongestionControl::Drop,
+    let (cc, priority) = match congestion {
+        Congestion::Block => (CongestionControl::Block, Priority::Data),
+        Congestion::Drop => (CongestionControl::Drop, Priority::Data),
+        Congestion::DropBulk => (CongestionControl::Drop, Priority::DataLow),
     };
     let inner = session
         .declare_publisher(key.clone())
         .congestion_control(cc)
+        .priority(priority)
         .express(true)
         .encoding(Encoding::from(format.encoding()))
         .await
@@ -494,9 +514,24 @@ pub struct Subscriber {
 /// [`TransportError::Zenoh`] for an invalid key expression or a closed
 /// session.
 pub async fn subscribe(session: &Session, key: String) -> Result<Subscriber, TransportError> {
+    subscribe_with_queue(session, key, SUBSCRIBER_QUEUE).await
+}
+
+/// [`subscribe`] with a queue of `capacity` samples. When the queue is
+/// full zenoh waits on this session's link: a subscriber that stops
+/// reading stalls its link (tests use a queue of 1 to play a stalled
+/// viewer).
+///
+/// # Errors
+/// As [`subscribe`].
+pub async fn subscribe_with_queue(
+    session: &Session,
+    key: String,
+    capacity: usize,
+) -> Result<Subscriber, TransportError> {
     let inner = session
         .declare_subscriber(key)
-        .with(zenoh::handlers::FifoChannel::new(SUBSCRIBER_QUEUE))
+        .with(zenoh::handlers::FifoChannel::new(capacity.max(1)))
         .await
         .map_err(zerr)?;
     Ok(Subscriber { inner })

@@ -531,6 +531,40 @@ impl Message for TruthMsg {
     }
 }
 
+/// A weighted subsample of the filter's particle cloud:
+/// `emloc/v1/<scenario>/cloud`, with the estimate of tick `seq` at most
+/// every `daemon.cloud_every_s`. The subsample is every m-th particle
+/// (m = particles / `daemon.cloud_particles`, rounded up) with its weight,
+/// renormalised over the subsample: deterministic, and drawing nothing
+/// from the filter's RNG. For display: the daemon drops it first when a
+/// subscriber is slow.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CloudMsg {
+    pub version: u16,
+    pub scenario: String,
+    /// The tick of the estimate it goes with.
+    pub seq: u64,
+    pub t_s: f64,
+    /// Particles in the whole cloud.
+    pub particles_total: u64,
+    /// Positions of the subsample, m.
+    pub positions_m: Vec<[f64; 3]>,
+    /// Their weights, summing to 1.
+    pub weights: Vec<f64>,
+}
+
+impl Message for CloudMsg {
+    fn version(&self) -> u16 {
+        self.version
+    }
+    fn check_finite(&self) -> Result<(), WireError> {
+        finite("t_s", &[self.t_s])?;
+        finite("positions_m", self.positions_m.as_flattened())?;
+        finite("weights", &self.weights)
+    }
+}
+
 /// The daemon's overall health, as [`HealthMsg`] reports it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -466,6 +466,40 @@ impl Assimilator {
         self.particle_target = (n != self.filter.state.particles.len()).then_some(n);
     }
 
+    /// A weighted subsample of at most `k` particles of the cloud (every
+    /// m-th, m = ceil(N / k), weights renormalised; see
+    /// [`wire::CloudMsg`]) for tick `seq`, or `None` for `k == 0` or a
+    /// cloud without a finite weight. Reads the cloud only.
+    pub fn cloud(&self, seq: u64, k: usize) -> Option<wire::CloudMsg> {
+        let p = &self.filter.state.particles;
+        let n = p.len();
+        if k == 0 || n == 0 {
+            return None;
+        }
+        let stride = n.div_ceil(k);
+        let max = p.logw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if !max.is_finite() {
+            return None;
+        }
+        let idx = (0..n).step_by(stride);
+        let positions_m: Vec<[f64; 3]> = idx.clone().map(|i| [p.pos[0][i], p.pos[1][i], p.pos[2][i]]).collect();
+        let mut weights: Vec<f64> = idx.map(|i| (p.logw[i] - max).exp()).collect();
+        let sum: f64 = weights.iter().sum();
+        if !(sum.is_finite() && sum > 0.0) {
+            return None;
+        }
+        weights.iter_mut().for_each(|w| *w /= sum);
+        Some(wire::CloudMsg {
+            version: wire::WIRE_VERSION,
+            scenario: self.scenario.clone(),
+            seq,
+            t_s: self.filter.state.t_s,
+            particles_total: n as u64,
+            positions_m,
+            weights,
+        })
+    }
+
     /// The particles the filter runs with now, and the scenario's count.
     pub fn particles(&self) -> (usize, usize) {
         (self.filter.state.particles.len(), self.configured_particles)

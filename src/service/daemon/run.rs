@@ -17,7 +17,10 @@
 //! - Overload: the lag is the age of the oldest sample not yet assimilated.
 //!   Past `daemon.max_lag_s` health says `overloaded` and the filter merges
 //!   ticks ([`Assimilator::set_catch_up`]) until its queue is empty.
-//! - Estimates and health are published with [`Congestion::Drop`]: a
+//! - A weighted subsample of the cloud goes with an estimate at most every
+//!   `daemon.cloud_every_s` (`daemon.cloud_particles`; a queue of one: when
+//!   its publisher is behind, clouds are skipped, never waited for).
+//! - Estimates, clouds and health are published with [`Congestion::Drop`]: a
 //!   stalled subscriber loses its own copies, nobody else waits. A failed
 //!   put is logged and counted; the daemon goes on.
 //! - On the way out (cancellation, or the session closing) the intake
@@ -43,7 +46,7 @@ use super::{Assimilator, Counters, Snapshot};
 use crate::model::scenario::Scenario;
 use crate::service::keys::Topics;
 use crate::service::transport::{self, Congestion, Publisher, Received, Session, TransportError};
-use crate::service::wire::{CheckpointHealth, EstimateMsg, Format, HealthMsg, HealthStatus, OverloadHealth};
+use crate::service::wire::{CheckpointHealth, CloudMsg, EstimateMsg, Format, HealthMsg, HealthStatus, OverloadHealth};
 
 /// How often the filter thread refreshes the health the zenoh side serves.
 pub const SNAPSHOT_EVERY: Duration = Duration::from_millis(50);
@@ -245,6 +248,7 @@ async fn serve(
     let topics = Topics::new(&cfg.scenario.name)?;
     let estimates = transport::publisher_with(session, topics.estimate(), cfg.format, Congestion::Drop).await?;
     let health_pub = transport::publisher_with(session, topics.health(), Format::Json, Congestion::Drop).await?;
+    let cloud_pub = transport::publisher_with(session, topics.cloud(), cfg.format, Congestion::DropBulk).await?;
     let health_queries = transport::queryable(session, topics.health()).await?;
     let samples = transport::subscribe(session, topics.all_samples()).await?;
     let d = &cfg.scenario.daemon;
@@ -266,12 +270,15 @@ async fn serve(
     });
     let (in_tx, in_rx) = mpsc::sync_channel::<Input>(d.queue_samples);
     let (out_tx, out_rx) = unbounded_channel::<EstimateMsg>();
+    // clouds: at most one waiting; a newer one replaces nothing, it is
+    // dropped (the cloud is the first thing a slow consumer loses)
+    let (cloud_tx, cloud_rx) = tokio::sync::mpsc::channel::<CloudMsg>(1);
     let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<()>();
     let filter = {
         let (cfg, shared) = (cfg.clone(), shared.clone());
         std::thread::Builder::new()
             .name("emloc-filter".into())
-            .spawn(move || filter_thread(&cfg, &shared, &in_rx, &out_tx, ready_tx))
+            .spawn(move || filter_thread(&cfg, &shared, &in_rx, &out_tx, &cloud_tx, ready_tx))
             .map_err(|e| TransportError::Config(format!("cannot start the filter thread: {e}")))?
     };
     // the checkpoint is restored and the first health is there (the
@@ -280,6 +287,12 @@ async fn serve(
     let publishing = tokio::spawn(publish_estimates(
         estimates,
         out_rx,
+        shared.clone(),
+        cfg.fail_puts.clone(),
+    ));
+    let clouds = tokio::spawn(publish_clouds(
+        cloud_pub,
+        cloud_rx,
         shared.clone(),
         cfg.fail_puts.clone(),
     ));
@@ -304,6 +317,9 @@ async fn serve(
     };
     if let Err(e) = publishing.await {
         warn!(reason = %e, "estimate publisher ended abnormally");
+    }
+    if let Err(e) = clouds.await {
+        warn!(reason = %e, "cloud publisher ended abnormally");
     }
     aux.cancel();
     let (health_pub, mut warner) = side.await.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()));
@@ -387,6 +403,19 @@ async fn publish_estimates(
     }
 }
 
+/// Publish the filter thread's clouds until it stops.
+async fn publish_clouds(
+    publisher: Publisher,
+    mut clouds: tokio::sync::mpsc::Receiver<CloudMsg>,
+    shared: Arc<Shared>,
+    fail_puts: Arc<AtomicU64>,
+) {
+    let mut warner = Warner::new();
+    while let Some(msg) = clouds.recv().await {
+        put_counted(&publisher, &msg, &shared, &fail_puts, &mut warner).await;
+    }
+}
+
 /// Answer health queries and publish health periodically until `stop`;
 /// hands the publisher back for the last health.
 async fn serve_health(
@@ -448,8 +477,12 @@ fn filter_thread(
     shared: &Shared,
     queue: &mpsc::Receiver<Input>,
     estimates: &UnboundedSender<EstimateMsg>,
+    clouds: &tokio::sync::mpsc::Sender<CloudMsg>,
     ready: tokio::sync::oneshot::Sender<()>,
 ) -> FilterExit {
+    let cloud_particles = cfg.scenario.daemon.cloud_particles;
+    let cloud_every = Duration::from_secs_f64(cfg.scenario.daemon.cloud_every_s);
+    let mut next_cloud = Instant::now();
     let mut checkpoints = Checkpoints::new(cfg, shared.started);
     let mut a = checkpoints.start(cfg, shared.started);
     let mut overflow_seen = 0;
@@ -520,7 +553,15 @@ fn filter_thread(
         a.count_overflow(overflowed - overflow_seen);
         overflow_seen = overflowed;
         let published_any = !out.is_empty();
+        let last_seq = out.last().map(|e| e.seq);
         send(out);
+        if let Some(seq) = last_seq.filter(|_| cloud_particles > 0 && now >= next_cloud) {
+            if let Some(c) = a.cloud(seq, cloud_particles) {
+                // full: the publisher is behind; this one is not needed
+                let _ = clouds.try_send(c);
+            }
+            next_cloud = now + cloud_every;
+        }
         if checkpoints.due(now) && a.checkpointable() {
             checkpoints.write(&a, &cfg.scenario, now, false);
         }
