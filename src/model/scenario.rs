@@ -6,12 +6,12 @@
 //! Every table is `deny_unknown_fields`; a bad file gets a one-line
 //! [`ScenarioError`] naming the offending field.
 
-use std::collections::HashSet;
+use std::collections::HashMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::propagation::SPEED_OF_LIGHT_MPS;
+use crate::model::propagation::{gain_linear, norm, SPEED_OF_LIGHT_MPS};
 
 /// The built-in paper scenario (Tables 1-2, Sect. 5.1), as shipped in
 /// `config/paper.toml`.
@@ -46,9 +46,11 @@ pub struct Scenario {
 #[serde(deny_unknown_fields)]
 pub struct EmitterSpec {
     /// Position at t = 0, m.
+    #[serde(deserialize_with = "vec3")]
     pub position_m: [f64; 3],
     /// Constant velocity, m/s; default still.
     #[serde(default)]
+    #[serde(deserialize_with = "vec3")]
     pub velocity_mps: [f64; 3],
     /// Signal amplitude |s| (the paper's "200 W").
     pub amplitude: f64,
@@ -63,8 +65,10 @@ pub struct ReceiverSpec {
     /// Receiver id; one key-expression chunk.
     pub id: String,
     /// Position at t = 0, m.
+    #[serde(deserialize_with = "vec3")]
     pub position_m: [f64; 3],
     /// Velocity, m/s.
+    #[serde(deserialize_with = "vec3")]
     pub velocity_mps: [f64; 3],
     /// LNA magnification, dB (amplitude gain 10^(dB/20)).
     pub lna_gain_db: f64,
@@ -183,6 +187,18 @@ pub enum MethodKind {
     ResampleMove,
 }
 
+impl MethodKind {
+    /// The name in a file: `"resample_move"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MethodKind::Paper => "paper",
+            MethodKind::Sir => "sir",
+            MethodKind::LiuWest => "liu_west",
+            MethodKind::ResampleMove => "resample_move",
+        }
+    }
+}
+
 /// Motion model of the emitter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -193,6 +209,17 @@ pub enum MotionKind {
     RandomWalk,
     /// Nearly constant velocity, white acceleration `process_noise_mps2`.
     ConstantVelocity,
+}
+
+impl MotionKind {
+    /// The name in a file: `"constant_velocity"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MotionKind::Static => "static",
+            MotionKind::RandomWalk => "random_walk",
+            MotionKind::ConstantVelocity => "constant_velocity",
+        }
+    }
 }
 
 /// Sect. 4.3: the particle filter.
@@ -206,10 +233,13 @@ pub struct FilterSpec {
     /// Eq. 6 random-walk sigma per axis, m (paper: 5 % of the target's
     /// coordinates). Used by the `random_walk` motion only.
     #[serde(default)]
+    #[serde(deserialize_with = "vec3")]
     pub process_noise_m: [f64; 3],
     /// Lower corner of the uniform prior box, m.
+    #[serde(deserialize_with = "vec3")]
     pub prior_min_m: [f64; 3],
     /// Upper corner of the uniform prior box, m.
+    #[serde(deserialize_with = "vec3")]
     pub prior_max_m: [f64; 3],
     /// Assimilation method; default: `resample_move` (static or
     /// constant-velocity motion), `sir` for a random walk.
@@ -220,11 +250,14 @@ pub struct FilterSpec {
     pub motion: Option<MotionKind>,
     /// White-acceleration sigma per axis for `constant_velocity`, m/s^2.
     #[serde(default)]
+    #[serde(deserialize_with = "vec3")]
     pub process_noise_mps2: [f64; 3],
     /// Uniform prior on the velocity for `constant_velocity`, m/s.
     #[serde(default)]
+    #[serde(deserialize_with = "vec3")]
     pub prior_velocity_min_mps: [f64; 3],
     #[serde(default)]
+    #[serde(deserialize_with = "vec3")]
     pub prior_velocity_max_mps: [f64; 3],
     /// Resample when ESS / N falls below this (not used by `paper`, which
     /// resamples every step).
@@ -238,6 +271,7 @@ pub struct FilterSpec {
     pub estimate_amplitude: bool,
     /// Prior range of |s| when `estimate_amplitude` is set (log-uniform).
     #[serde(default = "default_amplitude_prior")]
+    #[serde(deserialize_with = "vec2")]
     pub amplitude_prior: [f64; 2],
     /// Most raw samples `resample_move` keeps for its MCMC moves; older ones
     /// are folded into a second-order summary (docs/ACCURACY.md).
@@ -515,6 +549,18 @@ impl Default for DaemonSpec {
 /// Upper bound of the daemon's wall-clock periods, s (about 11.6 days).
 pub const MAX_DAEMON_SECONDS: f64 = 1e6;
 
+/// Highest receiver centre frequency, Hz: the scenario's limit and the
+/// daemon's for every sample (`service::daemon` mirrors it).
+pub const MAX_CENTER_FREQUENCY_HZ: f64 = 1e12;
+
+/// Largest LNA gain magnitude, dB: the scenario's limit and the daemon's
+/// for every sample (`service::daemon` mirrors it).
+pub const MAX_LNA_GAIN_DB: f64 = 400.0;
+
+/// Largest magnitude of a vector component (positions, velocities, priors,
+/// process noise) in a scenario.
+pub const MAX_COMPONENT: f64 = 1e9;
+
 /// A scenario file that cannot be used. `Display` is one line.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
@@ -562,18 +608,13 @@ impl Scenario {
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ScenarioError> {
         let de = toml::Deserializer::new(text);
         let scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|e| {
-            let field = e.path().to_string();
+            let path = e.path().to_string();
             let inner = e.into_inner();
             let line = inner
                 .span()
                 .map(|s| text[..s.start.min(text.len())].lines().count().max(1))
                 .unwrap_or(0);
-            ScenarioError::Parse {
-                origin: origin.to_string(),
-                line,
-                field: if field == "." { "(top level)".into() } else { field },
-                message: inner.message().replace('\n', " ").trim().to_string(),
-            }
+            parse_error(origin, line, path, inner.message())
         })?;
         scenario.validate(origin)?;
         Ok(scenario)
@@ -646,50 +687,84 @@ impl Scenario {
     }
 
     /// Check a scenario built or edited in code with the rules a file
-    /// gets (errors name `origin`).
+    /// gets (errors name `origin`): [`Self::validate_values`], then the
+    /// keys that the filter in force would ignore ([`Self::unused_keys`])
+    /// and that are errors.
     ///
     /// # Errors
     /// [`ScenarioError::Invalid`] naming the first field that is wrong.
     pub fn validate(&self, origin: &str) -> Result<(), ScenarioError> {
+        self.validate_values(origin)?;
+        match self.unused_keys().into_iter().find(|u| u.error) {
+            Some(u) => Err(ScenarioError::Invalid {
+                origin: origin.to_string(),
+                field: u.field.to_string(),
+                message: u.message,
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Every value within its limits, method and motion compatible, and
+    /// the scenario's receivers within the daemon's limits (`[daemon]`,
+    /// [`MAX_CENTER_FREQUENCY_HZ`], [`MAX_LNA_GAIN_DB`]) over steps
+    /// 1..=`steps`, so that a scenario the twin accepts is never rejected
+    /// sample by sample by the daemon. Keys the filter ignores are not
+    /// checked here ([`Self::unused_keys`]).
+    ///
+    /// # Errors
+    /// [`ScenarioError::Invalid`] naming the first field that is wrong.
+    pub fn validate_values(&self, origin: &str) -> Result<(), ScenarioError> {
         let bad = |field: &str, message: String| ScenarioError::Invalid {
             origin: origin.to_string(),
             field: field.to_string(),
             message,
         };
-        check_key_chunk(&self.name).map_err(|m| bad("name", m))?;
-        positive("dt_s", self.dt_s).map_err(|m| bad("dt_s", m))?;
+        key_chunk(&self.name).map_err(|m| bad("name", m))?;
+        positive(self.dt_s).map_err(|m| bad("dt_s", m))?;
         if self.steps == 0 {
-            return Err(bad("steps", "must be at least 1".into()));
+            return Err(bad("steps", "must be at least 1, got 0".into()));
         }
-        finite3(&self.emitter.position_m).map_err(|m| bad("emitter.position_m", m))?;
-        finite3(&self.emitter.velocity_mps).map_err(|m| bad("emitter.velocity_mps", m))?;
-        positive("amplitude", self.emitter.amplitude).map_err(|m| bad("emitter.amplitude", m))?;
-        positive("frequency_hz", self.emitter.frequency_hz).map_err(|m| bad("emitter.frequency_hz", m))?;
+        vector(&self.emitter.position_m).map_err(|m| bad("emitter.position_m", m))?;
+        vector(&self.emitter.velocity_mps).map_err(|m| bad("emitter.velocity_mps", m))?;
+        positive(self.emitter.amplitude).map_err(|m| bad("emitter.amplitude", m))?;
+        positive(self.emitter.frequency_hz).map_err(|m| bad("emitter.frequency_hz", m))?;
         if self.receivers.is_empty() {
             return Err(bad("receivers", "at least one [[receivers]] table is needed".into()));
         }
-        let mut seen = HashSet::new();
+        let mut seen = HashMap::new();
         for (i, r) in self.receivers.iter().enumerate() {
             let f = |name: &str| format!("receivers[{i}].{name}");
-            check_key_chunk(&r.id).map_err(|m| bad(&f("id"), m))?;
-            if !seen.insert(r.id.as_str()) {
-                return Err(bad(&f("id"), format!("duplicate receiver id {:?}", r.id)));
-            }
-            finite3(&r.position_m).map_err(|m| bad(&f("position_m"), m))?;
-            finite3(&r.velocity_mps).map_err(|m| bad(&f("velocity_mps"), m))?;
-            if !r.lna_gain_db.is_finite() || r.lna_gain_db.abs() > 400.0 {
+            key_chunk(&r.id).map_err(|m| bad(&f("id"), m))?;
+            if let Some(j) = seen.insert(r.id.as_str(), i) {
                 return Err(bad(
-                    &f("lna_gain_db"),
-                    format!("must be finite and within +-400 dB, got {}", r.lna_gain_db),
+                    &f("id"),
+                    format!("{:?} is already the id of receivers[{j}]; ids must be unique", r.id),
                 ));
             }
-            positive("center_frequency_hz", r.center_frequency_hz).map_err(|m| bad(&f("center_frequency_hz"), m))?;
-        }
-        let rs = self.noise.relative_sigma;
-        if !(rs.is_finite() && rs > 0.0 && rs < 1.0) {
-            return Err(bad("noise.relative_sigma", format!("must be in (0, 1), got {rs}")));
+            vector(&r.position_m).map_err(|m| bad(&f("position_m"), m))?;
+            vector(&r.velocity_mps).map_err(|m| bad(&f("velocity_mps"), m))?;
+            range(r.lna_gain_db, -MAX_LNA_GAIN_DB, MAX_LNA_GAIN_DB).map_err(|m| bad(&f("lna_gain_db"), m))?;
+            let fr = r.center_frequency_hz;
+            if !(fr > 0.0 && fr <= MAX_CENTER_FREQUENCY_HZ) {
+                return Err(bad(
+                    &f("center_frequency_hz"),
+                    format!(
+                        "must be a number above 0 and at most {}, got {}",
+                        num(MAX_CENTER_FREQUENCY_HZ),
+                        num(fr)
+                    ),
+                ));
+            }
         }
         let n = &self.noise;
+        let rs = n.relative_sigma;
+        if !(rs > 0.0 && rs < 1.0) {
+            return Err(bad(
+                "noise.relative_sigma",
+                format!("must be a number between 0 and 1 (both excluded), got {}", num(rs)),
+            ));
+        }
         for (name, v, max) in [
             ("noise.frequency_offset_hz", n.frequency_offset_hz, 1e9),
             ("noise.receiver_position_sigma_m", n.receiver_position_sigma_m, 1e6),
@@ -699,44 +774,28 @@ impl Scenario {
                 1e9,
             ),
         ] {
-            if !(v.is_finite() && (0.0..=max).contains(&v)) {
-                return Err(bad(name, format!("must be a number from 0 to {max:e}, got {v}")));
-            }
+            range(v, 0.0, max).map_err(|m| bad(name, m))?;
         }
         let fl = &self.filter;
-        if fl.phase_window > 1_000_000 {
-            return Err(bad(
-                "filter.phase_window",
-                format!("must be at most 1000000, got {}", fl.phase_window),
-            ));
-        }
-        if !(fl.phase_max_gap_ticks.is_finite() && fl.phase_max_gap_ticks >= 1.0 && fl.phase_max_gap_ticks <= 1e6) {
-            return Err(bad(
-                "filter.phase_max_gap_ticks",
-                format!("must be a number from 1 to 1e6, got {}", fl.phase_max_gap_ticks),
-            ));
-        }
-        if fl.particles < 2 || fl.particles > 50_000_000 {
+        if !(2..=50_000_000).contains(&fl.particles) {
             return Err(bad(
                 "filter.particles",
-                format!("must be in 2..=50000000, got {}", fl.particles),
+                format!("must be a whole number from 2 to 50000000, got {}", fl.particles),
             ));
         }
-        nonneg3(&fl.process_noise_m).map_err(|m| bad("filter.process_noise_m", m))?;
-        nonneg3(&fl.process_noise_mps2).map_err(|m| bad("filter.process_noise_mps2", m))?;
-        finite3(&fl.prior_min_m).map_err(|m| bad("filter.prior_min_m", m))?;
-        finite3(&fl.prior_max_m).map_err(|m| bad("filter.prior_max_m", m))?;
+        non_negative(&fl.process_noise_m).map_err(|m| bad("filter.process_noise_m", m))?;
+        vector(&fl.prior_min_m).map_err(|m| bad("filter.prior_min_m", m))?;
+        vector(&fl.prior_max_m).map_err(|m| bad("filter.prior_max_m", m))?;
         for a in 0..3 {
             if fl.prior_min_m[a] > fl.prior_max_m[a] {
                 return Err(bad(
                     "filter.prior_max_m",
-                    format!("axis {a}: max {} is below min {}", fl.prior_max_m[a], fl.prior_min_m[a]),
-                ));
-            }
-            if fl.prior_velocity_min_mps[a] > fl.prior_velocity_max_mps[a] {
-                return Err(bad(
-                    "filter.prior_velocity_max_mps",
-                    format!("axis {a}: max is below min"),
+                    format!(
+                        "is below filter.prior_min_m in {}: {} < {}",
+                        AXES[a],
+                        num(fl.prior_max_m[a]),
+                        num(fl.prior_min_m[a])
+                    ),
                 ));
             }
         }
@@ -746,51 +805,82 @@ impl Scenario {
                 "the prior box is a point in x and y: nothing to estimate".into(),
             ));
         }
-        finite3(&fl.prior_velocity_min_mps).map_err(|m| bad("filter.prior_velocity_min_mps", m))?;
-        finite3(&fl.prior_velocity_max_mps).map_err(|m| bad("filter.prior_velocity_max_mps", m))?;
+        non_negative(&fl.process_noise_mps2).map_err(|m| bad("filter.process_noise_mps2", m))?;
+        vector(&fl.prior_velocity_min_mps).map_err(|m| bad("filter.prior_velocity_min_mps", m))?;
+        vector(&fl.prior_velocity_max_mps).map_err(|m| bad("filter.prior_velocity_max_mps", m))?;
+        for a in 0..3 {
+            if fl.prior_velocity_min_mps[a] > fl.prior_velocity_max_mps[a] {
+                return Err(bad(
+                    "filter.prior_velocity_max_mps",
+                    format!(
+                        "is below filter.prior_velocity_min_mps in {}: {} < {}",
+                        AXES[a],
+                        num(fl.prior_velocity_max_mps[a]),
+                        num(fl.prior_velocity_min_mps[a])
+                    ),
+                ));
+            }
+        }
         if !(fl.ess_threshold > 0.0 && fl.ess_threshold <= 1.0) {
             return Err(bad(
                 "filter.ess_threshold",
-                format!("must be in (0, 1], got {}", fl.ess_threshold),
+                format!("must be a number above 0 and at most 1, got {}", num(fl.ess_threshold)),
             ));
         }
         if fl.mcmc_moves > 1000 {
             return Err(bad(
                 "filter.mcmc_moves",
-                format!("must be at most 1000, got {}", fl.mcmc_moves),
+                format!("must be a whole number from 0 to 1000, got {}", fl.mcmc_moves),
             ));
         }
         let [lo, hi] = fl.amplitude_prior;
         if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi > lo) {
             return Err(bad(
                 "filter.amplitude_prior",
-                format!("must be [min, max] with 0 < min < max, got [{lo}, {hi}]"),
+                format!(
+                    "must be [min, max], finite, with 0 < min < max, got {}",
+                    nums(&fl.amplitude_prior)
+                ),
             ));
         }
-        if fl.history_window < 8 || fl.history_window > 1_000_000 {
+        if !(8..=1_000_000).contains(&fl.history_window) {
             return Err(bad(
                 "filter.history_window",
-                format!("must be in 8..=1000000, got {}", fl.history_window),
+                format!("must be a whole number from 8 to 1000000, got {}", fl.history_window),
             ));
         }
+        if fl.phase_window > 1_000_000 {
+            return Err(bad(
+                "filter.phase_window",
+                format!("must be a whole number from 0 to 1000000, got {}", fl.phase_window),
+            ));
+        }
+        range(fl.phase_max_gap_ticks, 1.0, 1e6).map_err(|m| bad("filter.phase_max_gap_ticks", m))?;
         let motion = self.motion();
         let method = self.method();
         if method == MethodKind::Paper && motion != MotionKind::RandomWalk {
             return Err(bad(
                 "filter.motion",
-                "method \"paper\" is Algorithm 1 with the random walk of Eq. 6; use motion = \"random_walk\"".into(),
+                format!(
+                    "method \"paper\" is Algorithm 1 with the random walk of Eq. 6: it needs motion \"random_walk\", got \"{}\"",
+                    motion.as_str()
+                ),
             ));
         }
         if method == MethodKind::LiuWest && motion != MotionKind::Static {
             return Err(bad(
                 "filter.method",
-                "liu_west assumes a static emitter; use motion = \"static\" or another method".into(),
+                format!(
+                    "\"liu_west\" assumes a static emitter, and the motion is \"{}\": use motion \"static\" or another method",
+                    motion.as_str()
+                ),
             ));
         }
         if method == MethodKind::ResampleMove && motion == MotionKind::RandomWalk {
             return Err(bad(
                 "filter.method",
-                "resample_move needs motion \"static\" or \"constant_velocity\"; the random walk has no fixed posterior".into(),
+                "\"resample_move\" needs motion \"static\" or \"constant_velocity\"; the random walk has no fixed posterior"
+                    .into(),
             ));
         }
         if fl.estimate_amplitude && method == MethodKind::Paper {
@@ -799,28 +889,23 @@ impl Scenario {
                 "not available with method \"paper\"".into(),
             ));
         }
-        let c = self.model.speed_of_light_mps;
-        if !(c.is_finite() && c > 0.0) {
-            return Err(bad("model.speed_of_light_mps", format!("must be positive, got {c}")));
-        }
+        positive(self.model.speed_of_light_mps).map_err(|m| bad("model.speed_of_light_mps", m))?;
         let d = &self.daemon;
         // wall-clock durations become `Duration`s and `Instant` offsets:
         // bounded so that neither can overflow
         for (name, v, max) in [
             ("daemon.tick_timeout_s", d.tick_timeout_s, MAX_DAEMON_SECONDS),
-            ("daemon.reorder_window_s", d.reorder_window_s, f64::MAX),
+            ("daemon.reorder_window_s", d.reorder_window_s, f64::INFINITY),
             ("daemon.stale_after_s", d.stale_after_s, MAX_DAEMON_SECONDS),
             ("daemon.checkpoint_every_s", d.checkpoint_every_s, MAX_DAEMON_SECONDS),
-            ("daemon.max_future_s", d.max_future_s, f64::MAX),
+            ("daemon.max_future_s", d.max_future_s, f64::INFINITY),
             ("daemon.exclude_for_s", d.exclude_for_s, MAX_DAEMON_SECONDS),
             ("daemon.health_every_s", d.health_every_s, MAX_DAEMON_SECONDS),
             ("daemon.health_log_every_s", d.health_log_every_s, MAX_DAEMON_SECONDS),
             ("daemon.max_lag_s", d.max_lag_s, MAX_DAEMON_SECONDS),
             ("daemon.cloud_every_s", d.cloud_every_s, MAX_DAEMON_SECONDS),
         ] {
-            if !(v.is_finite() && v >= 0.0 && v <= max) {
-                return Err(bad(name, format!("must be finite, >= 0 and <= {max:e}, got {v}")));
-            }
+            range(v, 0.0, max).map_err(|m| bad(name, m))?;
         }
         for (name, v) in [
             ("daemon.max_abs_value", d.max_abs_value),
@@ -829,13 +914,13 @@ impl Scenario {
             ("daemon.bad_residual_nats", d.bad_residual_nats),
             ("daemon.divergence_nats", d.divergence_nats),
         ] {
-            positive(name, v).map_err(|m| bad(name, m))?;
+            positive(v).map_err(|m| bad(name, m))?;
         }
         if d.max_receivers < self.receivers.len() || d.max_receivers > 1_000_000 {
             return Err(bad(
                 "daemon.max_receivers",
                 format!(
-                    "must be at least the {} receivers of the scenario and at most 1000000, got {}",
+                    "must be a whole number from {} (the scenario's receivers) to 1000000, got {}",
                     self.receivers.len(),
                     d.max_receivers
                 ),
@@ -844,62 +929,497 @@ impl Scenario {
         if d.cloud_particles > 100_000 {
             return Err(bad(
                 "daemon.cloud_particles",
-                format!("must be at most 100000, got {}", d.cloud_particles),
+                format!("must be a whole number from 0 to 100000, got {}", d.cloud_particles),
             ));
         }
         if !(1..=10_000_000).contains(&d.queue_samples) {
             return Err(bad(
                 "daemon.queue_samples",
-                format!("must be between 1 and 10000000, got {}", d.queue_samples),
+                format!("must be a whole number from 1 to 10000000, got {}", d.queue_samples),
             ));
         }
         if d.divergence_warmup_ticks > 100_000 {
             return Err(bad(
                 "daemon.divergence_warmup_ticks",
-                format!("must be at most 100000, got {}", d.divergence_warmup_ticks),
+                format!(
+                    "must be a whole number from 0 to 100000, got {}",
+                    d.divergence_warmup_ticks
+                ),
             ));
+        }
+        self.check_daemon_limits().map_err(|(field, m)| bad(&field, m))
+    }
+
+    /// The daemon's per-sample checks (`check_values` in the daemon) applied
+    /// to the scenario's own receivers over steps 1..=`steps`: positions
+    /// (with 6 sigma of simulated position error), speeds, and the largest
+    /// noise-free modulus (gain x amplitude / distance at the sample nearest
+    /// the closest approach, plus 6 sigma of noise); and `dt_s` against the
+    /// future horizon. Returns (field, message).
+    fn check_daemon_limits(&self) -> Result<(), (String, String)> {
+        let d = &self.daemon;
+        let reject = |what: &str| format!("the daemon would reject {what} as out_of_range");
+        if self.dt_s > d.max_future_s {
+            return Err((
+                "daemon.max_future_s".into(),
+                format!(
+                    "is below dt_s ({} s): the daemon would reject every sample as future (each is dt_s ahead of the filter)",
+                    num(self.dt_s)
+                ),
+            ));
+        }
+        let margin = 6.0 * self.noise.receiver_position_sigma_m;
+        let emitter = &self.emitter;
+        for (i, r) in self.receivers.iter().enumerate() {
+            for k in [1, self.steps] {
+                let t = f64::from(k) * self.dt_s;
+                let p: Vec<f64> = (0..3).map(|a| r.position_m[a] + r.velocity_mps[a] * t).collect();
+                if let Some(a) = (0..3).find(|&a| !(p[a].abs() + margin <= d.max_position_m)) {
+                    let error = if margin > 0.0 {
+                        " (with 6 noise.receiver_position_sigma_m of position error)"
+                    } else {
+                        ""
+                    };
+                    return Err((
+                        format!("receivers[{i}].position_m"),
+                        format!(
+                            "its track reaches {} = {} m at step {k}{error}, beyond daemon.max_position_m ({} m): {}",
+                            AXES[a],
+                            num(p[a]),
+                            num(d.max_position_m),
+                            reject("those samples")
+                        ),
+                    ));
+                }
+            }
+            let speed = norm(r.velocity_mps);
+            if !(speed <= d.max_speed_mps) {
+                return Err((
+                    format!("receivers[{i}].velocity_mps"),
+                    format!(
+                        "a speed of {speed:.1} m/s is above daemon.max_speed_mps ({} m/s): {}",
+                        num(d.max_speed_mps),
+                        reject("its samples")
+                    ),
+                ));
+            }
+            let (k, distance) = closest_step(self, r);
+            if distance == 0.0 {
+                return Err((
+                    format!("receivers[{i}].position_m"),
+                    format!("its track meets the emitter's at step {k}: the sample there is infinite"),
+                ));
+            }
+            let modulus =
+                gain_linear(r.lna_gain_db) * emitter.amplitude / distance * (1.0 + 6.0 * self.noise.relative_sigma);
+            if !(modulus <= d.max_abs_value) {
+                return Err((
+                    "daemon.max_abs_value".into(),
+                    format!(
+                        "({}) is below the modulus of receivers[{i}]'s samples: about {modulus:.2e} at step {k}, \
+                         {distance:.0} m from the emitter (gain x emitter.amplitude / distance, plus 6 sigma of noise); {}",
+                        num(d.max_abs_value),
+                        reject("them")
+                    ),
+                ));
+            }
         }
         Ok(())
     }
-}
 
-fn positive(name: &str, v: f64) -> Result<(), String> {
-    if v.is_finite() && v > 0.0 {
-        Ok(())
-    } else {
-        Err(format!("{name} must be finite and > 0, got {v}"))
+    /// Keys whose values the filter in force does not use (listed in the
+    /// docs as "used only by ..."): a file that sets one says something the
+    /// filter will not do. All are errors of [`Self::validate`] but
+    /// `filter.process_noise_m`, a note: the shipped files keep the paper's
+    /// random walk there for `method = "paper"` (`config/paper.toml`: "drop
+    /// this line for the best static method").
+    pub fn unused_keys(&self) -> Vec<UnusedKey> {
+        let f = &self.filter;
+        let motion = self.motion();
+        let method = self.method();
+        let mut out = Vec::new();
+        let mut add = |field: &'static str, error: bool, message: String| out.push(UnusedKey { field, error, message });
+        let zero = [0.0; 3];
+        if motion == MotionKind::ConstantVelocity
+            && f.prior_velocity_min_mps[0] == f.prior_velocity_max_mps[0]
+            && f.prior_velocity_min_mps[1] == f.prior_velocity_max_mps[1]
+        {
+            add(
+                "filter.motion",
+                true,
+                "\"constant_velocity\" needs a velocity prior box, prior_velocity_min_mps < prior_velocity_max_mps \
+                 in x or y (m/s): without one every particle starts with the same velocity and the velocity is \
+                 not estimated"
+                    .into(),
+            );
+        }
+        let motion_is = format!("the motion in force is \"{}\"", motion.as_str());
+        if f.process_noise_m != zero && motion != MotionKind::RandomWalk {
+            add(
+                "filter.process_noise_m",
+                false,
+                format!("not used: it is the random walk's step, and {motion_is}"),
+            );
+        }
+        if motion != MotionKind::ConstantVelocity {
+            for (field, v) in [
+                ("filter.process_noise_mps2", f.process_noise_mps2),
+                ("filter.prior_velocity_min_mps", f.prior_velocity_min_mps),
+                ("filter.prior_velocity_max_mps", f.prior_velocity_max_mps),
+            ] {
+                if v != zero {
+                    add(
+                        field,
+                        true,
+                        format!("not used: only motion \"constant_velocity\" reads it, and {motion_is}"),
+                    );
+                }
+            }
+        }
+        let method_is = format!("the method in force is \"{}\"", method.as_str());
+        if method != MethodKind::ResampleMove {
+            if f.mcmc_moves != default_mcmc_moves() {
+                add(
+                    "filter.mcmc_moves",
+                    true,
+                    format!("not used: only method \"resample_move\" makes MCMC moves, and {method_is}"),
+                );
+            }
+            if f.history_window != default_history_window() {
+                add(
+                    "filter.history_window",
+                    true,
+                    format!("not used: only method \"resample_move\" reads a history, and {method_is}"),
+                );
+            }
+        }
+        if method == MethodKind::Paper && f.ess_threshold != default_ess_threshold() {
+            add(
+                "filter.ess_threshold",
+                true,
+                "not used: method \"paper\" resamples every step".into(),
+            );
+        }
+        if !f.estimate_amplitude && f.amplitude_prior != default_amplitude_prior() {
+            add(
+                "filter.amplitude_prior",
+                true,
+                "not used: it is the prior of |s| when estimate_amplitude = true, which is not set".into(),
+            );
+        }
+        if f.likelihood == LikelihoodKind::Amplitude && f.use_phase == Some(true) {
+            add(
+                "filter.use_phase",
+                true,
+                "not used with likelihood = \"amplitude\" (the modulus only): set likelihood = \"complex\" to use the phase"
+                    .into(),
+            );
+        }
+        if !self.phase_stages() {
+            let why = if f.likelihood == LikelihoodKind::Amplitude {
+                "likelihood is \"amplitude\"".to_string()
+            } else if method != MethodKind::ResampleMove {
+                method_is.clone()
+            } else {
+                "use_phase is false".to_string()
+            };
+            let message = || {
+                format!(
+                    "not used: only the phase stages read it (complex data, method \"resample_move\", the phase used), and {why}"
+                )
+            };
+            if f.phase_nuisance != PhaseNuisance::Auto {
+                add("filter.phase_nuisance", true, message());
+            }
+            if f.phase_window != default_phase_window() {
+                add("filter.phase_window", true, message());
+            }
+            if f.phase_max_gap_ticks != default_phase_max_gap_ticks() {
+                add("filter.phase_max_gap_ticks", true, message());
+            }
+        }
+        if f.amplitude_model != AmplitudeModel::Rice && self.likelihood_used() == LikelihoodKind::Complex {
+            add(
+                "filter.amplitude_model",
+                true,
+                format!(
+                    "not used: {method_is} with the phase, which weighs the complex residual (Eq. 8), not the modulus"
+                ),
+            );
+        }
+        let n = &self.noise;
+        if n.receiver_position_correlation_s != 0.0 && n.receiver_position_sigma_m == 0.0 {
+            add(
+                "noise.receiver_position_correlation_s",
+                true,
+                "not used: it is the time constant of the receiver position error, and receiver_position_sigma_m is 0"
+                    .into(),
+            );
+        }
+        if motion == MotionKind::Static && self.daemon.reorder_window_s != default_reorder_window() {
+            add(
+                "daemon.reorder_window_s",
+                true,
+                "not used: with motion \"static\" the daemon assimilates late samples whatever their age".into(),
+            );
+        }
+        out
     }
 }
 
-fn finite3(v: &[f64; 3]) -> Result<(), String> {
-    if v.iter().all(|x| x.is_finite() && x.abs() < 1e9) {
+/// A key the filter in force does not read ([`Scenario::unused_keys`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UnusedKey {
+    /// The key, e.g. `filter.mcmc_moves`.
+    pub field: &'static str,
+    /// An error of [`Scenario::validate`] (else a note to print).
+    pub error: bool,
+    /// Why it is not used, one line.
+    pub message: String,
+}
+
+impl std::fmt::Display for UnusedKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.field, self.message)
+    }
+}
+
+/// The axes' names in messages.
+const AXES: [&str; 3] = ["x", "y", "z"];
+
+/// The step nearest receiver `r`'s closest approach to the emitter, within
+/// 1..=steps, and the distance there, m.
+fn closest_step(s: &Scenario, r: &ReceiverSpec) -> (u32, f64) {
+    let e = &s.emitter;
+    let a: [f64; 3] = std::array::from_fn(|i| r.position_m[i] - e.position_m[i]);
+    let b: [f64; 3] = std::array::from_fn(|i| r.velocity_mps[i] - e.velocity_mps[i]);
+    let at = |k: u32| {
+        let t = f64::from(k) * s.dt_s;
+        norm(std::array::from_fn(|i| a[i] + b[i] * t))
+    };
+    let bb = norm(b).powi(2);
+    let k_star = if bb > 0.0 {
+        -(a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / bb / s.dt_s
+    } else {
+        1.0
+    };
+    let clamp = |x: f64| x.clamp(1.0, f64::from(s.steps)) as u32;
+    [clamp(k_star.floor()), clamp(k_star.ceil())]
+        .into_iter()
+        .map(|k| (k, at(k)))
+        .min_by(|x, y| x.1.total_cmp(&y.1))
+        .expect("two candidates")
+}
+
+/// A number as a reader writes it: `nan`, `inf`, `0.05`, `123686`, `1e12`.
+pub fn num(v: f64) -> String {
+    if v.is_nan() {
+        "nan".into()
+    } else if v.is_infinite() {
+        if v > 0.0 { "inf" } else { "-inf" }.into()
+    } else if v != 0.0 && (v.abs() >= 1e6 || v.abs() < 1e-4) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}
+
+fn nums(v: &[f64]) -> String {
+    format!("[{}]", v.iter().map(|x| num(*x)).collect::<Vec<_>>().join(", "))
+}
+
+fn positive(v: f64) -> Result<(), String> {
+    if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
+        Err(format!("must be a finite number above 0, got {}", num(v)))
+    }
+}
+
+/// `lo <= v <= hi`, finite; an infinite `hi` is written "or more".
+fn range(v: f64, lo: f64, hi: f64) -> Result<(), String> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else if hi.is_infinite() {
+        Err(format!("must be a finite number, {} or more, got {}", num(lo), num(v)))
+    } else {
         Err(format!(
-            "every component must be finite and below 1e9 in magnitude, got {v:?}"
+            "must be a finite number from {} to {}, got {}",
+            num(lo),
+            num(hi),
+            num(v)
         ))
     }
 }
 
-fn nonneg3(v: &[f64; 3]) -> Result<(), String> {
-    finite3(v)?;
-    if v.iter().all(|x| *x >= 0.0) {
+fn vector(v: &[f64; 3]) -> Result<(), String> {
+    if v.iter().all(|x| x.is_finite() && x.abs() < MAX_COMPONENT) {
         Ok(())
     } else {
-        Err(format!("every component must be >= 0, got {v:?}"))
+        Err(format!(
+            "each of the 3 numbers must be finite and below {} in magnitude, got {}",
+            num(MAX_COMPONENT),
+            nums(v)
+        ))
     }
 }
 
-/// A name usable as one chunk of a zenoh key expression.
+fn non_negative(v: &[f64; 3]) -> Result<(), String> {
+    vector(v)?;
+    if v.iter().all(|x| *x >= 0.0) {
+        Ok(())
+    } else {
+        Err(format!("each of the 3 numbers must be 0 or more, got {}", nums(v)))
+    }
+}
+
+/// [`check_key_chunk`] with the value in the message.
+fn key_chunk(s: &str) -> Result<(), String> {
+    if s.is_empty() || s.len() > 64 {
+        return Err(format!("must be 1 to 64 characters long, got {}", s.len()));
+    }
+    check_key_chunk(s).map_err(|m| format!("{m}, got {s:?}"))
+}
+
+/// A name usable as one chunk of a zenoh key expression; the error says
+/// why not, without the name.
 pub fn check_key_chunk(s: &str) -> Result<(), String> {
     if s.is_empty() || s.len() > 64 {
-        return Err(format!("must be 1 to 64 characters, got {} ", s.len()));
+        return Err(format!("must be 1 to 64 characters long, not {}", s.len()));
     }
     if s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
         Ok(())
     } else {
-        Err(format!("{s:?} may hold only letters, digits, '_' and '-'"))
+        Err("may hold only letters, digits, '_' and '-'".into())
     }
+}
+
+/// A parse error in the reader's words: the field named once, no Rust
+/// type names, one line.
+fn parse_error(origin: &str, line: usize, path: String, message: &str) -> ScenarioError {
+    let message = message
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(": ");
+    let top = path == ".";
+    let (field, message) = if let Some(key) = message.strip_prefix("missing field `") {
+        let key = key.trim_end_matches('`');
+        let field = if top { key.to_string() } else { format!("{path}.{key}") };
+        (field, "missing: this key is required".to_string())
+    } else if let Some(rest) = message.strip_prefix("unknown field `") {
+        let keys = rest
+            .split_once(", expected ")
+            .map(|(_, e)| quoted(e))
+            .unwrap_or_default();
+        let table = match path.rsplit_once('.') {
+            None => "the top level".to_string(),
+            Some((parent, _)) if parent.ends_with(']') => {
+                format!("[[{}]]", parent.split('[').next().unwrap_or(parent))
+            }
+            Some((parent, _)) => format!("[{parent}]"),
+        };
+        (path, format!("unknown key; {table} takes {}", keys.join(", ")))
+    } else if let Some(rest) = message.strip_prefix("unknown variant `") {
+        let (got, want) = rest.split_once("`, expected ").unwrap_or((rest, ""));
+        let options: Vec<String> = quoted(want).iter().map(|o| format!("\"{o}\"")).collect();
+        let options = match options.len() {
+            0 | 1 => options.join(""),
+            2 => options.join(" or "),
+            _ => format!("one of {}", options.join(", ")),
+        };
+        (path, format!("must be {options}, got \"{got}\""))
+    } else if top {
+        ("TOML syntax".to_string(), message)
+    } else if message == "wanted string or table" {
+        (path, "must be a name in quotes".to_string())
+    } else {
+        (path, plain_type_message(&message))
+    };
+    ScenarioError::Parse {
+        origin: origin.to_string(),
+        line,
+        field,
+        message,
+    }
+}
+
+/// The names between backquotes: "one of `a`, `b`" -> [a, b].
+fn quoted(s: &str) -> Vec<&str> {
+    s.split('`').skip(1).step_by(2).collect()
+}
+
+/// serde's "invalid type: X, expected T" in words.
+fn plain_type_message(m: &str) -> String {
+    let want = |w: &str| -> String {
+        match w {
+            "usize" | "u64" => "a whole number, 0 or more".into(),
+            "u32" => "a whole number from 0 to 4294967295".into(),
+            "u16" => "a whole number from 0 to 65535".into(),
+            "f64" | "f32" => "a number".into(),
+            "a boolean" => "true or false".into(),
+            "a string" => "a string in quotes".into(),
+            "a sequence" => "an array".into(),
+            _ if w.starts_with("struct ") => "a table".into(),
+            _ => match w.strip_prefix("an array of length ") {
+                Some(n) => format!("an array of {n} numbers"),
+                None => w.into(),
+            },
+        }
+    };
+    let got = |g: &str| -> String {
+        for prefix in ["floating point `", "integer `", "boolean `"] {
+            if let Some(v) = g.strip_prefix(prefix) {
+                return v.trim_end_matches('`').into();
+            }
+        }
+        match g {
+            "sequence" => "an array".into(),
+            "map" => "a table".into(),
+            _ => g.strip_prefix("string ").unwrap_or(g).into(),
+        }
+    };
+    for prefix in ["invalid type: ", "invalid value: "] {
+        if let Some((g, w)) = m.strip_prefix(prefix).and_then(|r| r.split_once(", expected ")) {
+            return format!("must be {}, got {}", want(w), got(g));
+        }
+    }
+    if let Some((n, w)) = m
+        .strip_prefix("invalid length ")
+        .and_then(|r| r.split_once(", expected "))
+    {
+        return format!("must be {}, got {n}", want(w));
+    }
+    m.to_string()
+}
+
+/// An array of exactly N numbers: serde's fixed arrays would take the
+/// first N of a longer TOML array and drop the rest without a word.
+struct Numbers<const N: usize>;
+
+impl<'de, const N: usize> serde::de::Visitor<'de> for Numbers<N> {
+    type Value = [f64; N];
+
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "an array of {N} numbers")
+    }
+
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<[f64; N], A::Error> {
+        let mut v = Vec::with_capacity(N);
+        while let Some(x) = seq.next_element::<f64>()? {
+            v.push(x);
+        }
+        <[f64; N]>::try_from(v.as_slice()).map_err(|_| serde::de::Error::invalid_length(v.len(), &self))
+    }
+}
+
+fn vec3<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
+    d.deserialize_seq(Numbers::<3>)
+}
+
+fn vec2<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+    d.deserialize_seq(Numbers::<2>)
 }
 
 #[cfg(test)]
@@ -970,7 +1490,7 @@ mod tests {
     #[test]
     fn duplicate_receiver_and_bad_name_rejected() {
         let e = err_of(|t| t.replace("id = \"drone2\"", "id = \"drone1\""));
-        assert!(e.contains("duplicate"), "{e}");
+        assert!(e.contains("already the id of receivers[0]"), "{e}");
         let e = err_of(|t| t.replace("name = \"paper\"", "name = \"a/b\""));
         assert!(e.contains("name"), "{e}");
     }
