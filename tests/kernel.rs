@@ -22,12 +22,12 @@ fn fast_pass_matches_scalar_reference() {
         for (k, tick) in ticks.iter().enumerate() {
             if k == 0 || k == 29 {
                 f.advance_to((k + 1) as f64);
-                let model: EmitterModel = f.model;
+                let model: EmitterModel = *f.model();
                 let prepared: Vec<_> = tick.iter().map(|o| model.prepare(o)).collect();
                 let mut reference = vec![0.0; f.particles().len()];
                 scalar_pass(&model, &prepared, &f.particles().pos, &mut reference);
                 f.assimilate_batch(tick);
-                let fast = &f.state.pending;
+                let fast = &f.state().pending;
                 let mut worst: f64 = 0.0;
                 for (a, b) in fast.iter().zip(&reference) {
                     worst = worst.max((a - b).abs() / b.abs().max(1.0));
@@ -74,7 +74,7 @@ fn resample_move_is_thread_count_independent() {
                     .enumerate()
                     .map(|(k, o)| serde_json::to_string(&f.step((k + 1) as f64, o)).unwrap())
                     .collect();
-                (est, f.particles().pos[0].clone(), f.state.counters.mcmc_accepts)
+                (est, f.particles().pos[0].clone(), f.state().counters.mcmc_accepts)
             })
         };
         let (a, b) = (run(1), run(2));

@@ -54,12 +54,12 @@ fn folded_history_matches_the_full_history() {
         f.step((k + 1) as f64, tick);
     }
     assert!(
-        f.state.counters.folded_samples > 100,
+        f.state().counters.folded_samples > 100,
         "folded {}",
-        f.state.counters.folded_samples
+        f.state().counters.folded_samples
     );
-    assert!(f.state.history.raw_len() <= 8 * 32);
-    assert!(f.state.history.summary.is_some());
+    assert!(f.state().history.raw_len() <= 8 * 32);
+    assert!(f.state().history.summary.is_some());
 }
 
 /// Unknown emitter strength: position near the bound and |s| recovered.

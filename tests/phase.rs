@@ -79,7 +79,7 @@ fn a_phase_jump_falls_back_and_relocks() {
     let at = fell[0] as usize - 1;
     assert!(est[at].stage < before, "coarser after the slip: {:?}", est[at].stage);
     assert_eq!(est.last().unwrap().stage, Some(Stage::FirstDifference), "relocked");
-    assert!(f.state.counters.phase_slips >= 1 && f.state.counters.stage_fallbacks >= 1);
+    assert!(f.state().counters.phase_slips >= 1 && f.state().counters.stage_fallbacks >= 1);
     for e in &est {
         assert!(e.mean_m.iter().chain(e.cov_m2.iter().flatten()).all(|v| v.is_finite()));
         assert!(matches!(e.status, FilterStatus::Ok | FilterStatus::Collapsed));
@@ -109,7 +109,7 @@ fn phase_stages_are_deterministic_and_thread_count_independent() {
                 .enumerate()
                 .map(|(k, o)| serde_json::to_string(&f.step((k + 1) as f64, o)).unwrap())
                 .collect();
-            (est, f.particles().pos[0].clone(), f.state.counters.clone())
+            (est, f.particles().pos[0].clone(), f.state().counters.clone())
         })
     };
     let (a, b, c) = (run(1), run(2), run(2));

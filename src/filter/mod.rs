@@ -224,11 +224,15 @@ pub struct FilterState<P, R = Xoshiro256PlusPlus> {
 }
 
 /// A particle filter over motion `M`, measurement `L` and RNG `R`.
+///
+/// Its fields are private: callers read them through [`Filter::config`],
+/// [`Filter::state`] and the like, and change the filter only through its
+/// operations (a tick, [`Filter::resize`], [`Filter::reinitialise_with`]).
 pub struct Filter<M, L: MeasurementModel, R = Xoshiro256PlusPlus> {
-    pub config: FilterConfig,
-    pub motion: M,
-    pub model: L,
-    pub state: FilterState<L::Prepared, R>,
+    config: FilterConfig,
+    motion: M,
+    model: L,
+    state: FilterState<L::Prepared, R>,
     /// Normalised linear weights, valid when `weights_valid`.
     weights: Vec<f64>,
     weights_valid: bool,
@@ -523,6 +527,43 @@ where
             scratch: Vec::new(),
             fell_back: false,
         }
+    }
+
+    /// What the filter was set up with (the particle count follows
+    /// [`Filter::resize`]).
+    pub fn config(&self) -> &FilterConfig {
+        &self.config
+    }
+
+    pub fn motion(&self) -> &M {
+        &self.motion
+    }
+
+    pub fn model(&self) -> &L {
+        &self.model
+    }
+
+    /// The whole state (what a checkpoint holds).
+    pub fn state(&self) -> &FilterState<L::Prepared, R> {
+        &self.state
+    }
+
+    /// The filter's time, s.
+    pub fn time_s(&self) -> f64 {
+        self.state.t_s
+    }
+
+    pub fn counters(&self) -> &FilterCounters {
+        &self.state.counters
+    }
+
+    /// Drop the open tick's data (for benchmarks of the likelihood pass:
+    /// the pass without its tick).
+    pub fn discard_pending(&mut self) {
+        self.state.pending.iter_mut().for_each(|x| *x = 0.0);
+        self.state.pending_samples = 0;
+        self.state.pending_max = f64::NEG_INFINITY;
+        self.state.history.drop_pending();
     }
 
     pub fn particles(&self) -> &Particles {
@@ -1650,6 +1691,39 @@ fn cholesky_jittered(cov: &[Vec<f64>], bounds: &[(f64, f64)], active: &[usize]) 
                 .collect()
         })
         .collect()
+}
+
+impl<M, L, R> Filter<M, L, R>
+where
+    M: MotionModel + Clone,
+    L: MeasurementModel + Clone,
+    L::Prepared: Serialize,
+    R: RngCore + SeedableRng + Clone,
+{
+    /// Re-initialise from the prior for the tick that just ended (a lost
+    /// filter): a fresh cloud drawn with a stream seeded from this filter's
+    /// own RNG, `samples` assimilated into it as that tick's data, and the
+    /// tick ended again. Time, step and counters carry on; the re-run tick
+    /// is not counted twice.
+    pub fn reinitialise_with(&mut self, samples: &[L::Obs]) -> Estimate {
+        let seed = self.state.rng.next_u64();
+        let mut fresh = Filter::new(
+            self.config.clone(),
+            self.motion.clone(),
+            self.model.clone(),
+            R::seed_from_u64(seed),
+        );
+        fresh.state.t_s = self.state.t_s;
+        fresh.state.step = self.state.step.saturating_sub(1);
+        let counters = self.state.counters.clone();
+        *self = fresh;
+        for obs in samples {
+            self.assimilate(obs);
+        }
+        let estimate = self.end_tick();
+        self.state.counters = counters;
+        estimate
+    }
 }
 
 #[cfg(test)]

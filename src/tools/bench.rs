@@ -217,8 +217,7 @@ fn measure(n: usize, kind: LikelihoodKind, threads: usize, budget_s: f64) -> Row
         let tick = &obs[3];
         let (pass_ms, _) = time_it(budget_s, || {
             filter.assimilate_batch(tick);
-            filter.state.pending.iter_mut().for_each(|x| *x = 0.0);
-            filter.state.pending_samples = 0;
+            filter.discard_pending();
         });
         let mut k = 3usize;
         let (step_ms, reps) = time_it(budget_s, || {
@@ -226,10 +225,10 @@ fn measure(n: usize, kind: LikelihoodKind, threads: usize, budget_s: f64) -> Row
             k += 1;
             filter.step(k as f64, o);
         });
-        let model = filter.model;
+        let model = *filter.model();
         let prepared: Vec<_> = tick.iter().map(|o| model.prepare(o)).collect();
         let mut out = vec![0.0; n];
-        let pos = filter.state.particles.pos.clone();
+        let pos = filter.state().particles.pos.clone();
         let (scalar_pass_ms, _) = time_it(budget_s, || {
             out.iter_mut().for_each(|x| *x = 0.0);
             scalar_pass(&model, &prepared, &pos, &mut out);

@@ -97,14 +97,16 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::time::{Duration, Instant};
 
-use rand::{RngCore, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use tracing::{debug, info, warn};
 
+pub mod admission;
 pub mod checkpoint;
 pub mod health;
 pub mod run;
+
+pub use admission::{Admission, Reject, DEDUP_WINDOW, MAX_CENTER_FREQUENCY_HZ, MAX_LNA_GAIN_DB};
 
 pub use run::{run, DaemonConfig, DaemonReport};
 
@@ -117,7 +119,7 @@ use crate::model::scenario::Scenario;
 use crate::service::keys::{self, Topic};
 use crate::service::wire::{
     self, CheckpointHealth, DivergenceHealth, EstimateMsg, EstimateStatus, HealthCounters, HealthMsg, HealthStatus,
-    Message, ReceiverHealth, SampleMsg, WireError,
+    Message, ReceiverHealth, SampleMsg,
 };
 use checkpoint::CheckpointError;
 use health::{DivergenceMonitor, DivergencePolicy, Judgement, ReceiverRecord, ReceiverState, Receivers, Verdict};
@@ -125,88 +127,11 @@ use health::{DivergenceMonitor, DivergencePolicy, Judgement, ReceiverRecord, Rec
 /// Most samples of later ticks held while a tick is open.
 pub const MAX_BUFFERED_SAMPLES: usize = 65_536;
 
-/// Duplicate detection remembers this many recent step numbers per receiver.
-pub const DEDUP_WINDOW: u64 = 4096;
-
-/// Highest receiver centre frequency accepted, Hz.
-pub const MAX_CENTER_FREQUENCY_HZ: f64 = 1e12;
-
-/// Largest LNA gain magnitude accepted, dB (the scenario's own bound).
-pub const MAX_LNA_GAIN_DB: f64 = 400.0;
-
 /// Most particles a residual score looks at (a systematic subset beyond).
 pub const SCORE_PARTICLES: usize = 4096;
 
 /// One `warn!` per rejection reason per this long.
 const WARN_EVERY: Duration = Duration::from_secs(1);
-
-/// Why a sample was not used.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Reject {
-    /// The zenoh encoding is neither bincode nor JSON.
-    Encoding,
-    /// Another wire version.
-    Version,
-    /// Bytes that are not a sample.
-    Decode,
-    /// A NaN or infinite number.
-    NonFinite,
-    /// The key's receiver or scenario differs from the message's.
-    KeyMismatch,
-    /// A sample of another scenario.
-    WrongScenario,
-    /// A receiver the daemon does not admit.
-    UnknownReceiver,
-    /// `t_s` is not `seq * dt_s`.
-    TimeMismatch,
-    /// `t_s` is more than `daemon.max_future_s` ahead of the filter.
-    Future,
-    /// The same `(receiver, seq)` again.
-    Duplicate,
-    /// A sample of a closed tick that the motion model cannot take.
-    TooLate,
-    /// A value, position, speed, centre frequency or gain outside its sane
-    /// range.
-    OutOfRange,
-    /// One receiver more than `daemon.max_receivers`.
-    ReceiverLimit,
-    /// The receiver is left out for bad residuals.
-    Excluded,
-    /// The queue to the filter thread was full (`daemon.queue_samples`).
-    Overflow,
-}
-
-impl Reject {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Reject::Encoding => "encoding",
-            Reject::Version => "version",
-            Reject::Decode => "decode",
-            Reject::NonFinite => "non_finite",
-            Reject::KeyMismatch => "key_mismatch",
-            Reject::WrongScenario => "wrong_scenario",
-            Reject::UnknownReceiver => "unknown_receiver",
-            Reject::TimeMismatch => "time_mismatch",
-            Reject::Future => "future",
-            Reject::Duplicate => "duplicate",
-            Reject::TooLate => "too_late",
-            Reject::OutOfRange => "out_of_range",
-            Reject::ReceiverLimit => "receiver_limit",
-            Reject::Excluded => "excluded",
-            Reject::Overflow => "overflow",
-        }
-    }
-
-    fn of_wire(e: &WireError) -> Self {
-        match e {
-            WireError::UnknownEncoding(_) => Reject::Encoding,
-            WireError::Version { .. } => Reject::Version,
-            WireError::NonFinite(_) => Reject::NonFinite,
-            _ => Reject::Decode,
-        }
-    }
-}
 
 /// Why a tick closed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -323,15 +248,6 @@ impl OpenTick {
     }
 }
 
-/// The sane ranges of a sample's values (the scenario's `[daemon]` table).
-#[derive(Debug, Clone, Copy)]
-struct Limits {
-    max_abs_value: f64,
-    max_position_m: f64,
-    max_speed_mps: f64,
-    max_receivers: usize,
-}
-
 /// Scratch columns for residual scores of a subset of particles.
 #[derive(Debug, Default)]
 struct ScoreScratch {
@@ -351,14 +267,11 @@ pub struct Assimilator {
     filter: EmitterFilter,
     static_motion: bool,
     tick_timeout: Duration,
-    max_future_s: f64,
     reorder_window_s: f64,
-    limits: Limits,
     expected: BTreeSet<String>,
     /// The scenario's receivers, in order (rank = index).
     order: Vec<String>,
     rank: HashMap<String, usize>,
-    admit_unknown: bool,
     open: Option<OpenTick>,
     /// Samples of later ticks, by tick, in arrival order.
     buffer: BTreeMap<u64, Vec<(Observation, Instant)>>,
@@ -367,8 +280,8 @@ pub struct Assimilator {
     /// Late samples assimilated between ticks: they count in the next one.
     carried: BTreeSet<String>,
     carried_samples: Vec<Observation>,
-    /// Recent ticks delivered, per receiver (duplicate detection).
-    seen: HashMap<String, BTreeSet<u64>>,
+    /// Validation at the edge, duplicates included.
+    admission: Admission,
     receivers: Receivers,
     monitor: DivergenceMonitor,
     counters: Counters,
@@ -415,17 +328,10 @@ impl Assimilator {
         Self {
             scenario: scenario.name.clone(),
             dt_s: scenario.dt_s,
-            static_motion: filter.motion.is_static(),
+            static_motion: filter.motion().is_static(),
             filter,
             tick_timeout: Duration::from_secs_f64(d.tick_timeout_s),
-            max_future_s: d.max_future_s,
             reorder_window_s: d.reorder_window_s,
-            limits: Limits {
-                max_abs_value: d.max_abs_value,
-                max_position_m: d.max_position_m,
-                max_speed_mps: d.max_speed_mps,
-                max_receivers: d.max_receivers,
-            },
             expected: scenario.receivers.iter().map(|r| r.id.clone()).collect(),
             order: scenario.receivers.iter().map(|r| r.id.clone()).collect(),
             rank: scenario
@@ -434,14 +340,13 @@ impl Assimilator {
                 .enumerate()
                 .map(|(i, r)| (r.id.clone(), i))
                 .collect(),
-            admit_unknown: d.admit_unknown_receivers,
             open: None,
             buffer: BTreeMap::new(),
             buffered: 0,
             last_closed: None,
             carried: BTreeSet::new(),
             carried_samples: Vec::new(),
-            seen: HashMap::new(),
+            admission: Admission::new(scenario),
             receivers: Receivers::new(scenario),
             monitor: DivergenceMonitor::new(DivergencePolicy::from_scenario(scenario)),
             counters: Counters::default(),
@@ -463,7 +368,7 @@ impl Assimilator {
     /// ([`Filter::resize`]).
     pub fn set_particles(&mut self, n: usize) {
         let n = n.clamp(1, self.configured_particles);
-        self.particle_target = (n != self.filter.state.particles.len()).then_some(n);
+        self.particle_target = (n != self.filter.state().particles.len()).then_some(n);
     }
 
     /// A weighted subsample of at most `k` particles of the cloud (every
@@ -471,7 +376,7 @@ impl Assimilator {
     /// [`wire::CloudMsg`]) for tick `seq`, or `None` for `k == 0` or a
     /// cloud without a finite weight. Reads the cloud only.
     pub fn cloud(&self, seq: u64, k: usize) -> Option<wire::CloudMsg> {
-        let p = &self.filter.state.particles;
+        let p = &self.filter.state().particles;
         let n = p.len();
         if k == 0 || n == 0 {
             return None;
@@ -493,7 +398,7 @@ impl Assimilator {
             version: wire::WIRE_VERSION,
             scenario: self.scenario.clone(),
             seq,
-            t_s: self.filter.state.t_s,
+            t_s: self.filter.time_s(),
             particles_total: n as u64,
             positions_m,
             weights,
@@ -502,13 +407,13 @@ impl Assimilator {
 
     /// The particles the filter runs with now, and the scenario's count.
     pub fn particles(&self) -> (usize, usize) {
-        (self.filter.state.particles.len(), self.configured_particles)
+        (self.filter.state().particles.len(), self.configured_particles)
     }
 
     /// Apply a pending particle count (between ticks only).
     fn apply_particle_target(&mut self) {
         if let Some(n) = self.particle_target {
-            let from = self.filter.state.particles.len();
+            let from = self.filter.state().particles.len();
             if self.filter.resize(n) {
                 self.particle_target = None;
                 if n < from {
@@ -713,7 +618,10 @@ impl Assimilator {
 
     fn observation(&mut self, obs: Observation, now: Instant) -> Vec<EstimateMsg> {
         let mut out = Vec::new();
-        if let Err((reason, detail)) = self.admit(&obs, now) {
+        if let Err((reason, detail)) = self
+            .admission
+            .admit(&obs, self.filter.time_s(), &mut self.receivers, now)
+        {
             let receiver: String = obs.receiver.chars().take(64).collect();
             self.reject(reason, &receiver, &detail, now);
             self.settle(now, &mut out);
@@ -775,115 +683,6 @@ impl Assimilator {
         out
     }
 
-    /// Numbers finite and within their sane ranges.
-    fn check_values(&self, obs: &Observation) -> Result<(), (Reject, String)> {
-        let rx = &obs.rx;
-        let numbers = [
-            obs.t_s,
-            rx.center_frequency_hz,
-            rx.lna_gain_db,
-            obs.value.re,
-            obs.value.im,
-        ];
-        let finite = numbers
-            .iter()
-            .chain(&rx.position_m)
-            .chain(&rx.velocity_mps)
-            .all(|v| v.is_finite());
-        if !finite {
-            return Err((Reject::NonFinite, format!("seq {}: a number is not finite", obs.seq)));
-        }
-        let l = &self.limits;
-        let modulus = obs.value.norm();
-        if modulus > l.max_abs_value {
-            return Err((
-                Reject::OutOfRange,
-                format!(
-                    "value modulus {modulus:e} above daemon.max_abs_value {:e}",
-                    l.max_abs_value
-                ),
-            ));
-        }
-        if rx.position_m.iter().any(|p| p.abs() > l.max_position_m) {
-            return Err((
-                Reject::OutOfRange,
-                format!(
-                    "position_m {:?} beyond daemon.max_position_m {:e}",
-                    rx.position_m, l.max_position_m
-                ),
-            ));
-        }
-        let speed = crate::model::propagation::norm(rx.velocity_mps);
-        if speed > l.max_speed_mps {
-            return Err((
-                Reject::OutOfRange,
-                format!("speed {speed:e} m/s above daemon.max_speed_mps {:e}", l.max_speed_mps),
-            ));
-        }
-        let f = rx.center_frequency_hz;
-        if !(f > 0.0 && f <= MAX_CENTER_FREQUENCY_HZ) {
-            return Err((
-                Reject::OutOfRange,
-                format!("center_frequency_hz {f:e} not in (0, 1e12]"),
-            ));
-        }
-        if rx.lna_gain_db.abs() > MAX_LNA_GAIN_DB {
-            return Err((
-                Reject::OutOfRange,
-                format!("lna_gain_db {} beyond +-{MAX_LNA_GAIN_DB}", rx.lna_gain_db),
-            ));
-        }
-        Ok(())
-    }
-
-    fn admit(&mut self, obs: &Observation, now: Instant) -> Result<(), (Reject, String)> {
-        let known = self.receivers.contains(&obs.receiver);
-        if !known && !self.admit_unknown {
-            return Err((Reject::UnknownReceiver, format!("seq {}", obs.seq)));
-        }
-        if !known && self.receivers.len() >= self.limits.max_receivers {
-            return Err((
-                Reject::ReceiverLimit,
-                format!("{} receivers tracked (daemon.max_receivers)", self.receivers.len()),
-            ));
-        }
-        if crate::model::scenario::check_key_chunk(&obs.receiver).is_err() {
-            return Err((Reject::UnknownReceiver, "receiver id is not a key chunk".into()));
-        }
-        self.check_values(obs)?;
-        let nominal = obs.seq as f64 * self.dt_s;
-        if (obs.t_s - nominal).abs() > 1e-6 * self.dt_s.max(nominal.abs()) {
-            return Err((
-                Reject::TimeMismatch,
-                format!("seq {} t_s {} (expected {nominal})", obs.seq, obs.t_s),
-            ));
-        }
-        if obs.t_s > self.filter.state.t_s + self.max_future_s {
-            return Err((
-                Reject::Future,
-                format!(
-                    "t_s {} beyond filter time {} + daemon.max_future_s",
-                    obs.t_s, self.filter.state.t_s
-                ),
-            ));
-        }
-        let seen = self.seen.entry(obs.receiver.clone()).or_default();
-        if !seen.insert(obs.seq) {
-            let top = seen.last().copied().unwrap_or(obs.seq);
-            return Err((Reject::Duplicate, duplicate_hint(obs.seq, top)));
-        }
-        let top = *seen.last().expect("just inserted");
-        while seen.first().is_some_and(|&f| f + DEDUP_WINDOW < top) {
-            seen.pop_first();
-        }
-        if seen.first().is_some_and(|&f| obs.seq < f) {
-            // too old to tell: treat as seen
-            return Err((Reject::Duplicate, format!("seq {} older than the window", obs.seq)));
-        }
-        self.receivers.seen(&obs.receiver, obs.seq, now);
-        Ok(())
-    }
-
     fn assimilate(&mut self, obs: &Observation) {
         self.filter.assimilate(obs);
         self.counters.assimilated += 1;
@@ -897,12 +696,12 @@ impl Assimilator {
     /// (the weights are those of the last tick), on at most
     /// [`SCORE_PARTICLES`] particles (a systematic subset beyond).
     fn score(&mut self, obs: &Observation) -> f64 {
-        let p = &self.filter.state.particles;
+        let p = &self.filter.state().particles;
         let n = p.len();
         if n == 0 {
             return f64::NEG_INFINITY;
         }
-        let prepared: PreparedSample = self.filter.model.prepare(obs);
+        let prepared: PreparedSample = self.filter.model().prepare(obs);
         let stride = n.div_ceil(SCORE_PARTICLES).max(1);
         let s = &mut self.scratch;
         // the whole cloud when it is small enough: no copy
@@ -926,7 +725,7 @@ impl Assimilator {
         s.ll.clear();
         s.ll.extend_from_slice(logw); // ln w_i + ln p(obs | x_i)
         crate::filter::kernel::likelihood::add_log_likelihood(
-            &self.filter.model,
+            self.filter.model(),
             &prepared,
             cols[0],
             cols[1],
@@ -946,7 +745,7 @@ impl Assimilator {
 
     /// A sample of a tick already closed (or older than the open one).
     fn late(&mut self, obs: Observation, now: Instant) {
-        let age_s = self.filter.state.t_s - obs.t_s;
+        let age_s = self.filter.time_s() - obs.t_s;
         if !self.static_motion && age_s > self.reorder_window_s {
             let detail = format!(
                 "seq {} is {age_s} s behind the filter (daemon.reorder_window_s {})",
@@ -1208,23 +1007,7 @@ impl Assimilator {
     /// the filter's own RNG stream) and assimilate the tick's samples into
     /// it; the filter's time, step and counters carry on.
     fn recover(&mut self, samples: &[Observation]) -> Estimate {
-        let seed = self.filter.state.rng.next_u64();
-        let old = &self.filter;
-        let mut fresh = Filter::new(
-            old.config.clone(),
-            old.motion,
-            old.model,
-            Xoshiro256PlusPlus::seed_from_u64(seed),
-        );
-        fresh.state.t_s = old.state.t_s;
-        fresh.state.step = old.state.step.saturating_sub(1);
-        let counters = old.state.counters.clone();
-        self.filter = fresh;
-        for obs in samples {
-            self.filter.assimilate(obs);
-        }
-        let estimate = self.filter.end_tick();
-        self.filter.state.counters = counters;
+        let estimate = self.filter.reinitialise_with(samples);
         self.monitor.recovered();
         estimate
     }
@@ -1268,9 +1051,9 @@ impl Assimilator {
             status,
             uptime_s: 0.0,
             last_tick: self.last_closed,
-            filter_t_s: self.filter.state.t_s,
+            filter_t_s: self.filter.time_s(),
             ess: self.last_ess.filter(|e| e.is_finite()),
-            particles: self.filter.state.particles.len() as u64,
+            particles: self.filter.state().particles.len() as u64,
             estimates: 0,
             counters: self.counters.to_health(),
             receivers,
@@ -1281,8 +1064,8 @@ impl Assimilator {
                 recovering: self.monitor.recovering,
             },
             checkpoint: CheckpointHealth::default(),
-            phase: self.filter.config.phase.as_ref().map(|c| {
-                let st = &self.filter.state;
+            phase: self.filter.config().phase.as_ref().map(|c| {
+                let st = self.filter.state();
                 wire::PhaseHealth {
                     stage: c.ladder[st.stage.min(c.ladder.len() - 1)],
                     stage_ticks: c
@@ -1310,7 +1093,7 @@ impl Assimilator {
     /// The whole state, for a checkpoint.
     pub fn snapshot(&self) -> Snapshot {
         Snapshot {
-            filter: self.filter.state.clone(),
+            filter: self.filter.state().clone(),
             open: self.open.as_ref().map(|o| OpenTickSnapshot {
                 seq: o.seq,
                 delivered: o.delivered.clone(),
@@ -1328,11 +1111,7 @@ impl Assimilator {
             last_closed: self.last_closed,
             carried: self.carried.clone(),
             carried_samples: self.carried_samples.clone(),
-            seen: self
-                .seen
-                .iter()
-                .map(|(k, v)| (k.clone(), v.iter().copied().collect()))
-                .collect(),
+            seen: self.admission.seen_snapshot(),
             receivers: self.receivers.records().clone(),
             monitor: self.monitor.clone(),
             counters: self.counters.clone(),
@@ -1388,11 +1167,7 @@ impl Assimilator {
         a.last_closed = snap.last_closed;
         a.carried = snap.carried;
         a.carried_samples = snap.carried_samples;
-        a.seen = snap
-            .seen
-            .into_iter()
-            .map(|(k, v)| (k, v.into_iter().collect()))
-            .collect();
+        a.admission.restore_seen(snap.seen);
         a.receivers = Receivers::restore(scenario, snap.receivers);
         a.monitor = snap.monitor;
         a.monitor.policy = DivergencePolicy::from_scenario(scenario);
@@ -1477,17 +1252,6 @@ fn check_state(
         return Err(format!("mcmc_scale {} is not positive", st.mcmc_scale));
     }
     Ok(())
-}
-
-/// What a duplicate's warning says: the step, what the daemon holds, and
-/// the usual cause (a receiver re-run from its first step against a daemon
-/// that already has those steps) with its two remedies.
-fn duplicate_hint(seq: u64, top: u64) -> String {
-    format!(
-        "seq {seq} again (this receiver is at seq {top}): a receiver restarted from its first step? \
-         restart the daemon (removing its checkpoint), or start the receiver with --first-step {}",
-        top + 1
-    )
 }
 
 /// The open tick in a [`Snapshot`].
@@ -1605,7 +1369,7 @@ mod tests {
             }
             assert_eq!(a.poll(t0 + Duration::from_secs(3)).len(), 1);
         }
-        assert_eq!(a.filter().state.t_s, 4.0);
+        assert_eq!(a.filter().state().t_s, 4.0);
         // 3 s behind: dropped; 2 s behind: used (between ticks: carried)
         assert!(a.offer(data[0][3].clone(), t0).is_empty());
         assert_eq!(a.counters().rejected_for(Reject::TooLate), 1);
@@ -1698,7 +1462,7 @@ mod tests {
         }
         assert_eq!(c.received, 12);
         assert_eq!(c.assimilated, 1);
-        assert_eq!(a.filter().state.pending_samples, 1);
+        assert_eq!(a.filter().state().pending_samples, 1);
         let h = a.health(now);
         assert_eq!(h.counters.rejected.get("out_of_range"), Some(&1));
         assert_eq!(h.counters.rejected_total, 11);
@@ -1746,7 +1510,7 @@ mod tests {
         assert_eq!(a.counters().rejected_for(Reject::ReceiverLimit), 2);
         assert_eq!(a.receivers().len(), 5);
         // an admitted receiver outside the scenario comes last, at the close
-        assert_eq!(a.filter().state.pending_samples, 0);
+        assert_eq!(a.filter().state().pending_samples, 0);
         let out = a.flush(now);
         assert_eq!(out[0].receivers, vec!["extra1"]);
         assert_eq!(a.counters().assimilated, 1);
@@ -1761,7 +1525,7 @@ mod tests {
         let data = twin::simulate(&s, 1);
         let mut a = Assimilator::new(&s, 1);
         let now = Instant::now();
-        let pending = |a: &Assimilator| a.filter().state.pending_samples;
+        let pending = |a: &Assimilator| a.filter().state().pending_samples;
         a.offer(data[0][2].clone(), now); // drone3 first: held
         assert_eq!(pending(&a), 0);
         a.offer(data[0][0].clone(), now); // drone1: assimilated
@@ -1784,27 +1548,6 @@ mod tests {
         let out = a.flush(now);
         assert_eq!(out.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2]);
         assert!(out.iter().all(|e| e.status == EstimateStatus::Degraded));
-    }
-
-    #[test]
-    fn a_rerun_receiver_gets_a_duplicate_hint_naming_the_step_to_start_from() {
-        let s = scenario(false);
-        let data = twin::simulate(&s, 1);
-        let now = Instant::now();
-        let mut a = Assimilator::new(&s, 1);
-        for obs in data[..3].iter().flatten() {
-            a.offer(obs.clone(), now);
-        }
-        let again = data[0][0].clone();
-        assert_eq!(
-            a.admit(&again, now).unwrap_err(),
-            (
-                Reject::Duplicate,
-                "seq 1 again (this receiver is at seq 3): a receiver restarted from its first step? \
-                 restart the daemon (removing its checkpoint), or start the receiver with --first-step 4"
-                    .to_string()
-            )
-        );
     }
 
     #[test]
