@@ -635,4 +635,171 @@ mod tests {
             );
         }
     }
+
+    /// Samples for the Taylor tests: the paper's receivers at several times
+    /// (100 km and more from the emitter, 12 km up, moving) with their
+    /// simulated noiseless values, and receivers placed at random 300 m to
+    /// 200 km from the emitter with moduli from 0.6 to 1.4 times the
+    /// prediction (so that the score dl/du takes both signs and the
+    /// curvature in u, q (2q - 1) / r^2, spans about 0.1 to 2.5 / r^2).
+    fn taylor_samples(m: &EmitterModel, rng: &mut rand_xoshiro::Xoshiro256PlusPlus) -> Vec<PreparedSample> {
+        use rand::Rng;
+        let s = Scenario::paper();
+        let g = s.emitter.position_m;
+        let mut out = Vec::new();
+        for i in 0..4 {
+            for t in [1.0, 50.0, 100.0] {
+                out.push(m.prepare(&paper_obs(m, i, t).0));
+            }
+        }
+        for _ in 0..24 {
+            let range = 10f64.powf(rng.random_range(2.5..5.3));
+            let dir: [f64; 3] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let n = norm(dir).max(1e-3);
+            let p = [
+                g[0] + range * dir[0] / n,
+                g[1] + range * dir[1] / n,
+                g[2] + range * dir[2] / n,
+            ];
+            let rx = ReceiverState {
+                position_m: p,
+                velocity_mps: [rng.random_range(-80.0..80.0), rng.random_range(-80.0..80.0), 0.0],
+                lna_gain_db: rng.random_range(100.0..170.0),
+                center_frequency_hz: 315.425e6,
+            };
+            let a = gain_linear(rx.lna_gain_db) * m.amplitude / norm(crate::model::propagation::sub(g, p));
+            let modulus = a * rng.random_range(0.6..1.4) * m.amplitude_moments.mean;
+            let phase: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            out.push(m.prepare(&Observation {
+                receiver: "rx".into(),
+                seq: 1,
+                t_s: 1.0,
+                rx,
+                value: Complex64::from_polar(modulus, phase),
+            }));
+        }
+        out
+    }
+
+    /// `EmitterModel::taylor` against central differences of
+    /// `log_likelihood_one`: the value, the gradient and the Hessian in
+    /// (x, y, z, ln|s|), at random points (up to 30 % of the range off the
+    /// emitter, ln|s| within +-0.3 of the truth) for every sample of
+    /// [`taylor_samples`], with and without the amplitude as a state, for
+    /// both amplitude models; and `None` for the complex likelihood.
+    ///
+    /// The differences are taken in scaled coordinates xi = (theta -
+    /// theta0) / S, S = (d, d, d, 1) with d the range to the receiver, in
+    /// which l changes by O(1 / r^2) per unit of xi: with r = 0.05 its k-th
+    /// derivatives are at most about 2^k q^2 / r^2 < 2e4 (q < 1.4 / 0.7 at
+    /// the points drawn), and |l| < 1e3. The gradient's step h = 1e-5 leaves
+    /// a truncation error of h^2 |l(3)| / 6 < 1e-6 and a rounding error of
+    /// eps |l| / h < 1e-8; the Hessian's h = 3e-4 leaves h^2 |l(4)| / 12 <
+    /// 2e-4 and 4 eps |l| / h^2 < 1e-5. So gradients must agree to 1e-5 and
+    /// Hessians to 1e-3, each relative to 1 + the largest scaled entry
+    /// (which is 1 to 1e4); an error in any derivative term (a factor 2, a
+    /// sign, a missing d2u) is of the order of the term itself.
+    #[test]
+    fn taylor_matches_central_differences_of_the_log_likelihood() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(0x7A7);
+        let s = Scenario::paper();
+        let g = s.emitter.position_m;
+        let mut checked = 0;
+        for model in [AmplitudeModel::Rice, AmplitudeModel::Gaussian] {
+            let mut m = EmitterModel::from_scenario(&s);
+            m.kind = LikelihoodKind::Amplitude;
+            m.amplitude_moments = AmplitudeMoments::of(s.noise.relative_sigma, model);
+            for p in taylor_samples(&m, &mut rng) {
+                for state in [false, true] {
+                    for _ in 0..3 {
+                        let d0 = norm(crate::model::propagation::sub(g, p.p));
+                        let off: [f64; 3] = std::array::from_fn(|_| rng.random_range(-0.3..0.3) * d0 / 3f64.sqrt());
+                        let theta = [
+                            g[0] + off[0],
+                            g[1] + off[1],
+                            g[2] + off[2],
+                            m.amplitude.ln() + rng.random_range(-0.3..0.3),
+                        ];
+                        let d = norm(crate::model::propagation::sub([theta[0], theta[1], theta[2]], p.p));
+                        let scale = [d, d, d, 1.0];
+                        let dims = if state { 4 } else { 3 };
+                        // l at theta + S xi
+                        let l = |xi: [f64; 4]| {
+                            let t: [f64; 4] = std::array::from_fn(|a| theta[a] + scale[a] * xi[a]);
+                            m.log_likelihood_one(&p, [t[0], t[1], t[2]], state.then_some(t[3]))
+                        };
+                        let unit = |a: usize, h: f64| {
+                            let mut e = [0.0; 4];
+                            e[a] = h;
+                            e
+                        };
+                        let plus = |x: [f64; 4], y: [f64; 4]| -> [f64; 4] { std::array::from_fn(|a| x[a] + y[a]) };
+                        let (v, grad, hess) = m.taylor(&p, &theta, state).expect("the amplitude likelihood expands");
+                        let l0 = l([0.0; 4]);
+                        assert!((v - l0).abs() <= 1e-12 * (1.0 + l0.abs()), "value {v} vs {l0}");
+                        // the analytic derivatives, scaled
+                        let gs: [f64; 4] = std::array::from_fn(|a| grad[a] * scale[a]);
+                        let hs: [[f64; 4]; 4] =
+                            std::array::from_fn(|a| std::array::from_fn(|b| hess[a][b] * scale[a] * scale[b]));
+                        let gmax = gs.iter().fold(0.0f64, |x, y| x.max(y.abs()));
+                        let hmax = hs.as_flattened().iter().fold(0.0f64, |x, y| x.max(y.abs()));
+                        let hg = 1e-5;
+                        let hh = 3e-4;
+                        for a in 0..dims {
+                            let fd = (l(unit(a, hg)) - l(unit(a, -hg))) / (2.0 * hg);
+                            assert!(
+                                (fd - gs[a]).abs() <= 1e-5 * (1.0 + gmax),
+                                "{model:?} state {state} d {d:.0}: dl/dtheta{a} {} vs central difference {fd} (scaled)",
+                                gs[a]
+                            );
+                            for b in 0..dims {
+                                let fd = if a == b {
+                                    (l(unit(a, hh)) - 2.0 * l0 + l(unit(a, -hh))) / (hh * hh)
+                                } else {
+                                    (l(plus(unit(a, hh), unit(b, hh)))
+                                        - l(plus(unit(a, hh), unit(b, -hh)))
+                                        - l(plus(unit(a, -hh), unit(b, hh)))
+                                        + l(plus(unit(a, -hh), unit(b, -hh))))
+                                        / (4.0 * hh * hh)
+                                };
+                                assert!(
+                                    (fd - hs[a][b]).abs() <= 1e-3 * (1.0 + hmax),
+                                    "{model:?} state {state} d {d:.0}: H[{a}][{b}] {} vs central difference {fd} \
+                                     (scaled, largest {hmax})",
+                                    hs[a][b]
+                                );
+                            }
+                        }
+                        // the Hessian is symmetric (to rounding: h[a][b] and
+                        // h[b][a] multiply the same factors in another order),
+                        // and without the amplitude state the ln|s| entries
+                        // are zero
+                        for a in 0..4 {
+                            for b in 0..4 {
+                                assert!(
+                                    (hs[a][b] - hs[b][a]).abs() <= 1e-13 * (1.0 + hmax),
+                                    "H[{a}][{b}] {} vs H[{b}][{a}] {}",
+                                    hess[a][b],
+                                    hess[b][a]
+                                );
+                            }
+                        }
+                        if !state {
+                            assert_eq!(grad[3], 0.0);
+                            assert!((0..4).all(|b| hess[3][b] == 0.0));
+                        }
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert_eq!(checked, 2 * 36 * 2 * 3);
+        // the complex likelihood has no smooth expansion (the phase wraps)
+        let mut m = EmitterModel::from_scenario(&s);
+        m.kind = LikelihoodKind::Complex;
+        let p = m.prepare(&paper_obs(&m, 0, 1.0).0);
+        assert!(m.taylor(&p, &[g[0], g[1], g[2], 0.0], false).is_none());
+        assert!(m.taylor(&p, &[g[0], g[1], g[2], 0.0], true).is_none());
+    }
 }
