@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use emloc::eval::twin;
-use emloc::model::scenario::{LikelihoodKind, MethodKind, Scenario};
+use emloc::model::scenario::{LikelihoodKind, MethodKind, MotionKind, Scenario, ScenarioError};
 
 #[derive(Parser)]
 #[command(
@@ -42,10 +42,13 @@ enum Command {
     Report(ReportArgs),
     /// Print live estimates published by emloc-filterd.
     ///
-    /// Subscribes to emloc/v1/<scenario>/estimate (every scenario by default)
-    /// and prints one line per estimate, with the error against the truth
-    /// topic when a receiver publishes it; --json prints each estimate
-    /// message as one JSON object per line (fields: docs/WIRE.md).
+    /// Subscribes to emloc/v1/<scenario>/estimate (every scenario by default;
+    /// --scenario NAME, or the name in --config FILE) and prints one line per
+    /// estimate, with the error against the truth topic when a receiver
+    /// publishes it; --json prints each estimate message as one JSON object
+    /// per line (fields: docs/WIRE.md). On stderr it says whether it reached
+    /// a peer and whether a daemon answers; no peer within --wait-s is an
+    /// error naming the endpoints tried (exit 1).
     Watch(WatchArgs),
     /// Run the streaming service on loopback and score it.
     ///
@@ -61,8 +64,8 @@ enum Command {
     /// daemon takes them) for a fixed time, and reports samples published /
     /// used / not used, the rate assimilated, estimate latency (last sample of
     /// a tick to its estimate, p50/p99/max) and the daemon's RSS at start,
-    /// end and peak. The soak of issue 5: --receivers 32 --rate 50
-    /// --duration-s 30. --mode suite runs what emloc bench reports.
+    /// end and peak. The soak: --receivers 32 --rate 50 --duration-s 30.
+    /// --mode suite runs what emloc bench reports.
     Loadtest(emloc::tools::loadtest::LoadtestArgs),
 }
 
@@ -78,6 +81,39 @@ enum MethodArg {
     Sir,
     LiuWest,
     ResampleMove,
+}
+
+impl From<MethodArg> for MethodKind {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Paper => MethodKind::Paper,
+            MethodArg::Sir => MethodKind::Sir,
+            MethodArg::LiuWest => MethodKind::LiuWest,
+            MethodArg::ResampleMove => MethodKind::ResampleMove,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MotionArg {
+    Static,
+    RandomWalk,
+    ConstantVelocity,
+}
+
+impl From<MotionArg> for MotionKind {
+    fn from(m: MotionArg) -> Self {
+        match m {
+            MotionArg::Static => MotionKind::Static,
+            MotionArg::RandomWalk => MotionKind::RandomWalk,
+            MotionArg::ConstantVelocity => MotionKind::ConstantVelocity,
+        }
+    }
+}
+
+/// A name as the command line spells it: `resample-move`.
+fn flag_value(name: &str) -> String {
+    name.replace('_', "-")
 }
 
 #[derive(Args)]
@@ -133,9 +169,17 @@ struct TwinArgs {
     /// Likelihood (overrides filter.likelihood).
     #[arg(long, value_enum)]
     likelihood: Option<LikelihoodArg>,
-    /// Method (overrides filter.method).
+    /// Method (overrides filter.method). Without --motion the motion stays
+    /// the scenario's if its file names one, else becomes the method's
+    /// default (random-walk for paper, static for the others); a note on
+    /// stderr says when that is not the motion the scenario ran.
     #[arg(long, value_enum)]
     method: Option<MethodArg>,
+    /// Motion model (overrides filter.motion). Without --method the method
+    /// stays the scenario's if its file names one, else becomes the
+    /// motion's default (sir for random-walk, resample-move otherwise).
+    #[arg(long, value_enum)]
+    motion: Option<MotionArg>,
     /// With the complex likelihood, use the samples' phase (true) or only
     /// their modulus (false); overrides filter.use_phase. Default: true for
     /// resample_move (the phase stages, docs/MODEL.md) and paper (Eq. 8 as
@@ -150,50 +194,132 @@ struct TwinArgs {
     no_baselines: bool,
 }
 
+/// The scenario file, or the built-in paper scenario, with a note on
+/// stderr for each key it sets that the filter does not use.
 fn load_scenario(path: Option<&PathBuf>) -> Result<Scenario> {
-    match path {
-        Some(p) => Ok(Scenario::from_file(p)?),
-        None => Ok(Scenario::paper()),
+    let s = emloc::tools::cli::load_scenario(path.map(|p| p.as_path()))?;
+    for note in emloc::tools::cli::scenario_notes(&s, path.map(|p| p.as_path())) {
+        eprintln!("{note}");
     }
+    Ok(s)
 }
 
-/// Apply flag overrides and re-validate through the TOML path, so a bad
-/// combination gets the same one-line error as a bad file.
-fn apply_overrides(mut s: Scenario, a: &TwinArgs) -> Result<Scenario> {
+/// Apply flag overrides and validate by the file's rules, so a bad
+/// combination gets the same one-line error as a bad file (origin: the
+/// file "with" the flags). Returns the notes to print: a motion or method
+/// that a --method or --motion implies and that differs from the one the
+/// scenario ran, and keys of the file that the overrides leave unused.
+fn apply_overrides(file: &Scenario, origin: &str, a: &TwinArgs) -> Result<(Scenario, Vec<String>)> {
+    let mut s = file.clone();
+    let mut flags = Vec::new();
     if let Some(seed) = a.seed {
         s.seed = seed;
+        flags.push(format!("--seed {seed}"));
     }
     if let Some(n) = a.particles {
         s.filter.particles = n;
+        flags.push(format!("--particles {n}"));
     }
     if let Some(l) = a.likelihood {
         s.filter.likelihood = match l {
             LikelihoodArg::Complex => LikelihoodKind::Complex,
             LikelihoodArg::Amplitude => LikelihoodKind::Amplitude,
         };
+        flags.push(format!(
+            "--likelihood {}",
+            flag_value(&twin::serde_name(&s.filter.likelihood))
+        ));
     }
     if let Some(m) = a.method {
-        let m = match m {
-            MethodArg::Paper => MethodKind::Paper,
-            MethodArg::Sir => MethodKind::Sir,
-            MethodArg::LiuWest => MethodKind::LiuWest,
-            MethodArg::ResampleMove => MethodKind::ResampleMove,
-        };
-        if m != MethodKind::Paper && s.filter.method == Some(MethodKind::Paper) && s.filter.motion.is_none() {
-            // the paper's file names no motion: the other methods take the still model
-            s.filter.motion = None;
-        }
-        s.filter.method = Some(m);
+        // the file's motion, if it names one, stays; else the method's default
+        s.filter.method = Some(m.into());
+        flags.push(format!("--method {}", flag_value(MethodKind::from(m).as_str())));
+    }
+    if let Some(m) = a.motion {
+        s.filter.motion = Some(m.into());
+        flags.push(format!("--motion {}", flag_value(MotionKind::from(m).as_str())));
     }
     if let Some(p) = a.use_phase {
         s.filter.use_phase = Some(p);
+        flags.push(format!("--use-phase {p}"));
     }
-    Ok(Scenario::from_toml_str(&s.to_toml_string(), "command line")?)
+    if flags.is_empty() {
+        return Ok((s, Vec::new()));
+    }
+    let origin = format!("{origin} with {}", flags.join(" "));
+    s.validate_values(&origin)?;
+    let mut notes = Vec::new();
+    let (before, after) = ((file.method(), file.motion()), (s.method(), s.motion()));
+    let ran = |what: &str, name: &str, stated: bool, default_of: &str| {
+        if stated {
+            format!("the scenario ran {what} {name}, as its file says")
+        } else {
+            format!("the scenario ran {what} {name}, the default of {default_of}")
+        }
+    };
+    if a.motion.is_none() && after.1 != before.1 {
+        notes.push(format!(
+            "note: --method {} runs motion {}, the default of {}; {} (--motion {} keeps it)",
+            flag_value(after.0.as_str()),
+            after.1.as_str(),
+            after.0.as_str(),
+            ran(
+                "motion",
+                before.1.as_str(),
+                file.filter.motion.is_some(),
+                before.0.as_str()
+            ),
+            flag_value(before.1.as_str()),
+        ));
+    }
+    if a.method.is_none() && after.0 != before.0 {
+        notes.push(format!(
+            "note: --motion {} runs method {}, the default of {}; {}",
+            flag_value(after.1.as_str()),
+            after.0.as_str(),
+            after.1.as_str(),
+            ran(
+                "method",
+                before.0.as_str(),
+                file.filter.method.is_some(),
+                before.1.as_str()
+            ),
+        ));
+    }
+    let unused_before = file.unused_keys();
+    for u in s.unused_keys() {
+        if unused_before.iter().any(|b| b.field == u.field) {
+            continue; // noted when the file was read
+        }
+        let asked = match u.field {
+            "filter.use_phase" => a.use_phase.is_some(),
+            "filter.motion" => a.motion.is_some(),
+            _ => false,
+        };
+        if u.error && asked {
+            return Err(ScenarioError::Invalid {
+                origin,
+                field: u.field.to_string(),
+                message: u.message,
+            }
+            .into());
+        }
+        notes.push(format!("note: {origin}: {u}"));
+    }
+    Ok((s, notes))
 }
 
 fn twin_cmd(a: TwinArgs) -> Result<()> {
     anyhow::ensure!(a.runs >= 1, "--runs must be at least 1");
-    let s = apply_overrides(load_scenario(a.config.as_ref())?, &a)?;
+    let file = load_scenario(a.config.as_ref())?;
+    let origin = a
+        .config
+        .as_ref()
+        .map_or("the built-in paper scenario".to_string(), |p| p.display().to_string());
+    let (s, notes) = apply_overrides(&file, &origin, &a)?;
+    for note in notes {
+        eprintln!("{note}");
+    }
     let bar = indicatif::ProgressBar::new(a.runs as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} runs, {elapsed}")
@@ -380,6 +506,19 @@ struct WatchArgs {
     /// Scenario to watch; default: every scenario.
     #[arg(long)]
     scenario: Option<String>,
+    /// Scenario file (TOML): watch the scenario it names (its name gives
+    /// the topics). Not with --scenario; default: every scenario.
+    #[arg(long, short, conflicts_with = "scenario")]
+    config: Option<PathBuf>,
+    /// Accepted, like every process's --seed, and checked; it changes
+    /// nothing here: the watcher simulates and filters nothing (the seeds
+    /// of the daemon and the receivers make the estimates).
+    #[arg(long, value_name = "S")]
+    seed: Option<u64>,
+    /// Seconds to wait for a zenoh peer (the daemon, or a router) before
+    /// failing with an error that names the endpoints tried.
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    wait_s: f64,
     /// Print each estimate as one JSON object per line (docs/WIRE.md).
     #[arg(long)]
     json: bool,
@@ -422,11 +561,20 @@ fn watch_cmd(a: WatchArgs) -> Result<()> {
         .map(std::time::Duration::try_from_secs_f64)
         .transpose()
         .context("--timeout-s must be a number of seconds >= 0")?;
+    let wait_for_peer =
+        std::time::Duration::try_from_secs_f64(a.wait_s).context("--wait-s must be a number of seconds >= 0")?;
+    let scenario = match &a.config {
+        Some(_) => Some(load_scenario(a.config.as_ref())?.name),
+        None => a.scenario,
+    };
+    let _ = a.seed; // accepted for uniformity (see its --help)
     let cfg = emloc::service::watch::WatchConfig {
-        scenario: a.scenario,
+        scenario,
         json: a.json,
         count: a.count,
         timeout,
+        wait_for_peer,
+        endpoints: a.zenoh.connect_description(),
     };
     emloc::tools::cli::runtime()
         .context("starting the runtime")?
@@ -435,8 +583,8 @@ fn watch_cmd(a: WatchArgs) -> Result<()> {
             let opts = (&a.zenoh).into();
             let session = emloc::service::transport::open(&opts, emloc::service::transport::Role::Connector)
                 .await
-                .context("opening the zenoh session")?;
-            emloc::service::watch::run(session, cfg, token, &mut std::io::stdout()).await?;
+                .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
+            emloc::service::watch::run(session, cfg, token, &mut std::io::stdout(), &mut std::io::stderr()).await?;
             Ok(())
         })
 }
@@ -506,6 +654,7 @@ fn main() {
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
-        std::process::exit(2);
+        // 2 for a bad scenario (or flag overriding it), 1 for the rest
+        std::process::exit(emloc::tools::cli::exit_code(&e));
     }
 }

@@ -4,6 +4,14 @@
 //! the truth of that step has been seen, or (`--json`) the estimate message
 //! as one JSON object per line, exactly the fields of
 //! [`crate::service::wire::EstimateMsg`] (docs/WIRE.md).
+//!
+//! Estimates go to `out`; what the watcher finds on the way goes to
+//! `status` (stderr for `emloc watch`), one line each: no peer within
+//! [`WatchConfig::wait_for_peer`] is an error naming the endpoints tried
+//! ([`WatchError::NoPeer`]); once connected, whether a daemon answers a
+//! health query, and a line when no estimate has come after the same wait
+//! ("connected, but no estimate yet"), so a mistyped port never looks
+//! like a slow daemon.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -14,10 +22,10 @@ use tracing::{info, warn};
 
 use crate::service::keys::{self, Topics};
 use crate::service::transport::{self, Session, TransportError};
-use crate::service::wire::{EstimateMsg, TruthMsg};
+use crate::service::wire::{EstimateMsg, HealthMsg, TruthMsg};
 
 /// What to watch and when to stop.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct WatchConfig {
     /// One scenario, or every scenario.
     pub scenario: Option<String>,
@@ -27,7 +35,31 @@ pub struct WatchConfig {
     pub count: Option<u64>,
     /// Stop after this long.
     pub timeout: Option<Duration>,
+    /// Fail when no zenoh peer (a daemon, a router) is connected after
+    /// this long (or after `timeout`, if shorter); default 10 s.
+    pub wait_for_peer: Duration,
+    /// Where the session connects, for messages (e.g. `tcp/127.0.0.1:7448`).
+    pub endpoints: String,
 }
+
+impl Default for WatchConfig {
+    fn default() -> Self {
+        Self {
+            scenario: None,
+            json: false,
+            count: None,
+            timeout: None,
+            wait_for_peer: DEFAULT_WAIT_FOR_PEER,
+            endpoints: crate::service::transport::DEFAULT_ENDPOINT.to_string(),
+        }
+    }
+}
+
+/// How long the watcher waits for a peer by default.
+pub const DEFAULT_WAIT_FOR_PEER: Duration = Duration::from_secs(10);
+
+/// How long the watcher waits for a daemon's health reply once connected.
+const HEALTH_QUERY: Duration = Duration::from_secs(2);
 
 /// How watching failed.
 #[derive(Debug, thiserror::Error)]
@@ -36,8 +68,24 @@ pub enum WatchError {
     Transport(#[from] TransportError),
     #[error("writing the output: {0}")]
     Io(#[from] std::io::Error),
-    #[error("timed out after {seconds} s with {got} of {want} estimates")]
-    Timeout { seconds: f64, got: u64, want: u64 },
+    #[error(
+        "no zenoh peer at {endpoints} after {seconds} s (watching {key}): \
+         is emloc-filterd running and listening there? (--connect ENDPOINT)"
+    )]
+    NoPeer {
+        endpoints: String,
+        seconds: f64,
+        key: String,
+    },
+    #[error("timed out after {seconds} s with {got} of {want} estimates on {key}{why}")]
+    Timeout {
+        seconds: f64,
+        got: u64,
+        want: u64,
+        key: String,
+        /// Why none came, when none did.
+        why: String,
+    },
 }
 
 /// What was watched.
@@ -75,18 +123,21 @@ pub fn format_estimate(e: &EstimateMsg, truth_m: Option<[f64; 3]>) -> String {
 }
 
 /// Print estimates to `out` until `cfg.count` estimates, `cfg.timeout`, or
-/// cancellation; then close `session`.
+/// cancellation, and what the watcher finds to `status` (one line each);
+/// then close `session`.
 ///
 /// # Errors
-/// [`WatchError::Timeout`] when a count was asked for and not reached in
-/// time; transport and output errors.
+/// [`WatchError::NoPeer`] when no peer is connected in
+/// `cfg.wait_for_peer`; [`WatchError::Timeout`] when a count was asked for
+/// and not reached in time; transport and output errors.
 pub async fn run(
     session: Session,
     cfg: WatchConfig,
     token: CancellationToken,
     out: &mut (dyn Write + Send),
+    status: &mut (dyn Write + Send),
 ) -> Result<WatchReport, WatchError> {
-    let result = watch(&session, &cfg, &token, out).await;
+    let result = watch(&session, &cfg, &token, out, status).await;
     transport::close(session).await;
     result
 }
@@ -96,20 +147,64 @@ async fn watch(
     cfg: &WatchConfig,
     token: &CancellationToken,
     out: &mut (dyn Write + Send),
+    status: &mut (dyn Write + Send),
 ) -> Result<WatchReport, WatchError> {
-    let (estimate_key, truth_key) = match &cfg.scenario {
+    let started = tokio::time::Instant::now();
+    let (estimate_key, truth_key, health_key) = match &cfg.scenario {
         Some(s) => {
             let t = Topics::new(s).map_err(TransportError::from)?;
-            (t.estimate(), t.truth())
+            (t.estimate(), t.truth(), t.health())
         }
-        None => (keys::all_estimates(), keys::all_truths()),
+        None => (keys::all_estimates(), keys::all_truths(), keys::all_health()),
     };
     let estimates = transport::subscribe(session, estimate_key.clone()).await?;
     let truths = transport::subscribe(session, truth_key).await?;
-    let connected = transport::wait_for_peer(session, Duration::from_secs(10), token).await;
+    let wait = cfg.timeout.map_or(cfg.wait_for_peer, |t| t.min(cfg.wait_for_peer));
+    let connected = transport::wait_for_peer(session, wait, token).await;
     info!(key = %estimate_key, connected, "watching");
-    let deadline = cfg.timeout.map(|t| tokio::time::Instant::now() + t);
     let mut report = WatchReport::default();
+    if !connected {
+        if token.is_cancelled() {
+            return Ok(report);
+        }
+        return Err(WatchError::NoPeer {
+            endpoints: cfg.endpoints.clone(),
+            seconds: wait.as_secs_f64(),
+            key: estimate_key,
+        });
+    }
+    // a peer is there: is it a daemon of the scenario watched?
+    let replies = tokio::select! {
+        _ = token.cancelled() => return Ok(report),
+        r = transport::get(session, health_key.clone(), HEALTH_QUERY) => r.unwrap_or_default(),
+    };
+    let daemons: Vec<String> = replies
+        .iter()
+        .map(|r| r.decode::<HealthMsg>().map_or_else(|_| r.key.clone(), |h| h.scenario))
+        .collect();
+    let found = if daemons.is_empty() {
+        format!("no daemon answered on {health_key} yet")
+    } else {
+        format!("daemon of {} answered", daemons.join(", "))
+    };
+    writeln!(
+        status,
+        "connected to {}; {found}; waiting for estimates on {estimate_key}",
+        cfg.endpoints
+    )?;
+    status.flush()?;
+    let none_yet = |waited: f64| {
+        if daemons.is_empty() {
+            format!("connected, but no daemon answered on {health_key} and no estimate came in {waited:.0} s")
+        } else {
+            format!(
+                "connected, and the daemon answers, but no estimate came in {waited:.0} s: \
+                 it publishes one per tick with samples (are the receivers publishing?)"
+            )
+        }
+    };
+    let mut quiet_note = Some(tokio::time::Instant::now() + cfg.wait_for_peer);
+    let deadline = cfg.timeout.map(|t| started + t);
     // truth by scenario and step, the most recent few hundred
     let mut truth: HashMap<String, BTreeMap<u64, [f64; 3]>> = HashMap::new();
     loop {
@@ -121,13 +216,23 @@ async fn watch(
             _ = token.cancelled() => break,
             _ = sleep_until(deadline) => {
                 if let Some(want) = cfg.count {
+                    let seconds = cfg.timeout.unwrap_or_default().as_secs_f64();
                     return Err(WatchError::Timeout {
-                        seconds: cfg.timeout.unwrap_or_default().as_secs_f64(),
+                        seconds,
                         got: report.estimates,
                         want,
+                        key: estimate_key,
+                        why: if report.estimates == 0 { format!(" ({})", none_yet(seconds)) } else { String::new() },
                     });
                 }
                 break;
+            }
+            _ = sleep_until(quiet_note) => {
+                quiet_note = None;
+                if report.estimates == 0 {
+                    writeln!(status, "{}", none_yet(cfg.wait_for_peer.as_secs_f64()))?;
+                    status.flush()?;
+                }
             }
             r = truths.recv() => {
                 let Some(r) = r else { break };

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use tokio_util::sync::CancellationToken;
 
 use crate::model::scenario::{Scenario, ScenarioError};
-use crate::service::transport::{Mode, ZenohOptions};
+use crate::service::transport::{Mode, ZenohOptions, DEFAULT_ENDPOINT};
 use crate::service::wire::Format;
 
 /// The zenoh flags of every networked command.
@@ -29,6 +29,21 @@ pub struct ZenohArgs {
     /// (see config/zenoh/); --mode/--connect/--listen still override it.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+}
+
+impl ZenohArgs {
+    /// Where a connecting process dials, in words for messages: the
+    /// `--connect` endpoints, else those of `--zenoh-config FILE`, else
+    /// [`DEFAULT_ENDPOINT`].
+    pub fn connect_description(&self) -> String {
+        if !self.connect.is_empty() {
+            self.connect.join(", ")
+        } else if let Some(f) = &self.zenoh_config {
+            format!("the connect endpoints of {}", f.display())
+        } else {
+            DEFAULT_ENDPOINT.to_string()
+        }
+    }
 }
 
 impl From<&ZenohArgs> for ZenohOptions {
@@ -70,6 +85,19 @@ pub fn load_scenario(path: Option<&Path>) -> Result<Scenario, ScenarioError> {
         Some(p) => Scenario::from_file(p),
         None => Ok(Scenario::paper()),
     }
+}
+
+/// One `note: <origin>: <key>: <why>` line per key of `s` that the filter
+/// in force does not use and that is not an error
+/// ([`Scenario::unused_keys`]); `path` names the file (none: the built-in
+/// paper scenario).
+pub fn scenario_notes(s: &Scenario, path: Option<&Path>) -> Vec<String> {
+    let origin = path.map_or("the built-in paper scenario".to_string(), |p| p.display().to_string());
+    s.unused_keys()
+        .iter()
+        .filter(|u| !u.error)
+        .map(|u| format!("note: {origin}: {u}"))
+        .collect()
 }
 
 /// Directives added to the default log filter: zenoh's connection
