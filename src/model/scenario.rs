@@ -974,7 +974,7 @@ impl Scenario {
             for k in [1, self.steps] {
                 let t = f64::from(k) * self.dt_s;
                 let p: Vec<f64> = (0..3).map(|a| r.position_m[a] + r.velocity_mps[a] * t).collect();
-                if let Some(a) = (0..3).find(|&a| !(p[a].abs() + margin <= d.max_position_m)) {
+                if let Some(a) = (0..3).find(|&a| !at_most(p[a].abs() + margin, d.max_position_m)) {
                     let error = if margin > 0.0 {
                         " (with 6 noise.receiver_position_sigma_m of position error)"
                     } else {
@@ -993,7 +993,7 @@ impl Scenario {
                 }
             }
             let speed = norm(r.velocity_mps);
-            if !(speed <= d.max_speed_mps) {
+            if !at_most(speed, d.max_speed_mps) {
                 return Err((
                     format!("receivers[{i}].velocity_mps"),
                     format!(
@@ -1012,7 +1012,7 @@ impl Scenario {
             }
             let modulus =
                 gain_linear(r.lna_gain_db) * emitter.amplitude / distance * (1.0 + 6.0 * self.noise.relative_sigma);
-            if !(modulus <= d.max_abs_value) {
+            if !at_most(modulus, d.max_abs_value) {
                 return Err((
                     "daemon.max_abs_value".into(),
                     format!(
@@ -1182,6 +1182,11 @@ impl std::fmt::Display for UnusedKey {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}: {}", self.field, self.message)
     }
+}
+
+/// `v <= max` with `v` finite (NaN and infinities are over any limit).
+fn at_most(v: f64, max: f64) -> bool {
+    v.is_finite() && v <= max
 }
 
 /// The axes' names in messages.
