@@ -840,6 +840,37 @@ mod tests {
     }
 
     #[test]
+    fn cloud_bincode_layout_is_as_documented() {
+        let c = CloudMsg {
+            version: WIRE_VERSION,
+            scenario: "paper".into(),
+            seq: 9,
+            t_s: 9.0,
+            particles_total: 1000,
+            positions_m: vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]],
+            weights: vec![0.25, 0.75],
+        };
+        let b = encode(&c, Format::Bincode).unwrap();
+        assert_eq!(&b[..2], &1u16.to_le_bytes());
+        assert_eq!(&b[2..10], &5u64.to_le_bytes());
+        assert_eq!(&b[10..15], b"paper");
+        assert_eq!(&b[15..23], &9u64.to_le_bytes());
+        assert_eq!(&b[23..31], &9.0f64.to_le_bytes());
+        assert_eq!(&b[31..39], &1000u64.to_le_bytes());
+        assert_eq!(&b[39..47], &2u64.to_le_bytes());
+        assert_eq!(&b[47..55], &1.0f64.to_le_bytes());
+        assert_eq!(&b[95..103], &2u64.to_le_bytes());
+        assert_eq!(&b[103..111], &0.25f64.to_le_bytes());
+        // 2 + (8+5) + 8 + 8 + 8 + (8 + 2*24) + (8 + 2*8)
+        assert_eq!(b.len(), 119);
+        assert_eq!(decode::<CloudMsg>(&b, Format::Bincode).unwrap(), c);
+        assert_eq!(
+            decode::<CloudMsg>(&encode(&c, Format::Json).unwrap(), Format::Json).unwrap(),
+            c
+        );
+    }
+
+    #[test]
     fn status_is_a_u32_index_and_option_a_u8_tag() {
         let mut e = estimate();
         e.velocity_mps = Some([1.0, 2.0, 3.0]);
