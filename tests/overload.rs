@@ -167,3 +167,66 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
     assert_eq!(got.last().unwrap().seq, s.steps as u64);
     within(10, "probe closes", transport::close(probe)).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_refuses_and_counts_never_silently() {
+    let mut s = Scenario::paper();
+    s.name = "overflow".into();
+    s.filter.method = Some(MethodKind::ResampleMove);
+    s.filter.likelihood = LikelihoodKind::Amplitude;
+    s.filter.motion = None;
+    s.filter.particles = 200_000;
+    s.steps = 100;
+    s.daemon.queue_samples = 8;
+    s.daemon.tick_timeout_s = 30.0;
+    s.daemon.stale_after_s = 60.0;
+    s.validate("overflow test").expect("a valid scenario");
+    let opts = ZenohOptions::loopback(&free_endpoint());
+    let token = CancellationToken::new();
+    let session = transport::open(&opts, Role::Listener).await.unwrap();
+    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let topics = Topics::new(&s.name).unwrap();
+    let probe = transport::open(&opts, Role::Connector).await.unwrap();
+    assert!(transport::wait_for_peer(&probe, Duration::from_secs(10), &token).await);
+    let mut receivers = Vec::new();
+    for r in &s.receivers {
+        let session = transport::open(&opts, Role::Connector).await.unwrap();
+        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
+        cfg.rate_hz = Some(100.0);
+        cfg.wait_for_subscriber = Duration::from_secs(10);
+        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+    }
+    for r in receivers {
+        within(30, "receiver ends", r).await.unwrap().unwrap();
+    }
+    // the daemon drains its queue, then reports
+    let mut h = None;
+    for _ in 0..200 {
+        let (got, _) = ask(&probe, &topics.health()).await;
+        let got = got.expect("health");
+        if got.overload.queued_samples == 0 && got.counters.received == 4 * s.steps as u64 {
+            h = Some(got);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let h = h.expect("the daemon took or refused every sample");
+    token.cancel();
+    let report = within(60, "daemon stops", daemon).await.unwrap().unwrap();
+    let overflowed = report.overload.overflowed;
+    eprintln!("overflowed {overflowed} of {} samples", 4 * s.steps);
+    assert!(
+        overflowed > 0,
+        "a queue of 8 behind a 2e5-particle filter at 400 samples/s overflows"
+    );
+    assert_eq!(report.counters.rejected_for(daemon::Reject::Overflow), overflowed);
+    assert_eq!(h.counters.rejected["overflow"], overflowed);
+    assert_eq!(report.counters.received, 4 * s.steps as u64);
+    assert_eq!(
+        report.counters.assimilated + report.counters.rejected_total(),
+        report.counters.received,
+        "every sample used or refused with its reason: {:?}",
+        report.counters
+    );
+    within(10, "probe closes", transport::close(probe)).await;
+}

@@ -202,7 +202,7 @@ pub fn markdown(cases: &[Case], results: &[(usize, Vec<Outcome>)], plots: &[Stri
         "Each method runs on the same seeds (data stream per receiver, filter stream separate). \
          RMSE is Eq. 9 per run, then the mean over runs; the final error is the RMS over runs of the \
          error at the last step; the bound is the Cramér-Rao bound after the last step (z known, \
-         `src/crlb.rs`). Ratios below 1 are possible: the bound is for unbiased estimators and the \
+         `src/eval/crlb.rs`). Ratios below 1 are possible: the bound is for unbiased estimators and the \
          filter has a prior; over 20 seeds the RMS of final errors wanders by about +-16 %.\n"
     );
     s.push_str(METHODS);

@@ -553,6 +553,9 @@ pub const MAX_DAEMON_SECONDS: f64 = 1e6;
 /// daemon's for every sample (`service::daemon` mirrors it).
 pub const MAX_CENTER_FREQUENCY_HZ: f64 = 1e12;
 
+/// Most steps of a scenario (the twin keeps an estimate per step).
+pub const MAX_STEPS: u32 = 10_000_000;
+
 /// Largest LNA gain magnitude, dB: the scenario's limit and the daemon's
 /// for every sample (`service::daemon` mirrors it).
 pub const MAX_LNA_GAIN_DB: f64 = 400.0;
@@ -724,6 +727,10 @@ impl Scenario {
         positive(self.dt_s).map_err(|m| bad("dt_s", m))?;
         if self.steps == 0 {
             return Err(bad("steps", "must be at least 1, got 0".into()));
+        }
+        // the twin and the bounds keep a value per step
+        if self.steps > MAX_STEPS {
+            return Err(bad("steps", format!("must be at most 10000000, got {}", self.steps)));
         }
         vector(&self.emitter.position_m).map_err(|m| bad("emitter.position_m", m))?;
         vector(&self.emitter.velocity_mps).map_err(|m| bad("emitter.velocity_mps", m))?;

@@ -20,11 +20,9 @@ use crate::service::wire::WireError;
 /// Duplicate detection remembers this many recent step numbers per receiver.
 pub const DEDUP_WINDOW: u64 = 4096;
 
-/// Highest receiver centre frequency accepted, Hz.
-pub const MAX_CENTER_FREQUENCY_HZ: f64 = 1e12;
-
-/// Largest LNA gain magnitude accepted, dB (the scenario's own bound).
-pub const MAX_LNA_GAIN_DB: f64 = 400.0;
+/// The centre frequency and gain limits are the scenario's, so that a
+/// scenario the twin accepts is never refused sample by sample.
+pub use crate::model::scenario::{MAX_CENTER_FREQUENCY_HZ, MAX_LNA_GAIN_DB};
 
 /// Why a sample was not used.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

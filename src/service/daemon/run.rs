@@ -31,7 +31,7 @@
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
@@ -268,7 +268,9 @@ async fn serve(
             taken_at: started,
         }),
     });
-    let (in_tx, in_rx) = mpsc::sync_channel::<Input>(d.queue_samples);
+    // unbounded channel, bounded by `queued` (a sync_channel would allocate
+    // every slot up front: 96 bytes x daemon.queue_samples)
+    let (in_tx, in_rx) = mpsc::channel::<Input>();
     let (out_tx, out_rx) = unbounded_channel::<EstimateMsg>();
     // clouds: at most one waiting; a newer one replaces nothing, it is
     // dropped (the cloud is the first thing a slow consumer loses)
@@ -350,12 +352,7 @@ async fn serve(
 /// Move samples from zenoh into the filter thread's queue until `token`
 /// is cancelled or the subscriber closes; refuse (and count) what finds it
 /// full.
-async fn intake(
-    samples: &transport::Subscriber,
-    queue: &SyncSender<Input>,
-    shared: &Shared,
-    token: &CancellationToken,
-) {
+async fn intake(samples: &transport::Subscriber, queue: &Sender<Input>, shared: &Shared, token: &CancellationToken) {
     let mut warner = Warner::new();
     loop {
         tokio::select! {
@@ -366,22 +363,20 @@ async fn intake(
                     warn!("subscriber closed");
                     return;
                 };
+                // the only producer: the count cannot pass the capacity
+                if shared.queued.load(Ordering::Acquire) >= shared.capacity {
+                    let n = shared.overflowed.fetch_add(1, Ordering::AcqRel) + 1;
+                    if let Some(quiet) = warner.due(Instant::now()) {
+                        warn!(capacity = shared.capacity, overflowed = n, not_logged = quiet,
+                              "filter queue full: sample refused (overflow)");
+                    }
+                    continue;
+                }
                 shared.queued.fetch_add(1, Ordering::AcqRel);
-                match queue.try_send(Input { received, arrived: Instant::now() }) {
-                    Ok(()) => {}
-                    Err(TrySendError::Full(_)) => {
-                        shared.queued.fetch_sub(1, Ordering::AcqRel);
-                        let n = shared.overflowed.fetch_add(1, Ordering::AcqRel) + 1;
-                        if let Some(quiet) = warner.due(Instant::now()) {
-                            warn!(capacity = shared.capacity, overflowed = n, not_logged = quiet,
-                                  "filter queue full: sample refused (overflow)");
-                        }
-                    }
-                    Err(TrySendError::Disconnected(_)) => {
-                        shared.queued.fetch_sub(1, Ordering::AcqRel);
-                        warn!("filter thread gone");
-                        return;
-                    }
+                if queue.send(Input { received, arrived: Instant::now() }).is_err() {
+                    shared.queued.fetch_sub(1, Ordering::AcqRel);
+                    warn!("filter thread gone");
+                    return;
                 }
             }
         }
