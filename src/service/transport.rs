@@ -65,8 +65,9 @@ pub const BATCH_SIZE: u16 = 8192;
 /// and with blocking publishers the back-pressure reaches the senders.
 pub const SUBSCRIBER_QUEUE: usize = 1024;
 
-/// How long a droppable message waits for room on a congested link, us.
-pub const DROP_WAIT_US: u32 = 100;
+/// How long a droppable message waits for room on a congested link, us
+/// (zenoh's default; the data queues hold 16 batches, not 2).
+pub const DROP_WAIT_US: u32 = 1000;
 /// The same for a fragmented droppable message (a large cloud), us.
 pub const DROP_WAIT_FRAGMENTS_US: u32 = 2000;
 
@@ -235,10 +236,14 @@ pub fn build_config(opts: &ZenohOptions, role: Role) -> Result<zenoh::Config, Tr
         "{ period_init_ms: 50, period_max_ms: 500, period_increase_factor: 1.5 }",
     )?;
     insert(&mut c, "transport/link/tx/batch_size", &BATCH_SIZE.to_string())?;
-    // a droppable message waits this long (us) for room on a congested
-    // link before it is dropped for that link (zenoh: 1 ms, and 50 ms for a
-    // fragmented one such as a cloud): short, so that a stalled viewer
-    // costs the other viewers' messages next to nothing
+    // room for bursts (a backlog of ticks closing at once publishes many
+    // estimates back to back): 16 batches per data queue instead of 2, so a
+    // healthy but momentarily unscheduled link drops nothing; then a
+    // droppable message waits at most DROP_WAIT_US for room before it is
+    // dropped for that link only (zenoh: 1 ms, and 50 ms for a fragmented
+    // one such as a cloud, which would let a stalled viewer slow the rest)
+    insert(&mut c, "transport/link/tx/queue/size/data", "16")?;
+    insert(&mut c, "transport/link/tx/queue/size/data_low", "16")?;
     insert(
         &mut c,
         "transport/link/tx/queue/congestion_control/drop",
