@@ -5,6 +5,8 @@
 //! the same estimates exactly (every field, every f64 bit for bit), and
 //! exactly the offline twin's.
 
+mod common;
+
 use std::time::Instant;
 
 use emloc::eval::twin;
@@ -46,29 +48,6 @@ fn assert_same(x: &[EstimateMsg], y: &[EstimateMsg], what: &str) {
     }
 }
 
-/// A streamed estimate is the offline twin's, exactly.
-fn assert_twin(e: &EstimateMsg, w: &emloc::filter::Estimate) {
-    let tick = e.seq;
-    assert_eq!(e.seq, w.step);
-    assert_eq!(e.t_s, w.t_s, "tick {tick} time");
-    assert_eq!(e.mean_m, w.mean_m, "tick {tick} mean");
-    assert_eq!(e.cov_m2, w.cov_m2, "tick {tick} covariance");
-    assert_eq!(e.ess, w.ess, "tick {tick} ess");
-    assert_eq!(e.samples_tick, w.samples, "tick {tick} samples");
-    assert_eq!(e.resampled, w.resampled, "tick {tick} resampled");
-    let le = w.log_evidence.is_finite().then_some(w.log_evidence);
-    assert_eq!(e.log_evidence, le, "tick {tick} log evidence");
-    assert_eq!(e.velocity_mps, w.velocity_mps, "tick {tick} velocity");
-    assert_eq!(e.velocity_cov_m2ps2, w.velocity_cov, "tick {tick} velocity covariance");
-    assert_eq!(
-        e.amplitude.map(|a| [a.mean, a.std]),
-        w.amplitude,
-        "tick {tick} amplitude"
-    );
-    assert_eq!(e.stage, w.stage, "tick {tick} stage");
-    assert_eq!(e.status.to_filter(), w.status, "tick {tick} status");
-}
-
 /// Each tick's samples in a random order, ticks in sequence.
 fn shuffled_within_ticks(data: &[Vec<Observation>], rng: &mut Xoshiro256PlusPlus) -> Vec<Observation> {
     data.iter()
@@ -106,7 +85,7 @@ fn check_order_independence(s: &Scenario, seed: u64) {
     let offline = twin::run_on_data(s, seed, &data).estimates;
     assert_eq!(offline.len(), reference.len());
     for (e, w) in reference.iter().zip(&offline) {
-        assert_twin(e, w);
+        common::assert_twin(e, w);
     }
 
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(0xD1CE);

@@ -27,19 +27,26 @@ async fn ask(session: &transport::Session, key: &str) -> (Option<HealthMsg>, Dur
     (replies.first().and_then(|r| r.decode().ok()), took)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded() {
+/// The paper's geometry with `resample_move` on the modulus at `particles`
+/// particles, receivers never stale or timed out within a test.
+fn heavy(name: &str, particles: usize, steps: u32, edit: impl Fn(&mut Scenario)) -> Scenario {
     let mut s = Scenario::paper();
-    s.name = "overload".into();
+    s.name = name.into();
     s.filter.method = Some(MethodKind::ResampleMove);
     s.filter.likelihood = LikelihoodKind::Amplitude;
     s.filter.motion = None;
-    s.filter.particles = 1_000_000;
-    s.steps = 400;
-    s.daemon.max_lag_s = 1.0;
+    s.filter.particles = particles;
+    s.steps = steps;
     s.daemon.tick_timeout_s = 30.0;
     s.daemon.stale_after_s = 60.0;
-    s.validate("overload test").expect("a valid scenario");
+    edit(&mut s);
+    s.validate(name).expect("a valid scenario");
+    s
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded() {
+    let s = heavy("overload", 1_000_000, 400, |s| s.daemon.max_lag_s = 1.0);
     let rate_hz = 20.0; // 80 samples/s: several times what the filter takes
     let endpoint = free_endpoint();
     let opts = ZenohOptions::loopback(&endpoint);
@@ -170,17 +177,7 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_refuses_and_counts_never_silently() {
-    let mut s = Scenario::paper();
-    s.name = "overflow".into();
-    s.filter.method = Some(MethodKind::ResampleMove);
-    s.filter.likelihood = LikelihoodKind::Amplitude;
-    s.filter.motion = None;
-    s.filter.particles = 200_000;
-    s.steps = 100;
-    s.daemon.queue_samples = 8;
-    s.daemon.tick_timeout_s = 30.0;
-    s.daemon.stale_after_s = 60.0;
-    s.validate("overflow test").expect("a valid scenario");
+    let s = heavy("overflow", 200_000, 100, |s| s.daemon.queue_samples = 8);
     let opts = ZenohOptions::loopback(&free_endpoint());
     let token = CancellationToken::new();
     let session = transport::open(&opts, Role::Listener).await.unwrap();

@@ -106,26 +106,6 @@ fn twin_estimates(s: &Scenario) -> Vec<emloc::filter::Estimate> {
     twin::run_once(s, SEED).estimates
 }
 
-fn assert_same_as_twin(e: &EstimateMsg, w: &emloc::filter::Estimate) {
-    // exactly (docs/OPERATIONS.md): the same filter on the same data in the
-    // same order, and bincode carries each f64 as its 8 bytes
-    let tick = e.seq;
-    assert_eq!(e.seq, w.step);
-    assert_eq!(e.t_s, w.t_s, "tick {tick} time");
-    assert_eq!(e.mean_m, w.mean_m, "tick {tick} mean");
-    assert_eq!(e.cov_m2, w.cov_m2, "tick {tick} covariance");
-    assert_eq!(e.ess, w.ess, "tick {tick} ess");
-    assert_eq!(e.samples_tick, w.samples, "tick {tick} samples");
-    assert_eq!(e.resampled, w.resampled, "tick {tick} resampled");
-    let le = w.log_evidence.is_finite().then_some(w.log_evidence);
-    assert_eq!(e.log_evidence, le, "tick {tick} log evidence");
-    assert_eq!(
-        e.amplitude.map(|a| [a.mean, a.std]),
-        w.amplitude,
-        "tick {tick} amplitude"
-    );
-}
-
 /// A publisher on `key` that has found the daemon's subscriber.
 async fn publisher(session: &Session, key: String, token: &CancellationToken) -> Publisher {
     let p = within(
@@ -273,7 +253,7 @@ async fn every_kind_of_bad_input_is_counted_and_the_estimates_stay_the_twins() {
         assert_eq!(e.receivers.len(), 4, "tick {}", e.seq);
         assert_eq!(e.status, EstimateStatus::Ok, "tick {}", e.seq);
         assert!(e.mean_m.iter().chain(e.cov_m2.as_flattened()).all(|v| v.is_finite()));
-        assert_same_as_twin(e, &offline[k]);
+        common::assert_twin(e, &offline[k]);
     }
     let last = estimates.last().unwrap();
     let truth = s.emitter.position_m;
@@ -377,7 +357,7 @@ async fn a_checkpoint_resumes_exactly_and_a_corrupt_or_foreign_one_is_refused() 
     assert_eq!(second[0].seq, 21);
     assert_eq!(second[0].samples_total, 84, "the counters carry on");
     for e in &second {
-        assert_same_as_twin(e, &offline[e.seq as usize - 1]);
+        common::assert_twin(e, &offline[e.seq as usize - 1]);
     }
 
     // a corrupt checkpoint: refused with the reason, kept aside, fresh start
@@ -396,7 +376,7 @@ async fn a_checkpoint_resumes_exactly_and_a_corrupt_or_foreign_one_is_refused() 
     );
     assert_eq!(third[0].samples_total, 4, "a fresh start");
     for e in &third {
-        assert_same_as_twin(e, &offline[e.seq as usize - 1]);
+        common::assert_twin(e, &offline[e.seq as usize - 1]);
     }
 
     // a checkpoint of another scenario: refused, named

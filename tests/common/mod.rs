@@ -167,3 +167,28 @@ pub async fn run_pipeline(s: &Scenario, seed: u64, format: Format, rate_hz: f64)
 pub fn close_rel(a: f64, b: f64, tol: f64, floor: f64) -> bool {
     (a - b).abs() <= tol * a.abs().max(b.abs()).max(floor)
 }
+
+/// A streamed estimate is the offline twin's, exactly (docs/OPERATIONS.md:
+/// the same filter on the same data in the same order, and bincode and
+/// JSON carry each f64 exactly).
+pub fn assert_twin(e: &EstimateMsg, w: &emloc::filter::Estimate) {
+    let tick = e.seq;
+    assert_eq!(e.seq, w.step);
+    assert_eq!(e.t_s, w.t_s, "tick {tick} time");
+    assert_eq!(e.mean_m, w.mean_m, "tick {tick} mean");
+    assert_eq!(e.cov_m2, w.cov_m2, "tick {tick} covariance");
+    assert_eq!(e.ess, w.ess, "tick {tick} ess");
+    assert_eq!(e.samples_tick, w.samples, "tick {tick} samples");
+    assert_eq!(e.resampled, w.resampled, "tick {tick} resampled");
+    let le = w.log_evidence.is_finite().then_some(w.log_evidence);
+    assert_eq!(e.log_evidence, le, "tick {tick} log evidence");
+    assert_eq!(e.velocity_mps, w.velocity_mps, "tick {tick} velocity");
+    assert_eq!(e.velocity_cov_m2ps2, w.velocity_cov, "tick {tick} velocity covariance");
+    assert_eq!(
+        e.amplitude.map(|a| [a.mean, a.std]),
+        w.amplitude,
+        "tick {tick} amplitude"
+    );
+    assert_eq!(e.stage, w.stage, "tick {tick} stage");
+    assert_eq!(e.status.to_filter(), w.status, "tick {tick} status");
+}
