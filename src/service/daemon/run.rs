@@ -161,6 +161,19 @@ impl Shared {
         }
     }
 
+    /// Leave the filter thread's latest health (if given) and the wait of
+    /// the sample it just took (if any), under one lock.
+    fn record(&self, health: Option<HealthMsg>, taken: Option<(Duration, Instant)>) {
+        let mut latest = self.latest.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(h) = health {
+            latest.health = Some(h);
+        }
+        if let Some((waited, at)) = taken {
+            latest.waited = waited;
+            latest.taken_at = at;
+        }
+    }
+
     /// The health to publish or to answer with: the filter thread's, with
     /// the live load figures.
     fn health(&self, now: Instant) -> HealthMsg {
@@ -483,17 +496,12 @@ fn filter_thread(
     let mut overflow_seen = 0;
     let mut lagging = false;
     let mut next_snapshot = Instant::now();
-    let refresh = |a: &Assimilator, c: &Checkpoints, now: Instant, taken: Option<(Duration, Instant)>| {
+    let health_of = |a: &Assimilator, c: &Checkpoints, now: Instant| {
         let mut h = a.health(now);
         h.checkpoint = c.health.clone();
-        let mut latest = shared.latest.lock().unwrap_or_else(|p| p.into_inner());
-        latest.health = Some(h);
-        if let Some((waited, at)) = taken {
-            latest.waited = waited;
-            latest.taken_at = at;
-        }
+        h
     };
-    refresh(&a, &checkpoints, Instant::now(), None);
+    shared.record(Some(health_of(&a, &checkpoints, Instant::now())), None);
     let _ = ready.send(());
     let send = |out: Vec<EstimateMsg>| {
         for msg in out {
@@ -560,14 +568,11 @@ fn filter_thread(
         if checkpoints.due(now) && a.checkpointable() {
             checkpoints.write(&a, &cfg.scenario, now, false);
         }
-        if published_any || now >= next_snapshot {
-            refresh(&a, &checkpoints, now, taken);
+        let health = (published_any || now >= next_snapshot).then(|| {
             next_snapshot = now + SNAPSHOT_EVERY;
-        } else if let Some((waited, at)) = taken {
-            let mut latest = shared.latest.lock().unwrap_or_else(|p| p.into_inner());
-            latest.waited = waited;
-            latest.taken_at = at;
-        }
+            health_of(&a, &checkpoints, now)
+        });
+        shared.record(health, taken);
     }
     a.set_catch_up(false);
     let now = Instant::now();
@@ -575,7 +580,7 @@ fn filter_thread(
     a.count_overflow(overflowed - overflow_seen);
     send(a.flush(now));
     checkpoints.write(&a, &cfg.scenario, now, true);
-    refresh(&a, &checkpoints, now, None);
+    shared.record(Some(health_of(&a, &checkpoints, now)), None);
     shared.busy.store(false, Ordering::Release);
     FilterExit {
         counters: a.counters().clone(),
