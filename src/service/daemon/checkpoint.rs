@@ -253,20 +253,20 @@ mod tests {
         }
     }
 
-    fn dir() -> PathBuf {
-        let d = std::env::temp_dir().join(format!(
-            "emloc-ckpt-unit-{}-{:?}",
-            std::process::id(),
-            std::thread::current().id()
-        ));
-        std::fs::create_dir_all(&d).unwrap();
-        d
+    /// A fresh directory, removed with what is in it when dropped (a
+    /// failing test unwinds through the drop too).
+    fn dir() -> tempfile::TempDir {
+        tempfile::Builder::new()
+            .prefix("emloc-ckpt-unit-")
+            .tempdir()
+            .expect("a temporary directory")
     }
 
     #[test]
     fn round_trips_through_a_file() {
         let s = Scenario::paper();
-        let path = dir().join("a.ckpt");
+        let dir = dir();
+        let path = dir.path().join("a.ckpt");
         write_atomic(&path, &encode(&s, &body()).unwrap()).unwrap();
         assert!(!temp_path(&path).exists());
         let back: Option<Body> = read(&s, &path).unwrap();

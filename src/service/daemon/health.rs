@@ -1,6 +1,8 @@
-//! The daemon's judgement of its inputs and of itself (issue 5): which
-//! receivers are live, which are left out for bad residuals, and whether
-//! the filter has lost the emitter. Pure state machines like the
+//! The daemon's judgement of its inputs and of itself, so that a
+//! receiver gone silent or gone wrong and a filter that has lost the
+//! emitter are noticed and handled instead of trusted: which receivers are
+//! live, which are left out for bad residuals, and whether the filter has
+//! lost the emitter. Pure state machines like the
 //! [`crate::service::daemon::Assimilator`] that owns them: no I/O, and the caller
 //! passes the wall-clock `Instant`.
 //!
