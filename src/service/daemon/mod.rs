@@ -13,45 +13,11 @@
 //! A tick is one step number k (`seq` of the samples; their time is
 //! t = k dt). The filter sees a tick as `advance_to(k dt)` (the motion
 //! model, when time advances), one `assimilate` per sample (Eq. 8), and
-//! `end_tick` (weights, resampling by the method's policy, estimate). The
-//! tick open is the lowest one with data that has not been closed; samples
-//! of later ticks wait in a buffer (per receiver, zenoh keeps a publisher's
-//! order).
-//!
-//! Samples of the open tick are assimilated in the scenario's receiver
-//! order, each as soon as every receiver before it has been assimilated or
-//! is not awaited (stale or left out): a sample that arrives in order (the
-//! usual case) is assimilated on arrival; one that overtakes an earlier
-//! receiver's waits for it or for the tick's close. The likelihood terms of
-//! a tick commute anyway, but `resample_move` keeps its samples in arrival
-//! order for its bounded history and folds the oldest by a rule that looks
-//! at each sample in turn, so a fixed order is what makes a tick's estimate
-//! exactly independent of arrival order, and exactly the offline twin's
-//! (which assimilates in receiver order). Admitted receivers that are not
-//! in the scenario come last, by id.
-//!
-//! The open tick closes, and its estimate is published, as soon as one of
-//! these holds:
-//!
-//! 1. every awaited receiver (the scenario's that are pending or active,
-//!    see [`crate::service::daemon::health`]) has delivered it;
-//! 2. every awaited receiver that has not delivered it has delivered a
-//!    later tick (so its sample of this tick is lost or will come late);
-//! 3. `daemon.tick_timeout_s` (wall clock) has passed since the tick's
-//!    first sample arrived, or, while a missing receiver is *coming*
-//!    (behind the tick and heard from within `tick_timeout_s`), since the
-//!    tick opened;
-//! 4. the buffer of later samples is full ([`MAX_BUFFERED_SAMPLES`]).
-//!
-//! A receiver that falls silent is awaited until it is stale
-//! (`daemon.stale_after_s`), then ticks close without it, at once; until
-//! then each tick waits `tick_timeout_s` from its first sample (a backlog
-//! closes in a cascade, not one timeout after another).
-//!
-//! A buffered tick does not open while a receiver that is heard from may
-//! still deliver an earlier one (its last step is more than one behind):
-//! a receiver that runs ahead, e.g. one restarted with a later first step,
-//! waits in the buffer instead of making the others late.
+//! `end_tick` (weights, resampling by the method's policy, estimate).
+//! Which tick is open, in which order its samples are assimilated (the
+//! scenario's receiver order, so that an estimate does not depend on
+//! arrival order and is exactly the offline twin's) and when it closes is
+//! [`ticks::Ticks`]'s to say; the assimilator does the filter work.
 //!
 //! So there is exactly one estimate per tick that received data, published
 //! when the tick closes; a tick without any sample gets none. Its `status`
@@ -94,8 +60,8 @@
 //! and [`Assimilator::restore`] carry the whole state through a
 //! [`crate::service::daemon::checkpoint`] file.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::time::{Duration, Instant};
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Instant;
 
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
@@ -105,10 +71,13 @@ pub mod admission;
 pub mod checkpoint;
 pub mod health;
 pub mod run;
+pub mod ticks;
+pub mod warn;
 
 pub use admission::{Admission, Reject, DEDUP_WINDOW, MAX_CENTER_FREQUENCY_HZ, MAX_LNA_GAIN_DB};
 
 pub use run::{run, DaemonConfig, DaemonReport};
+pub use ticks::{CloseReason, OpenTickSnapshot, MAX_BUFFERED_SAMPLES};
 
 use crate::eval::setup::EmitterFilter;
 use crate::filter::motion::MotionModel;
@@ -123,31 +92,11 @@ use crate::service::wire::{
 };
 use checkpoint::CheckpointError;
 use health::{DivergenceMonitor, DivergencePolicy, Judgement, ReceiverRecord, ReceiverState, Receivers, Verdict};
-
-/// Most samples of later ticks held while a tick is open.
-pub const MAX_BUFFERED_SAMPLES: usize = 65_536;
+use ticks::{Place, Ticks, TicksSnapshot};
+use warn::Warner;
 
 /// Most particles a residual score looks at (a systematic subset beyond).
 pub const SCORE_PARTICLES: usize = 4096;
-
-/// One `warn!` per rejection reason per this long.
-const WARN_EVERY: Duration = Duration::from_secs(1);
-
-/// Why a tick closed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CloseReason {
-    /// Every awaited receiver delivered.
-    Complete,
-    /// The missing receivers have moved on to later ticks.
-    Overtaken,
-    /// `tick_timeout_s` passed.
-    Timeout,
-    /// The buffer of later samples was full.
-    BufferFull,
-    /// The daemon is shutting down.
-    Shutdown,
-}
 
 /// The daemon's counters (the health topic publishes them; a checkpoint
 /// keeps them).
@@ -209,45 +158,6 @@ impl Counters {
     }
 }
 
-#[derive(Debug, Clone)]
-struct OpenTick {
-    seq: u64,
-    /// Arrival of its first sample.
-    first_at: Instant,
-    /// When it opened (later than `first_at` when its samples waited for
-    /// an earlier tick).
-    opened_at: Instant,
-    /// Receivers that delivered this tick's sample.
-    delivered: BTreeSet<String>,
-    /// Receivers whose samples this tick assimilates: `delivered` and the
-    /// senders of late samples.
-    contributors: BTreeSet<String>,
-    /// Rank (scenario order) of the next receiver to assimilate.
-    next_rank: usize,
-    /// Samples that arrived before a receiver ranked earlier, by (rank, id).
-    held: BTreeMap<(usize, String), Observation>,
-    /// Residual scores of this tick's samples, (receiver, nats).
-    scores: Vec<(String, f64)>,
-    /// Samples assimilated into this tick (a recovery re-uses them).
-    samples: Vec<Observation>,
-}
-
-impl OpenTick {
-    fn new(seq: u64, first_at: Instant, opened_at: Instant) -> Self {
-        Self {
-            seq,
-            first_at,
-            opened_at,
-            delivered: BTreeSet::new(),
-            contributors: BTreeSet::new(),
-            next_rank: 0,
-            held: BTreeMap::new(),
-            scores: Vec::new(),
-            samples: Vec::new(),
-        }
-    }
-}
-
 /// Scratch columns for residual scores of a subset of particles.
 #[derive(Debug, Default)]
 struct ScoreScratch {
@@ -266,20 +176,10 @@ pub struct Assimilator {
     dt_s: f64,
     filter: EmitterFilter,
     static_motion: bool,
-    tick_timeout: Duration,
     reorder_window_s: f64,
-    expected: BTreeSet<String>,
-    /// The scenario's receivers, in order (rank = index).
-    order: Vec<String>,
-    rank: HashMap<String, usize>,
-    open: Option<OpenTick>,
-    /// Samples of later ticks, by tick, in arrival order.
-    buffer: BTreeMap<u64, Vec<(Observation, Instant)>>,
-    buffered: usize,
-    last_closed: Option<u64>,
-    /// Late samples assimilated between ticks: they count in the next one.
-    carried: BTreeSet<String>,
-    carried_samples: Vec<Observation>,
+    /// Which tick is open, what waits for later ticks, in which order
+    /// samples are assimilated, when a tick closes.
+    ticks: Ticks,
     /// Validation at the edge, duplicates included.
     admission: Admission,
     receivers: Receivers,
@@ -287,8 +187,8 @@ pub struct Assimilator {
     counters: Counters,
     samples_total: u64,
     last_ess: Option<f64>,
-    /// Per reason: when it was last logged, and how many since.
-    warned: HashMap<Reject, (Instant, u64)>,
+    /// Rejections logged, per reason.
+    warned: Warner<Reject>,
     scratch: ScoreScratch,
     /// Overload policy: merge ticks into one update while set.
     catch_up: bool,
@@ -330,29 +230,15 @@ impl Assimilator {
             dt_s: scenario.dt_s,
             static_motion: filter.motion().is_static(),
             filter,
-            tick_timeout: Duration::from_secs_f64(d.tick_timeout_s),
             reorder_window_s: d.reorder_window_s,
-            expected: scenario.receivers.iter().map(|r| r.id.clone()).collect(),
-            order: scenario.receivers.iter().map(|r| r.id.clone()).collect(),
-            rank: scenario
-                .receivers
-                .iter()
-                .enumerate()
-                .map(|(i, r)| (r.id.clone(), i))
-                .collect(),
-            open: None,
-            buffer: BTreeMap::new(),
-            buffered: 0,
-            last_closed: None,
-            carried: BTreeSet::new(),
-            carried_samples: Vec::new(),
+            ticks: Ticks::new(scenario),
             admission: Admission::new(scenario),
             receivers: Receivers::new(scenario),
             monitor: DivergenceMonitor::new(DivergencePolicy::from_scenario(scenario)),
             counters: Counters::default(),
             samples_total: 0,
             last_ess: None,
-            warned: HashMap::new(),
+            warned: Warner::new(),
             scratch: ScoreScratch::default(),
             catch_up: false,
             merged: None,
@@ -382,7 +268,7 @@ impl Assimilator {
             return None;
         }
         let stride = n.div_ceil(k);
-        let max = p.logw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let max = crate::filter::kernel::max_of(&p.logw);
         if !max.is_finite() {
             return None;
         }
@@ -485,68 +371,18 @@ impl Assimilator {
 
     /// The last tick closed.
     pub fn last_closed(&self) -> Option<u64> {
-        self.last_closed
+        self.ticks.last_closed()
     }
 
     /// The tick open, if any.
     pub fn open_tick(&self) -> Option<u64> {
-        self.open.as_ref().map(|o| o.seq)
+        self.ticks.open_seq()
     }
 
     /// When [`Self::poll`] should be called next: the open tick's timeout,
     /// or the moment a receiver it waits for turns stale.
     pub fn deadline(&self, now: Instant) -> Option<Instant> {
-        let Some(o) = self.open.as_ref() else {
-            // a buffered tick waits for the receivers behind it while they
-            // are heard from
-            let (&seq, _) = self.buffer.first_key_value()?;
-            return self
-                .blockers(seq, now)
-                .filter_map(|r| self.receivers.records().get(r)?.last_seen)
-                .map(|t| t + self.tick_timeout + Duration::from_millis(1))
-                .min();
-        };
-        let t = self.tick_timeout;
-        let missing: Vec<&str> = self.missing(o, now).collect();
-        let mut due = vec![o.first_at + t];
-        for r in &missing {
-            if let Some(seen) = self.coming(o, r, now) {
-                due.push(o.opened_at + t);
-                due.push(seen + t + Duration::from_millis(1));
-            }
-        }
-        due.extend(self.receivers.next_change(missing.into_iter(), now));
-        due.into_iter().filter(|d| *d > now).min()
-    }
-
-    /// Awaited receivers that have not delivered the open tick.
-    fn missing<'a>(&'a self, o: &'a OpenTick, now: Instant) -> impl Iterator<Item = &'a str> + 'a {
-        self.receivers.awaited(now).filter(move |r| !o.delivered.contains(*r))
-    }
-
-    /// When `r`, missing from the open tick, was last heard from, if it is
-    /// *coming*: behind the tick and heard from within `tick_timeout_s`.
-    fn coming(&self, o: &OpenTick, r: &str, now: Instant) -> Option<Instant> {
-        let rec = self.receivers.records().get(r)?;
-        let seen = rec.last_seen?;
-        let behind = rec.last_seq.is_some_and(|l| l < o.seq);
-        (behind && now.saturating_duration_since(seen) < self.tick_timeout).then_some(seen)
-    }
-
-    /// Awaited receivers that may still deliver a tick before `seq`: their
-    /// last step is below `seq - 1` (zenoh keeps each publisher's order, so
-    /// a receiver's next sample is after its last one), and they were heard
-    /// from within `tick_timeout_s` (one that has gone silent holds nothing
-    /// back).
-    fn blockers(&self, seq: u64, now: Instant) -> impl Iterator<Item = &str> {
-        let records = self.receivers.records();
-        let timeout = self.tick_timeout;
-        self.receivers.awaited(now).filter(move |r| {
-            records.get(*r).is_some_and(|x| {
-                x.last_seq.is_some_and(|l| l.saturating_add(1) < seq)
-                    && x.last_seen.is_some_and(|t| now.saturating_duration_since(t) < timeout)
-            })
-        })
+        self.ticks.deadline(&self.receivers, now)
     }
 
     fn reject(&mut self, reason: Reject, receiver: &str, detail: &dyn std::fmt::Display, now: Instant) {
@@ -556,15 +392,8 @@ impl Assimilator {
         if let Some(r) = self.receivers.record_mut(receiver) {
             r.rejected += 1;
         }
-        match self.warned.get_mut(&reason) {
-            Some((at, _)) if now.saturating_duration_since(*at) < WARN_EVERY => {
-                self.warned.get_mut(&reason).expect("present").1 += 1;
-            }
-            _ => {
-                let suppressed = self.warned.get(&reason).map_or(0, |(_, s)| *s);
-                warn!(reason = reason.as_str(), receiver, count, suppressed, detail = %detail, "dropped sample");
-                self.warned.insert(reason, (now, 0));
-            }
+        if let Some(suppressed) = self.warned.due(reason, now) {
+            warn!(reason = reason.as_str(), receiver, count, suppressed, detail = %detail, "dropped sample");
         }
     }
 
@@ -629,28 +458,19 @@ impl Assimilator {
         }
         let seq = obs.seq;
         if self.receivers.is_excluded(&obs.receiver, now) {
-            if self.open.as_ref().is_some_and(|o| o.seq == seq) {
+            if self.ticks.place(seq) == Place::Open {
                 let score = self.score(&obs);
-                self.open
-                    .as_mut()
-                    .expect("open")
-                    .scores
-                    .push((obs.receiver.clone(), score));
+                self.ticks.add_score(obs.receiver.clone(), score);
             }
             let detail = format!("seq {seq}: left out for bad residuals");
             self.reject(Reject::Excluded, &obs.receiver.clone(), &detail, now);
             self.settle(now, &mut out);
             return out;
         }
-        let closed = self.last_closed.is_some_and(|c| seq <= c);
-        match &self.open {
-            Some(o) if seq == o.seq => self.deliver(obs, now),
-            Some(o) if seq < o.seq => self.late(obs, now),
-            None if closed => self.late(obs, now),
-            _ => {
-                self.buffer.entry(seq).or_default().push((obs, now));
-                self.buffered += 1;
-            }
+        match self.ticks.place(seq) {
+            Place::Open => self.deliver(obs, now),
+            Place::Late => self.late(obs, now),
+            Place::Later => self.ticks.buffer(obs, now),
         }
         self.settle(now, &mut out);
         out
@@ -668,16 +488,14 @@ impl Assimilator {
     pub fn flush(&mut self, now: Instant) -> Vec<EstimateMsg> {
         let mut out = Vec::new();
         loop {
-            if self.open.is_none() && !self.open_next(now, true) {
+            if self.ticks.open_seq().is_none() && !self.open_next(now, true) {
                 break;
             }
             out.extend(self.close(CloseReason::Shutdown, now));
         }
-        if !self.carried.is_empty() {
-            // late samples between ticks with no tick after them: a final
-            // estimate that repeats the last tick's number
-            let seq = self.last_closed.unwrap_or(0);
-            self.open = Some(OpenTick::new(seq, now, now));
+        // late samples between ticks with no tick after them: a final
+        // estimate that repeats the last tick's number
+        if self.ticks.open_carried(now) {
             out.extend(self.close(CloseReason::Shutdown, now));
         }
         out
@@ -760,128 +578,47 @@ impl Assimilator {
             r.late += 1;
         }
         debug!(receiver = %obs.receiver, seq = obs.seq, age_s, "late sample assimilated");
-        match self.open.as_mut() {
-            Some(o) => {
-                o.contributors.insert(obs.receiver.clone());
-                o.samples.push(obs);
-            }
-            None => {
-                self.carried.insert(obs.receiver.clone());
-                self.carried_samples.push(obs);
-            }
-        }
+        self.ticks.record(obs);
     }
 
-    /// Open the lowest buffered tick; false if there is none, or (unless
-    /// `force`) while an awaited receiver may still deliver an earlier tick
-    /// (a receiver that runs ahead does not make the others late) and the
-    /// buffer is not full.
+    /// Open the lowest buffered tick if [`Ticks::open_next`] says so
+    /// (always when `force`, if there is one): advance the filter to its
+    /// time and deliver its samples. False if none opened.
     fn open_next(&mut self, now: Instant, force: bool) -> bool {
-        let Some((&seq, _)) = self.buffer.first_key_value() else {
+        let Some(opened) = self.ticks.open_next(&self.receivers, now, force) else {
             return false;
         };
-        if !force && self.buffered <= MAX_BUFFERED_SAMPLES && self.blockers(seq, now).next().is_some() {
-            return false;
-        }
-        let (seq, items) = self.buffer.pop_first().expect("a buffered tick");
-        self.buffered -= items.len();
-        self.filter.advance_to(seq as f64 * self.dt_s);
-        let first = items.iter().map(|(_, at)| *at).min().unwrap_or(now);
-        let mut o = OpenTick::new(seq, first, now);
-        o.contributors = std::mem::take(&mut self.carried);
-        o.samples = std::mem::take(&mut self.carried_samples);
-        self.open = Some(o);
-        for (obs, _) in items {
+        self.filter.advance_to(opened.seq as f64 * self.dt_s);
+        for obs in opened.samples {
             self.deliver(obs, now);
         }
         true
     }
 
-    /// A sample of the open tick: score it, assimilate it now if every
-    /// receiver ranked before it has been assimilated or is not awaited,
-    /// else hold it; then whatever held samples it unblocks.
+    /// A sample of the open tick: score it, hand it to the schedule, and
+    /// assimilate whatever that makes ready.
     fn deliver(&mut self, obs: Observation, now: Instant) {
         let score = self.score(&obs);
-        let rank = self.rank.get(&obs.receiver).copied().unwrap_or(usize::MAX);
-        let o = self.open.as_mut().expect("a tick is open");
-        o.scores.push((obs.receiver.clone(), score));
-        o.contributors.insert(obs.receiver.clone());
-        o.delivered.insert(obs.receiver.clone());
-        o.held.insert((rank, obs.receiver.clone()), obs);
+        self.ticks.deliver(obs, score);
         self.release(now);
     }
 
     /// Assimilate the held samples whose turn has come.
     fn release(&mut self, now: Instant) {
-        let mut ready = Vec::new();
-        let Some(o) = self.open.as_mut() else {
-            return;
-        };
-        loop {
-            if let Some(entry) = o.held.first_entry() {
-                let rank = entry.key().0;
-                if rank <= o.next_rank {
-                    ready.push(entry.remove());
-                    if rank == o.next_rank {
-                        o.next_rank += 1;
-                    }
-                    continue;
-                }
-            }
-            // skip a receiver that delivered already or is not awaited
-            match self.order.get(o.next_rank) {
-                Some(id)
-                    if o.delivered.contains(id)
-                        || !self.receivers.state(id, now).is_some_and(ReceiverState::awaited) =>
-                {
-                    o.next_rank += 1;
-                }
-                _ => break,
-            }
-        }
-        for obs in ready {
+        for obs in self.ticks.release(&self.receivers, now) {
             self.assimilate(&obs);
-            self.open.as_mut().expect("open").samples.push(obs);
+            self.ticks.record(obs);
         }
-    }
-
-    fn close_reason(&self, now: Instant) -> Option<CloseReason> {
-        let o = self.open.as_ref()?;
-        let missing: Vec<&str> = self.missing(o, now).collect();
-        if missing.is_empty() {
-            return Some(CloseReason::Complete);
-        }
-        let records = self.receivers.records();
-        if missing
-            .iter()
-            .all(|r| records.get(*r).and_then(|x| x.last_seq).is_some_and(|p| p > o.seq))
-        {
-            return Some(CloseReason::Overtaken);
-        }
-        // a silent receiver gets tick_timeout_s from the tick's first
-        // sample (so a backlog closes at once); one that is behind and
-        // still heard from gets it from the tick's opening (so a receiver
-        // that runs ahead does not make the others late)
-        let t = self.tick_timeout;
-        let coming = missing.iter().any(|r| self.coming(o, r, now).is_some());
-        let due = if coming { o.opened_at + t } else { o.first_at + t };
-        if now >= due {
-            return Some(CloseReason::Timeout);
-        }
-        if self.buffered > MAX_BUFFERED_SAMPLES {
-            return Some(CloseReason::BufferFull);
-        }
-        None
     }
 
     fn settle(&mut self, now: Instant, out: &mut Vec<EstimateMsg>) {
         loop {
-            if self.open.is_none() && !self.open_next(now, false) {
+            if self.ticks.open_seq().is_none() && !self.open_next(now, false) {
                 return;
             }
             // receivers that turned stale may release held samples
             self.release(now);
-            match self.close_reason(now) {
+            match self.ticks.close_reason(&self.receivers, now) {
                 Some(reason) => out.extend(self.close(reason, now)),
                 None => return,
             }
@@ -889,20 +626,12 @@ impl Assimilator {
     }
 
     fn close(&mut self, reason: CloseReason, now: Instant) -> Option<EstimateMsg> {
-        let mut o = self.open.take()?;
-        for obs in std::mem::take(&mut o.held).into_values() {
+        for obs in self.ticks.release_all() {
             self.assimilate(&obs);
-            o.samples.push(obs);
+            self.ticks.record(obs);
         }
-        let receivers: BTreeSet<String> = o
-            .contributors
-            .iter()
-            .cloned()
-            .chain(std::mem::take(&mut self.carried))
-            .collect();
-        o.samples.append(&mut self.carried_samples);
-        let mut receivers = receivers;
-        let mut all = self.expected.iter().all(|r| o.delivered.contains(r));
+        let mut o = self.ticks.close()?;
+        let mut all = o.all_delivered;
         // the driver sets catch_up only while more samples are queued
         let merge_more = self.catch_up
             && reason != CloseReason::Shutdown
@@ -914,11 +643,10 @@ impl Assimilator {
             });
             m.ticks += 1;
             m.all_delivered &= all;
-            m.contributors.extend(receivers);
+            m.contributors.append(&mut o.receivers);
             m.scores.append(&mut o.scores);
             m.samples.append(&mut o.samples);
             self.counters.merged_ticks += 1;
-            self.last_closed = Some(self.last_closed.map_or(o.seq, |c| c.max(o.seq)));
             let key = format!("{reason:?}").to_lowercase();
             *self.counters.ticks.entry(key).or_insert(0) += 1;
             debug!(seq = o.seq, close = ?reason, "tick merged into the next (catching up)");
@@ -926,7 +654,7 @@ impl Assimilator {
         }
         if let Some(mut m) = self.merged.take() {
             all &= m.all_delivered;
-            receivers.append(&mut m.contributors);
+            o.receivers.append(&mut m.contributors);
             m.scores.append(&mut o.scores);
             o.scores = m.scores;
             m.samples.append(&mut o.samples);
@@ -983,7 +711,6 @@ impl Assimilator {
             status = EstimateStatus::Lost;
         }
         self.last_ess = Some(estimate.ess);
-        self.last_closed = Some(self.last_closed.map_or(o.seq, |c| c.max(o.seq)));
         let key = format!("{reason:?}").to_lowercase();
         *self.counters.ticks.entry(key).or_insert(0) += 1;
         let msg = EstimateMsg::from_estimate(
@@ -991,7 +718,7 @@ impl Assimilator {
             o.seq,
             &estimate,
             self.samples_total,
-            receivers.into_iter().collect(),
+            o.receivers.into_iter().collect(),
             status,
         );
         if let Err(e) = msg.check_finite() {
@@ -1050,7 +777,7 @@ impl Assimilator {
             scenario: self.scenario.clone(),
             status,
             uptime_s: 0.0,
-            last_tick: self.last_closed,
+            last_tick: self.ticks.last_closed(),
             filter_t_s: self.filter.time_s(),
             ess: self.last_ess.filter(|e| e.is_finite()),
             particles: self.filter.state().particles.len() as u64,
@@ -1092,25 +819,20 @@ impl Assimilator {
 
     /// The whole state, for a checkpoint.
     pub fn snapshot(&self) -> Snapshot {
+        let TicksSnapshot {
+            open,
+            buffer,
+            last_closed,
+            carried,
+            carried_samples,
+        } = self.ticks.snapshot();
         Snapshot {
             filter: self.filter.state().clone(),
-            open: self.open.as_ref().map(|o| OpenTickSnapshot {
-                seq: o.seq,
-                delivered: o.delivered.clone(),
-                contributors: o.contributors.clone(),
-                next_rank: o.next_rank,
-                held: o.held.values().cloned().collect(),
-                scores: o.scores.clone(),
-                samples: o.samples.clone(),
-            }),
-            buffer: self
-                .buffer
-                .iter()
-                .map(|(k, v)| (*k, v.iter().map(|(o, _)| o.clone()).collect()))
-                .collect(),
-            last_closed: self.last_closed,
-            carried: self.carried.clone(),
-            carried_samples: self.carried_samples.clone(),
+            open,
+            buffer,
+            last_closed,
+            carried,
+            carried_samples,
             seen: self.admission.seen_snapshot(),
             receivers: self.receivers.records().clone(),
             monitor: self.monitor.clone(),
@@ -1138,35 +860,14 @@ impl Assimilator {
         let model = crate::model::measurement::EmitterModel::from_scenario(scenario);
         let filter = Filter::from_state(config, motion, model, snap.filter);
         let mut a = Self::with_filter(scenario, filter);
-        a.open = snap.open.map(|o| {
-            let mut t = OpenTick::new(o.seq, now, now);
-            t.delivered = o.delivered;
-            t.contributors = o.contributors;
-            t.next_rank = o.next_rank;
-            t.held = o
-                .held
-                .into_iter()
-                .map(|obs| {
-                    (
-                        (
-                            a.rank.get(&obs.receiver).copied().unwrap_or(usize::MAX),
-                            obs.receiver.clone(),
-                        ),
-                        obs,
-                    )
-                })
-                .collect();
-            t.scores = o.scores;
-            t.samples = o.samples;
-            t
-        });
-        for (seq, items) in snap.buffer {
-            a.buffered += items.len();
-            a.buffer.insert(seq, items.into_iter().map(|o| (o, now)).collect());
-        }
-        a.last_closed = snap.last_closed;
-        a.carried = snap.carried;
-        a.carried_samples = snap.carried_samples;
+        let ticks = TicksSnapshot {
+            open: snap.open,
+            buffer: snap.buffer,
+            last_closed: snap.last_closed,
+            carried: snap.carried,
+            carried_samples: snap.carried_samples,
+        };
+        a.ticks = Ticks::restore(scenario, ticks, now);
         a.admission.restore_seen(snap.seen);
         a.receivers = Receivers::restore(scenario, snap.receivers);
         a.monitor = snap.monitor;
@@ -1254,18 +955,6 @@ fn check_state(
     Ok(())
 }
 
-/// The open tick in a [`Snapshot`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct OpenTickSnapshot {
-    pub seq: u64,
-    pub delivered: BTreeSet<String>,
-    pub contributors: BTreeSet<String>,
-    pub next_rank: usize,
-    pub held: Vec<Observation>,
-    pub scores: Vec<(String, f64)>,
-    pub samples: Vec<Observation>,
-}
-
 /// The [`Assimilator`]'s whole state: the body of a checkpoint file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Snapshot {
@@ -1285,6 +974,8 @@ pub struct Snapshot {
 
 #[cfg(test)]
 mod tests {
+    use std::time::Duration;
+
     use super::*;
     use crate::eval::twin;
     use crate::service::keys::Topics;

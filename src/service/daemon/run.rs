@@ -42,6 +42,7 @@ use tracing::{debug, info, warn};
 
 use super::checkpoint::{self, CheckpointError};
 use super::health::ReceiverState;
+use super::warn::Warner;
 use super::{Assimilator, Counters, Snapshot};
 use crate::model::scenario::Scenario;
 use crate::service::keys::Topics;
@@ -50,9 +51,6 @@ use crate::service::wire::{CheckpointHealth, CloudMsg, EstimateMsg, Format, Heal
 
 /// How often the filter thread refreshes the health the zenoh side serves.
 pub const SNAPSHOT_EVERY: Duration = Duration::from_millis(50);
-
-/// One `warn!` per this long for overflow and publish failures.
-const WARN_EVERY: Duration = Duration::from_secs(1);
 
 /// What the daemon does.
 #[derive(Debug, Clone)]
@@ -161,6 +159,12 @@ impl Shared {
         }
     }
 
+    /// Samples refused as `overflow` since `seen`, which moves on to now.
+    fn overflow_since(&self, seen: &mut u64) -> u64 {
+        let overflowed = self.overflowed.load(Ordering::Acquire);
+        overflowed - std::mem::replace(seen, overflowed)
+    }
+
     /// Leave the filter thread's latest health (if given) and the wait of
     /// the sample it just took (if any), under one lock.
     fn record(&self, health: Option<HealthMsg>, taken: Option<(Duration, Instant)>) {
@@ -200,29 +204,6 @@ impl Shared {
     }
 }
 
-/// A rate-limited warning: logs the first, then one per [`WARN_EVERY`]
-/// with the count of those not logged.
-struct Warner {
-    last: Option<Instant>,
-    quiet: u64,
-}
-
-impl Warner {
-    fn new() -> Self {
-        Self { last: None, quiet: 0 }
-    }
-
-    /// Whether to log now, and how many were not logged since the last.
-    fn due(&mut self, now: Instant) -> Option<u64> {
-        if self.last.is_some_and(|t| now.saturating_duration_since(t) < WARN_EVERY) {
-            self.quiet += 1;
-            return None;
-        }
-        self.last = Some(now);
-        Some(std::mem::take(&mut self.quiet))
-    }
-}
-
 /// Put `msg` unless a fault is injected; a failure is logged (rate
 /// limited) and counted, never returned.
 async fn put_counted<M: crate::service::wire::Message>(
@@ -244,7 +225,7 @@ async fn put_counted<M: crate::service::wire::Message>(
         Ok(()) => true,
         Err(e) => {
             shared.publish_failures.fetch_add(1, Ordering::AcqRel);
-            if let Some(quiet) = warner.due(Instant::now()) {
+            if let Some(quiet) = warner.due((), Instant::now()) {
                 warn!(key = %publisher.key(), reason = %e, not_logged = quiet, "put failed; going on");
             }
             false
@@ -379,7 +360,7 @@ async fn intake(samples: &transport::Subscriber, queue: &Sender<Input>, shared: 
                 // the only producer: the count cannot pass the capacity
                 if shared.queued.load(Ordering::Acquire) >= shared.capacity {
                     let n = shared.overflowed.fetch_add(1, Ordering::AcqRel) + 1;
-                    if let Some(quiet) = warner.due(Instant::now()) {
+                    if let Some(quiet) = warner.due((), Instant::now()) {
                         warn!(capacity = shared.capacity, overflowed = n, not_logged = quiet,
                               "filter queue full: sample refused (overflow)");
                     }
@@ -552,9 +533,7 @@ fn filter_thread(
             let queued = shared.queued.load(Ordering::Acquire);
             shed_or_restore(&mut a, update, shared.max_lag, lagging, queued);
         }
-        let overflowed = shared.overflowed.load(Ordering::Acquire);
-        a.count_overflow(overflowed - overflow_seen);
-        overflow_seen = overflowed;
+        a.count_overflow(shared.overflow_since(&mut overflow_seen));
         let published_any = !out.is_empty();
         let last_seq = out.last().map(|e| e.seq);
         send(out);
@@ -576,8 +555,7 @@ fn filter_thread(
     }
     a.set_catch_up(false);
     let now = Instant::now();
-    let overflowed = shared.overflowed.load(Ordering::Acquire);
-    a.count_overflow(overflowed - overflow_seen);
+    a.count_overflow(shared.overflow_since(&mut overflow_seen));
     send(a.flush(now));
     checkpoints.write(&a, &cfg.scenario, now, true);
     shared.record(Some(health_of(&a, &checkpoints, now)), None);
