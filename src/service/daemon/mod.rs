@@ -5,7 +5,7 @@
 //!
 //! The logic is [`Assimilator`], a pure state machine (no zenoh, no clock:
 //! the caller passes the time) that takes raw or decoded samples and returns
-//! the estimates to publish; [`run`] is the zenoh loop around it. The
+//! the estimates to publish; [`run()`] is the zenoh loop around it. The
 //! policies are summed up for operators in `docs/OPERATIONS.md`.
 //!
 //! # Ticks
