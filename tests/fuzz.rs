@@ -1060,8 +1060,9 @@ fn the_scenario_parsers_limits_hold_at_their_bounds() {
     let mut add = |label: String, text: String, expect: Expect| cases.push((label, text, expect));
 
     // integer counts: (table, key, lowest allowed, highest allowed)
-    let counts: [(&str, &str, Option<u64>, u64); 7] = [
+    let counts: [(&str, &str, Option<u64>, u64); 8] = [
         ("filter", "particles", Some(2), 50_000_000),
+        ("daemon", "cloud_particles", None, 100_000),
         ("filter", "history_window", Some(8), 1_000_000),
         ("filter", "phase_window", None, 1_000_000),
         ("filter", "mcmc_moves", None, 1000),
@@ -1085,6 +1086,7 @@ fn the_scenario_parsers_limits_hold_at_their_bounds() {
     }
     // wall-clock periods: 0 ..= 1e6 s
     for key in [
+        "cloud_every_s",
         "tick_timeout_s",
         "stale_after_s",
         "checkpoint_every_s",
@@ -1120,6 +1122,15 @@ fn the_scenario_parsers_limits_hold_at_their_bounds() {
         add(format!("{field} = inf"), v("inf"), E(field));
         add(format!("{field} = -1"), v("-1.0"), E(field));
     }
+    // the moves' mixing threshold, a correlation: 0 ..= 1
+    let field = "filter.mcmc_mixed_correlation";
+    let v = |x: &str| with_value("filter", "mcmc_mixed_correlation", x);
+    add(format!("{field} = 0"), v("0.0"), O);
+    add(format!("{field} = 1"), v("1.0"), O);
+    add(format!("{field} just above 1"), v(&next_up(1.0)), E(field));
+    add(format!("{field} = -1e-300"), v("-1e-300"), E(field));
+    add(format!("{field} = inf"), v("inf"), E(field));
+    add(format!("{field} = nan"), v("nan"), E(field));
     add(
         "filter.phase_max_gap_ticks = 1".into(),
         with_value("filter", "phase_max_gap_ticks", "1.0"),

@@ -27,6 +27,10 @@ pub struct RunResult {
     /// The classical baselines on the same data.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub baselines: Option<crate::eval::baselines::Baselines>,
+    /// The filter's work over the run (resamplings, tempering stages, MCMC
+    /// proposals and acceptances, samples folded), when it ran here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub counters: Option<crate::filter::FilterCounters>,
     #[serde(skip)]
     pub errors: Vec<[f64; 2]>,
     #[serde(skip)]
@@ -80,6 +84,7 @@ pub fn score(s: &Scenario, seed: u64, estimates: Vec<Estimate>) -> RunResult {
             .filter(|e| e.status == FilterStatus::Degenerate)
             .count() as u32,
         baselines: None,
+        counters: None,
         errors,
         estimates,
     }

@@ -50,7 +50,9 @@ pub fn run_on_data(s: &Scenario, run_seed: u64, data: &[Vec<Observation>]) -> Ru
         .enumerate()
         .map(|(k, obs)| filter.step(s.dt_s * (k + 1) as f64, obs))
         .collect();
-    score(s, run_seed, estimates)
+    let mut r = score(s, run_seed, estimates);
+    r.counters = Some(filter.counters().clone());
+    r
 }
 
 /// The summary over runs, as `emloc twin --json` prints it.

@@ -18,7 +18,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
-use crate::model::measurement::MeasurementModel;
+use crate::model::measurement::{MeasurementModel, Taylor};
 
 /// State vector of the summary: x, y, z, ln|s|.
 pub const SUMMARY_DIM: usize = 4;
@@ -182,10 +182,13 @@ impl<P: Copy> History<P> {
         }
     }
 
-    /// Fold raw samples beyond `window` into the summary around `theta0`
-    /// when the cloud (rms spread `spread_m`) is concentrated; models without
-    /// an expansion drop their oldest samples past 8 windows. Returns the
-    /// number of samples folded or dropped.
+    /// Fold raw samples beyond `window` into the summary, oldest first, when
+    /// the cloud (rms spread `spread_m` around its mean `theta0`) is
+    /// concentrated, or regardless beyond 8 windows; models without an
+    /// expansion drop their oldest samples past 8 windows instead. Each
+    /// sample is expanded at `theta0`, the cloud's mean at its fold, and
+    /// added to the summary re-centred exactly on the summary's own point.
+    /// Returns the number of samples folded or dropped.
     pub fn fold<L>(&mut self, model: &L, window: usize, theta0: &[f64], spread_m: f64, phase_keep: usize) -> usize
     where
         L: MeasurementModel<Prepared = P>,
@@ -215,17 +218,8 @@ impl<P: Copy> History<P> {
                 theta0: t0,
                 ..Default::default()
             });
-            match model.taylor(&s, &summary.theta0, amplitude_is_state) {
-                Some((c, g, h)) => {
-                    summary.c += c;
-                    for a in 0..SUMMARY_DIM {
-                        summary.g[a] += g[a];
-                        for b in 0..SUMMARY_DIM {
-                            summary.h[a][b] += h[a][b];
-                        }
-                    }
-                    summary.samples += 1;
-                }
+            match model.taylor(&s, &t0, amplitude_is_state) {
+                Some(t) => summary.add(&t0, &t),
                 None => self.dropped += 1,
             }
             self.raw.pop_front();
@@ -233,6 +227,33 @@ impl<P: Copy> History<P> {
             n += 1;
         }
         n
+    }
+}
+
+impl TaylorSummary {
+    /// Add one term expanded at `at`: (c, g, H) of
+    /// c + g.(theta - at) + 1/2 (theta - at)' H (theta - at), rewritten
+    /// exactly around the summary's point: with d = at - theta0,
+    /// c - g.d + 1/2 d'Hd, g - Hd, H.
+    pub fn add(&mut self, at: &[f64; SUMMARY_DIM], (c, g, h): &Taylor) {
+        let mut d = [0.0; SUMMARY_DIM];
+        for k in 0..SUMMARY_DIM {
+            d[k] = at[k] - self.theta0[k];
+        }
+        let mut hd = [0.0; SUMMARY_DIM];
+        for a in 0..SUMMARY_DIM {
+            hd[a] = (0..SUMMARY_DIM).map(|b| h[a][b] * d[b]).sum();
+        }
+        let gd: f64 = (0..SUMMARY_DIM).map(|k| g[k] * d[k]).sum();
+        let dhd: f64 = (0..SUMMARY_DIM).map(|k| d[k] * hd[k]).sum();
+        self.c += c - gd + 0.5 * dhd;
+        for a in 0..SUMMARY_DIM {
+            self.g[a] += g[a] - hd[a];
+            for b in 0..SUMMARY_DIM {
+                self.h[a][b] += h[a][b];
+            }
+        }
+        self.samples += 1;
     }
 }
 
@@ -331,19 +352,30 @@ mod tests {
             }
             assert_eq!(folded, 40 - window);
             assert_eq!(h.dropped, 0);
-            // the expansion point is the cloud's mean at the first fold: a
-            // later fold adds its samples at that point, not at the new mean
+            // a later fold expands its samples at the cloud's new mean and
+            // adds them re-centred on the summary's point: the summary is
+            // the old one plus the new terms, each exact around its own point
             let (_, _, more) = paper_samples(12);
             for p in &more[40..] {
                 h.push_pending(*p);
             }
             h.commit_pending();
+            let before = h.summary.clone().unwrap();
             let moved: Vec<f64> = t0.iter().map(|v| v + 50.0).collect();
             assert_eq!(h.fold(&m, window, &moved, TIGHT_M, 0), 8);
-            assert_eq!(
-                h.summary.as_ref().unwrap(),
-                &summary_of(&m, &more[..48 - window], four(&t0), state)
-            );
+            let sum = h.summary.as_ref().unwrap();
+            assert_eq!(sum.theta0, four(&t0), "the summary keeps its point");
+            assert_eq!(sum.samples, (48 - window) as u64);
+            let new_terms = summary_of(&m, &more[40 - window..48 - window], four(&moved), state);
+            for probe in [
+                four(&t0),
+                four(&moved),
+                four(&moved.iter().map(|v| v + 30.0).collect::<Vec<_>>()),
+            ] {
+                let want = before.eval(&probe) + new_terms.eval(&probe);
+                let got = sum.eval(&probe);
+                assert!((got - want).abs() <= 1e-9 * want.abs().max(1.0), "{got} vs {want}");
+            }
         }
     }
 

@@ -106,7 +106,12 @@ pub struct FilterConfig {
     pub particles: usize,
     pub resampling: Resampling,
     pub ess_threshold: f64,
+    /// Most Metropolis sweeps after a resampling of `resample_move`.
     pub mcmc_moves: u32,
+    /// The sweeps stop early once, on every coordinate they move, the
+    /// particles' correlation with their positions after the resampling is
+    /// at most this (1: one sweep; 0: always `mcmc_moves`).
+    pub mcmc_mixed_correlation: f64,
     pub history_window: usize,
     pub prior: Prior,
     /// The phase stages (`resample_move` on complex data), or `None`.
@@ -170,6 +175,10 @@ pub struct FilterCounters {
     pub temper_stages: u64,
     pub mcmc_proposals: u64,
     pub mcmc_accepts: u64,
+    /// Moves that stopped before `mcmc_moves` sweeps because the cloud had
+    /// mixed.
+    #[serde(default)]
+    pub mcmc_early_stops: u64,
     pub degenerate_ticks: u64,
     pub folded_samples: u64,
     /// Phase stages: ticks in force per stage of the ladder.
@@ -437,6 +446,83 @@ pub fn normalise(logw: &mut [f64], w: &mut Vec<f64>) -> Option<(f64, f64)> {
     };
     let s2: f64 = sq.iter().sum();
     Some((lse, 1.0 / s2))
+}
+
+/// logw_i += delta pending_i, a pending NaN counting as -inf.
+fn add_tempered(logw: &mut [f64], pending: &[f64], delta: f64) {
+    for (lw, l) in logw.iter_mut().zip(pending) {
+        *lw += delta * nan_to_neg_inf(*l);
+    }
+}
+
+/// ESS of the tempered weights exp(logw_i + delta pending_i) (a pending
+/// NaN counts as -inf), 0 when none is finite: two passes (the largest,
+/// then the exponentials), chunk by chunk and combined in chunk order, so
+/// it does not depend on the number of threads. `lw` and `w` are scratch
+/// columns of the cloud's length.
+fn tempered_ess(logw: &[f64], pending: &[f64], delta: f64, lw: &mut [f64], w: &mut [f64]) -> f64 {
+    use crate::filter::kernel::{exp_shifted2, tempered};
+    let n = logw.len();
+    let (pending, lw, w) = (&pending[..n], &mut lw[..n], &mut w[..n]);
+    let maxes: Vec<f64> = if n >= PAR_MIN {
+        logw.par_chunks(CHUNK)
+            .zip(pending.par_chunks(CHUNK))
+            .zip(lw.par_chunks_mut(CHUNK))
+            .map(|((l, p), o)| tempered(l, p, delta, o))
+            .collect()
+    } else {
+        logw.chunks(CHUNK)
+            .zip(pending.chunks(CHUNK))
+            .zip(lw.chunks_mut(CHUNK))
+            .map(|((l, p), o)| tempered(l, p, delta, o))
+            .collect()
+    };
+    let max = maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return 0.0;
+    }
+    let sums: Vec<(f64, f64)> = if n >= PAR_MIN {
+        lw.par_chunks(CHUNK)
+            .zip(w.par_chunks_mut(CHUNK))
+            .map(|(l, w)| exp_shifted2(l, w, max))
+            .collect()
+    } else {
+        lw.chunks(CHUNK)
+            .zip(w.chunks_mut(CHUNK))
+            .map(|(l, w)| exp_shifted2(l, w, max))
+            .collect()
+    };
+    let (s1, s2) = sums.iter().fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
+    if s2 > 0.0 {
+        s1 * s1 / s2
+    } else {
+        0.0
+    }
+}
+
+/// Pearson correlation of two columns, summed in index order (0 when
+/// either is constant).
+fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    if n < 2 {
+        return 0.0;
+    }
+    let (ma, mb) = (
+        a[..n].iter().sum::<f64>() / n as f64,
+        b[..n].iter().sum::<f64>() / n as f64,
+    );
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a[..n].iter().zip(&b[..n]) {
+        let (dx, dy) = (x - ma, y - mb);
+        sab += dx * dy;
+        saa += dx * dx;
+        sbb += dy * dy;
+    }
+    if saa > 0.0 && sbb > 0.0 {
+        sab / (saa * sbb).sqrt()
+    } else {
+        0.0
+    }
 }
 
 /// One independent RNG stream per chunk, derived from the master RNG.
@@ -1141,42 +1227,49 @@ where
         let mut log_evidence = 0.0;
         let mut ess_first = f64::NAN;
         let mut resampled = false;
+        let len = self.state.particles.len();
+        let (mut lw_scratch, mut w_scratch, mut saved) = (vec![0.0; len], vec![0.0; len], vec![0.0; len]);
         for stage in 0..MAX_TEMPER_STAGES {
             let remaining = 1.0 - phi;
-            let logw = &self.state.particles.logw;
-            let pending = &self.state.pending;
-            let ess_at = |delta: f64| {
-                let lw: Vec<f64> = logw
-                    .iter()
-                    .zip(pending)
-                    .map(|(w, l)| w + delta * nan_to_neg_inf(*l))
-                    .collect();
-                resample::ess_of_log_weights(&lw)
-            };
-            let full = ess_at(remaining);
+            // the whole remaining step first: its normalisation gives its ESS
+            // (most ticks stop here, without a separate ESS pass)
+            saved.copy_from_slice(&self.state.particles.logw);
+            add_tempered(&mut self.state.particles.logw, &self.state.pending, remaining);
+            let mut norm = normalise(&mut self.state.particles.logw, &mut self.weights);
+            let full = norm.map_or(0.0, |(_, e)| e);
             if ess_first.is_nan() {
                 ess_first = full;
             }
             let delta = if full >= target_ess || stage + 1 == MAX_TEMPER_STAGES {
                 remaining
             } else {
-                // bisection for ESS(delta) = target
+                // too far: back to the stage's start, and bisection for
+                // ESS(delta) = target, ESS(lo) >= target kept, to within 2 %
+                // of the target's ESS or 1e-4 of the step
+                std::mem::swap(&mut self.state.particles.logw, &mut saved);
+                let (logw, pending) = (&self.state.particles.logw, &self.state.pending);
+                let mut ess_at = |delta: f64| tempered_ess(logw, pending, delta, &mut lw_scratch, &mut w_scratch);
                 let (mut lo, mut hi) = (0.0, remaining);
                 for _ in 0..50 {
                     let mid = 0.5 * (lo + hi);
-                    if ess_at(mid) >= target_ess {
+                    let e = ess_at(mid);
+                    if e >= target_ess {
                         lo = mid;
+                        if e <= 1.02 * target_ess {
+                            break;
+                        }
                     } else {
                         hi = mid;
                     }
+                    if hi - lo <= 1e-4 * remaining {
+                        break;
+                    }
                 }
-                lo.max(remaining * 1e-9)
+                let delta = lo.max(remaining * 1e-9);
+                add_tempered(&mut self.state.particles.logw, &self.state.pending, delta);
+                norm = normalise(&mut self.state.particles.logw, &mut self.weights);
+                delta
             };
-            let p = &mut self.state.particles;
-            for (lw, l) in p.logw.iter_mut().zip(&self.state.pending) {
-                *lw += delta * nan_to_neg_inf(*l);
-            }
-            let norm = normalise(&mut p.logw, &mut self.weights);
             self.weights_valid = norm.is_some();
             let (lse, ess) = norm.unwrap_or((f64::NEG_INFINITY, 0.0));
             log_evidence += lse;
@@ -1242,7 +1335,11 @@ where
         let moving = self.state.particles.vel.is_some();
         let has_log_amp = self.state.particles.log_amp.is_some();
         let dim = self.state.particles.dim();
-        for _ in 0..sweeps {
+        // the cloud as the resampling left it, to see how far the sweeps
+        // have carried it away from its copies
+        let start: Vec<Vec<f64>> = self.state.particles.columns().into_iter().cloned().collect();
+        let stop_at = self.config.mcmc_mixed_correlation;
+        for done in 0..sweeps {
             let (_, chol, active) = self.cloud_gaussian();
             let scale = self.state.mcmc_scale;
             let rngs = chunk_rngs(&mut self.state.rng, n);
@@ -1262,14 +1359,15 @@ where
                 let len = ll_past.len();
                 let mut theta: Vec<Vec<f64>> = cols.iter().map(|c| c.to_vec()).collect();
                 let mut keep = vec![false; len];
+                // the proposals' normals, a column per moving coordinate
+                // (vectorised draws), and the uniforms of the accept step
+                let mut z = vec![0.0; active.len() * len];
+                crate::filter::kernel::fill_normals(&mut rng, &mut z);
                 let mut log_u = vec![0.0; len];
-                let mut z = vec![0.0; active.len()];
+                crate::filter::kernel::fill_log_uniforms(&mut rng, &mut log_u);
                 for j in 0..len {
-                    for v in z.iter_mut() {
-                        *v = StandardNormal.sample(&mut rng);
-                    }
                     for (r, &k) in active.iter().enumerate() {
-                        let step: f64 = (0..=r).map(|s| chol[r][s] * z[s]).sum();
+                        let step: f64 = (0..=r).map(|s| chol[r][s] * z[s * len + j]).sum();
                         theta[k][j] += scale * step;
                     }
                     // The prior is on the state at t = 0: a moving
@@ -1286,8 +1384,6 @@ where
                         let (b_lo, b_hi) = bounds[k];
                         v >= b_lo && v <= b_hi
                     });
-                    let u: f64 = rng.random();
-                    log_u[j] = u.ln();
                 }
                 let mut past = vec![0.0; len];
                 let mut cur = vec![0.0; len];
@@ -1338,6 +1434,17 @@ where
             } else if rate > 0.45 {
                 self.state.mcmc_scale = (self.state.mcmc_scale * 1.3).min(3.0);
             }
+            // mixed: on every moving coordinate, the particles' correlation
+            // with where the resampling put them is down to the threshold
+            let cols = self.state.particles.columns();
+            let memory = active
+                .iter()
+                .map(|&k| correlation(&start[k], cols[k]))
+                .fold(0.0f64, f64::max);
+            if done + 1 < sweeps && memory <= stop_at {
+                self.state.counters.mcmc_early_stops += 1;
+                break;
+            }
         }
     }
 
@@ -1350,30 +1457,93 @@ where
         }
         let phase_keep = self.config.phase.as_ref().map_or(0, |c| c.window);
         if self.state.particles.vel.is_some() {
-            // a moving state has no fixed-point expansion: keep a window
+            // a moving state has no fixed-point expansion: keep a window (the
+            // cached ll_past is refreshed before the next moves: the
+            // prediction's kicks move the particles off it anyway)
             let dropped = self.state.history.drop_beyond(window, phase_keep);
             self.state.counters.folded_samples += dropped as u64;
-            self.refresh_ll_past(&self.past_target());
             return;
         }
-        let w = vec![1.0 / self.state.particles.len() as f64; self.state.particles.len()];
+        // the tick's normalised weights when they are current (no second
+        // normalisation), else those of the log-weights or uniform ones
+        let fallback;
+        let ww: &[f64] = if self.weights_valid {
+            &self.weights
+        } else {
+            let n = self.state.particles.len();
+            fallback = self.weights_or(&vec![1.0 / n as f64; n]);
+            &fallback
+        };
         let pos = &self.state.particles.pos;
-        let (mean, cov) = weighted_moments([&pos[0][..], &pos[1][..], &pos[2][..]], &self.weights_or(&w));
+        let (mean, cov) = weighted_moments([&pos[0][..], &pos[1][..], &pos[2][..]], ww);
         let spread = (cov[0][0] + cov[1][1] + cov[2][2]).max(0.0).sqrt();
         let mut theta0 = mean.to_vec();
         if let Some(la) = &self.state.particles.log_amp {
-            let ww = self.weights_or(&w);
             theta0.push(la.iter().zip(ww.iter()).map(|(a, b)| a * b).sum());
         }
+        let h = &self.state.history;
+        let candidates: Vec<L::Prepared> = h.raw.iter().take(h.raw_len() - window).copied().collect();
+        let (before, dropped_before) = (h.summary.clone(), h.dropped);
         let folded = self
             .state
             .history
             .fold(&self.model, window, &theta0, spread, phase_keep);
-        if folded > 0 {
-            self.state.counters.folded_samples += folded as u64;
-            // the summary replaces raw terms: the cached ll_past is refreshed
-            // so that moves compare like with like
+        if folded == 0 {
+            return;
+        }
+        self.state.counters.folded_samples += folded as u64;
+        // the summary replaces raw terms: the cached ll_past follows, so that
+        // moves compare like with like
+        if self.config.phase.is_none() && self.state.history.dropped == dropped_before {
+            // each particle's past changes by the new terms' expansion less
+            // their exact terms: one pass per folded sample, not per kept one
+            if !self.fold_into_ll_past(&candidates[..folded], before.as_ref()) {
+                self.refresh_ll_past(&self.past_target());
+            }
+        } else {
+            // samples dropped, or phase chains that changed with them
             self.refresh_ll_past(&self.past_target());
+        }
+    }
+
+    /// `ll_past_i += (summary - before)(theta_i) - sum_s ll_s(theta_i)` over
+    /// the samples `folded` just left the raw window for the summary; false
+    /// (and `ll_past` to be refreshed) when a term was not finite.
+    fn fold_into_ll_past(&mut self, folded: &[L::Prepared], before: Option<&history::TaylorSummary>) -> bool {
+        let Some(after) = self.state.history.summary.as_ref() else {
+            return false;
+        };
+        let p = &self.state.particles;
+        let model = &self.model;
+        let run = |(c, past): (usize, &mut [f64])| {
+            let r = c * CHUNK..c * CHUNK + past.len();
+            let (x, y, z) = (&p.pos[0][r.clone()], &p.pos[1][r.clone()], &p.pos[2][r.clone()]);
+            let la = p.log_amp.as_ref().map(|l| &l[r.clone()]);
+            let mut exact = vec![0.0; past.len()];
+            for s in folded {
+                crate::filter::kernel::likelihood::add_log_likelihood(model, s, x, y, z, la, &mut exact);
+            }
+            let mut finite = true;
+            for (i, (v, e)) in past.iter_mut().zip(&exact).enumerate() {
+                let theta = [x[i], y[i], z[i], la.map_or(0.0, |l| l[i])];
+                let old = before.map_or(0.0, |b| b.eval(&theta));
+                *v += (after.eval(&theta) - old) - e;
+                finite &= v.is_finite();
+            }
+            finite
+        };
+        let n = self.state.ll_past.len();
+        let ll_past = &mut self.state.ll_past;
+        if n >= PAR_MIN {
+            ll_past
+                .par_chunks_mut(CHUNK)
+                .enumerate()
+                .map(run)
+                .reduce(|| true, |a, b| a && b)
+        } else {
+            // every chunk is updated: no short-circuit
+            let finite: Vec<bool> = ll_past.chunks_mut(CHUNK).enumerate().map(run).collect();
+            finite.into_iter().all(|f| f)
         }
     }
 

@@ -263,9 +263,14 @@ pub struct FilterSpec {
     /// resamples every step).
     #[serde(default = "default_ess_threshold")]
     pub ess_threshold: f64,
-    /// MCMC sweeps after each resampling of `resample_move`.
+    /// Most MCMC sweeps after each resampling of `resample_move`.
     #[serde(default = "default_mcmc_moves")]
     pub mcmc_moves: u32,
+    /// The sweeps stop once the particles' correlation with their positions
+    /// after the resampling is at most this on every coordinate they move
+    /// (1: one sweep; 0: always `mcmc_moves`).
+    #[serde(default = "default_mcmc_mixed_correlation")]
+    pub mcmc_mixed_correlation: f64,
     /// Estimate the emitter strength k|s| jointly (log-amplitude state).
     #[serde(default)]
     pub estimate_amplitude: bool,
@@ -317,6 +322,9 @@ fn default_ess_threshold() -> f64 {
 }
 fn default_mcmc_moves() -> u32 {
     5
+}
+fn default_mcmc_mixed_correlation() -> f64 {
+    0.7
 }
 fn default_amplitude_prior() -> [f64; 2] {
     [1.0, 10_000.0]
@@ -834,6 +842,12 @@ impl Scenario {
                 format!("must be a number above 0 and at most 1, got {}", num(fl.ess_threshold)),
             ));
         }
+        if !(0.0..=1.0).contains(&fl.mcmc_mixed_correlation) {
+            return Err(bad(
+                "filter.mcmc_mixed_correlation",
+                format!("must be a number from 0 to 1, got {}", num(fl.mcmc_mixed_correlation)),
+            ));
+        }
         if fl.mcmc_moves > 1000 {
             return Err(bad(
                 "filter.mcmc_moves",
@@ -1088,6 +1102,13 @@ impl Scenario {
             if f.mcmc_moves != default_mcmc_moves() {
                 add(
                     "filter.mcmc_moves",
+                    true,
+                    format!("not used: only method \"resample_move\" makes MCMC moves, and {method_is}"),
+                );
+            }
+            if f.mcmc_mixed_correlation != default_mcmc_mixed_correlation() {
+                add(
+                    "filter.mcmc_mixed_correlation",
                     true,
                     format!("not used: only method \"resample_move\" makes MCMC moves, and {method_is}"),
                 );

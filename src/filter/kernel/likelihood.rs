@@ -31,7 +31,7 @@ pub fn add_log_likelihood<M: MeasurementModel>(
 /// `out[i] += log p(d | particle i)` for the amplitude likelihood with a
 /// known emitter strength `scale` = k |s| (see `measurement.rs`):
 /// log p = -(|d| - a)^2 / (2 (r a)^2) - ln(r a) - ln(2 pi)/2, a = scale / dist.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn add_amplitude(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64], z: &[f64], out: &mut [f64]) {
     const FMA: bool = target_cfg_f!(target_feature = "fma");
     let n = out.len();
@@ -53,7 +53,7 @@ pub fn add_amplitude(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64
 
 /// `out[i] += log p(d | particle i)` for Eq. 8 (the complex likelihood) with
 /// a known emitter strength `scale` = k |s|.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn add_complex(s: &PreparedSample, scale: f64, r: f64, x: &[f64], y: &[f64], z: &[f64], out: &mut [f64]) {
     const FMA: bool = target_cfg_f!(target_feature = "fma");
     let n = out.len();

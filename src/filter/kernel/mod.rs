@@ -211,6 +211,19 @@ pub fn fill_normals<R: rand::RngCore + ?Sized>(rng: &mut R, out: &mut [f64]) {
     }
 }
 
+/// ln u for uniforms u in (0, 1] (53-bit, never 0) drawn from `rng`, with
+/// [`fast_ln`]: the accept step of a Metropolis sweep without libm.
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+pub fn fill_log_uniforms<R: rand::RngCore + ?Sized>(rng: &mut R, out: &mut [f64]) {
+    const FMA: bool = target_cfg_f!(target_feature = "fma");
+    for v in out.iter_mut() {
+        *v = ((rng.next_u64() >> 11) + 1) as f64 * (1.0 / (1u64 << 53) as f64);
+    }
+    for v in out.iter_mut() {
+        *v = fast_ln::<FMA>(*v);
+    }
+}
+
 /// Independent xoshiro256++ streams of [`fill_normals`].
 pub const NORMAL_LANES: usize = 8;
 /// Normals per Box-Muller block of [`fill_normals`].
@@ -221,7 +234,7 @@ const NORMAL_BLOCK: usize = 256;
 /// probability 2^-32), u2 in [-1/2, 1/2) turns. Integers become floats by
 /// the 2^52 trick (exact for 32 bits; a u64 -> f64 conversion does not
 /// vectorise before AVX-512).
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn uniform_pairs(s: &mut [[u64; NORMAL_LANES]; 4], u1: &mut [f64; NORMAL_BLOCK / 2], u2: &mut [f64; NORMAL_BLOCK / 2]) {
     const TWO52: f64 = 4_503_599_627_370_496.0;
     const SCALE: f64 = 1.0 / 4_294_967_296.0;
@@ -244,7 +257,7 @@ fn uniform_pairs(s: &mut [[u64; NORMAL_LANES]; 4], u1: &mut [f64; NORMAL_BLOCK /
     }
 }
 
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn box_muller(u1: &[f64], u2: &[f64], out: &mut [f64]) {
     const FMA: bool = target_cfg_f!(target_feature = "fma");
     let pairs = u1.len();
@@ -290,7 +303,7 @@ fn lanes_sum(n: usize, f: impl Fn(usize) -> f64) -> f64 {
 }
 
 /// The largest entry (NaN ignored; -inf for an empty slice).
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn max_of(v: &[f64]) -> f64 {
     let mut m = [f64::NEG_INFINITY; 8];
     let full = v.len() / 8;
@@ -309,7 +322,7 @@ pub fn max_of(v: &[f64]) -> f64 {
 
 /// logw_i += pending_i (NaN counts as -inf), pending_i = 0; returns the
 /// largest new logw. One pass for what would be three.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn add_pending(logw: &mut [f64], pending: &mut [f64]) -> f64 {
     let n = logw.len();
     let pending = &mut pending[..n];
@@ -319,6 +332,19 @@ pub fn add_pending(logw: &mut [f64], pending: &mut [f64]) -> f64 {
         pending[i] = 0.0;
     }
     max_of(logw)
+}
+
+/// out_i = logw_i + delta pending_i, a pending NaN counting as -inf (the
+/// tempered log-weights of `resample_move`, delta > 0); returns the largest.
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+pub fn tempered(logw: &[f64], pending: &[f64], delta: f64, out: &mut [f64]) -> f64 {
+    let n = logw.len();
+    let (pending, out) = (&pending[..n], &mut out[..n]);
+    for i in 0..n {
+        let l = pending[i];
+        out[i] = logw[i] + if l.is_nan() { f64::NEG_INFINITY } else { delta * l };
+    }
+    max_of(out)
 }
 
 /// w_i = exp(logw_i - max) (0 for NaN) over `w[..logw.len()]`, which it
@@ -335,7 +361,7 @@ fn fill_exp_shifted<'w, const FMA: bool>(logw: &[f64], w: &'w mut [f64], max: f6
 }
 
 /// w_i = exp(logw_i - max) (0 for NaN); returns (sum w, sum w^2).
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn exp_shifted2(logw: &[f64], w: &mut [f64], max: f64) -> (f64, f64) {
     const FMA: bool = target_cfg_f!(target_feature = "fma");
     let w = fill_exp_shifted::<FMA>(logw, w, max);
@@ -343,7 +369,7 @@ pub fn exp_shifted2(logw: &[f64], w: &mut [f64], max: f64) -> (f64, f64) {
 }
 
 /// w_i = exp(logw_i - max) (0 for NaN), returning their sum.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn exp_shifted(logw: &[f64], w: &mut [f64], max: f64) -> f64 {
     const FMA: bool = target_cfg_f!(target_feature = "fma");
     let w = fill_exp_shifted::<FMA>(logw, w, max);
@@ -351,7 +377,7 @@ pub fn exp_shifted(logw: &[f64], w: &mut [f64], max: f64) -> f64 {
 }
 
 /// logw_i -= lse (NaN becomes -inf), w_i *= scale; returns sum w_i^2.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn rescale(logw: &mut [f64], w: &mut [f64], lse: f64, scale: f64) -> f64 {
     let n = logw.len();
     let w = &mut w[..n];
@@ -367,7 +393,7 @@ pub fn rescale(logw: &mut [f64], w: &mut [f64], lse: f64, scale: f64) -> f64 {
 /// One pass over three columns and their weights: [sum w^2, sum w dx,
 /// sum w dy, sum w dz, sum w dx dx, dx dy, dx dz, dy dy, dy dz, dz dz] with
 /// d = value - shift (a point inside the cloud, so no cancellation).
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn moments3(x: &[f64], y: &[f64], z: &[f64], w: &[f64], shift: [f64; 3]) -> [f64; 10] {
     let n = x.len();
     let (y, z, w) = (&y[..n], &z[..n], &w[..n]);
@@ -412,14 +438,14 @@ pub fn moments3(x: &[f64], y: &[f64], z: &[f64], w: &[f64], shift: [f64; 3]) -> 
 }
 
 /// sum w_i x_i.
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn weighted_sum(x: &[f64], w: &[f64]) -> f64 {
     let w = &w[..x.len()];
     lanes_sum(x.len(), |i| w[i] * x[i])
 }
 
 /// sum w_i (x_i - mx) (y_i - my).
-#[multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 pub fn weighted_cross(x: &[f64], mx: f64, y: &[f64], my: f64, w: &[f64]) -> f64 {
     let (y, w) = (&y[..x.len()], &w[..x.len()]);
     lanes_sum(x.len(), |i| w[i] * (x[i] - mx) * (y[i] - my))
