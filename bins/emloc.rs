@@ -150,6 +150,13 @@ struct BenchArgs {
     /// Also write the report as Markdown to this file (docs/PERFORMANCE.md).
     #[arg(long)]
     write_doc: Option<PathBuf>,
+    /// Only the in-process filter rows (paper and default methods): no
+    /// phase-stage table, no daemon processes (latency, rate, memory).
+    #[arg(long)]
+    filter_only: bool,
+    /// Thread counts for the rows (comma-separated); default 1,2.
+    #[arg(long, value_delimiter = ',')]
+    threads: Option<Vec<usize>>,
 }
 
 #[derive(Args)]
@@ -460,21 +467,43 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
         );
         opts.sizes = sizes;
     }
+    if let Some(threads) = a.threads {
+        anyhow::ensure!(
+            threads.iter().all(|&t| (1..=1024).contains(&t)),
+            "--threads must be in 1..=1024"
+        );
+        opts.threads = threads;
+    }
+    if a.filter_only {
+        opts.phase = false;
+        opts.processes = None;
+    }
     let json = a.json;
     if !json {
         println!(
-            "{:>9} {:>10} {:>3} {:>10} {:>10} {:>12} {:>12} {:>9}",
-            "particles", "likelihood", "thr", "pass_ms", "step_ms", "scalar_ms", "evals/s", "scalar/step"
+            "{:>7} {:>9} {:>10} {:>3} {:>10} {:>10} {:>11} {:>12} {:>12} {:>9}",
+            "method",
+            "particles",
+            "likelihood",
+            "thr",
+            "pass_ms",
+            "step_ms",
+            "run_step_ms",
+            "scalar_ms",
+            "evals/s",
+            "scalar/step"
         );
     }
     let report = emloc::tools::bench::run(&opts, &|r| {
         let line = format!(
-            "{:>9} {:>10} {:>3} {:>10.3} {:>10.3} {:>12.3} {:>12.3e} {:>9.1}x",
+            "{:>7} {:>9} {:>10} {:>3} {:>10.3} {:>10.3} {:>11} {:>12.3} {:>12.3e} {:>9.1}x",
+            r.method,
             r.particles,
             r.likelihood,
             r.threads,
             r.pass_ms,
             r.step_ms,
+            r.run_step_ms.map_or("-".to_string(), |v| format!("{v:.3}")),
             r.scalar_pass_ms,
             r.evals_per_s,
             r.step_speedup_vs_scalar_pass

@@ -23,13 +23,23 @@ use crate::model::simulate::SimulatedReceiver;
 /// One row of the table.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Row {
+    /// `"paper"`: Algorithm 1 (systematic resampling); `"default"`: the
+    /// method a scenario without a `method` line runs (`resample_move`).
+    #[serde(default = "paper_method")]
+    pub method: String,
     pub particles: usize,
     pub likelihood: String,
     pub threads: usize,
     /// Likelihood pass over 4 receivers, ms (median).
     pub pass_ms: f64,
-    /// Whole filter step, ms (median).
+    /// Whole filter step, ms: the median of single steps for `paper`; for
+    /// `default` the amortised figure, [`Self::run_step_ms`].
     pub step_ms: f64,
+    /// The mean step over a whole 100-step twin run of the paper scenario
+    /// (data simulated beforehand, not timed; median over repeated runs),
+    /// ms: resampling, tempering and MCMC moves amortised as they fall.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run_step_ms: Option<f64>,
     /// Scalar reference pass over 4 receivers, ms (median, one thread).
     pub scalar_pass_ms: f64,
     /// Particle-receiver evaluations per second in the fast pass.
@@ -37,6 +47,10 @@ pub struct Row {
     /// scalar_pass_ms / step_ms.
     pub step_speedup_vs_scalar_pass: f64,
     pub reps: usize,
+}
+
+fn paper_method() -> String {
+    "paper".into()
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -129,6 +143,8 @@ pub struct BenchOptions {
     pub threads: Vec<usize>,
     /// Target wall time per measurement, s (reps adapt to it).
     pub budget_s: f64,
+    /// The phase stages' table ([`PhaseRow`]).
+    pub phase: bool,
     /// The process-level runs (latency, sustained rate, memory of the real
     /// daemon, [`crate::tools::loadtest`]); `None` skips them.
     pub processes: Option<crate::tools::loadtest::Suite>,
@@ -140,6 +156,7 @@ impl BenchOptions {
             sizes: vec![1_000, 10_000, 100_000, 1_000_000],
             threads: vec![1, 2],
             budget_s: 1.5,
+            phase: true,
             processes: Some(crate::tools::loadtest::Suite::full()),
         }
     }
@@ -162,6 +179,48 @@ pub fn bench_scenario(n: usize, kind: LikelihoodKind) -> Scenario {
     s.filter.method = Some(MethodKind::Paper);
     s.filter.resampling = ResamplingKind::Systematic;
     s
+}
+
+/// The paper scenario as a row's method runs it: [`bench_scenario`] for
+/// `paper`; for `default` the built-in file without its `method` line
+/// (`resample_move`, still emitter), as `emloc twin --method resample-move`.
+pub fn method_scenario(method: &str, n: usize, kind: LikelihoodKind) -> Scenario {
+    if method == "paper" {
+        return bench_scenario(n, kind);
+    }
+    let text = crate::model::scenario::PAPER_TOML.replace("method = \"paper\"", "");
+    let mut s = Scenario::from_toml_str(&text, "bench, default method").expect("the paper scenario parses");
+    s.filter.particles = n;
+    s.filter.likelihood = kind;
+    s
+}
+
+/// The mean step of whole twin runs of the paper scenario (data simulated
+/// once, outside the timing) on `threads` threads, for Algorithm 1 and for
+/// the default method, runs alternating so that whatever else the machine
+/// does falls on both alike: the medians over runs repeated for about
+/// `budget_s` each (at least 3), ms per step, (paper, default).
+pub fn run_steps_ms(n: usize, threads: usize, budget_s: f64) -> (f64, f64) {
+    let paper = method_scenario("paper", n, LikelihoodKind::Amplitude);
+    let default = method_scenario("default", n, LikelihoodKind::Amplitude);
+    let data = twin::simulate(&paper, paper.seed);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool");
+    let (mut p, mut d) = (Vec::new(), Vec::new());
+    let start = Instant::now();
+    pool.install(|| {
+        while p.len() < 3 || (start.elapsed().as_secs_f64() < 2.0 * budget_s && p.len() < 500) {
+            for (s, out) in [(&paper, &mut p), (&default, &mut d)] {
+                let t = Instant::now();
+                std::hint::black_box(twin::run_on_data(s, s.seed, &data));
+                out.push(t.elapsed().as_secs_f64() * 1e3 / f64::from(s.steps));
+            }
+        }
+    });
+    let median = crate::service::daemon::health::median;
+    (median(&p), median(&d))
 }
 
 fn data(s: &Scenario, steps: u32) -> Vec<Vec<Observation>> {
@@ -201,8 +260,8 @@ pub fn scalar_pass(
     }
 }
 
-fn measure(n: usize, kind: LikelihoodKind, threads: usize, budget_s: f64) -> Row {
-    let s = bench_scenario(n, kind);
+fn measure(method: &str, n: usize, kind: LikelihoodKind, threads: usize, budget_s: f64) -> Row {
+    let s = method_scenario(method, n, kind);
     let obs = data(&s, 400);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -236,11 +295,13 @@ fn measure(n: usize, kind: LikelihoodKind, threads: usize, budget_s: f64) -> Row
         });
         let evals = (n * tick.len()) as f64;
         Row {
+            method: method.to_string(),
             particles: n,
             likelihood: twin::serde_name(&kind),
             threads,
             pass_ms,
             step_ms,
+            run_step_ms: None,
             scalar_pass_ms,
             evals_per_s: evals / (pass_ms * 1e-3),
             step_speedup_vs_scalar_pass: scalar_pass_ms / step_ms,
@@ -274,6 +335,14 @@ pub fn threads_identical(n: usize) -> bool {
 pub fn simd_level() -> String {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512dq")
+            && std::is_x86_feature_detected!("avx512vl")
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+        {
+            return "x86_64+avx512f+avx512dq+avx512vl+avx2+fma".into();
+        }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             return "x86_64+avx2+fma".into();
         }
@@ -306,14 +375,34 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
     for &n in &opts.sizes {
         for kind in [LikelihoodKind::Complex, LikelihoodKind::Amplitude] {
             for &t in &opts.threads {
-                let row = measure(n, kind, t, opts.budget_s);
+                let row = measure("paper", n, kind, t, opts.budget_s);
+                progress(&row);
+                rows.push(row);
+            }
+        }
+        if n <= 100_000 {
+            for &t in &opts.threads {
+                // the amortised steps of whole runs (the amplitude
+                // likelihood: the paper's; Eq. 8 as written collapses the
+                // cloud), both methods side by side
+                let (paper_ms, default_ms) = run_steps_ms(n, t, opts.budget_s);
+                if let Some(p) = rows
+                    .iter_mut()
+                    .find(|r| r.method == "paper" && r.particles == n && r.threads == t && r.likelihood == "amplitude")
+                {
+                    p.run_step_ms = Some(paper_ms);
+                }
+                let mut row = measure("default", n, LikelihoodKind::Amplitude, t, opts.budget_s);
+                row.step_ms = default_ms;
+                row.run_step_ms = Some(default_ms);
+                row.step_speedup_vs_scalar_pass = row.scalar_pass_ms / default_ms;
                 progress(&row);
                 rows.push(row);
             }
         }
     }
     let mut phase = Vec::new();
-    for &n in opts.sizes.iter().filter(|n| **n <= 10_000) {
+    for &n in opts.sizes.iter().filter(|n| opts.phase && **n <= 10_000) {
         for df in [0.0, 20.0] {
             phase.push(measure_phase(n, df));
         }
@@ -341,11 +430,12 @@ pub fn markdown(r: &BenchReport) -> String {
         r.machine.cpu, r.machine.cores, r.machine.simd
     ));
     s.push_str("Medians, 4 receivers, paper scenario. `pass` is the likelihood pass alone; `step` a whole step of Algorithm 1 (predict, weight, normalise, ESS, systematic resampling, estimate); `scalar` the plain per-particle loop with libm `sin_cos`/`ln`, one thread, same run.\n\n");
-    s.push_str("| particles | likelihood | threads | pass (ms) | step (ms) | scalar pass (ms) | evals/s | scalar pass / step |\n|---:|---|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("| particles | method | likelihood | threads | pass (ms) | step (ms) | scalar pass (ms) | evals/s | scalar pass / step |\n|---:|---|---|---:|---:|---:|---:|---:|---:|\n");
     for row in &r.rows {
         s.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3e} | {:.1}x |\n",
+            "| {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3e} | {:.1}x |\n",
             row.particles,
+            row.method,
             row.likelihood,
             row.threads,
             row.pass_ms,
@@ -359,6 +449,34 @@ pub fn markdown(r: &BenchReport) -> String {
         "\n1 and 2 threads give bit-identical estimates: **{}**.\n",
         r.threads_identical
     ));
+    let amortised: Vec<(&Row, &Row)> = r
+        .rows
+        .iter()
+        .filter(|d| d.method == "default")
+        .filter_map(|d| {
+            let p = r.rows.iter().find(|p| {
+                p.method == "paper"
+                    && p.particles == d.particles
+                    && p.threads == d.threads
+                    && p.likelihood == d.likelihood
+            })?;
+            Some((d, p))
+        })
+        .collect();
+    if !amortised.is_empty() {
+        s.push_str("\n## The default method against Algorithm 1\n\nThe mean step over a whole 100-step twin run of the paper scenario (amplitude likelihood; the data simulated beforehand), median over repeated runs, same run of the benchmark, runs of the two methods alternating: `default` is `resample_move` (adaptive tempering, resampling and MCMC moves only when the ESS falls below half the cloud, the history folded into its Taylor summary), `paper` Algorithm 1 with systematic resampling. Target: default at most 2x Algorithm 1 at 1e4, one thread.\n\n| particles | threads | default (ms/step) | Algorithm 1 (ms/step) | ratio |\n|---:|---:|---:|---:|---:|\n");
+        for (d, p) in amortised {
+            let (dm, pm) = (d.step_ms, p.run_step_ms.unwrap_or(f64::NAN));
+            s.push_str(&format!(
+                "| {} | {} | {:.3} | {:.3} | {:.2}x |\n",
+                d.particles,
+                d.threads,
+                dm,
+                pm,
+                dm / pm
+            ));
+        }
+    }
     if !r.phase.is_empty() {
         s.push_str("\n## Phase stages\n\nThe default method (`resample_move`) on the paper scenario with complex data and unknown offsets per receiver, one thread: the mean step over a whole 100-step run (amortised: stage switches, tempering and MCMC moves included), next to the same run weighing the modulus only (`use_phase = false`).\n\n| particles | nuisances | step, phase stages (ms) | step, modulus only (ms) | ratio | final stage | final error x / y (m) | its bound x / y (m) |\n|---:|---|---:|---:|---:|---|---:|---:|\n");
         for p in &r.phase {
