@@ -516,6 +516,11 @@ struct Collected {
 struct Seen {
     tick: u64,
     health_received: Option<u64>,
+    /// `counters.used + counters.rejected_total` of that message: the
+    /// samples it has decided on.
+    health_decided: Option<u64>,
+    /// `counters.used` of that message.
+    health_used: Option<u64>,
 }
 
 /// Receive estimates and health messages until `stop`, reporting progress
@@ -555,8 +560,14 @@ async fn collect(
                 c.health_messages += 1;
                 if matches!(r.format(), Ok(Format::Json)) {
                     if let Ok(h) = serde_json::from_slice::<serde_json::Value>(&r.payload) {
-                        let received = h.pointer("/counters/received").and_then(serde_json::Value::as_u64);
-                        seen.send_modify(|s| s.health_received = received);
+                        let count = |p: &str| h.pointer(p).and_then(serde_json::Value::as_u64);
+                        let (received, used) = (count("/counters/received"), count("/counters/used"));
+                        let decided = used.zip(count("/counters/rejected_total")).map(|(u, r)| u + r);
+                        seen.send_modify(|s| {
+                            s.health_received = received;
+                            s.health_decided = decided;
+                            s.health_used = used;
+                        });
                         c.health = Some(h);
                     }
                 }
@@ -734,15 +745,20 @@ async fn drive(
     let (rss_end_kb, hwm_kb) = daemon.memory_kb();
     let daemon_cpu_s = proc_cpu_s(daemon.pid) - cpu_idle_s;
     // a daemon that publishes its health: wait (briefly) for a message that
-    // counts every sample published
+    // counts every sample published as received and decided on (used or
+    // refused), so that samples used after the last tick's estimate (late
+    // ones) count too
     let published = k * pubs.len() as u64;
     if seen_rx.borrow().health_received.is_some() {
         let _ = tokio::time::timeout(
             HEALTH_WAIT,
-            seen_rx.wait_for(|s| s.health_received.is_some_and(|r| r >= published)),
+            seen_rx.wait_for(|s| {
+                s.health_received.is_some_and(|r| r >= published) && s.health_decided.is_some_and(|d| d >= published)
+            }),
         )
         .await;
     }
+    let health_used = seen_rx.borrow().health_used;
     stop.cancel();
     let c = collector.await.unwrap_or_default();
     if token.is_cancelled() {
@@ -760,6 +776,7 @@ async fn drive(
             loadavg_1m,
             daemon_cpu_s,
             ticks: k,
+            health_used,
             memory: Memory {
                 rss_idle_kb,
                 rss_start_kb: series.get(1).or(series.first()).copied().unwrap_or(rss_idle_kb),
@@ -782,6 +799,8 @@ struct Summary {
     loadavg_1m: f64,
     daemon_cpu_s: f64,
     ticks: u64,
+    /// `counters.used` of the last health message waited for.
+    health_used: Option<u64>,
     memory: Memory,
 }
 
@@ -817,6 +836,7 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
         loadavg_1m,
         daemon_cpu_s,
         ticks,
+        health_used,
         mut memory,
     } = m;
     memory.growth_kb = memory.rss_end_kb as i64 - memory.rss_start_kb as i64;
@@ -835,7 +855,15 @@ fn summarise(cfg: &LoadConfig, s: &Scenario, m: Summary) -> LoadReport {
     for a in &c.arrivals {
         *estimate_status.entry(a.status.clone()).or_insert(0) += 1;
     }
-    let samples_used = c.arrivals.iter().map(|a| a.samples_total).max().unwrap_or(0);
+    // the last estimate's count, or the daemon's own once it has decided on
+    // every sample (late samples after the last estimate are used too)
+    let samples_used = c
+        .arrivals
+        .iter()
+        .map(|a| a.samples_total)
+        .max()
+        .unwrap_or(0)
+        .max(health_used.unwrap_or(0));
     // the assimilation rate while loaded: skip the first 10 % of the run
     let from = start + (publish_end - start).mul_f64(0.1);
     let loaded: Vec<&Arrival> = c
