@@ -142,14 +142,7 @@ impl<P: Copy> History<P> {
             add(s, past);
         }
         if let Some(sum) = &self.summary {
-            for i in 0..n {
-                let mut t = [0.0; SUMMARY_DIM];
-                t[0] = pos[0][i];
-                t[1] = pos[1][i];
-                t[2] = pos[2][i];
-                t[3] = log_amp.map_or(0.0, |l| l[i]);
-                past[i] += sum.eval(&t);
-            }
+            sum.add_columns(pos, log_amp, past);
         }
         for s in &self.pending {
             add(s, cur);
@@ -231,6 +224,39 @@ impl<P: Copy> History<P> {
 }
 
 impl TaylorSummary {
+    /// `out[i] += self.eval(theta_i)` over columns of points (x, y, z and,
+    /// when the amplitude is a state, ln|s|), in one vectorised pass.
+    pub fn add_columns(&self, pos: [&[f64]; 3], log_amp: Option<&[f64]>, out: &mut [f64]) {
+        crate::filter::kernel::add_quadratic(
+            &self.theta0,
+            self.c,
+            &self.g,
+            &self.h,
+            pos[0],
+            pos[1],
+            pos[2],
+            log_amp,
+            out,
+        );
+    }
+
+    /// The terms added since `before` (a summary with the same point): a
+    /// summary of its own.
+    pub fn since(&self, before: Option<&TaylorSummary>) -> TaylorSummary {
+        let mut d = self.clone();
+        if let Some(b) = before {
+            d.c -= b.c;
+            for a in 0..SUMMARY_DIM {
+                d.g[a] -= b.g[a];
+                for k in 0..SUMMARY_DIM {
+                    d.h[a][k] -= b.h[a][k];
+                }
+            }
+            d.samples -= b.samples.min(d.samples);
+        }
+        d
+    }
+
     /// Add one term expanded at `at`: (c, g, H) of
     /// c + g.(theta - at) + 1/2 (theta - at)' H (theta - at), rewritten
     /// exactly around the summary's point: with d = at - theta0,
@@ -376,6 +402,38 @@ mod tests {
                 let got = sum.eval(&probe);
                 assert!((got - want).abs() <= 1e-9 * want.abs().max(1.0), "{got} vs {want}");
             }
+        }
+    }
+
+    #[test]
+    fn a_summary_over_columns_is_its_value_at_each_point() {
+        let (s, m, data) = paper_samples(10);
+        for state in [false, true] {
+            let t0 = four(&theta0(&s, state));
+            let sum = summary_of(&m, &data, t0, state);
+            let pts = points(
+                &s,
+                &[[0.0; 3], [150.0, -80.0, 3.0], [-2000.0, 900.0, -10.0], [5e4, 1e4, 0.0]],
+            );
+            let la = state.then(|| &pts[3][..]);
+            let mut out = vec![1.5; pts[0].len()];
+            sum.add_columns([&pts[0], &pts[1], &pts[2]], la, &mut out);
+            for i in 0..out.len() {
+                let theta = [pts[0][i], pts[1][i], pts[2][i], la.map_or(0.0, |l| l[i])];
+                let want = 1.5 + sum.eval(&theta);
+                assert!(
+                    (out[i] - want).abs() <= 1e-9 * want.abs().max(1.0),
+                    "{} vs {want}",
+                    out[i]
+                );
+            }
+            // the terms added since an earlier summary are a summary of their own
+            let early = summary_of(&m, &data[..12], t0, state);
+            let added = sum.since(Some(&early));
+            assert_eq!(added.samples, (data.len() - 12) as u64);
+            let probe = [pts[0][2], pts[1][2], pts[2][2], la.map_or(0.0, |l| l[2])];
+            let want = sum.eval(&probe) - early.eval(&probe);
+            assert!((added.eval(&probe) - want).abs() <= 1e-9 * want.abs().max(1.0));
         }
     }
 
@@ -544,16 +602,18 @@ mod tests {
                 let sum = h.summary.as_ref().unwrap();
                 for i in 0..n {
                     let t = [pts[0][i], pts[1][i], pts[2][i], if state { pts[3][i] } else { 0.0 }];
-                    let want = raw[i] + sum.eval(&t);
+                    // the summary is evaluated in a vectorised pass: to
+                    // rounding of the terms' magnitudes
+                    let q = sum.eval(&t);
+                    let want = raw[i] + q;
+                    assert!(
+                        (past[i] - want).abs() <= 1e-9 * (raw_mag[i] + q.abs()),
+                        "point {i}: {} vs {want}",
+                        past[i]
+                    );
                     if state {
-                        assert_eq!(past[i], want, "point {i}");
                         assert_eq!(cur[i], open[i], "point {i}");
                     } else {
-                        assert!(
-                            (past[i] - want).abs() <= 1e-9 * raw_mag[i],
-                            "point {i}: {} vs {want}",
-                            past[i]
-                        );
                         assert!((cur[i] - open[i]).abs() <= 1e-9 * open_mag[i], "point {i}");
                     }
                 }

@@ -1513,6 +1513,7 @@ where
         let Some(after) = self.state.history.summary.as_ref() else {
             return false;
         };
+        let added = after.since(before);
         let p = &self.state.particles;
         let model = &self.model;
         let run = |(c, past): (usize, &mut [f64])| {
@@ -1523,11 +1524,11 @@ where
             for s in folded {
                 crate::filter::kernel::likelihood::add_log_likelihood(model, s, x, y, z, la, &mut exact);
             }
+            let mut summary = vec![0.0; past.len()];
+            added.add_columns([x, y, z], la, &mut summary);
             let mut finite = true;
-            for (i, (v, e)) in past.iter_mut().zip(&exact).enumerate() {
-                let theta = [x[i], y[i], z[i], la.map_or(0.0, |l| l[i])];
-                let old = before.map_or(0.0, |b| b.eval(&theta));
-                *v += (after.eval(&theta) - old) - e;
+            for ((v, e), q) in past.iter_mut().zip(&exact).zip(&summary) {
+                *v += q - e;
                 finite &= v.is_finite();
             }
             finite

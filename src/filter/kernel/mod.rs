@@ -224,6 +224,53 @@ pub fn fill_log_uniforms<R: rand::RngCore + ?Sized>(rng: &mut R, out: &mut [f64]
     }
 }
 
+/// `out_i += c + g.d_i + 1/2 d_i' H d_i` with d_i = (x_i, y_i, z_i, a_i) -
+/// theta0 over columns (a: the log-amplitude column, or none: then the
+/// fourth coordinate is left out, as `g[3]` and `H[3]` are zero for a known
+/// amplitude): a Taylor summary evaluated over a block of particles in one
+/// vectorised pass.
+#[multiversion(targets("x86_64+avx512f+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+#[allow(clippy::too_many_arguments)]
+pub fn add_quadratic(
+    theta0: &[f64; 4],
+    c: f64,
+    g: &[f64; 4],
+    h: &[[f64; 4]; 4],
+    x: &[f64],
+    y: &[f64],
+    z: &[f64],
+    a: Option<&[f64]>,
+    out: &mut [f64],
+) {
+    let n = out.len();
+    let (x, y, z) = (&x[..n], &y[..n], &z[..n]);
+    let hh = |i: usize, j: usize| if i == j { 0.5 * h[i][i] } else { h[i][j] };
+    let (h00, h11, h22, h01, h02, h12) = (hh(0, 0), hh(1, 1), hh(2, 2), hh(0, 1), hh(0, 2), hh(1, 2));
+    match a {
+        None => {
+            for i in 0..n {
+                let (d0, d1, d2) = (x[i] - theta0[0], y[i] - theta0[1], z[i] - theta0[2]);
+                let lin = c + g[0] * d0 + g[1] * d1 + g[2] * d2;
+                let quad = d0 * (h00 * d0 + h01 * d1 + h02 * d2) + d1 * (h11 * d1 + h12 * d2) + h22 * d2 * d2;
+                out[i] += lin + quad;
+            }
+        }
+        Some(a) => {
+            let a = &a[..n];
+            let (h33, h03, h13, h23) = (hh(3, 3), hh(0, 3), hh(1, 3), hh(2, 3));
+            for i in 0..n {
+                let (d0, d1, d2, d3) = (x[i] - theta0[0], y[i] - theta0[1], z[i] - theta0[2], a[i] - theta0[3]);
+                let lin = c + g[0] * d0 + g[1] * d1 + g[2] * d2 + g[3] * d3;
+                let quad = d0 * (h00 * d0 + h01 * d1 + h02 * d2 + h03 * d3)
+                    + d1 * (h11 * d1 + h12 * d2 + h13 * d3)
+                    + d2 * (h22 * d2 + h23 * d3)
+                    + h33 * d3 * d3;
+                out[i] += lin + quad;
+            }
+        }
+    }
+}
+
 /// Independent xoshiro256++ streams of [`fill_normals`].
 pub const NORMAL_LANES: usize = 8;
 /// Normals per Box-Muller block of [`fill_normals`].
