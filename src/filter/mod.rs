@@ -58,6 +58,9 @@ pub const PAR_MIN: usize = 3 * CHUNK;
 /// Most tempering stages per tick; the last one takes what is left.
 const MAX_TEMPER_STAGES: usize = 64;
 
+/// Particles on which the moves' mixing is judged (a systematic subset).
+const MIXING_PROBE: usize = 4096;
+
 /// The uniform prior of the initial particles (Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Prior {
@@ -1227,13 +1230,14 @@ where
         let mut log_evidence = 0.0;
         let mut ess_first = f64::NAN;
         let mut resampled = false;
-        let len = self.state.particles.len();
-        let (mut lw_scratch, mut w_scratch, mut saved) = (vec![0.0; len], vec![0.0; len], vec![0.0; len]);
         for stage in 0..MAX_TEMPER_STAGES {
             let remaining = 1.0 - phi;
             // the whole remaining step first: its normalisation gives its ESS
-            // (most ticks stop here, without a separate ESS pass)
-            saved.copy_from_slice(&self.state.particles.logw);
+            // (most ticks stop here, without a separate ESS pass); the
+            // stage's start is kept in the resampling's scratch column
+            let mut saved = std::mem::take(&mut self.scratch);
+            saved.clear();
+            saved.extend_from_slice(&self.state.particles.logw);
             add_tempered(&mut self.state.particles.logw, &self.state.pending, remaining);
             let mut norm = normalise(&mut self.state.particles.logw, &mut self.weights);
             let full = norm.map_or(0.0, |(_, e)| e);
@@ -1246,9 +1250,11 @@ where
                 // too far: back to the stage's start, and bisection for
                 // ESS(delta) = target, ESS(lo) >= target kept, to within 2 %
                 // of the target's ESS or 1e-4 of the step
+                // (the tried step's columns serve as the bisection's scratch)
                 std::mem::swap(&mut self.state.particles.logw, &mut saved);
                 let (logw, pending) = (&self.state.particles.logw, &self.state.pending);
-                let mut ess_at = |delta: f64| tempered_ess(logw, pending, delta, &mut lw_scratch, &mut w_scratch);
+                let w_scratch = &mut self.weights;
+                let mut ess_at = |delta: f64| tempered_ess(logw, pending, delta, &mut saved, w_scratch);
                 let (mut lo, mut hi) = (0.0, remaining);
                 for _ in 0..50 {
                     let mid = 0.5 * (lo + hi);
@@ -1270,6 +1276,7 @@ where
                 norm = normalise(&mut self.state.particles.logw, &mut self.weights);
                 delta
             };
+            self.scratch = saved;
             self.weights_valid = norm.is_some();
             let (lse, ess) = norm.unwrap_or((f64::NEG_INFINITY, 0.0));
             log_evidence += lse;
@@ -1336,8 +1343,16 @@ where
         let has_log_amp = self.state.particles.log_amp.is_some();
         let dim = self.state.particles.dim();
         // the cloud as the resampling left it, to see how far the sweeps
-        // have carried it away from its copies
-        let start: Vec<Vec<f64>> = self.state.particles.columns().into_iter().cloned().collect();
+        // have carried it away from its copies: on a systematic subset of at
+        // most MIXING_PROBE particles (a correlation's estimate, not a copy
+        // of the cloud)
+        let stride = n.div_ceil(MIXING_PROBE).max(1);
+        let probe = |cols: &[&Vec<f64>]| -> Vec<Vec<f64>> {
+            cols.iter()
+                .map(|c| c.iter().step_by(stride).copied().collect())
+                .collect()
+        };
+        let start = probe(&self.state.particles.columns());
         let stop_at = self.config.mcmc_mixed_correlation;
         for done in 0..sweeps {
             let (_, chol, active) = self.cloud_gaussian();
@@ -1436,10 +1451,10 @@ where
             }
             // mixed: on every moving coordinate, the particles' correlation
             // with where the resampling put them is down to the threshold
-            let cols = self.state.particles.columns();
+            let now = probe(&self.state.particles.columns());
             let memory = active
                 .iter()
-                .map(|&k| correlation(&start[k], cols[k]))
+                .map(|&k| correlation(&start[k], &now[k]))
                 .fold(0.0f64, f64::max);
             if done + 1 < sweeps && memory <= stop_at {
                 self.state.counters.mcmc_early_stops += 1;
