@@ -147,7 +147,12 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
     assert!(overloaded, "health never said overloaded: {lags:?}");
     assert!(p95 < Duration::from_millis(100), "health replies: p95 {p95:?}");
     assert!(worst < Duration::from_secs(1), "health replies: worst {worst:?}");
-    assert!(report.overload.merged_ticks > 0, "no tick merged");
+    // the policy acted: particles cut (an update alone took too long), and
+    // ticks merged when that was not enough
+    assert!(
+        report.overload.particle_cuts > 0 || report.overload.merged_ticks > 0,
+        "the overload policy never acted"
+    );
     // without the policy the filter (about 0.5 s a tick at 1e6 particles
     // here) would end publishing minutes behind; with it the lag peaks
     // during the first update at 1e6 particles (a few seconds: an update
@@ -169,7 +174,6 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
     assert_eq!(c.rejected_total(), 0, "{c:?}");
     assert_eq!(h.counters.used, 4 * s.steps as u64);
     // merged ticks give fewer estimates, each with all its ticks' samples
-    assert!(report.estimates < s.steps as u64);
     assert_eq!(report.estimates + c.merged_ticks, s.steps as u64);
     let samples: u32 = got.iter().map(|e| e.samples_tick).sum();
     assert_eq!(got.len() as u64, report.estimates, "the probe saw every estimate");

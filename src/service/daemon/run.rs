@@ -197,7 +197,11 @@ impl Shared {
         h.overload.queue_capacity = self.capacity as u64;
         h.overload.overflowed = self.overflowed.load(Ordering::Acquire);
         h.overload.publish_failures = self.publish_failures.load(Ordering::Acquire);
-        if lag > self.max_lag && h.status != HealthStatus::Lost {
+        // overloaded while the lag is past max_lag_s, and while the overload
+        // policy keeps the filter below its configured particles (it is then
+        // keeping up only by running degraded)
+        let cut = h.particles < h.overload.particles_configured;
+        if (lag > self.max_lag || cut) && h.status != HealthStatus::Lost {
             h.status = HealthStatus::Overloaded;
         }
         h
