@@ -140,6 +140,26 @@ fn type_errors_name_the_field_once_in_plain_words() {
 fn range_errors_say_finite_and_write_limits_readably() {
     let cases = [
         (
+            "seed = 1 ",
+            "seed = 1\norigin_lat_deg = 95.0\norigin_lon_deg = 11.0\n",
+            "t.toml: origin_lat_deg: must be a number from -90 to 90 (degrees), got 95",
+        ),
+        (
+            "seed = 1 ",
+            "seed = 1\norigin_lat_deg = 48.0\norigin_lon_deg = nan\n",
+            "t.toml: origin_lon_deg: must be a number from -180 to 180 (degrees), got nan",
+        ),
+        (
+            "seed = 1 ",
+            "seed = 1\norigin_lat_deg = 48.0\n",
+            "t.toml: origin_lon_deg: is needed with origin_lat_deg",
+        ),
+        (
+            "seed = 1 ",
+            "seed = 1\norigin_alt_m = 500.0\n",
+            "t.toml: origin_alt_m: needs origin_lat_deg and origin_lon_deg (the origin it is the height of)",
+        ),
+        (
             "dt_s = 1.0",
             "dt_s = 0",
             "t.toml: dt_s: must be a finite number above 0, got 0",

@@ -3,6 +3,7 @@
 //! emitter's motion (Eq. 6) and the simulated receivers with their
 //! nuisances. Imports nothing else from the crate.
 
+pub mod geodetic;
 pub mod measurement;
 pub mod motion;
 pub mod propagation;

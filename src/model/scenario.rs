@@ -11,6 +11,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::model::geodetic::{Geodetic, LocalFrame};
 use crate::model::propagation::{gain_linear, norm, SPEED_OF_LIGHT_MPS};
 
 /// The built-in paper scenario (Tables 1-2, Sect. 5.1), as shipped in
@@ -29,6 +30,19 @@ pub struct Scenario {
     pub steps: u32,
     /// Base seed; twin run r uses `seed + r`.
     pub seed: u64,
+    /// Latitude of the frame's origin, degrees (WGS 84). With
+    /// `origin_lon_deg`, positions read as east-north-up metres about this
+    /// point ([`crate::model::geodetic`]); the map and the exports then
+    /// show latitude and longitude. Without it the frame is only local.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin_lat_deg: Option<f64>,
+    /// Longitude of the frame's origin, degrees (WGS 84, east positive).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin_lon_deg: Option<f64>,
+    /// Height of the frame's origin above the WGS 84 ellipsoid, m
+    /// (default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin_alt_m: Option<f64>,
     pub emitter: EmitterSpec,
     pub receivers: Vec<ReceiverSpec>,
     pub noise: NoiseSpec,
@@ -692,6 +706,16 @@ impl Scenario {
         })
     }
 
+    /// The east-north-up frame about the scenario's geodetic origin, when
+    /// it has one (`origin_lat_deg` and `origin_lon_deg`).
+    pub fn geodetic_frame(&self) -> Option<LocalFrame> {
+        Some(LocalFrame::new(Geodetic {
+            lat_deg: self.origin_lat_deg?,
+            lon_deg: self.origin_lon_deg?,
+            alt_m: self.origin_alt_m.unwrap_or(0.0),
+        }))
+    }
+
     /// Whether the emitter moves in truth.
     pub fn emitter_moves(&self) -> bool {
         self.emitter.velocity_mps.iter().any(|v| *v != 0.0)
@@ -733,6 +757,39 @@ impl Scenario {
         };
         key_chunk(&self.name).map_err(|m| bad("name", m))?;
         positive(self.dt_s).map_err(|m| bad("dt_s", m))?;
+        match (self.origin_lat_deg, self.origin_lon_deg) {
+            (Some(lat), Some(lon)) => {
+                if !(-90.0..=90.0).contains(&lat) {
+                    return Err(bad(
+                        "origin_lat_deg",
+                        format!("must be a number from -90 to 90 (degrees), got {}", num(lat)),
+                    ));
+                }
+                if !(-180.0..=180.0).contains(&lon) {
+                    return Err(bad(
+                        "origin_lon_deg",
+                        format!("must be a number from -180 to 180 (degrees), got {}", num(lon)),
+                    ));
+                }
+            }
+            (Some(_), None) => return Err(bad("origin_lon_deg", "is needed with origin_lat_deg".into())),
+            (None, Some(_)) => return Err(bad("origin_lat_deg", "is needed with origin_lon_deg".into())),
+            (None, None) if self.origin_alt_m.is_some() => {
+                return Err(bad(
+                    "origin_alt_m",
+                    "needs origin_lat_deg and origin_lon_deg (the origin it is the height of)".into(),
+                ))
+            }
+            (None, None) => {}
+        }
+        if let Some(h) = self.origin_alt_m {
+            if !h.is_finite() || h.abs() > 1e5 {
+                return Err(bad(
+                    "origin_alt_m",
+                    format!("must be a finite number from -100000 to 100000 (m), got {}", num(h)),
+                ));
+            }
+        }
         if self.steps == 0 {
             return Err(bad("steps", "must be at least 1, got 0".into()));
         }

@@ -86,11 +86,17 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 }
 
 /// What a checkpoint is valid for: the scenario less its `[daemon]` table
-/// (the daemon's policy may change across a restart; the model, the
+/// and its geodetic origin (the daemon's policy may change across a restart; the model, the
 /// receivers and the filter may not), as canonical TOML, hashed with FNV-1a.
 pub fn scenario_hash(s: &Scenario) -> u64 {
     let mut canonical = s.clone();
     canonical.daemon = Default::default();
+    // where the frame sits on the Earth changes no filter state
+    (
+        canonical.origin_lat_deg,
+        canonical.origin_lon_deg,
+        canonical.origin_alt_m,
+    ) = (None, None, None);
     fnv1a(canonical.to_toml_string().as_bytes())
 }
 
