@@ -7,7 +7,8 @@
 //! latency (last sample of a tick put -> its estimate received) in the 60 s
 //! stay within 10 % of the first 20 s (latency p50: 10 % or 1 ms, whichever
 //! is larger, a scheduler tick; p95: 10 % or 3 ms, the noise of a tail
-//! quantile on a shared 2-core machine). Before the daemon published with
+//! quantile on a shared 2-core machine), and every estimate it got is the
+//! offline twin's for the same seed. Before the daemon published with
 //! `Drop` (it blocked), the stalled link held every put up to zenoh's 5 s
 //! block timeout and then was closed.
 
@@ -16,6 +17,7 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::{free_endpoint, within};
+use emloc::eval::twin;
 use emloc::model::scenario::Scenario;
 use emloc::model::simulate::SimulatedReceiver;
 use emloc::service::daemon::{self, DaemonConfig};
@@ -70,12 +72,12 @@ async fn a_stalled_viewer_holds_back_nobody() {
         .unwrap();
     let estimates = transport::subscribe(&viewer, topics.estimate()).await.unwrap();
     assert!(transport::wait_for_peer(&viewer, Duration::from_secs(10), &token).await);
-    let (arrived_tx, mut arrived_rx) = tokio::sync::mpsc::unbounded_channel::<(u64, Instant)>();
+    let (arrived_tx, mut arrived_rx) = tokio::sync::mpsc::unbounded_channel::<(EstimateMsg, Instant)>();
     let watching = tokio::spawn(async move {
         while let Some(r) = estimates.recv().await {
             let at = Instant::now();
             let e: EstimateMsg = r.decode().expect("an estimate");
-            if arrived_tx.send((e.seq, at)).is_err() {
+            if arrived_tx.send((e, at)).is_err() {
                 break;
             }
         }
@@ -131,8 +133,11 @@ async fn a_stalled_viewer_holds_back_nobody() {
     let mut alone = Vec::new();
     let mut during = Vec::new();
     let mut seen = 0;
-    while let Ok((seq, at)) = arrived_rx.try_recv() {
+    let mut received = Vec::new();
+    while let Ok((e, at)) = arrived_rx.try_recv() {
         seen += 1;
+        let seq = e.seq;
+        received.push(e);
         let Some(put) = put_at.get(seq as usize).copied().flatten() else {
             continue;
         };
@@ -166,6 +171,24 @@ async fn a_stalled_viewer_holds_back_nobody() {
     );
     assert_eq!(report.counters.rejected_total(), 0);
     assert_eq!(report.overload.publish_failures, 0);
+    // nor did the stall change an estimate: every one the healthy viewer
+    // got, before and during the stall, is the offline twin's for the same
+    // seed, field for field (the filter never waited on the stalled link,
+    // and the overload policy never had to act)
+    assert_eq!(report.overload.particle_cuts, 0, "the overload policy cut particles");
+    assert_eq!(report.overload.merged_ticks, 0, "the overload policy merged ticks");
+    let offline = twin::run_once(&s, s.seed);
+    let during_stall = received.iter().filter(|e| e.seq > u64::from(stall_tick)).count();
+    for e in &received {
+        let w = &offline.estimates[e.seq as usize - 1];
+        let twin_msg = EstimateMsg::from_estimate(&s.name, w.step, w, e.samples_total, e.receivers.clone(), e.status);
+        assert_eq!(&twin_msg, e, "tick {}: the streamed estimate is not the twin's", e.seq);
+    }
+    assert!(
+        during_stall as f64 >= 0.9 * f64::from(last - stall_tick),
+        "{during_stall} estimates for the {} ticks of the stall",
+        last - stall_tick
+    );
     assert!(
         (d.rate_hz - a.rate_hz).abs() <= 0.1 * a.rate_hz,
         "rate {:.2} vs {:.2}",
