@@ -82,10 +82,13 @@ impl Pki {
     }
 }
 
-/// `tls/127.0.0.1:<port>` with a port the OS just handed out.
+/// `tls/127.0.0.1:<port>` with a port free now and reserved for this
+/// process ([`transport::free_loopback_port`]).
 fn tls_endpoint() -> String {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind port 0");
-    format!("tls/127.0.0.1:{}", l.local_addr().expect("local addr").port())
+    format!(
+        "tls/127.0.0.1:{}",
+        transport::free_loopback_port().expect("a free loopback port")
+    )
 }
 
 fn shipped(name: &str) -> PathBuf {

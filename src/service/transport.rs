@@ -167,6 +167,74 @@ pub fn loopback_endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
+/// Ports [`free_loopback_port`] hands out: below the kernel's ephemeral
+/// range, so that no outgoing connection of any process takes one between
+/// the pick and the listener's bind.
+fn reservable_ports() -> std::ops::Range<u16> {
+    // the ephemeral range starts at 32768 by default (Linux); read it when
+    // the kernel says
+    let ephemeral_start = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|t| t.split_whitespace().next()?.parse::<u16>().ok())
+        .unwrap_or(32768);
+    if ephemeral_start > 12_000 {
+        10_000..ephemeral_start
+    } else {
+        // an unusual kernel setting: above the range instead
+        61_000..65_000
+    }
+}
+
+/// A loopback TCP port that is free now and that no other process using
+/// this function gets while this one runs: picked at random below the
+/// ephemeral range (port 0 would hand out an ephemeral port, which any
+/// outgoing connection, of this machine's other tests say, can take before
+/// the listener binds it), checked by binding it, and reserved with an
+/// exclusive lock on a file under the temporary directory
+/// (`emloc-ports/<port>`) held until the process exits.
+///
+/// # Errors
+/// When no port of the range can be bound and locked.
+pub fn free_loopback_port() -> std::io::Result<u16> {
+    use std::os::fd::AsRawFd;
+    use std::sync::Mutex;
+    static HELD: Mutex<Vec<std::fs::File>> = Mutex::new(Vec::new());
+    let range = reservable_ports();
+    let len = u32::from(range.end - range.start);
+    let dir = std::env::temp_dir().join("emloc-ports");
+    std::fs::create_dir_all(&dir)?;
+    let seed = std::process::id()
+        ^ std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
+    // an odd stride visits every port of the range once
+    let start = seed.wrapping_mul(2_654_435_761) % len;
+    for i in 0..len {
+        let port = range.start + ((start + i * 7919) % len) as u16;
+        let Ok(file) = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(dir.join(port.to_string()))
+        else {
+            continue;
+        };
+        // SAFETY: flock on a descriptor this function owns
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            continue; // another process holds it
+        }
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_err() {
+            continue;
+        }
+        HELD.lock().unwrap_or_else(|e| e.into_inner()).push(file);
+        return Ok(port);
+    }
+    Err(std::io::Error::new(
+        std::io::ErrorKind::AddrInUse,
+        format!("no free loopback port in {}..{}", range.start, range.end),
+    ))
+}
+
 fn json_list(v: &[String]) -> String {
     serde_json::to_string(v).expect("a list of strings serialises")
 }

@@ -82,8 +82,7 @@ pub struct DemoReport {
 }
 
 fn free_port() -> Result<u16, DemoError> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(DemoError::Port)?;
-    Ok(l.local_addr().map_err(DemoError::Port)?.port())
+    crate::service::transport::free_loopback_port().map_err(DemoError::Port)
 }
 
 struct Children {

@@ -476,8 +476,7 @@ pub fn loadavg_1m() -> f64 {
 }
 
 fn free_port() -> Result<u16, LoadError> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(io("binding a loopback port"))?;
-    Ok(l.local_addr().map_err(io("reading the bound port"))?.port())
+    crate::service::transport::free_loopback_port().map_err(io("reserving a loopback port"))
 }
 
 /// `bin_dir/emloc-filterd`, if it is there.

@@ -17,10 +17,10 @@ use emloc::service::transport::{self, Received, Role, ZenohOptions};
 use emloc::service::wire::{EstimateMsg, Format};
 use tokio_util::sync::CancellationToken;
 
-/// `tcp/127.0.0.1:<port>` with a port the OS just handed out.
+/// `tcp/127.0.0.1:<port>` with a port free now and reserved for this
+/// process ([`transport::free_loopback_port`]).
 pub fn free_endpoint() -> String {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind port 0");
-    transport::loopback_endpoint(l.local_addr().expect("local addr").port())
+    transport::loopback_endpoint(transport::free_loopback_port().expect("a free loopback port"))
 }
 
 /// Child processes killed when the test ends, however it ends.
