@@ -475,6 +475,10 @@ fn filter_thread(
 ) -> FilterExit {
     let cloud_particles = cfg.scenario.daemon.cloud_particles;
     let cloud_every = Duration::from_secs_f64(cfg.scenario.daemon.cloud_every_s);
+    let dt_s = cfg.scenario.dt_s;
+    // the last estimate published while the filter was behind: when, and
+    // its tick (how fast estimates advance against the data's time)
+    let mut behind_from: Option<(Instant, u64)> = None;
     let mut next_cloud = Instant::now();
     let mut checkpoints = Checkpoints::new(cfg, shared.started);
     let mut a = checkpoints.start(cfg, shared.started);
@@ -532,10 +536,24 @@ fn filter_thread(
             Err(RecvTimeoutError::Timeout) => a.poll(now),
             Err(RecvTimeoutError::Disconnected) => break,
         };
-        if !out.is_empty() {
+        if let Some(last) = out.last() {
             let update = now.elapsed();
             let queued = shared.queued.load(Ordering::Acquire);
-            shed_or_restore(&mut a, update, shared.max_lag, lagging, queued);
+            // while behind, the wall time per second of data from one
+            // estimate to the next (the thread is busy all along)
+            let mut pace = None;
+            if lagging {
+                if let Some((t, seq)) = behind_from.filter(|(_, seq)| last.seq > *seq) {
+                    pace = Some(now.saturating_duration_since(t).as_secs_f64() / ((last.seq - seq) as f64 * dt_s));
+                }
+                behind_from = Some((now, last.seq));
+            } else {
+                behind_from = None;
+            }
+            if shed_or_restore(&mut a, update, shared.max_lag, pace, lagging, queued) {
+                // the next pace is measured with the new count
+                behind_from = None;
+            }
         }
         a.count_overflow(shared.overflow_since(&mut overflow_seen));
         let published_any = !out.is_empty();
@@ -576,30 +594,61 @@ pub fn particle_floor(configured: usize) -> usize {
     (configured / 64).max(configured.min(1000))
 }
 
-/// Overload policy, second lever: an update (the call that closed a tick)
-/// that alone takes more than half of `daemon.max_lag_s` (the filter is
-/// about to fall behind, or is) cuts the particle count to what should take a quarter of it
-/// (at least halving it, down to [`particle_floor`]);
-/// updates under an eighth of it with nothing queued double it back up to
-/// the scenario's count. The gap between the two thresholds keeps the
-/// count from oscillating.
-fn shed_or_restore(a: &mut Assimilator, update: Duration, max_lag: Duration, lagging: bool, queued: usize) {
+/// Overload policy, second lever: the particle count is cut (at least
+/// halved, down to [`particle_floor`]) when
+/// - an update (the call that closed a tick) alone takes more than half of
+///   `daemon.max_lag_s` (the filter is about to fall behind, or is): to
+///   what should take a quarter of it;
+/// - or, while the filter is behind and merges ticks, its estimates advance
+///   slower than the data's time (`pace`, wall seconds per second of data
+///   from one estimate to the next, above 1): merging alone does not catch
+///   up, the lag grows by the difference; to what should run at half that
+///   pace.
+///
+/// Updates under an eighth of `max_lag_s` with nothing queued double it
+/// back up to the scenario's count. The gap between the thresholds keeps
+/// the count from oscillating. Returns whether it cut.
+fn shed_or_restore(
+    a: &mut Assimilator,
+    update: Duration,
+    max_lag: Duration,
+    pace: Option<f64>,
+    lagging: bool,
+    queued: usize,
+) -> bool {
     let (n, configured) = a.particles();
-    if update > max_lag / 2 && n > particle_floor(configured) {
+    let too_slow = update > max_lag / 2;
+    let falls_behind = pace.filter(|p| *p > 1.0);
+    if (too_slow || falls_behind.is_some()) && n > particle_floor(configured) {
         // the cost of an update is about linear in the particles: aim at a
-        // quarter of max_lag_s at once, at least halving
-        let aim = (max_lag.as_secs_f64() / 4.0) / update.as_secs_f64();
+        // quarter of max_lag_s (or half the pace) at once, at least halving
+        let aim = match falls_behind {
+            Some(p) if !too_slow => 0.5 / p,
+            _ => (max_lag.as_secs_f64() / 4.0) / update.as_secs_f64(),
+        };
         let to = ((n as f64 * aim.min(0.5)) as usize).max(particle_floor(configured));
-        warn!(
-            update_s = update.as_secs_f64(),
-            from = n,
-            to,
-            "overloaded: one update takes too long; fewer particles"
-        );
+        if too_slow {
+            warn!(
+                update_s = update.as_secs_f64(),
+                from = n,
+                to,
+                "overloaded: one update takes too long; fewer particles"
+            );
+        } else {
+            warn!(
+                pace,
+                from = n,
+                to,
+                "overloaded: merging ticks does not catch up; fewer particles"
+            );
+        }
         a.set_particles(to);
-    } else if !lagging && queued == 0 && update < max_lag / 8 && n < configured {
+        return true;
+    }
+    if !lagging && queued == 0 && update < max_lag / 8 && n < configured {
         a.set_particles((n * 2).min(configured));
     }
+    false
 }
 
 /// Checkpoint bookkeeping of the filter thread.
