@@ -712,8 +712,19 @@ impl PublishPolicy {
                 "egress",
                 &[keys::all_estimates(), keys::all_health()],
             ),
-            acl_rule("health-queries-in", &["query"], "ingress", &[keys::all_health()]),
-            acl_rule("health-replies-out", &["reply"], "egress", &[keys::all_health()]),
+            // health, and the last estimate for a client that joins late
+            acl_rule(
+                "health-queries-in",
+                &["query"],
+                "ingress",
+                &[keys::all_health(), keys::all_estimates()],
+            ),
+            acl_rule(
+                "health-replies-out",
+                &["reply"],
+                "egress",
+                &[keys::all_health(), keys::all_estimates()],
+            ),
         ]);
         let mut subjects = vec![authenticated_subject()];
         let mut policies = vec![serde_json::json!({
@@ -743,7 +754,12 @@ impl PublishPolicy {
                 "ingress",
                 &[keys::all_estimates(), keys::all_health()],
             ),
-            acl_rule("health-queries-out", &["query"], "egress", &[keys::all_health()]),
+            acl_rule(
+                "health-queries-out",
+                &["query"],
+                "egress",
+                &[keys::all_health(), keys::all_estimates()],
+            ),
         ]);
         let subjects = vec![
             authenticated_subject(),

@@ -145,6 +145,9 @@ struct Shared {
     /// The filter thread is working on a sample (not waiting for one).
     busy: AtomicBool,
     latest: Mutex<Latest>,
+    /// The last estimate handed to the publisher: the reply to a `get` on
+    /// the estimate key (a subscriber that joins mid-run).
+    last_estimate: Mutex<Option<EstimateMsg>>,
 }
 
 impl Shared {
@@ -248,6 +251,7 @@ async fn serve(
     let health_pub = transport::publisher_with(session, topics.health(), Format::Json, Congestion::Drop).await?;
     let cloud_pub = transport::publisher_with(session, topics.cloud(), cfg.format, Congestion::DropBulk).await?;
     let health_queries = transport::queryable(session, topics.health()).await?;
+    let estimate_queries = transport::queryable(session, topics.estimate()).await?;
     let samples = transport::subscribe(session, topics.all_samples()).await?;
     let d = &cfg.scenario.daemon;
     let shared = Arc::new(Shared {
@@ -265,6 +269,7 @@ async fn serve(
             waited: Duration::ZERO,
             taken_at: started,
         }),
+        last_estimate: Mutex::new(None),
     });
     // unbounded channel, bounded by `queued` (a sync_channel would allocate
     // every slot up front: 96 bytes x daemon.queue_samples)
@@ -299,7 +304,10 @@ async fn serve(
     let aux = CancellationToken::new();
     let side = tokio::spawn(serve_health(
         health_pub,
-        health_queries,
+        Queries {
+            health: health_queries,
+            estimate: estimate_queries,
+        },
         topics.clone(),
         shared.clone(),
         cfg.clone(),
@@ -393,6 +401,7 @@ async fn publish_estimates(
         if put_counted(&publisher, &msg, &shared, &fail_puts, &mut warner).await {
             shared.published.fetch_add(1, Ordering::AcqRel);
         }
+        *shared.last_estimate.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
     }
 }
 
@@ -409,11 +418,19 @@ async fn publish_clouds(
     }
 }
 
-/// Answer health queries and publish health periodically until `stop`;
-/// hands the publisher back for the last health.
+/// The daemon's queryables: health, and the last estimate.
+struct Queries {
+    health: transport::Queryable,
+    estimate: transport::Queryable,
+}
+
+/// Answer health and estimate queries and publish health periodically
+/// until `stop`; hands the publisher back for the last health. A query on
+/// the estimate key gets the last estimate published, in the daemon's
+/// encoding, or no reply before the first one.
 async fn serve_health(
     publisher: Publisher,
-    queries: transport::Queryable,
+    queries: Queries,
     topics: Topics,
     shared: Arc<Shared>,
     cfg: DaemonConfig,
@@ -432,11 +449,20 @@ async fn serve_health(
         tokio::select! {
             biased;
             _ = stop.cancelled() => break,
-            query = queries.recv() => {
+            query = queries.health.recv() => {
                 let Some(q) = query else { break };
                 let h = shared.health(Instant::now());
                 if let Err(e) = q.reply(&topics.health(), &h, Format::Json).await {
                     warn!(reason = %e, "health query not answered");
+                }
+            }
+            query = queries.estimate.recv() => {
+                let Some(q) = query else { break };
+                let last = shared.last_estimate.lock().unwrap_or_else(|e| e.into_inner()).clone();
+                if let Some(e) = last {
+                    if let Err(e) = q.reply(&topics.estimate(), &e, cfg.format).await {
+                        warn!(reason = %e, "estimate query not answered");
+                    }
                 }
             }
             _ = sleep_until(wake) => {
