@@ -1,11 +1,14 @@
 //! The streaming service: wire messages, key expressions, the zenoh
 //! transport (the only module that imports zenoh), the filter daemon and
-//! its parts, the simulated receiver task and the estimate watcher.
+//! its parts, the simulated receiver task, the estimate watcher, and
+//! recordings (MCAP files) with their recorder and replayer.
 //! Imports `eval`, `filter` and `model`.
 
 pub mod daemon;
 pub mod keys;
 pub mod receiver;
+pub mod record;
+pub mod recording;
 pub mod transport;
 pub mod watch;
 pub mod wire;

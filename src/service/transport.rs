@@ -547,6 +547,23 @@ impl Subscriber {
     pub async fn recv(&self) -> Option<Received> {
         self.inner.recv_async().await.ok().map(Received::from)
     }
+
+    /// The next payload with the publisher's zenoh timestamp, ns since the
+    /// Unix epoch, when it carries one (sessions with timestamping on, and
+    /// what routers forward); `None` once the session is closed.
+    pub async fn recv_stamped(&self) -> Option<(Received, Option<u64>)> {
+        self.inner.recv_async().await.ok().map(|s| {
+            let stamp = s.timestamp().and_then(|t| {
+                let since = t
+                    .get_time()
+                    .to_system_time()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .ok()?;
+                u64::try_from(since.as_nanos()).ok()
+            });
+            (Received::from(s), stamp)
+        })
+    }
 }
 
 /// Common name of the daemon's certificate in the shipped TLS set-up.

@@ -1,0 +1,381 @@
+//! Recording a scenario's traffic to an MCAP file, and replaying the
+//! samples of a recording into a daemon (`emloc record`, `emloc replay`;
+//! the file layout is [`crate::service::recording`], docs/RECORDING.md).
+//!
+//! The recorder subscribes to `emloc/v1/<scenario>/**` (every scenario by
+//! default) and stores every sample, estimate, truth and health payload
+//! exactly as it arrived, with its arrival time (ns since the Unix epoch)
+//! as log time; clouds only when asked (they are large).
+//!
+//! The replayer publishes the recorded samples (and truth) on the keys
+//! they were recorded on (or under another scenario name), in recorded
+//! order, with their recorded encoding, as fast as possible or at the
+//! recorded pace scaled by a speed. Samples block on congestion, so none
+//! is lost in transit; a daemon with the recording's seed then publishes
+//! the recorded estimate stream byte for byte, as long as its ticks close
+//! on data (not on its wall-clock timeout) and it keeps up (no overflow,
+//! no merged ticks: its health says so, and the replayer prints it).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::{Duration, SystemTime};
+
+use tokio_util::sync::CancellationToken;
+use tracing::{info, warn};
+
+use crate::service::keys::{self, Topic, Topics};
+use crate::service::recording::{self, LogClock, Recording, RecordingError, RecordingInfo, RecordingWriter};
+use crate::service::transport::{self, Publisher, Session, Subscriber, TransportError};
+use crate::service::wire::{self, Format, HealthMsg, SampleMsg, TruthMsg, WireError};
+
+/// What to record and when to stop.
+#[derive(Debug, Clone)]
+pub struct RecordConfig {
+    pub out: PathBuf,
+    /// The scenario to record; `None`: every scenario.
+    pub scenario: Option<String>,
+    /// The scenario document, stored in the file (exports and replays read
+    /// the receivers and the geodetic origin from it).
+    pub scenario_toml: Option<String>,
+    /// The daemon's seed, when known, for the file's metadata.
+    pub seed: Option<u64>,
+    /// Record the particle clouds too.
+    pub clouds: bool,
+    /// Stop after this many estimates.
+    pub estimates: Option<u64>,
+    /// Stop after this long.
+    pub duration: Option<Duration>,
+    /// Fail when no zenoh peer is connected after this long.
+    pub wait_for_peer: Duration,
+    /// Where the session connects, for messages.
+    pub endpoints: String,
+}
+
+/// What was recorded.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RecordReport {
+    pub messages: u64,
+    pub samples: u64,
+    pub estimates: u64,
+    pub truth: u64,
+    pub health: u64,
+    pub clouds: u64,
+    /// Payloads on keys outside emloc's key space, or clouds not asked for.
+    pub ignored: u64,
+}
+
+/// How recording or replaying failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+    #[error("no zenoh peer at {endpoints} after {seconds} s: is emloc-filterd (or a router) running there? (--connect ENDPOINT)")]
+    NoPeer { endpoints: String, seconds: f64 },
+    #[error("no subscriber for {key} after {seconds} s: start emloc-filterd for the scenario first")]
+    NoSubscriber { key: String, seconds: f64 },
+    #[error("recorded message {index} on {key}: {source}")]
+    Rename {
+        index: usize,
+        key: String,
+        source: WireError,
+    },
+    #[error("--speed must be finite and >= 0, got {0}")]
+    BadSpeed(f64),
+}
+
+/// A recorder whose subscriber is declared and whose file is open: what
+/// arrives from now on is recorded by [`Recorder::run`].
+pub struct Recorder {
+    cfg: RecordConfig,
+    sub: Subscriber,
+    writer: RecordingWriter,
+}
+
+impl Recorder {
+    /// Open the file, subscribe, and wait for a peer.
+    ///
+    /// # Errors
+    /// [`RecordError::NoPeer`] when no peer comes within
+    /// `cfg.wait_for_peer`; the file's and the transport's errors.
+    pub async fn start(session: &Session, cfg: RecordConfig, token: &CancellationToken) -> Result<Self, RecordError> {
+        let key = match &cfg.scenario {
+            Some(s) => format!(
+                "{}/{}/{}/**",
+                keys::ROOT,
+                keys::KEY_VERSION,
+                Topics::new(s).map_err(TransportError::from)?.scenario()
+            ),
+            None => format!("{}/{}/**", keys::ROOT, keys::KEY_VERSION),
+        };
+        let info = RecordingInfo {
+            source: "record",
+            clock: LogClock::Arrival,
+            scenario: cfg.scenario.clone(),
+            seed: cfg.seed,
+        };
+        let writer = RecordingWriter::create(&cfg.out, &info, cfg.scenario_toml.as_deref())?;
+        let sub = transport::subscribe(session, key.clone()).await?;
+        if !transport::wait_for_peer(session, cfg.wait_for_peer, token).await && !token.is_cancelled() {
+            // leave a valid, empty recording behind
+            writer.finish()?;
+            return Err(RecordError::NoPeer {
+                endpoints: cfg.endpoints.clone(),
+                seconds: cfg.wait_for_peer.as_secs_f64(),
+            });
+        }
+        info!(key = %key, out = %cfg.out.display(), "recording");
+        Ok(Self { cfg, sub, writer })
+    }
+
+    /// Record until `token` is cancelled, the session closes, or a stop
+    /// condition of the configuration; then finish the file (so Ctrl-C
+    /// leaves a complete file).
+    ///
+    /// # Errors
+    /// The file's errors (the recording so far stays readable).
+    pub async fn run(mut self, token: &CancellationToken) -> Result<RecordReport, RecordError> {
+        let mut report = RecordReport::default();
+        let deadline = self.cfg.duration.map(|d| tokio::time::Instant::now() + d);
+        let mut flush = tokio::time::interval(recording::FLUSH_EVERY);
+        let result = loop {
+            if self.cfg.estimates.is_some_and(|n| report.estimates >= n) {
+                break Ok(());
+            }
+            tokio::select! {
+                biased;
+                _ = token.cancelled() => break Ok(()),
+                _ = sleep_until(deadline) => break Ok(()),
+                _ = flush.tick() => {
+                    if let Err(e) = self.writer.flush() {
+                        break Err(e);
+                    }
+                }
+                r = self.sub.recv_stamped() => {
+                    let Some((r, stamp)) = r else { break Ok(()) };
+                    let arrival = unix_ns(SystemTime::now());
+                    let counter = match keys::parse(&r.key) {
+                        Some(Topic::Sample { .. }) => &mut report.samples,
+                        Some(Topic::Estimate { .. }) => &mut report.estimates,
+                        Some(Topic::Truth { .. }) => &mut report.truth,
+                        Some(Topic::Health { .. }) => &mut report.health,
+                        Some(Topic::Cloud { .. }) if self.cfg.clouds => &mut report.clouds,
+                        _ => {
+                            report.ignored += 1;
+                            continue;
+                        }
+                    };
+                    *counter += 1;
+                    if let Err(e) = self.writer.write(&r.key, &r.encoding, &r.payload, arrival, stamp.unwrap_or(arrival)) {
+                        break Err(e);
+                    }
+                }
+            }
+        };
+        report.messages = self.writer.messages();
+        let finished = self.writer.finish();
+        result?;
+        finished?;
+        Ok(report)
+    }
+}
+
+/// [`Recorder::start`] and [`Recorder::run`], then close `session`.
+///
+/// # Errors
+/// As those.
+pub async fn record(
+    session: Session,
+    cfg: RecordConfig,
+    token: CancellationToken,
+) -> Result<RecordReport, RecordError> {
+    let result = async {
+        let recorder = Recorder::start(&session, cfg, &token).await?;
+        recorder.run(&token).await
+    }
+    .await;
+    transport::close(session).await;
+    result
+}
+
+fn unix_ns(t: SystemTime) -> u64 {
+    t.duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+async fn sleep_until(deadline: Option<tokio::time::Instant>) {
+    match deadline {
+        Some(d) => tokio::time::sleep_until(d).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// How to replay.
+#[derive(Debug, Clone)]
+pub struct ReplayConfig {
+    /// 0: as fast as possible; s > 0: the recorded gaps divided by s
+    /// (1: the recorded pace).
+    pub speed: f64,
+    /// Publish under this scenario name instead of the recorded one (the
+    /// payloads are re-encoded with the new name, in their own format).
+    pub scenario: Option<String>,
+    /// Publish the recorded truth too (for a watcher's errors).
+    pub truth: bool,
+    /// How long to wait for a subscriber (the daemon) on the first key.
+    pub wait_for_subscriber: Duration,
+    /// How long to wait after the last put before asking the daemon for
+    /// its health (so that it has taken the last samples).
+    pub settle: Duration,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            speed: 0.0,
+            scenario: None,
+            truth: true,
+            wait_for_subscriber: Duration::from_secs(10),
+            settle: Duration::from_millis(500),
+        }
+    }
+}
+
+/// What was replayed.
+#[derive(Debug, Clone, Default)]
+pub struct ReplayReport {
+    pub samples: u64,
+    pub truth: u64,
+    /// Seconds from the first put to the last.
+    pub seconds: f64,
+    /// Whether the replay was cut short by cancellation.
+    pub cancelled: bool,
+    /// The health of the daemon of each scenario replayed to, asked for
+    /// after the last put (a daemon that answers).
+    pub daemon_health: Vec<HealthMsg>,
+}
+
+/// The key and payload to publish for a recorded message, renamed to
+/// `scenario` when asked.
+fn renamed(m: &recording::RecordedMessage, scenario: Option<&str>) -> Result<Option<(String, Vec<u8>)>, WireError> {
+    let Some(topic) = m.topic() else { return Ok(None) };
+    let Some(new) = scenario else {
+        return Ok(Some((m.key.clone(), m.payload.clone())));
+    };
+    let format = Format::from_encoding(&m.encoding)?;
+    let topics = Topics::new(new).map_err(|e| WireError::UnknownEncoding(e.to_string()))?;
+    match topic {
+        Topic::Sample { receiver, .. } => {
+            let mut s: SampleMsg = wire::decode(&m.payload, format)?;
+            s.scenario = new.to_string();
+            let key = topics
+                .sample(&receiver)
+                .map_err(|e| WireError::UnknownEncoding(e.to_string()))?;
+            Ok(Some((key, wire::encode(&s, format)?)))
+        }
+        Topic::Truth { .. } => {
+            let mut t: TruthMsg = wire::decode(&m.payload, format)?;
+            t.scenario = new.to_string();
+            Ok(Some((topics.truth(), wire::encode(&t, format)?)))
+        }
+        _ => Ok(None),
+    }
+}
+
+/// Publish the samples (and, with `cfg.truth`, the truth) of `rec` on
+/// `session`, in recorded order, with their recorded encodings. Waits for
+/// a subscriber on the first key first; after the last put, asks each
+/// replayed scenario's daemon for its health.
+///
+/// # Errors
+/// [`RecordError::NoSubscriber`] when nothing subscribes to the first key
+/// in time; [`RecordError::Rename`] when a payload cannot be re-encoded
+/// under `cfg.scenario`; transport errors.
+pub async fn replay(
+    session: &Session,
+    rec: &Recording,
+    cfg: &ReplayConfig,
+    token: &CancellationToken,
+) -> Result<ReplayReport, RecordError> {
+    if !cfg.speed.is_finite() || cfg.speed < 0.0 {
+        return Err(RecordError::BadSpeed(cfg.speed));
+    }
+    let mut report = ReplayReport::default();
+    let mut publishers: HashMap<String, Publisher> = HashMap::new();
+    let mut scenarios: Vec<String> = Vec::new();
+    let mut first: Option<(u64, tokio::time::Instant)> = None;
+    for (index, m) in rec.messages.iter().enumerate() {
+        let is_truth = matches!(m.topic(), Some(Topic::Truth { .. }));
+        if !(matches!(m.topic(), Some(Topic::Sample { .. })) || (cfg.truth && is_truth)) {
+            continue;
+        }
+        let Some((key, payload)) = renamed(m, cfg.scenario.as_deref()).map_err(|source| RecordError::Rename {
+            index,
+            key: m.key.clone(),
+            source,
+        })?
+        else {
+            continue;
+        };
+        if token.is_cancelled() {
+            report.cancelled = true;
+            break;
+        }
+        if !publishers.contains_key(&key) {
+            let p = transport::publisher(session, key.clone(), Format::Bincode).await?;
+            if !is_truth && !p.wait_for_subscribers(cfg.wait_for_subscriber, token).await? {
+                if token.is_cancelled() {
+                    report.cancelled = true;
+                    break;
+                }
+                return Err(RecordError::NoSubscriber {
+                    key,
+                    seconds: cfg.wait_for_subscriber.as_secs_f64(),
+                });
+            }
+            if let Some(Topic::Sample { scenario, .. }) = keys::parse(&key) {
+                if !scenarios.contains(&scenario) {
+                    scenarios.push(scenario);
+                }
+            }
+            publishers.insert(key.clone(), p);
+        }
+        if cfg.speed > 0.0 {
+            let (t0, start) = *first.get_or_insert((m.log_time_ns, tokio::time::Instant::now()));
+            let gap = Duration::from_nanos(m.log_time_ns.saturating_sub(t0));
+            let at = start + gap.div_f64(cfg.speed);
+            tokio::select! {
+                _ = token.cancelled() => {
+                    report.cancelled = true;
+                    break;
+                }
+                _ = tokio::time::sleep_until(at) => {}
+            }
+        } else {
+            first.get_or_insert((m.log_time_ns, tokio::time::Instant::now()));
+        }
+        publishers[&key].put_raw(payload, &m.encoding).await?;
+        if is_truth {
+            report.truth += 1;
+        } else {
+            report.samples += 1;
+        }
+    }
+    report.seconds = first.map_or(0.0, |(_, start)| start.elapsed().as_secs_f64());
+    if !report.cancelled {
+        tokio::select! {
+            _ = token.cancelled() => {}
+            _ = tokio::time::sleep(cfg.settle) => {}
+        }
+    }
+    for scenario in &scenarios {
+        let key = Topics::new(scenario).map_err(TransportError::from)?.health();
+        match transport::get(session, key.clone(), Duration::from_secs(2)).await {
+            Ok(replies) => report
+                .daemon_health
+                .extend(replies.iter().filter_map(|r| r.decode::<HealthMsg>().ok())),
+            Err(e) => warn!(key = %key, reason = %e, "health query failed"),
+        }
+    }
+    Ok(report)
+}

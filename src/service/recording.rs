@@ -1,0 +1,617 @@
+//! Recordings: the wire payloads of a scenario in an MCAP file
+//! (<https://mcap.dev>), the standard container for pub/sub recordings, so
+//! the `mcap` CLI and Foxglove open them too. No zenoh here: bytes in,
+//! bytes out; `emloc record` ([`crate::service::record`]) and `emloc twin
+//! --record` write them, `emloc replay` and `emloc export` read them.
+//!
+//! Layout (docs/RECORDING.md):
+//!
+//! - one channel per zenoh key (the channel's `topic`) and encoding; its
+//!   `message_encoding` is `json` for JSON payloads (MCAP's well-known
+//!   name, what Foxglove shows) and `emloc-v1-bincode` for bincode; its
+//!   metadata holds `zenoh_encoding` (the exact encoding string, put back
+//!   on replay) and `message` (`SampleMsg`, `EstimateMsg`, ...). JSON
+//!   channels have a `jsonschema` schema named `emloc.<Message>`; bincode
+//!   channels have none (the layout is docs/WIRE.md);
+//! - each message's data is the payload exactly as it was received (or,
+//!   for the twin, as a daemon would publish it): that is what makes a
+//!   replay checkable byte for byte;
+//! - log time in ns: arrival time since the Unix epoch for `emloc record`,
+//!   simulated time (t = k dt) for `emloc twin --record`; which one is in
+//!   the `emloc.recording` metadata record (`log_time`); publish time is
+//!   the publisher's zenoh timestamp when it sent one, else the log time;
+//! - the scenario document, when known, as the attachment `scenario.toml`
+//!   (written first, so a cut file still has it).
+//!
+//! Messages are written unchunked and the file is flushed at least every
+//! [`FLUSH_EVERY`]: a killed recorder loses at most that much, and every
+//! record before the cut is whole. The reader ([`read`]) stops at the last
+//! whole record of a file cut short and says where ([`Truncation`]).
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, Read};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use mcap::records::{op, MessageHeader, Metadata, Record};
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+
+use crate::eval::twin;
+use crate::model::propagation::Truth;
+use crate::model::scenario::{Scenario, ScenarioError};
+use crate::service::keys::{self, Topic};
+use crate::service::wire::{self, EstimateMsg, EstimateStatus, Format, SampleMsg, TruthMsg, BINCODE_ENCODING};
+
+/// The MCAP header's profile.
+pub const PROFILE: &str = "emloc";
+/// Name of the metadata record that describes the recording.
+pub const INFO_METADATA: &str = "emloc.recording";
+/// Name of the attachment holding the scenario document (TOML).
+pub const SCENARIO_ATTACHMENT: &str = "scenario.toml";
+/// Version of this layout (the `version` entry of [`INFO_METADATA`]).
+pub const LAYOUT_VERSION: &str = "1";
+/// `message_encoding` of bincode channels.
+pub const BINCODE_MESSAGE_ENCODING: &str = "emloc-v1-bincode";
+/// `message_encoding` of JSON channels (MCAP's well-known name).
+pub const JSON_MESSAGE_ENCODING: &str = "json";
+/// Longest time written messages stay in the process's buffer.
+pub const FLUSH_EVERY: Duration = Duration::from_millis(100);
+
+/// Why a recording cannot be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{path}: mcap: {message}")]
+    Mcap { path: String, message: String },
+    #[error("{path} is not an MCAP file (its first bytes are not the MCAP magic)")]
+    NotMcap { path: String },
+    #[error("{path}: {message}")]
+    Invalid { path: String, message: String },
+    #[error("{path}: the recorded scenario: {source}")]
+    Scenario { path: String, source: ScenarioError },
+}
+
+/// What the log times of a recording count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LogClock {
+    /// Arrival time at the recorder, ns since the Unix epoch.
+    Arrival,
+    /// Simulated time t = k dt, ns (the twin).
+    Simulated,
+}
+
+impl LogClock {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LogClock::Arrival => "arrival_unix_ns",
+            LogClock::Simulated => "simulated_ns",
+        }
+    }
+}
+
+/// What the `emloc.recording` metadata record says.
+#[derive(Debug, Clone)]
+pub struct RecordingInfo {
+    /// `record` or `twin`.
+    pub source: &'static str,
+    pub clock: LogClock,
+    /// The scenario recorded, when one was named.
+    pub scenario: Option<String>,
+    /// The run seed (the twin's; the daemon's when known).
+    pub seed: Option<u64>,
+}
+
+/// The message type carried on a key, for channel names.
+fn message_name(key: &str) -> &'static str {
+    match keys::parse(key) {
+        Some(Topic::Sample { .. }) => "SampleMsg",
+        Some(Topic::Estimate { .. }) => "EstimateMsg",
+        Some(Topic::Truth { .. }) => "TruthMsg",
+        Some(Topic::Health { .. }) => "HealthMsg",
+        Some(Topic::Cloud { .. }) => "CloudMsg",
+        None => "unknown",
+    }
+}
+
+/// Writes a recording. Dropping it finishes the file too, but
+/// [`RecordingWriter::finish`] reports errors.
+pub struct RecordingWriter {
+    path: PathBuf,
+    inner: Option<mcap::Writer<BufWriter<File>>>,
+    channels: HashMap<(String, String), u16>,
+    sequence: HashMap<u16, u32>,
+    messages: u64,
+    flushed: Instant,
+}
+
+impl std::fmt::Debug for RecordingWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RecordingWriter")
+            .field("path", &self.path)
+            .field("messages", &self.messages)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RecordingWriter {
+    /// Create (or truncate) `path` and write the header, the
+    /// `emloc.recording` metadata and, when given, the scenario document.
+    ///
+    /// # Errors
+    /// [`RecordingError::Io`] or [`RecordingError::Mcap`] naming the file.
+    pub fn create(path: &Path, info: &RecordingInfo, scenario_toml: Option<&str>) -> Result<Self, RecordingError> {
+        let file = File::create(path).map_err(|source| RecordingError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let options = mcap::WriteOptions::new()
+            .profile(PROFILE)
+            .compression(None)
+            .use_chunks(false);
+        let mut w = Self {
+            path: path.to_path_buf(),
+            inner: None,
+            channels: HashMap::new(),
+            sequence: HashMap::new(),
+            messages: 0,
+            flushed: Instant::now(),
+        };
+        let inner = options.create(BufWriter::new(file)).map_err(|e| w.mcap(e))?;
+        w.inner = Some(inner);
+        let mut meta = BTreeMap::new();
+        meta.insert("version".to_string(), LAYOUT_VERSION.to_string());
+        meta.insert("source".to_string(), info.source.to_string());
+        meta.insert("log_time".to_string(), info.clock.as_str().to_string());
+        if let Some(s) = &info.scenario {
+            meta.insert("scenario".to_string(), s.clone());
+        }
+        if let Some(seed) = info.seed {
+            meta.insert("seed".to_string(), seed.to_string());
+        }
+        meta.insert("emloc_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+        let metadata = Metadata {
+            name: INFO_METADATA.to_string(),
+            metadata: meta,
+        };
+        let r = w.writer().write_metadata(&metadata);
+        r.map_err(|e| w.mcap(e))?;
+        if let Some(text) = scenario_toml {
+            let attachment = mcap::Attachment {
+                log_time: 0,
+                create_time: 0,
+                name: SCENARIO_ATTACHMENT.to_string(),
+                media_type: "application/toml".to_string(),
+                data: std::borrow::Cow::Borrowed(text.as_bytes()),
+            };
+            let r = w.writer().attach(&attachment);
+            r.map_err(|e| w.mcap(e))?;
+        }
+        w.flush()?;
+        Ok(w)
+    }
+
+    fn mcap(&self, e: mcap::McapError) -> RecordingError {
+        RecordingError::Mcap {
+            path: self.path.display().to_string(),
+            message: e.to_string(),
+        }
+    }
+
+    fn writer(&mut self) -> &mut mcap::Writer<BufWriter<File>> {
+        self.inner.as_mut().expect("the writer is there until finish")
+    }
+
+    fn channel(&mut self, key: &str, encoding: &str) -> Result<u16, RecordingError> {
+        if let Some(&id) = self.channels.get(&(key.to_string(), encoding.to_string())) {
+            return Ok(id);
+        }
+        let message = message_name(key);
+        let format = Format::from_encoding(encoding).ok();
+        let message_encoding = match format {
+            Some(Format::Json) => JSON_MESSAGE_ENCODING,
+            Some(Format::Bincode) => BINCODE_MESSAGE_ENCODING,
+            None => encoding,
+        }
+        .to_string();
+        let schema = match format {
+            Some(Format::Json) => {
+                let schema = serde_json::json!({
+                    "$schema": "https://json-schema.org/draft/2020-12/schema",
+                    "title": format!("emloc.{message}"),
+                    "description": format!("emloc {message}, wire version 1: fields in docs/WIRE.md"),
+                    "type": "object",
+                });
+                let name = format!("emloc.{message}");
+                let r = self
+                    .writer()
+                    .add_schema(&name, "jsonschema", schema.to_string().as_bytes());
+                r.map_err(|e| self.mcap(e))?
+            }
+            _ => 0,
+        };
+        let mut meta = BTreeMap::new();
+        meta.insert("zenoh_encoding".to_string(), encoding.to_string());
+        meta.insert("message".to_string(), message.to_string());
+        let r = self.writer().add_channel(schema, key, &message_encoding, &meta);
+        let id = r.map_err(|e| self.mcap(e))?;
+        self.channels.insert((key.to_string(), encoding.to_string()), id);
+        Ok(id)
+    }
+
+    /// Append one payload received on `key` with the zenoh encoding
+    /// `encoding`; flushes when the last flush is [`FLUSH_EVERY`] old.
+    ///
+    /// # Errors
+    /// [`RecordingError::Mcap`] when the file cannot be written.
+    pub fn write(
+        &mut self,
+        key: &str,
+        encoding: &str,
+        payload: &[u8],
+        log_time_ns: u64,
+        publish_time_ns: u64,
+    ) -> Result<(), RecordingError> {
+        let channel_id = self.channel(key, encoding)?;
+        let seq = self.sequence.entry(channel_id).or_insert(0);
+        *seq = seq.wrapping_add(1);
+        let header = MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time: log_time_ns,
+            publish_time: publish_time_ns,
+        };
+        let r = self.writer().write_to_known_channel(&header, payload);
+        r.map_err(|e| self.mcap(e))?;
+        self.messages += 1;
+        if self.flushed.elapsed() >= FLUSH_EVERY {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Push what is buffered to the file.
+    ///
+    /// # Errors
+    /// [`RecordingError::Mcap`] when the file cannot be written.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        let r = self.writer().flush();
+        r.map_err(|e| self.mcap(e))?;
+        self.flushed = Instant::now();
+        Ok(())
+    }
+
+    /// Messages written so far.
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    /// Write the summary and footer; returns the messages written.
+    ///
+    /// # Errors
+    /// [`RecordingError::Mcap`] when the file cannot be written.
+    pub fn finish(mut self) -> Result<u64, RecordingError> {
+        let mut inner = self.inner.take().expect("the writer is there until finish");
+        inner.finish().map_err(|e| self.mcap(e))?;
+        let mut file = inner.into_inner();
+        std::io::Write::flush(&mut file).map_err(|source| RecordingError::Io {
+            path: self.path.display().to_string(),
+            source,
+        })?;
+        Ok(self.messages)
+    }
+}
+
+/// One recorded message.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordedMessage {
+    /// The zenoh key (the channel's topic).
+    pub key: String,
+    /// The zenoh encoding string (the channel's `zenoh_encoding`).
+    pub encoding: String,
+    pub log_time_ns: u64,
+    pub publish_time_ns: u64,
+    pub payload: Vec<u8>,
+}
+
+impl RecordedMessage {
+    /// The payload's format, when it is one of emloc's.
+    pub fn format(&self) -> Option<Format> {
+        Format::from_encoding(&self.encoding).ok()
+    }
+
+    /// The parsed key.
+    pub fn topic(&self) -> Option<Topic> {
+        keys::parse(&self.key)
+    }
+}
+
+/// Where a file cut short stops.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Truncation {
+    /// Bytes of whole records (from the start of the file).
+    pub whole_bytes: u64,
+    /// Size of the file.
+    pub file_bytes: u64,
+    /// Whole records read (MCAP records: header, channels, messages, ...).
+    pub records: u64,
+    /// What the reader found at the cut.
+    pub reason: String,
+}
+
+impl std::fmt::Display for Truncation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the file was cut short: {} whole records read, up to byte {} of {} ({})",
+            self.records, self.whole_bytes, self.file_bytes, self.reason
+        )
+    }
+}
+
+/// A recording, read.
+#[derive(Debug, Clone, Default)]
+pub struct Recording {
+    /// The `emloc.recording` metadata (empty for a file of another tool).
+    pub info: BTreeMap<String, String>,
+    /// The scenario document, when the recording holds one.
+    pub scenario_toml: Option<String>,
+    /// Every message, in file order (the order they were recorded in).
+    pub messages: Vec<RecordedMessage>,
+    /// `Some` when the file ends before its footer.
+    pub truncated: Option<Truncation>,
+}
+
+impl Recording {
+    /// The recorded scenario, parsed and validated; `Ok(None)` when the
+    /// recording holds none.
+    ///
+    /// # Errors
+    /// [`RecordingError::Scenario`] when the stored document is invalid.
+    pub fn scenario(&self, path: &Path) -> Result<Option<Scenario>, RecordingError> {
+        let Some(text) = &self.scenario_toml else {
+            return Ok(None);
+        };
+        let origin = format!("{}:{SCENARIO_ATTACHMENT}", path.display());
+        Scenario::from_toml_str(text, &origin)
+            .map(Some)
+            .map_err(|source| RecordingError::Scenario {
+                path: path.display().to_string(),
+                source,
+            })
+    }
+
+    /// The messages on sample keys.
+    pub fn samples(&self) -> impl Iterator<Item = &RecordedMessage> {
+        self.messages
+            .iter()
+            .filter(|m| matches!(m.topic(), Some(Topic::Sample { .. })))
+    }
+
+    /// The messages on estimate keys.
+    pub fn estimates(&self) -> impl Iterator<Item = &RecordedMessage> {
+        self.messages
+            .iter()
+            .filter(|m| matches!(m.topic(), Some(Topic::Estimate { .. })))
+    }
+}
+
+/// Read a recording file. A file cut short (a killed recorder) reads up to
+/// its last whole record, with [`Recording::truncated`] saying where.
+///
+/// # Errors
+/// [`RecordingError`] naming the file: not readable, not MCAP, or
+/// records that are whole but wrong (e.g. compressed chunks, which this
+/// build does not decompress).
+pub fn read(path: &Path) -> Result<Recording, RecordingError> {
+    let file = File::open(path).map_err(|source| RecordingError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    read_from(file, &path.display().to_string())
+}
+
+/// [`read`] from any reader; `name` names it in errors.
+///
+/// # Errors
+/// As [`read`].
+pub fn read_from(mut source: impl Read, name: &str) -> Result<Recording, RecordingError> {
+    let invalid = |message: String| RecordingError::Invalid {
+        path: name.to_string(),
+        message,
+    };
+    // whole chunks are handed over and unpacked here, so that every offset
+    // counted below is a file offset
+    let mut reader = LinearReader::new_with_options(LinearReaderOptions::default().with_emit_chunks(true));
+    let mut rec = Recording::default();
+    let mut channels: HashMap<u16, (String, String)> = HashMap::new();
+    let mut fed: u64 = 0;
+    let mut whole: u64 = 0;
+    let mut records: u64 = 0;
+    let mut magic_done = false;
+    let mut finished = false;
+    while let Some(event) = reader.next_event() {
+        let event = match event {
+            Ok(e) => e,
+            Err(mcap::McapError::BadMagic) => {
+                return Err(RecordingError::NotMcap { path: name.to_string() });
+            }
+            Err(e) => {
+                rec.truncated = Some(Truncation {
+                    whole_bytes: whole,
+                    file_bytes: fed,
+                    records,
+                    reason: e.to_string(),
+                });
+                break;
+            }
+        };
+        match event {
+            LinearReadEvent::ReadRequest(need) => {
+                let buf = reader.insert(need);
+                let n = loop {
+                    match source.read(buf) {
+                        Ok(n) => break n,
+                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                        Err(source) => {
+                            return Err(RecordingError::Io {
+                                path: name.to_string(),
+                                source,
+                            })
+                        }
+                    }
+                };
+                reader.notify_read(n);
+                fed += n as u64;
+            }
+            LinearReadEvent::Record { data, opcode } => {
+                if !magic_done {
+                    magic_done = true;
+                    whole = mcap::MAGIC.len() as u64;
+                }
+                whole += 9 + data.len() as u64;
+                records += 1;
+                if opcode == op::FOOTER {
+                    finished = true;
+                }
+                let record = mcap::parse_record(opcode, data)
+                    .map_err(|e| invalid(format!("record at byte {}: {e}", whole - 9 - data.len() as u64)))?;
+                take(record, &mut rec, &mut channels, &invalid)?;
+            }
+        }
+    }
+    if !finished && rec.truncated.is_none() {
+        rec.truncated = Some(Truncation {
+            whole_bytes: whole,
+            file_bytes: fed,
+            records,
+            reason: "no footer".to_string(),
+        });
+    }
+    Ok(rec)
+}
+
+/// Fold one record into the recording.
+fn take(
+    record: Record<'_>,
+    rec: &mut Recording,
+    channels: &mut HashMap<u16, (String, String)>,
+    invalid: &dyn Fn(String) -> RecordingError,
+) -> Result<(), RecordingError> {
+    match record {
+        Record::Channel(c) => {
+            let encoding =
+                c.metadata
+                    .get("zenoh_encoding")
+                    .cloned()
+                    .unwrap_or_else(|| match c.message_encoding.as_str() {
+                        JSON_MESSAGE_ENCODING => Format::Json.encoding().to_string(),
+                        BINCODE_MESSAGE_ENCODING => BINCODE_ENCODING.to_string(),
+                        other => other.to_string(),
+                    });
+            channels.insert(c.id, (c.topic, encoding));
+        }
+        Record::Message { header, data } => {
+            let (key, encoding) = channels.get(&header.channel_id).ok_or_else(|| {
+                invalid(format!(
+                    "a message on channel {} before its channel record",
+                    header.channel_id
+                ))
+            })?;
+            rec.messages.push(RecordedMessage {
+                key: key.clone(),
+                encoding: encoding.clone(),
+                log_time_ns: header.log_time,
+                publish_time_ns: header.publish_time,
+                payload: data.into_owned(),
+            });
+        }
+        Record::Metadata(m) if m.name == INFO_METADATA => rec.info = m.metadata,
+        Record::Attachment { header, data, .. } if header.name == SCENARIO_ATTACHMENT => {
+            let text = String::from_utf8(data.into_owned())
+                .map_err(|_| invalid(format!("the attachment {SCENARIO_ATTACHMENT} is not UTF-8")))?;
+            rec.scenario_toml = Some(text);
+        }
+        Record::Chunk { header, data } => {
+            let inner = mcap::read::ChunkReader::new(header, &data).map_err(|e| invalid(format!("chunk: {e}")))?;
+            for r in inner {
+                take(r.map_err(|e| invalid(format!("chunk: {e}")))?, rec, channels, invalid)?;
+            }
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// Simulated seconds as log-time nanoseconds.
+pub fn simulated_ns(t_s: f64) -> u64 {
+    (t_s * 1e9).round().max(0.0) as u64
+}
+
+/// What [`record_twin`] wrote.
+#[derive(Debug, Clone)]
+pub struct TwinRecording {
+    pub messages: u64,
+    /// The run's estimates, as a daemon with the same seed publishes them.
+    pub estimates: Vec<EstimateMsg>,
+}
+
+/// Run the twin of `s` once, with run seed `seed` (the twin's run 0 is
+/// `s.seed`), and record it to `path` in the layout of `emloc record`:
+/// each step's samples (in the scenario's receiver order), its truth, then
+/// its estimate, each as a daemon and its receivers would publish it in
+/// `format` (the estimate is the message a daemon with this seed publishes
+/// for a run whose ticks all close with every receiver), with log time =
+/// publish time = the simulated time t = k dt, ns.
+///
+/// # Errors
+/// [`RecordingError`] when the file cannot be written or a message cannot
+/// be encoded (a non-finite number).
+pub fn record_twin(s: &Scenario, seed: u64, format: Format, path: &Path) -> Result<TwinRecording, RecordingError> {
+    let encode_err = |e: crate::service::wire::WireError| RecordingError::Invalid {
+        path: path.display().to_string(),
+        message: format!("encoding a message: {e}"),
+    };
+    let topics = keys::Topics::new(&s.name).map_err(|e| RecordingError::Invalid {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let data = twin::simulate(s, seed);
+    let run = twin::run_on_data(s, seed, &data);
+    let truth = Truth::from_scenario(s);
+    let info = RecordingInfo {
+        source: "twin",
+        clock: LogClock::Simulated,
+        scenario: Some(s.name.clone()),
+        seed: Some(seed),
+    };
+    let mut w = RecordingWriter::create(path, &info, Some(&s.to_toml_string()))?;
+    let mut estimates = Vec::with_capacity(run.estimates.len());
+    let mut samples_total = 0u64;
+    for (obs, est) in data.iter().zip(&run.estimates) {
+        let t_ns = simulated_ns(est.t_s);
+        for o in obs {
+            let key = topics.sample(&o.receiver).map_err(|e| RecordingError::Invalid {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+            let bytes = wire::encode(&SampleMsg::from_observation(&s.name, o), format).map_err(encode_err)?;
+            w.write(&key, format.encoding(), &bytes, t_ns, t_ns)?;
+        }
+        let t = TruthMsg::new(&s.name, est.step, est.t_s, &truth.emitter);
+        let bytes = wire::encode(&t, format).map_err(encode_err)?;
+        w.write(&topics.truth(), format.encoding(), &bytes, t_ns, t_ns)?;
+        samples_total += u64::from(est.samples);
+        let mut receivers: Vec<String> = obs.iter().map(|o| o.receiver.clone()).collect();
+        receivers.sort();
+        let all = obs.len() == s.receivers.len();
+        let status = EstimateStatus::from_filter(est.status, all);
+        let e = EstimateMsg::from_estimate(&s.name, est.step, est, samples_total, receivers, status);
+        let bytes = wire::encode(&e, format).map_err(encode_err)?;
+        w.write(&topics.estimate(), format.encoding(), &bytes, t_ns, t_ns)?;
+        estimates.push(e);
+    }
+    let messages = w.finish()?;
+    Ok(TwinRecording { messages, estimates })
+}
