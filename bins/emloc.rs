@@ -67,6 +67,32 @@ enum Command {
     /// end and peak. The soak: --receivers 32 --rate 50 --duration-s 30.
     /// --mode suite runs what emloc bench reports.
     Loadtest(emloc::tools::loadtest::LoadtestArgs),
+    /// Record a scenario's samples, estimates, truth and health to an MCAP file.
+    ///
+    /// Subscribes to emloc/v1/<scenario>/** (every scenario by default) and
+    /// stores each payload exactly as it arrived, one channel per topic, log
+    /// time = arrival time (ns since the Unix epoch). With --config the
+    /// scenario file is stored too. Ctrl-C (or --estimates N, --duration-s T)
+    /// finishes the file; a recorder that is killed leaves a file that reads
+    /// up to its last whole record. The mcap CLI and Foxglove open it
+    /// (docs/RECORDING.md).
+    Record(emloc::tools::record::RecordArgs),
+    /// Publish the samples of a recording to a daemon again.
+    ///
+    /// On the keys they were recorded on (or --scenario NAME), in recorded
+    /// order and encoding, as fast as possible (default) or at the recorded
+    /// pace times --speed. A daemon with the recording's seed then publishes
+    /// the recorded estimates byte for byte. Ends with the daemon's counters.
+    Replay(emloc::tools::record::ReplayArgs),
+    /// Export estimates (points, 2-sigma ellipses) and receiver tracks as
+    /// GeoJSON, KML or CSV.
+    ///
+    /// From a recording, or --live from a running daemon (written after
+    /// --count N estimates, --timeout-s, or Ctrl-C). GeoJSON and KML need the
+    /// scenario's geodetic origin (from the recording's scenario or --config),
+    /// or --local for planar metres. CSV: one row per estimate with the full
+    /// covariance (header in docs/RECORDING.md).
+    Export(emloc::tools::export::ExportArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -199,6 +225,11 @@ struct TwinArgs {
     /// Skip the classical baselines (RSS least squares, ML grid) on the same data.
     #[arg(long)]
     no_baselines: bool,
+    /// Also write run 0 (seed --seed, or the scenario's) to this MCAP file in
+    /// the layout of emloc record (JSON payloads, log time = simulated
+    /// time), for emloc replay and emloc export. Only with --runs 1.
+    #[arg(long, value_name = "FILE")]
+    record: Option<PathBuf>,
 }
 
 /// The scenario file, or the built-in paper scenario, with a note on
@@ -333,8 +364,17 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             .expect("valid template"),
     );
     bar.set_prefix(format!("twin {}", s.name));
+    anyhow::ensure!(
+        a.record.is_none() || a.runs == 1,
+        "--record writes one run: use it with --runs 1 (got --runs {})",
+        a.runs
+    );
     let report = twin::run_twin_with(&s, a.runs, !a.no_baselines, &|_| bar.inc(1));
     bar.finish_and_clear();
+    if let Some(path) = &a.record {
+        let rec = emloc::service::recording::record_twin(&s, s.seed, emloc::service::wire::Format::Json, path)?;
+        eprintln!("recorded run 0 ({} messages) to {}", rec.messages, path.display());
+    }
     if a.json {
         println!("{}", serde_json::to_string(&report).context("serialising the report")?);
     } else {
@@ -680,6 +720,18 @@ fn main() {
         Command::Watch(a) => watch_cmd(a),
         Command::Demo(a) => demo_cmd(a),
         Command::Loadtest(a) => loadtest_cmd(a),
+        Command::Record(a) => {
+            emloc::tools::cli::init_tracing("warn");
+            emloc::tools::record::record_command(&a)
+        }
+        Command::Replay(a) => {
+            emloc::tools::cli::init_tracing("warn");
+            emloc::tools::record::replay_command(&a)
+        }
+        Command::Export(a) => {
+            emloc::tools::cli::init_tracing("warn");
+            emloc::tools::export::command(&a)
+        }
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

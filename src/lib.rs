@@ -29,10 +29,14 @@
 //! | | [`service::daemon`] | the filter daemon: admission, ticks, receiver judgement, the filter thread | Algorithm 1, streaming |
 //! | | [`service::receiver`] | a simulated drone receiver task | Eq. 5 + noise |
 //! | | [`service::watch`] | printing live estimates (`emloc watch`) | |
+//! | | [`service::recording`] | recordings: the MCAP layout, writer, reader of cut files; the twin recorded | |
+//! | | [`service::record`] | `emloc record` and `emloc replay` over zenoh | |
 //! | tools | [`tools::cli`] | what the binaries share: flags, tracing, runtime, signals | |
 //! | | [`tools::demo`] | the five-process loopback demo (`emloc demo`) | Sect. 5, streamed |
 //! | | [`tools::loadtest`] | `emloc loadtest`: the daemon process under load | |
 //! | | [`tools::bench`](mod@tools::bench) | `emloc bench`: speed, threads, latency, memory | |
+//! | | [`tools::export`] | `emloc export`: GeoJSON, KML, CSV of estimates and tracks | |
+//! | | [`tools::record`](mod@tools::record) | the flags of `emloc record` and `emloc replay` | |
 //!
 //! The filter is a pure function of its inputs: no I/O, no clock, an
 //! injected seeded RNG, and a state that serialises whole.

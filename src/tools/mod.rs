@@ -1,8 +1,10 @@
 //! Command tooling, not the engine: the flags the binaries share, the
-//! loopback demo, the load test and the benchmark. Nothing below imports
-//! from here.
+//! loopback demo, the load test, the benchmark, the exports and the record
+//! and replay commands. Nothing below imports from here.
 
 pub mod bench;
 pub mod cli;
 pub mod demo;
+pub mod export;
 pub mod loadtest;
+pub mod record;

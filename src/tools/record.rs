@@ -1,0 +1,184 @@
+//! `emloc record` and `emloc replay`: the flags and the runtime around
+//! [`crate::service::record`] (docs/RECORDING.md).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+
+use crate::model::scenario::Scenario;
+use crate::service::record::{self, RecordConfig, ReplayConfig};
+use crate::service::recording;
+use crate::service::transport::{self, Role};
+
+/// `emloc record`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RecordArgs {
+    /// The MCAP file to write (replaced if it exists).
+    #[arg(long, short, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Scenario file (TOML): record the scenario it names, and store the
+    /// file in the recording (exports and replays then know the receivers
+    /// and the geodetic origin). Not with --scenario.
+    #[arg(long, short, value_name = "FILE", conflicts_with = "scenario")]
+    pub config: Option<PathBuf>,
+    /// Scenario to record, by name; default: every scenario.
+    #[arg(long, value_name = "NAME")]
+    pub scenario: Option<String>,
+    /// The daemon's seed, noted in the recording's metadata (it changes
+    /// nothing here; a replay needs a daemon with the same seed).
+    #[arg(long, value_name = "S")]
+    pub seed: Option<u64>,
+    /// Record the particle clouds too (large; left out by default).
+    #[arg(long)]
+    pub clouds: bool,
+    /// Stop after N estimates.
+    #[arg(long, value_name = "N")]
+    pub estimates: Option<u64>,
+    /// Stop after T seconds; default: until Ctrl-C.
+    #[arg(long, value_name = "T")]
+    pub duration_s: Option<f64>,
+    /// Seconds to wait for a zenoh peer before failing.
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    pub wait_s: f64,
+    #[command(flatten)]
+    pub zenoh: crate::tools::cli::ZenohArgs,
+}
+
+/// `emloc replay`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReplayArgs {
+    /// The recording (MCAP) whose samples to publish.
+    #[arg(value_name = "FILE")]
+    pub file: PathBuf,
+    /// 0 (default): as fast as the daemon takes them (samples block on
+    /// congestion: none is lost); 1: the recorded pace; 2: twice as fast.
+    #[arg(long, value_name = "X", default_value_t = 0.0)]
+    pub speed: f64,
+    /// Publish under this scenario name instead of the recorded one (the
+    /// payloads are re-encoded with the new name).
+    #[arg(long, value_name = "NAME")]
+    pub scenario: Option<String>,
+    /// Do not publish the recorded truth (by default it goes out too, so a
+    /// watcher shows the errors).
+    #[arg(long)]
+    pub no_truth: bool,
+    /// Seconds to wait for a subscriber (the daemon) before failing.
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    pub wait_s: f64,
+    #[command(flatten)]
+    pub zenoh: crate::tools::cli::ZenohArgs,
+}
+
+fn secs(what: &str, v: f64) -> Result<Duration> {
+    Duration::try_from_secs_f64(v).with_context(|| format!("{what} must be a number of seconds >= 0, got {v}"))
+}
+
+/// Run `emloc record`: prints what was recorded on stderr.
+///
+/// # Errors
+/// A bad flag or scenario file, no peer, or the file's errors.
+pub fn record_command(a: &RecordArgs) -> Result<()> {
+    let (scenario, toml) = match &a.config {
+        Some(p) => {
+            let s = Scenario::from_file(p)?;
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            (Some(s.name), Some(text))
+        }
+        None => (a.scenario.clone(), None),
+    };
+    let cfg = RecordConfig {
+        out: a.out.clone(),
+        scenario,
+        scenario_toml: toml,
+        seed: a.seed,
+        clouds: a.clouds,
+        estimates: a.estimates,
+        duration: a.duration_s.map(|v| secs("--duration-s", v)).transpose()?,
+        wait_for_peer: secs("--wait-s", a.wait_s)?,
+        endpoints: a.zenoh.connect_description(),
+    };
+    let report = crate::tools::cli::runtime()
+        .context("starting the runtime")?
+        .block_on(async {
+            let token = crate::tools::cli::shutdown_token().context("installing the signal handlers")?;
+            let session = transport::open(&(&a.zenoh).into(), Role::Connector)
+                .await
+                .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
+            eprintln!(
+                "recording to {} (Ctrl-C stops and finishes the file)",
+                cfg.out.display()
+            );
+            Ok::<_, anyhow::Error>(record::record(session, cfg, token).await?)
+        })?;
+    eprintln!(
+        "recorded {} messages to {}: {} samples, {} estimates, {} truth, {} health, {} clouds",
+        report.messages,
+        a.out.display(),
+        report.samples,
+        report.estimates,
+        report.truth,
+        report.health,
+        report.clouds
+    );
+    Ok(())
+}
+
+/// Run `emloc replay`: prints what was published, and the daemon's
+/// counters, on stderr.
+///
+/// # Errors
+/// A bad flag, an unreadable recording, no subscriber, transport errors.
+pub fn replay_command(a: &ReplayArgs) -> Result<()> {
+    let rec = recording::read(&a.file)?;
+    if let Some(t) = &rec.truncated {
+        eprintln!("warning: {}: {t}; replaying what it holds", a.file.display());
+    }
+    let cfg = ReplayConfig {
+        speed: a.speed,
+        scenario: a.scenario.clone(),
+        truth: !a.no_truth,
+        wait_for_subscriber: secs("--wait-s", a.wait_s)?,
+        ..ReplayConfig::default()
+    };
+    let samples = rec.samples().count();
+    let report = crate::tools::cli::runtime()
+        .context("starting the runtime")?
+        .block_on(async {
+            let token = crate::tools::cli::shutdown_token().context("installing the signal handlers")?;
+            let session = transport::open(&(&a.zenoh).into(), Role::Connector)
+                .await
+                .with_context(|| {
+                    format!(
+                        "opening the zenoh session (connecting to {})",
+                        a.zenoh.connect_description()
+                    )
+                })?;
+            let r = record::replay(&session, &rec, &cfg, &token).await;
+            transport::close(session).await;
+            Ok::<_, anyhow::Error>(r?)
+        })?;
+    eprintln!(
+        "replayed {} of {samples} samples and {} truth messages in {:.2} s{}",
+        report.samples,
+        report.truth,
+        report.seconds,
+        if report.cancelled { " (interrupted)" } else { "" }
+    );
+    for h in &report.daemon_health {
+        eprintln!(
+            "daemon of {}: {} samples received, {} used, {} rejected, {} overflowed, {} ticks merged, {} estimates",
+            h.scenario,
+            h.counters.received,
+            h.counters.used,
+            h.counters.rejected_total,
+            h.overload.overflowed,
+            h.overload.merged_ticks,
+            h.estimates
+        );
+    }
+    if report.daemon_health.is_empty() {
+        eprintln!("no daemon answered a health query after the replay");
+    }
+    Ok(())
+}

@@ -1,0 +1,375 @@
+//! Exports (docs/RECORDING.md): the GeoJSON of a recorded run parses with
+//! the `geojson` crate and its points, converted back through the
+//! scenario's geodetic frame, land where the estimates and the emitter
+//! are; the KML parses with the `kml` crate and holds the same; the CSV
+//! has the documented header and every covariance entry exactly; the
+//! command line writes them from a twin recording; a live export over
+//! zenoh collects a daemon's estimates.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{free_endpoint, within};
+use emloc::model::geodetic::Geodetic;
+use emloc::model::scenario::Scenario;
+use emloc::service::daemon::{self, DaemonConfig};
+use emloc::service::receiver::{self, ReceiverConfig};
+use emloc::service::recording;
+use emloc::service::transport::{self, Role, ZenohOptions};
+use emloc::service::wire::{EstimateMsg, Format};
+use emloc::tools::export::{self, ExportData, ExportFormat, CSV_HEADER, ELLIPSE_VERTICES};
+use tokio_util::sync::CancellationToken;
+
+/// The paper's geometry about a geodetic origin, the default static
+/// method (a tight final estimate).
+fn scenario(steps: u32) -> Scenario {
+    let text = emloc::model::scenario::PAPER_TOML
+        .replace("method = \"paper\"", "")
+        .replace("steps = 100", &format!("steps = {steps}"))
+        .replace(
+            "seed = 1 ",
+            "seed = 1\norigin_lat_deg = 47.3769\norigin_lon_deg = 8.5417\norigin_alt_m = 400.0\n",
+        );
+    let s = Scenario::from_toml_str(&text, "paper about Zurich").unwrap();
+    assert!(s.geodetic_frame().is_some());
+    s
+}
+
+fn recorded(s: &Scenario, seed: u64) -> (tempfile::TempDir, std::path::PathBuf, Vec<EstimateMsg>) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("twin.mcap");
+    let twin = recording::record_twin(s, seed, Format::Bincode, &path).unwrap();
+    (dir, path, twin.estimates)
+}
+
+fn geodetic(c: &geojson::Position) -> Geodetic {
+    Geodetic {
+        lon_deg: c[0],
+        lat_deg: c[1],
+        alt_m: c[2],
+    }
+}
+
+#[test]
+fn geojson_points_land_on_the_estimates_and_near_the_emitter() {
+    let s = scenario(60);
+    let frame = s.geodetic_frame().unwrap();
+    let (_dir, path, estimates) = recorded(&s, 1);
+    let rec = recording::read(&path).unwrap();
+    let data = ExportData::from_recording(&rec);
+    let text = export::render(&data, ExportFormat::Geojson, s.geodetic_frame(), false).unwrap();
+    let gj: geojson::GeoJson = text.parse().expect("the GeoJSON parses");
+    let fc = geojson::FeatureCollection::try_from(gj).expect("a FeatureCollection");
+    let kind = |f: &geojson::Feature| f.property("kind").and_then(|v| v.as_str()).unwrap_or("").to_string();
+
+    let points: Vec<&geojson::Feature> = fc.features.iter().filter(|f| kind(f) == "estimate").collect();
+    assert_eq!(points.len(), 60);
+    for (f, e) in points.iter().zip(&estimates) {
+        let geojson::GeometryValue::Point { coordinates } = &f.geometry.as_ref().unwrap().value else {
+            panic!("an estimate is not a Point");
+        };
+        assert_eq!(f.property("seq").and_then(|v| v.as_u64()), Some(e.seq));
+        let cov: [[f64; 3]; 3] = serde_json::from_value(f.property("cov_m2").unwrap().clone()).unwrap();
+        assert_eq!(cov, e.cov_m2, "the full covariance, exactly");
+        // back through the frame: the mean to a millimetre
+        let enu = frame.to_enu(geodetic(coordinates));
+        for a in 0..3 {
+            assert!(
+                (enu[a] - e.mean_m[a]).abs() < 2e-3,
+                "seq {}: {enu:?} vs {:?}",
+                e.seq,
+                e.mean_m
+            );
+        }
+    }
+    // the last point is where the scenario puts the emitter, within the
+    // filter's error (3 sd of its own covariance, and 2 km)
+    let last = estimates.last().unwrap();
+    let geojson::GeometryValue::Point { coordinates } = &points.last().unwrap().geometry.as_ref().unwrap().value else {
+        unreachable!()
+    };
+    let enu = frame.to_enu(geodetic(coordinates));
+    let truth = s.emitter.position_m;
+    for a in 0..2 {
+        let err = (enu[a] - truth[a]).abs();
+        assert!(err < 3.0 * last.cov_m2[a][a].sqrt() + 1.0, "axis {a}: error {err} m");
+        assert!(err < 2_000.0, "axis {a}: error {err} m");
+    }
+    // and the truth feature is the emitter itself
+    let truth_f = fc
+        .features
+        .iter()
+        .find(|f| kind(f) == "truth")
+        .expect("a truth feature");
+    let geojson::GeometryValue::Point { coordinates } = &truth_f.geometry.as_ref().unwrap().value else {
+        panic!("a still emitter is a Point");
+    };
+    let t = frame.to_enu(geodetic(coordinates));
+    assert!((0..3).all(|a| (t[a] - truth[a]).abs() < 2e-3), "{t:?}");
+
+    // ellipses: closed rings, 2 sd around their point
+    let ellipses: Vec<&geojson::Feature> = fc.features.iter().filter(|f| kind(f) == "ellipse_2sigma").collect();
+    assert_eq!(ellipses.len(), 60);
+    for (f, e) in ellipses.iter().zip(&estimates) {
+        let geojson::GeometryValue::Polygon { coordinates } = &f.geometry.as_ref().unwrap().value else {
+            panic!("an ellipse is not a Polygon");
+        };
+        let ring = &coordinates[0];
+        assert_eq!(ring.len(), ELLIPSE_VERTICES + 1);
+        assert_eq!(ring[0], ring[ELLIPSE_VERTICES]);
+        let major = f.property("semi_major_m").and_then(|v| v.as_f64()).unwrap();
+        let minor = f.property("semi_minor_m").and_then(|v| v.as_f64()).unwrap();
+        assert!(major >= minor && minor >= 0.0);
+        for p in ring {
+            let q = frame.to_enu(geodetic(p));
+            let r = (q[0] - e.mean_m[0]).hypot(q[1] - e.mean_m[1]);
+            assert!(
+                r >= minor - 0.01 && r <= major + 0.01,
+                "seq {}: vertex at {r} m, axes {minor}..{major}",
+                e.seq
+            );
+        }
+        let conf = f.property("confidence").and_then(|v| v.as_f64()).unwrap();
+        assert!((conf - 0.8647).abs() < 1e-4);
+    }
+
+    // tracks: one LineString per receiver, on its reported positions
+    let tracks: Vec<&geojson::Feature> = fc.features.iter().filter(|f| kind(f) == "receiver_track").collect();
+    assert_eq!(tracks.len(), 4);
+    for (f, r) in tracks.iter().zip(&s.receivers) {
+        assert_eq!(f.property("receiver").and_then(|v| v.as_str()), Some(r.id.as_str()));
+        let geojson::GeometryValue::LineString { coordinates } = &f.geometry.as_ref().unwrap().value else {
+            panic!("a track is not a LineString");
+        };
+        assert_eq!(coordinates.len(), 60);
+        let p = frame.to_enu(geodetic(&coordinates[0]));
+        let want = [
+            r.position_m[0] + r.velocity_mps[0] * s.dt_s,
+            r.position_m[1] + r.velocity_mps[1] * s.dt_s,
+            r.position_m[2],
+        ];
+        assert!((0..3).all(|a| (p[a] - want[a]).abs() < 0.01), "{} {p:?} {want:?}", r.id);
+    }
+}
+
+/// Every Placemark of a KML tree, with the names of the Folders above it.
+fn placemarks<'a>(k: &'a kml::Kml, folder: &str, out: &mut Vec<(String, &'a kml::types::Placemark)>) {
+    match k {
+        kml::Kml::KmlDocument(d) => d.elements.iter().for_each(|e| placemarks(e, folder, out)),
+        kml::Kml::Document { elements, .. } => elements.iter().for_each(|e| placemarks(e, folder, out)),
+        kml::Kml::Folder(f) => {
+            let name = f.name.clone().unwrap_or_default();
+            f.elements.iter().for_each(|e| placemarks(e, &name, out));
+        }
+        kml::Kml::Placemark(p) => out.push((folder.to_string(), p)),
+        _ => {}
+    }
+}
+
+#[test]
+fn the_kml_parses_and_its_points_are_the_estimates() {
+    let s = scenario(30);
+    let frame = s.geodetic_frame().unwrap();
+    let (_dir, path, estimates) = recorded(&s, 2);
+    let data = ExportData::from_recording(&recording::read(&path).unwrap());
+    let text = export::render(&data, ExportFormat::Kml, s.geodetic_frame(), false).unwrap();
+    assert!(text.starts_with("<?xml"));
+    let k: kml::Kml = text.parse().expect("the KML parses");
+    let mut found = Vec::new();
+    placemarks(&k, "", &mut found);
+    let in_folder = |name: &str| {
+        found
+            .iter()
+            .filter(|(f, _)| f == name)
+            .map(|(_, p)| *p)
+            .collect::<Vec<_>>()
+    };
+    let points = in_folder("Estimates");
+    assert_eq!(points.len(), 30);
+    for (p, e) in points.iter().zip(&estimates) {
+        let Some(kml::types::Geometry::Point(pt)) = &p.geometry else {
+            panic!("an estimate placemark without a Point");
+        };
+        let enu = frame.to_enu(Geodetic {
+            lon_deg: pt.coord.x,
+            lat_deg: pt.coord.y,
+            alt_m: pt.coord.z.unwrap(),
+        });
+        assert!((0..3).all(|a| (enu[a] - e.mean_m[a]).abs() < 2e-3), "seq {}", e.seq);
+        assert_eq!(p.name.as_deref(), Some(format!("estimate {}", e.seq).as_str()));
+    }
+    let ellipses = in_folder("2-sigma ellipses");
+    assert_eq!(ellipses.len(), 30);
+    assert!(ellipses.iter().all(|p| matches!(
+        &p.geometry,
+        Some(kml::types::Geometry::Polygon(poly)) if poly.outer.coords.len() == ELLIPSE_VERTICES + 1
+    )));
+    let tracks = in_folder("Tracks");
+    let lines = tracks
+        .iter()
+        .filter(|p| matches!(&p.geometry, Some(kml::types::Geometry::LineString(l)) if l.coords.len() == 30))
+        .count();
+    assert_eq!(lines, 4, "one line per receiver");
+}
+
+#[test]
+fn the_csv_has_the_documented_header_and_the_full_covariance() {
+    let s = scenario(12);
+    let (_dir, path, estimates) = recorded(&s, 3);
+    let data = ExportData::from_recording(&recording::read(&path).unwrap());
+    let text = export::render(&data, ExportFormat::Csv, s.geodetic_frame(), false).unwrap();
+    let mut r = csv::Reader::from_reader(text.as_bytes());
+    let header: Vec<String> = r.headers().unwrap().iter().map(str::to_string).collect();
+    assert_eq!(header, CSV_HEADER);
+    let rows: Vec<csv::StringRecord> = r.records().map(Result::unwrap).collect();
+    assert_eq!(rows.len(), 12);
+    let col = |name: &str| CSV_HEADER.iter().position(|h| *h == name).unwrap();
+    for (row, e) in rows.iter().zip(&estimates) {
+        assert_eq!(row[col("seq")].parse::<u64>().unwrap(), e.seq);
+        let cov: Vec<f64> = (0..9).map(|i| row[col("cov_xx_m2") + i].parse().unwrap()).collect();
+        assert_eq!(cov, e.cov_m2.as_flattened(), "seq {}", e.seq);
+        assert_eq!(row[col("x_m")].parse::<f64>().unwrap(), e.mean_m[0]);
+        assert!(!row[col("lat_deg")].is_empty());
+        assert_eq!(&row[col("receivers")], "drone1;drone2;drone3;drone4");
+    }
+    // without an origin: no latitude, and GeoJSON is refused
+    let none = export::render(&data, ExportFormat::Csv, None, false).unwrap();
+    let mut r = csv::Reader::from_reader(none.as_bytes());
+    let first = r.records().next().unwrap().unwrap();
+    assert_eq!(&first[col("lat_deg")], "");
+    let e = export::render(&data, ExportFormat::Geojson, None, false).unwrap_err();
+    assert!(e.to_string().contains("origin_lat_deg"), "{e}");
+}
+
+#[test]
+fn the_command_line_records_a_twin_and_exports_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = scenario(15);
+    let config = dir.path().join("s.toml");
+    std::fs::write(&config, s.to_toml_string()).unwrap();
+    let rec = dir.path().join("t.mcap");
+    let emloc = env!("CARGO_BIN_EXE_emloc");
+    let out = std::process::Command::new(emloc)
+        .args(["twin", "--no-baselines", "--config"])
+        .arg(&config)
+        .arg("--record")
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(emloc)
+        .args(["twin", "--runs", "2", "--record"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--runs 1"));
+    for (format, file) in [("geojson", "x.geojson"), ("kml", "x.kml"), ("csv", "x.csv")] {
+        let target = dir.path().join(file);
+        let out = std::process::Command::new(emloc)
+            .args(["export", "--format", format, "--out"])
+            .arg(&target)
+            .arg(&rec)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{format}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = std::fs::read_to_string(&target).unwrap();
+        match format {
+            "geojson" => {
+                let gj: geojson::GeoJson = text.parse().unwrap();
+                assert_eq!(
+                    geojson::FeatureCollection::try_from(gj).unwrap().features.len(),
+                    15 * 2 + 4 + 1
+                );
+            }
+            "kml" => {
+                text.parse::<kml::Kml>().unwrap();
+            }
+            _ => assert_eq!(text.lines().count(), 16),
+        }
+    }
+    // a recording without an origin: a clear error, and --local works
+    let plain = dir.path().join("plain.mcap");
+    let p = Scenario::from_toml_str(
+        &emloc::model::scenario::PAPER_TOML.replace("steps = 100", "steps = 5"),
+        "p",
+    )
+    .unwrap();
+    recording::record_twin(&p, 1, Format::Json, &plain).unwrap();
+    let out = std::process::Command::new(emloc)
+        .arg("export")
+        .arg(&plain)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--local") && err.lines().count() == 1, "{err}");
+    let out = std::process::Command::new(emloc)
+        .args(["export", "--local"])
+        .arg(&plain)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let _: geojson::GeoJson = String::from_utf8(out.stdout).unwrap().parse().unwrap();
+    // not an MCAP file
+    let out = std::process::Command::new(emloc)
+        .arg("export")
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_live_export_collects_the_daemons_estimates_and_tracks() {
+    let s = scenario(20);
+    let opts = ZenohOptions::loopback(&free_endpoint());
+    let token = CancellationToken::new();
+    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
+        .await
+        .unwrap();
+    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let viewer = within(10, "viewer", transport::open(&opts, Role::Connector))
+        .await
+        .unwrap();
+    let viewer_zid = viewer.zid();
+    let cfg = export::LiveConfig {
+        scenario: s.name.clone(),
+        count: Some(20),
+        timeout: Some(Duration::from_secs(60)),
+    };
+    let t = token.clone();
+    let live = tokio::spawn(async move { export::live(viewer, &cfg, &t).await });
+    let mut receivers = Vec::new();
+    for r in &s.receivers {
+        let session = within(10, "receiver", transport::open(&opts, Role::Connector))
+            .await
+            .unwrap();
+        within(20, "the receiver sees the viewer", async {
+            while !session.info().peers_zid().await.any(|z| z == viewer_zid) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await;
+        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
+        cfg.rate_hz = Some(200.0);
+        cfg.wait_for_subscriber = Duration::from_secs(10);
+        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+    }
+    let data = within(60, "live export", live).await.unwrap().unwrap();
+    token.cancel();
+    for r in receivers {
+        let _ = within(20, "receiver ends", r).await;
+    }
+    within(20, "daemon stops", daemon).await.unwrap().unwrap();
+    assert_eq!(data.estimates.len(), 20);
+    assert_eq!(data.tracks.len(), 4);
+    let text = export::render(&data, ExportFormat::Geojson, s.geodetic_frame(), false).unwrap();
+    let fc = geojson::FeatureCollection::try_from(text.parse::<geojson::GeoJson>().unwrap()).unwrap();
+    assert!(fc.features.len() >= 20 * 2 + 4);
+}
