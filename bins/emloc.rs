@@ -134,6 +134,11 @@ struct ReportArgs {
     /// position-error study, most of the report's time).
     #[arg(long)]
     no_phase: bool,
+    /// Redraw the plots from the data the last full run kept beside them
+    /// (<out folder>/plots.json), without rerunning the experiments; the
+    /// Markdown is left as it is.
+    #[arg(long)]
+    replot: bool,
 }
 
 #[derive(Args)]
@@ -412,15 +417,26 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
         a.runs >= 2 && a.paper_runs >= 2,
         "--runs and --paper-runs must be at least 2"
     );
+    let dir = a.out.with_extension("");
+    if a.replot {
+        let data = emloc::eval::report::read_plots(&dir)?;
+        for f in emloc::eval::report::write_plots(&dir, &data)? {
+            eprintln!("wrote {}", f.display());
+        }
+        return Ok(());
+    }
     let cases = emloc::eval::report::cases(std::path::Path::new("."), a.runs, a.paper_runs)
         .context("reading the report's scenarios (run from the repository root)")?;
     let results = emloc::eval::report::run(&cases, &|line| eprintln!("{line}"))?;
-    let dir = a.out.with_extension("");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut plots = Vec::new();
+    let mut data = emloc::eval::report::PlotData {
+        cases: Vec::new(),
+        position: None,
+    };
     for (ci, outs) in &results {
         let file = dir.join(format!("{}.svg", cases[*ci].label));
-        emloc::eval::report::plot(&file, cases[*ci].label, outs)?;
+        data.cases.push(emloc::eval::report::case_plot(cases[*ci].label, outs));
         let rel = file
             .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
             .unwrap_or(&file);
@@ -439,7 +455,7 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
         let study =
             emloc::eval::report::run_position_study(&cases[0].scenario, a.position_runs, &|line| eprintln!("{line}"))?;
         let file = dir.join("position_error.svg");
-        emloc::eval::report::plot_position_study(&file, &study)?;
+        data.position = Some(emloc::eval::report::position_plot(&study));
         let rel = file
             .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
             .unwrap_or(&file);
@@ -449,6 +465,7 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
             &rel.display().to_string(),
         ));
     }
+    emloc::eval::report::write_plots(&dir, &data)?;
     std::fs::write(&a.out, &md).with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!("wrote {}", a.out.display());
     Ok(())

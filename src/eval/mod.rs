@@ -6,6 +6,7 @@
 pub mod baselines;
 pub mod crlb;
 pub mod metrics;
+pub mod plotting;
 pub mod report;
 pub mod setup;
 pub mod twin;

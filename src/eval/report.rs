@@ -5,7 +5,13 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
+use plotters::coord::Shift;
 use plotters::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::eval::plotting::{
+    draw_legend, legend_height, length_label, log_ticks, write_svg, Figure, LegendEntry, Swatch, FONT,
+};
 
 use crate::eval::twin::{self, TwinReport};
 use crate::model::scenario::{LikelihoodKind, MethodKind, PhaseOffset, Scenario};
@@ -124,63 +130,356 @@ pub fn run(cases: &[Case], progress: &dyn Fn(&str)) -> anyhow::Result<Vec<(usize
     Ok(all)
 }
 
-/// Plot per-step RMS error and the bound for x and y (SVG).
-pub fn plot(path: &Path, title: &str, outs: &[Outcome]) -> anyhow::Result<()> {
-    let bound = &outs[0].report.crlb_per_step;
-    let n = bound.len();
-    let root = SVGBackend::new(path, (1000, 420)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let halves = root.split_evenly((1, 2));
-    let colors = [RED, BLUE, GREEN, MAGENTA, CYAN];
-    for (axis, area) in halves.iter().enumerate() {
-        let mut vals: Vec<f64> = outs
+/// One method's line in a case's plot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeriesPlot {
+    pub method: String,
+    pub runs: usize,
+    /// RMS over runs of the per-step error, [x, y], m.
+    pub per_step_rms: Vec<[f64; 2]>,
+}
+
+/// What a case's plot shows: kept in `plots.json` beside the plots, so
+/// `emloc report --replot` redraws them without rerunning the experiments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CasePlot {
+    pub label: String,
+    pub series: Vec<SeriesPlot>,
+    /// The bound after each step, [x, y], m (`None` while not finite).
+    pub bound_per_step: Vec<[Option<f64>; 2]>,
+}
+
+/// One point of the position-error plot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PositionPoint {
+    pub setting: String,
+    pub sigma_m: f64,
+    pub correlation_s: f64,
+    /// Final error of the worse axis, m (RMS over runs).
+    pub final_error_m: f64,
+}
+
+/// What the position-error plot shows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PositionPlot {
+    pub points: Vec<PositionPoint>,
+    /// Each phase stage's bound (worse axis, no position error), m.
+    pub stage_bounds: Vec<(String, f64)>,
+}
+
+/// Every plot of the report, as data (`docs/ACCURACY/plots.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlotData {
+    pub cases: Vec<CasePlot>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<PositionPlot>,
+}
+
+/// The plot data of a case's outcomes.
+pub fn case_plot(label: &str, outs: &[Outcome]) -> CasePlot {
+    CasePlot {
+        label: label.to_string(),
+        series: outs
             .iter()
-            .flat_map(|o| o.per_step_rms.iter().map(|e| e[axis]))
+            .map(|o| SeriesPlot {
+                method: o.method.clone(),
+                runs: o.report.runs,
+                per_step_rms: o.per_step_rms.clone(),
+            })
+            .collect(),
+        bound_per_step: outs
+            .first()
+            .map(|o| {
+                o.report
+                    .crlb_per_step
+                    .iter()
+                    .map(|b| [b[0].is_finite().then_some(b[0]), b[1].is_finite().then_some(b[1])])
+                    .collect()
+            })
+            .unwrap_or_default(),
+    }
+}
+
+/// The plot data of the position-error study.
+pub fn position_plot(rows: &[PositionRow]) -> PositionPlot {
+    PositionPlot {
+        points: rows
+            .iter()
+            .map(|r| PositionPoint {
+                setting: r.setting.to_string(),
+                sigma_m: r.sigma_m,
+                correlation_s: r.correlation_s,
+                final_error_m: r.report.final_error_x_m.max(r.report.final_error_y_m),
+            })
+            .collect(),
+        stage_bounds: rows
+            .first()
+            .map(|r| {
+                r.report
+                    .stages
+                    .iter()
+                    .map(|st| (st.name.clone(), st.crlb_x_m.max(st.crlb_y_m)))
+                    .collect()
+            })
+            .unwrap_or_default(),
+    }
+}
+
+/// Write every plot of `data` into `dir` (SVG) and `data` itself as
+/// `plots.json`; returns the SVG paths, cases first.
+///
+/// # Errors
+/// A drawing or file error naming the file.
+pub fn write_plots(dir: &Path, data: &PlotData) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    use anyhow::Context as _;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let json = dir.join("plots.json");
+    let text = serde_json::to_string_pretty(data).context("serialising the plot data")?;
+    std::fs::write(&json, text + "\n").with_context(|| format!("writing {}", json.display()))?;
+    let mut out = Vec::new();
+    for c in &data.cases {
+        let file = dir.join(format!("{}.svg", c.label));
+        write_svg(&CaseFigure(c), &file).with_context(|| format!("writing {}", file.display()))?;
+        out.push(file);
+    }
+    if let Some(p) = &data.position {
+        let file = dir.join("position_error.svg");
+        write_svg(&PositionFigure(p), &file).with_context(|| format!("writing {}", file.display()))?;
+        out.push(file);
+    }
+    Ok(out)
+}
+
+/// Read `dir/plots.json` (written by [`write_plots`]).
+///
+/// # Errors
+/// A missing or malformed file, named.
+pub fn read_plots(dir: &Path) -> anyhow::Result<PlotData> {
+    use anyhow::Context as _;
+    let json = dir.join("plots.json");
+    let text = std::fs::read_to_string(&json)
+        .with_context(|| format!("reading {} (run `emloc report` once first)", json.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not the report's plot data", json.display()))
+}
+
+const SERIES_COLORS: [RGBColor; 5] = [
+    RGBColor(214, 39, 40),
+    RGBColor(31, 119, 180),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+];
+
+/// A log axis of lengths over `lo..hi` m: decades labelled with their unit.
+fn length_log_axis(
+    lo: f64,
+    hi: f64,
+) -> plotters::coord::combinators::WithKeyPoints<plotters::coord::combinators::LogCoord<f64>> {
+    let (bold, light) = log_ticks(lo, hi);
+    (lo..hi).log_scale().with_key_points(bold).with_light_points(light)
+}
+
+/// The smallest positive and the largest finite value of `vals`, widened
+/// to a log range with room above and below.
+fn log_span(vals: impl Iterator<Item = f64>, floor: f64) -> (f64, f64) {
+    let (lo, hi) = vals
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let lo = if lo.is_finite() { lo.max(floor) } else { floor };
+    let hi = hi.max(lo * 10.0);
+    (lo / 1.5, hi * 1.5)
+}
+
+/// A case's plot: per-step RMS error and the bound, x and y.
+struct CaseFigure<'a>(&'a CasePlot);
+
+impl Figure for CaseFigure<'_> {
+    fn size(&self) -> (u32, u32) {
+        (1100, 520)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let c = self.0;
+        let n = c
+            .bound_per_step
+            .len()
+            .max(c.series.first().map_or(0, |s| s.per_step_rms.len()))
+            .max(2);
+        let mut entries: Vec<LegendEntry> = c
+            .series
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                LegendEntry::new(
+                    Swatch::Line {
+                        color: SERIES_COLORS[i % SERIES_COLORS.len()],
+                        width: 2,
+                    },
+                    format!("{} (RMS over {} runs)", s.method, s.runs),
+                )
+            })
             .collect();
-        vals.extend(bound.iter().map(|b| b[axis]).filter(|v| v.is_finite()));
-        let lo = vals
-            .iter()
-            .copied()
-            .filter(|v| *v > 0.0)
-            .fold(f64::INFINITY, f64::min)
-            .max(1.0);
-        let hi = vals.iter().copied().fold(0.0, f64::max).max(lo * 10.0);
-        let mut chart = ChartBuilder::on(area)
-            .caption(format!("{title}: {} error", ["x", "y"][axis]), ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(60)
-            .build_cartesian_2d(1..n, (lo * 0.8..hi * 1.2).log_scale())?;
-        chart.configure_mesh().x_desc("step").y_desc("m").draw()?;
-        for (i, o) in outs.iter().enumerate() {
-            let c = colors[i % colors.len()];
+        entries.push(LegendEntry::new(
+            Swatch::Dashed { color: BLACK, width: 2 },
+            "Cramér-Rao bound",
+        ));
+        let lh = legend_height(entries.len(), 3);
+        let (top, rest) = root.split_vertically(34);
+        top.titled(
+            &format!("{}: error per step (RMS over runs) and the bound", c.label),
+            (FONT, 19),
+        )?;
+        let (body, legend) = rest.split_vertically(rest.dim_in_pixel().1 - lh);
+        let halves = body.split_evenly((1, 2));
+        for (axis, area) in halves.iter().enumerate() {
+            let vals = c
+                .series
+                .iter()
+                .flat_map(|s| s.per_step_rms.iter().map(move |e| e[axis]))
+                .chain(c.bound_per_step.iter().filter_map(|b| b[axis]));
+            let (lo, hi) = log_span(vals, 0.01);
+            let name = ["x", "y"][axis];
+            let mut chart = ChartBuilder::on(area)
+                .caption(format!("{name} error"), (FONT, 16))
+                .margin(10)
+                .x_label_area_size(40)
+                .y_label_area_size(70)
+                .build_cartesian_2d(1..n, length_log_axis(lo, hi))?;
             chart
-                .draw_series(LineSeries::new(
-                    o.per_step_rms.iter().enumerate().map(|(k, e)| (k + 1, e[axis].max(lo))),
-                    c,
-                ))?
-                .label(format!("{} (RMS over {} runs)", o.method, o.report.runs))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], c));
-        }
-        chart
-            .draw_series(LineSeries::new(
-                bound
+                .configure_mesh()
+                .x_desc("step")
+                .y_desc(format!("{name} error (log scale)"))
+                .y_label_formatter(&|v| length_label(*v))
+                .label_style((FONT, 14))
+                .axis_desc_style((FONT, 15))
+                .bold_line_style(BLACK.mix(0.15))
+                .light_line_style(BLACK.mix(0.05))
+                .draw()?;
+            for (i, s) in c.series.iter().enumerate() {
+                let color = SERIES_COLORS[i % SERIES_COLORS.len()];
+                chart.draw_series(LineSeries::new(
+                    s.per_step_rms
+                        .iter()
+                        .enumerate()
+                        .map(|(k, e)| (k + 1, e[axis].clamp(lo, hi))),
+                    color.stroke_width(2),
+                ))?;
+            }
+            chart.draw_series(DashedLineSeries::new(
+                c.bound_per_step
                     .iter()
                     .enumerate()
-                    .filter(|(_, b)| b[axis].is_finite())
-                    .map(|(k, b)| (k + 1, b[axis])),
+                    .filter_map(|(k, b)| b[axis].map(|v| (k + 1, v.clamp(lo, hi)))),
+                7,
+                4,
                 BLACK.stroke_width(2),
-            ))?
-            .label("Cramér-Rao bound")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()?;
+            ))?;
+        }
+        draw_legend(&legend, &entries, 3)?;
+        Ok(())
     }
-    root.present()?;
-    Ok(())
+}
+
+/// The position-error study: final error against the receivers' position
+/// error, log-log, with the stage bounds.
+struct PositionFigure<'a>(&'a PositionPlot);
+
+impl Figure for PositionFigure<'_> {
+    fn size(&self) -> (u32, u32) {
+        (960, 640)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let p = self.0;
+        let mut lines: Vec<(String, f64)> = Vec::new();
+        for pt in &p.points {
+            if !lines.iter().any(|(s, c)| *s == pt.setting && *c == pt.correlation_s) {
+                lines.push((pt.setting.clone(), pt.correlation_s));
+            }
+        }
+        let (xlo, xhi) = log_span(p.points.iter().map(|q| q.sigma_m), 1e-4);
+        let (ylo, yhi) = log_span(
+            p.points
+                .iter()
+                .map(|q| q.final_error_m.max(1e-3))
+                .chain(p.stage_bounds.iter().map(|b| b.1)),
+            1e-3,
+        );
+        let mut entries: Vec<LegendEntry> = lines
+            .iter()
+            .enumerate()
+            .map(|(i, (setting, corr))| {
+                LegendEntry::new(
+                    Swatch::Line {
+                        color: SERIES_COLORS[i % SERIES_COLORS.len()],
+                        width: 2,
+                    },
+                    if *corr > 0.0 {
+                        format!("{setting}, correlated (T = {corr} s)")
+                    } else {
+                        format!("{setting}, white")
+                    },
+                )
+            })
+            .collect();
+        let bounds: Vec<&(String, f64)> = p.stage_bounds.iter().filter(|b| b.1 > ylo && b.1 < yhi).collect();
+        for b in &bounds {
+            entries.push(LegendEntry::new(
+                Swatch::Dashed { color: BLACK, width: 1 },
+                format!("bound, {} ({})", b.0, length_label(b.1)),
+            ));
+        }
+        let lh = legend_height(entries.len(), 2);
+        let (top, rest) = root.split_vertically(34);
+        top.titled(
+            "paper scenario: final error against receiver position error",
+            (FONT, 19),
+        )?;
+        let (body, legend) = rest.split_vertically(rest.dim_in_pixel().1 - lh);
+        let mut chart = ChartBuilder::on(&body)
+            .margin(12)
+            .x_label_area_size(45)
+            .y_label_area_size(75)
+            .build_cartesian_2d(length_log_axis(xlo, xhi), length_log_axis(ylo, yhi))?;
+        chart
+            .configure_mesh()
+            .x_desc("receiver position error S per axis (log scale)")
+            .y_desc("final error, worse axis (RMS over runs, log scale)")
+            .x_label_formatter(&|v| length_label(*v))
+            .y_label_formatter(&|v| length_label(*v))
+            .label_style((FONT, 14))
+            .axis_desc_style((FONT, 15))
+            .bold_line_style(BLACK.mix(0.15))
+            .light_line_style(BLACK.mix(0.05))
+            .draw()?;
+        for (i, (setting, corr)) in lines.iter().enumerate() {
+            let color = SERIES_COLORS[i % SERIES_COLORS.len()];
+            let pts: Vec<(f64, f64)> = p
+                .points
+                .iter()
+                .filter(|q| q.setting == *setting && q.correlation_s == *corr)
+                .map(|q| (q.sigma_m, q.final_error_m.max(1e-3)))
+                .collect();
+            chart.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?;
+            chart.draw_series(pts.iter().map(|q| Circle::new(*q, 4, color.filled())))?;
+        }
+        for b in bounds {
+            chart.draw_series(DashedLineSeries::new(
+                vec![(xlo, b.1), (xhi, b.1)],
+                7,
+                4,
+                BLACK.stroke_width(1),
+            ))?;
+        }
+        draw_legend(&legend, &entries, 2)?;
+        Ok(())
+    }
 }
 
 const METHODS: &str = "## Methods\n\n\
@@ -373,80 +672,6 @@ pub fn run_position_study(paper: &Scenario, runs: usize, progress: &dyn Fn(&str)
         }
     }
     Ok(rows)
-}
-
-/// Final error (the larger axis's RMS) against the position error, log-log,
-/// one line per setting and correlation, with the stage bounds (SVG).
-pub fn plot_position_study(path: &Path, rows: &[PositionRow]) -> anyhow::Result<()> {
-    let root = SVGBackend::new(path, (900, 520)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let err = |r: &TwinReport| r.final_error_x_m.max(r.final_error_y_m).max(1e-3);
-    let hi = rows.iter().map(|r| err(&r.report)).fold(1.0, f64::max) * 2.0;
-    let lo = rows
-        .iter()
-        .map(|r| err(&r.report).min(r.report.crlb_x_m.min(r.report.crlb_y_m)))
-        .fold(f64::INFINITY, f64::min)
-        .max(1e-3)
-        * 0.5;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "paper scenario: final error vs receiver position error",
-            ("sans-serif", 20),
-        )
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d((0.005f64..20.0).log_scale(), (lo..hi).log_scale())?;
-    chart
-        .configure_mesh()
-        .x_desc("receiver position error S per axis (m)")
-        .y_desc("final error, worse axis (m, RMS over runs)")
-        .x_label_formatter(&|v| format!("{v}"))
-        .y_label_formatter(&|v| format!("{v}"))
-        .draw()?;
-    let colors = [RED, BLUE, GREEN, MAGENTA];
-    let mut k = 0;
-    for (setting, _) in PHASE_SETTINGS {
-        for corr in POSITION_CORRELATIONS_S {
-            let c = colors[k % colors.len()];
-            k += 1;
-            let pts: Vec<(f64, f64)> = rows
-                .iter()
-                .filter(|r| r.setting == setting && r.correlation_s == corr)
-                .map(|r| (r.sigma_m, err(&r.report)))
-                .collect();
-            let label = if corr > 0.0 {
-                format!("{setting}, correlated (T = {corr} s)")
-            } else {
-                format!("{setting}, white")
-            };
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))?
-                .label(label)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], c.stroke_width(2)));
-            chart.draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))?;
-        }
-    }
-    // the stage bounds (no position error), dashed
-    if let Some(first) = rows.first() {
-        for st in &first.report.stages {
-            let b = st.crlb_x_m.max(st.crlb_y_m);
-            if b > lo && b < hi {
-                chart
-                    .draw_series(DashedLineSeries::new(vec![(0.005, b), (20.0, b)], 6, 4, BLACK.into()))?
-                    .label(format!("bound, {} ({:.3} m)", st.name, b))
-                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
-            }
-        }
-    }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
 }
 
 /// The phase section of the report: the rows of every case and the
