@@ -204,6 +204,16 @@ struct TwinArgs {
     /// Skip the classical baselines (RSS least squares, ML grid) on the same data.
     #[arg(long)]
     no_baselines: bool,
+    /// Write the paper's figures of the first run (the base seed) into DIR,
+    /// each as PNG and SVG: fig2_initial (the initial cloud and the truth),
+    /// fig3_resampling (the weighted cloud before and after resampling at
+    /// --plot-step), fig4_estimate (x and y against time, truth, 2-sigma band).
+    #[arg(long, value_name = "DIR")]
+    plot: Option<PathBuf>,
+    /// The step of Fig. 3 (1-based); default: the paper's t = 6 s (step 6 at
+    /// dt_s = 1), or the last step of a shorter run.
+    #[arg(long, value_name = "K", requires = "plot")]
+    plot_step: Option<u64>,
 }
 
 /// The scenario file, or the built-in paper scenario, with a note on
@@ -332,6 +342,14 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
     for note in notes {
         eprintln!("{note}");
     }
+    let plot_step = a
+        .plot_step
+        .unwrap_or_else(|| emloc::eval::figures::default_plot_step(&s));
+    anyhow::ensure!(
+        (1..=u64::from(s.steps)).contains(&plot_step),
+        "--plot-step {plot_step} is outside the scenario's steps 1..={}",
+        s.steps
+    );
     let bar = indicatif::ProgressBar::new(a.runs as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} runs, {elapsed}")
@@ -407,6 +425,12 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
         );
         if s == Scenario::paper() {
             println!("paper (one run, Sect. 5.3): RMSE_x 987.76 m, RMSE_y 6476 m");
+        }
+    }
+    if let Some(dir) = &a.plot {
+        let c = emloc::eval::figures::capture(&s, s.seed, plot_step)?;
+        for f in emloc::eval::figures::write_all(&c, dir)? {
+            eprintln!("wrote {}", f.display());
         }
     }
     Ok(())

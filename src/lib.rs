@@ -23,6 +23,8 @@
 //! | | [`eval::crlb`] | the Cramér-Rao bound of a geometry (static, moving, per stage) | |
 //! | | [`eval::baselines`] | classical RSS baselines: least squares, ML grid | Sect. 1 |
 //! | | [`eval::report`] | `emloc report`: docs/ACCURACY.md | Eq. 9 |
+//! | | [`eval::figures`] | `emloc twin --plot`: the paper's Figs. 2-4 (PNG and SVG) from one run | Figs. 2-4 |
+//! | | [`eval::plotting`] | what every plot shares: embedded font, km axes, labelled log ticks, legend strips | |
 //! | service | [`service::wire`] | sample, estimate, health and truth messages; bincode and JSON (docs/WIRE.md) | |
 //! | | [`service::keys`] | every zenoh key expression, in one place | |
 //! | | [`service::transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |

@@ -5,6 +5,7 @@
 
 pub mod baselines;
 pub mod crlb;
+pub mod figures;
 pub mod metrics;
 pub mod plotting;
 pub mod report;

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::metrics::{score, RunResult};
-use crate::eval::setup::build_filter;
+use crate::eval::setup::{build_filter, EmitterFilter};
 use crate::filter::Estimate;
 use crate::model::measurement::Observation;
 use crate::model::scenario::{LikelihoodKind, Scenario};
@@ -44,11 +44,52 @@ pub fn run_once_with_baselines(s: &Scenario, run_seed: u64) -> RunResult {
 
 /// Run the filter of `s` on given data.
 pub fn run_on_data(s: &Scenario, run_seed: u64, data: &[Vec<Observation>]) -> RunResult {
+    run_observed(s, run_seed, data, &mut ())
+}
+
+/// Sees the filter between the calls of a tick in [`run_observed`], by
+/// reading its state: the filter itself stays a pure function of its
+/// inputs (the paper's figures are drawn this way, `eval::figures`).
+pub trait Observer {
+    /// The cloud before the first tick.
+    fn start(&mut self, _filter: &EmitterFilter) {}
+    /// Whether to see tick `k` (1-based) open.
+    fn wants_open(&self, _k: u64) -> bool {
+        false
+    }
+    /// Tick `k` open: the motion applied and the tick's data assimilated
+    /// (the per-particle log-likelihood in `state().pending`), nothing yet
+    /// weighted, resampled or moved.
+    fn open(&mut self, _k: u64, _filter: &EmitterFilter) {}
+    /// Tick `k` closed, with its estimate.
+    fn closed(&mut self, _k: u64, _filter: &EmitterFilter, _estimate: &Estimate) {}
+}
+
+/// The observer that sees nothing.
+impl Observer for () {}
+
+/// [`run_on_data`] with an observer. A tick the observer wants open runs
+/// as `advance_to`, `assimilate_batch`, `end_tick` instead of `step`: the
+/// same arithmetic on the same random streams, so the same estimates.
+pub fn run_observed(s: &Scenario, run_seed: u64, data: &[Vec<Observation>], observer: &mut dyn Observer) -> RunResult {
     let mut filter = build_filter(s, run_seed);
+    observer.start(&filter);
     let estimates: Vec<Estimate> = data
         .iter()
         .enumerate()
-        .map(|(k, obs)| filter.step(s.dt_s * (k + 1) as f64, obs))
+        .map(|(k, obs)| {
+            let (tick, t_s) = (k as u64 + 1, s.dt_s * (k + 1) as f64);
+            let e = if observer.wants_open(tick) {
+                filter.advance_to(t_s);
+                filter.assimilate_batch(obs);
+                observer.open(tick, &filter);
+                filter.end_tick()
+            } else {
+                filter.step(t_s, obs)
+            };
+            observer.closed(tick, &filter, &e);
+            e
+        })
         .collect();
     let mut r = score(s, run_seed, estimates);
     r.counters = Some(filter.counters().clone());
