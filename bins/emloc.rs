@@ -160,6 +160,11 @@ struct ReportArgs {
     /// position-error study, most of the report's time).
     #[arg(long)]
     no_phase: bool,
+    /// Redraw the plots from the data the last full run kept beside them
+    /// (<out folder>/plots.json), without rerunning the experiments; the
+    /// Markdown is left as it is.
+    #[arg(long)]
+    replot: bool,
 }
 
 #[derive(Args)]
@@ -230,6 +235,16 @@ struct TwinArgs {
     /// time), for emloc replay and emloc export. Only with --runs 1.
     #[arg(long, value_name = "FILE")]
     record: Option<PathBuf>,
+    /// Write the paper's figures of the first run (the base seed) into DIR,
+    /// each as PNG and SVG: fig2_initial (the initial cloud and the truth),
+    /// fig3_resampling (the weighted cloud before and after resampling at
+    /// --plot-step), fig4_estimate (x and y against time, truth, 2-sigma band).
+    #[arg(long, value_name = "DIR")]
+    plot: Option<PathBuf>,
+    /// The step of Fig. 3 (1-based); default: the paper's t = 6 s (step 6 at
+    /// dt_s = 1), or the last step of a shorter run.
+    #[arg(long, value_name = "K", requires = "plot")]
+    plot_step: Option<u64>,
 }
 
 /// The scenario file, or the built-in paper scenario, with a note on
@@ -358,6 +373,14 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
     for note in notes {
         eprintln!("{note}");
     }
+    let plot_step = a
+        .plot_step
+        .unwrap_or_else(|| emloc::eval::figures::default_plot_step(&s));
+    anyhow::ensure!(
+        (1..=u64::from(s.steps)).contains(&plot_step),
+        "--plot-step {plot_step} is outside the scenario's steps 1..={}",
+        s.steps
+    );
     let bar = indicatif::ProgressBar::new(a.runs as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} runs, {elapsed}")
@@ -444,6 +467,12 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
             println!("paper (one run, Sect. 5.3): RMSE_x 987.76 m, RMSE_y 6476 m");
         }
     }
+    if let Some(dir) = &a.plot {
+        let c = emloc::eval::figures::capture(&s, s.seed, plot_step)?;
+        for f in emloc::eval::figures::write_all(&c, dir)? {
+            eprintln!("wrote {}", f.display());
+        }
+    }
     Ok(())
 }
 
@@ -452,15 +481,26 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
         a.runs >= 2 && a.paper_runs >= 2,
         "--runs and --paper-runs must be at least 2"
     );
+    let dir = a.out.with_extension("");
+    if a.replot {
+        let data = emloc::eval::report::read_plots(&dir)?;
+        for f in emloc::eval::report::write_plots(&dir, &data)? {
+            eprintln!("wrote {}", f.display());
+        }
+        return Ok(());
+    }
     let cases = emloc::eval::report::cases(std::path::Path::new("."), a.runs, a.paper_runs)
         .context("reading the report's scenarios (run from the repository root)")?;
     let results = emloc::eval::report::run(&cases, &|line| eprintln!("{line}"))?;
-    let dir = a.out.with_extension("");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut plots = Vec::new();
+    let mut data = emloc::eval::report::PlotData {
+        cases: Vec::new(),
+        position: None,
+    };
     for (ci, outs) in &results {
         let file = dir.join(format!("{}.svg", cases[*ci].label));
-        emloc::eval::report::plot(&file, cases[*ci].label, outs)?;
+        data.cases.push(emloc::eval::report::case_plot(cases[*ci].label, outs));
         let rel = file
             .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
             .unwrap_or(&file);
@@ -479,7 +519,7 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
         let study =
             emloc::eval::report::run_position_study(&cases[0].scenario, a.position_runs, &|line| eprintln!("{line}"))?;
         let file = dir.join("position_error.svg");
-        emloc::eval::report::plot_position_study(&file, &study)?;
+        data.position = Some(emloc::eval::report::position_plot(&study));
         let rel = file
             .strip_prefix(a.out.parent().unwrap_or(std::path::Path::new(".")))
             .unwrap_or(&file);
@@ -489,6 +529,7 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
             &rel.display().to_string(),
         ));
     }
+    emloc::eval::report::write_plots(&dir, &data)?;
     std::fs::write(&a.out, &md).with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!("wrote {}", a.out.display());
     Ok(())

@@ -5,7 +5,9 @@
 
 pub mod baselines;
 pub mod crlb;
+pub mod figures;
 pub mod metrics;
+pub mod plotting;
 pub mod report;
 pub mod setup;
 pub mod twin;
