@@ -67,6 +67,19 @@ enum Command {
     /// end and peak. The soak: --receivers 32 --rate 50 --duration-s 30.
     /// --mode suite runs what emloc bench reports.
     Loadtest(emloc::tools::loadtest::LoadtestArgs),
+    /// Serve a live map page of the streaming service (docs/WEB.md).
+    ///
+    /// Subscribes to the emloc topics (every scenario, or the one of
+    /// --scenario / --config) and serves one page, built into the binary,
+    /// that updates live over Server-Sent Events: the receivers and their
+    /// tracks, the particle cloud, the estimate with its 1- and 2-sigma
+    /// ellipses, the truth when a receiver publishes it, stage, ESS,
+    /// status, per-receiver health, the error against the truth and the
+    /// Cramér-Rao bound, and a scale bar. Open the printed URL; pan with
+    /// the mouse, zoom with the wheel, F fits. Several browsers may watch
+    /// at once; pages reconnect by themselves, and a restarted daemon is
+    /// picked up again. Ctrl-C stops.
+    Web(emloc::tools::web::WebArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -581,6 +594,16 @@ struct DemoArgs {
     /// Print only the summary, not a line per estimate.
     #[arg(long)]
     quiet: bool,
+    /// Also serve the live map page (emloc web) for this demo and print
+    /// its URL; it stays up --web-linger-s after the run (Ctrl-C stops it).
+    #[arg(long)]
+    web: bool,
+    /// The page's HTTP address with --web.
+    #[arg(long, value_name = "ADDR", default_value = emloc::tools::web::DEFAULT_LISTEN, requires = "web")]
+    listen: String,
+    /// Seconds the page stays up after the run, with --web.
+    #[arg(long, value_name = "SECS", default_value_t = 300.0, requires = "web")]
+    web_linger_s: f64,
 }
 
 fn watch_cmd(a: WatchArgs) -> Result<()> {
@@ -638,6 +661,15 @@ fn demo_cmd(a: DemoArgs) -> Result<()> {
         rate_hz: a.rate,
         format: a.encoding.into(),
         live: !a.quiet,
+        web: if a.web {
+            Some(emloc::tools::demo::DemoWeb {
+                listen: a.listen,
+                linger: std::time::Duration::try_from_secs_f64(a.web_linger_s)
+                    .context("--web-linger-s must be a number of seconds >= 0")?,
+            })
+        } else {
+            None
+        },
     };
     emloc::tools::cli::runtime()
         .context("starting the runtime")?
@@ -666,6 +698,16 @@ fn loadtest_cmd(a: emloc::tools::loadtest::LoadtestArgs) -> Result<()> {
         })
 }
 
+fn web_cmd(a: emloc::tools::web::WebArgs) -> Result<()> {
+    emloc::tools::cli::init_tracing("warn");
+    emloc::tools::cli::runtime()
+        .context("starting the runtime")?
+        .block_on(async {
+            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
+            emloc::tools::web::command(&a, token, &mut std::io::stdout()).await
+        })
+}
+
 fn main() {
     let cli = Cli::parse();
     if !matches!(cli.command, Command::Demo(_) | Command::Loadtest(_)) {
@@ -680,6 +722,7 @@ fn main() {
         Command::Watch(a) => watch_cmd(a),
         Command::Demo(a) => demo_cmd(a),
         Command::Loadtest(a) => loadtest_cmd(a),
+        Command::Web(a) => web_cmd(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -7,6 +7,11 @@
 //!
 //! Children get SIGTERM when the last estimate is in, on Ctrl-C, or on any
 //! error, and SIGKILL if they have not exited 5 s later.
+//!
+//! With [`DemoConfig::web`] (`emloc demo --web`) the demo also serves the
+//! live map page ([`crate::tools::web`]) for its daemon, prints its URL
+//! before the run, and keeps it up for [`DemoWeb::linger`] after the
+//! summary (Ctrl-C ends that sooner), showing the run's last state.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -41,6 +46,18 @@ pub struct DemoConfig {
     pub format: Format,
     /// Print one line per estimate.
     pub live: bool,
+    /// Also serve the live map page (`emloc demo --web`).
+    pub web: Option<DemoWeb>,
+}
+
+/// The live page of a demo (`emloc demo --web`).
+#[derive(Debug, Clone)]
+pub struct DemoWeb {
+    /// The page's HTTP address, e.g. `127.0.0.1:8080`.
+    pub listen: String,
+    /// How long the page stays up after the run, for a look at the end
+    /// state (Ctrl-C ends it sooner).
+    pub linger: Duration,
 }
 
 /// How the demo failed.
@@ -66,6 +83,8 @@ pub enum DemoError {
     Transport(#[from] TransportError),
     #[error("writing the output: {0}")]
     Io(#[from] std::io::Error),
+    #[error(transparent)]
+    Web(#[from] crate::tools::web::WebError),
 }
 
 /// The demo's result.
@@ -215,10 +234,67 @@ pub async fn run(
         children: Children { list: Vec::new() },
         cfg: &cfg,
     };
+    let page = match &cfg.web {
+        Some(w) => Some(start_page(&cfg, w, &launch.endpoint, &token, out).await?),
+        None => None,
+    };
     let streamed = launch.stream(&token, out).await;
     launch.children.stop().await;
-    let (estimates, seconds) = streamed?;
-    summarise(&cfg, estimates, seconds, out)
+    let report = streamed.and_then(|(estimates, seconds)| summarise(&cfg, estimates, seconds, out));
+    if let (Some((url, server, stop)), Some(w)) = (page, &cfg.web) {
+        if report.is_ok() && !token.is_cancelled() {
+            writeln!(
+                out,
+                "the page stays up at {url} for {:.0} s more, with the run's last state (Ctrl-C stops it)",
+                w.linger.as_secs_f64()
+            )?;
+            out.flush()?;
+            tokio::select! {
+                _ = token.cancelled() => {}
+                _ = tokio::time::sleep(w.linger) => {}
+            }
+        }
+        stop.cancel();
+        match tokio::time::timeout(Duration::from_secs(10), server).await {
+            Ok(Ok(Err(e))) => tracing::warn!(reason = %e, "the page server failed"),
+            Ok(_) => {}
+            Err(_) => tracing::warn!("the page server did not stop within 10 s"),
+        }
+    }
+    report
+}
+
+/// Serve the demo's page: bind, connect a session to the demo's daemon,
+/// print the URL. Returns the URL, the server task and its stop token.
+async fn start_page(
+    cfg: &DemoConfig,
+    w: &DemoWeb,
+    endpoint: &str,
+    token: &CancellationToken,
+    out: &mut (dyn Write + Send),
+) -> Result<
+    (
+        String,
+        tokio::task::JoinHandle<Result<(), crate::tools::web::WebError>>,
+        CancellationToken,
+    ),
+    DemoError,
+> {
+    let listener = crate::tools::web::bind(&w.listen).await?;
+    let url = listener
+        .local_addr()
+        .map_or_else(|_| w.listen.clone(), |a| format!("http://{a}/"));
+    let session = transport::open(&ZenohOptions::loopback(endpoint), Role::Connector).await?;
+    let web_cfg = crate::tools::web::WebConfig {
+        info: Some(cfg.scenario.clone()),
+        endpoints: endpoint.to_string(),
+        ..Default::default()
+    };
+    let stop = token.child_token();
+    let server = tokio::spawn(crate::tools::web::run(session, listener, web_cfg, stop.clone()));
+    writeln!(out, "live page: {url}")?;
+    out.flush()?;
+    Ok((url, server, stop))
 }
 
 /// One run of the demo: where the binaries are, the endpoint, the flags

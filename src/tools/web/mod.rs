@@ -1,0 +1,425 @@
+//! `emloc web`: a live map page of the streaming service. One zenoh
+//! subscriber on the emloc key space feeds a [`state::Hub`] (the latest
+//! state per scenario, every part capped); an axum server serves the page
+//! (built into the binary: `page/index.html`, `app.js`, `style.css`, no
+//! CDN) and pushes the hub's events to each open page over Server-Sent
+//! Events (`GET /events`); `GET /state` is the same state as one JSON
+//! object, for scripts. docs/WEB.md describes the page and the events.
+//!
+//! Memory stays bounded whatever the peers and browsers do: the hub's
+//! parts are capped ([`state`]), the events go through one bounded
+//! broadcast channel ([`EVENT_QUEUE`]) where a page that falls behind
+//! skips ahead to a fresh snapshot rather than queueing, and at most
+//! [`MAX_PAGES`] pages are served at once. A page that closes frees its
+//! slot; a page that reconnects (EventSource does so by itself) starts
+//! from the current snapshot. A daemon that restarts is a peer that comes
+//! back: zenoh reconnects, and the hub notices the restart (health uptime
+//! or estimate seq going back).
+
+pub mod state;
+
+use std::convert::Infallible;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::Router;
+use futures_util::StreamExt;
+use serde_json::{json, Value};
+use tokio::sync::broadcast;
+use tokio_util::sync::CancellationToken;
+use tracing::{info, warn};
+
+use crate::model::scenario::Scenario;
+use crate::service::keys;
+use crate::service::transport::{self, Session, TransportError};
+use state::{Hub, ScenarioInfo};
+
+/// Where `emloc web` listens by default.
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:8080";
+/// Events buffered for the pages; a page further behind gets a snapshot.
+pub const EVENT_QUEUE: usize = 256;
+/// Pages served at once; one more gets 503.
+pub const MAX_PAGES: usize = 64;
+/// Interval of the SSE keep-alive comments.
+const KEEP_ALIVE: Duration = Duration::from_secs(5);
+/// What a page's EventSource waits before reconnecting, ms.
+const RETRY_MS: u64 = 1000;
+
+const INDEX_HTML: &str = include_str!("page/index.html");
+const APP_JS: &str = include_str!("page/app.js");
+const STYLE_CSS: &str = include_str!("page/style.css");
+
+/// What the page serves and shows.
+#[derive(Debug, Clone, Default)]
+pub struct WebConfig {
+    /// Only this scenario (none: every scenario).
+    pub scenario: Option<String>,
+    /// The scenario file: origin (lat/lon), receivers, bound per step.
+    pub info: Option<Scenario>,
+    /// A map tile URL template with `{z}`, `{x}` and `{y}` (the page's
+    /// browser fetches the tiles; needs a geodetic origin).
+    pub tiles: Option<String>,
+    /// Attribution text drawn with the tiles.
+    pub tiles_attribution: Option<String>,
+    /// Where the zenoh session connects, for messages.
+    pub endpoints: String,
+}
+
+/// How the page server failed.
+#[derive(Debug, thiserror::Error)]
+pub enum WebError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error("cannot listen on {addr}: {source}")]
+    Listen { addr: String, source: std::io::Error },
+    #[error("serving HTTP: {0}")]
+    Serve(std::io::Error),
+    #[error("--tiles {0:?} must contain {{z}}, {{x}} and {{y}}")]
+    TileTemplate(String),
+    #[error("--tiles needs a geodetic origin: a scenario file (--config FILE) with origin_lat_deg and origin_lon_deg")]
+    TilesWithoutOrigin,
+}
+
+impl WebConfig {
+    /// Check the options that do not need the network.
+    ///
+    /// # Errors
+    /// [`WebError::TileTemplate`], [`WebError::TilesWithoutOrigin`].
+    pub fn check(&self) -> Result<(), WebError> {
+        if let Some(t) = &self.tiles {
+            if !["{z}", "{x}", "{y}"].iter().all(|p| t.contains(p)) {
+                return Err(WebError::TileTemplate(t.clone()));
+            }
+            if self.info.as_ref().and_then(Scenario::geodetic_frame).is_none() {
+                return Err(WebError::TilesWithoutOrigin);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Bind the page's TCP listener.
+///
+/// # Errors
+/// [`WebError::Listen`] naming the address.
+pub async fn bind(addr: &str) -> Result<tokio::net::TcpListener, WebError> {
+    tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|source| WebError::Listen {
+            addr: addr.to_string(),
+            source,
+        })
+}
+
+struct App {
+    hub: Mutex<Hub>,
+    events: broadcast::Sender<Arc<str>>,
+    pages: AtomicUsize,
+    token: CancellationToken,
+}
+
+impl App {
+    fn snapshot(&self) -> String {
+        self.hub.lock().unwrap_or_else(|p| p.into_inner()).snapshot()
+    }
+}
+
+/// Counts a page while its event stream lives.
+struct PageSlot(Arc<App>);
+
+impl PageSlot {
+    fn take(app: &Arc<App>) -> Option<Self> {
+        let taken = app
+            .pages
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < MAX_PAGES).then_some(n + 1));
+        taken.ok().map(|_| Self(app.clone()))
+    }
+}
+
+impl Drop for PageSlot {
+    fn drop(&mut self) {
+        self.0.pages.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// Serve the page on `listener` with the messages `session` receives,
+/// until `token` is cancelled; then close `session`.
+///
+/// # Errors
+/// [`WebError`]: a bad option, a subscriber that cannot be declared, or
+/// the HTTP server failing.
+pub async fn run(
+    session: Session,
+    listener: tokio::net::TcpListener,
+    cfg: WebConfig,
+    token: CancellationToken,
+) -> Result<(), WebError> {
+    let result = serve(&session, listener, &cfg, &token).await;
+    transport::close(session).await;
+    result
+}
+
+async fn serve(
+    session: &Session,
+    listener: tokio::net::TcpListener,
+    cfg: &WebConfig,
+    token: &CancellationToken,
+) -> Result<(), WebError> {
+    cfg.check()?;
+    let only = cfg
+        .scenario
+        .clone()
+        .or_else(|| cfg.info.as_ref().map(|s| s.name.clone()));
+    let info = cfg.info.as_ref().map(ScenarioInfo::new);
+    let page = json!({
+        "tiles": cfg.tiles,
+        "tiles_attribution": cfg.tiles_attribution,
+        "endpoints": cfg.endpoints,
+    });
+    let (events, _) = broadcast::channel(EVENT_QUEUE);
+    let app = Arc::new(App {
+        hub: Mutex::new(Hub::new(only.clone(), info, page)),
+        events,
+        pages: AtomicUsize::new(0),
+        token: token.child_token(),
+    });
+    let sub = transport::subscribe(session, keys::everything()).await?;
+    let feeder = {
+        let app = app.clone();
+        let token = token.clone();
+        tokio::spawn(async move {
+            loop {
+                let r = tokio::select! {
+                    _ = token.cancelled() => break,
+                    r = sub.recv() => r,
+                };
+                let Some(r) = r else { break };
+                let event = app.hub.lock().unwrap_or_else(|p| p.into_inner()).ingest(&r);
+                if let Some(e) = event {
+                    // no page open is not an error
+                    let _ = app.events.send(Arc::from(e));
+                }
+            }
+        })
+    };
+    let router = Router::new()
+        .route(
+            "/",
+            get(|| async { static_file("index.html", INDEX_HTML, "text/html; charset=utf-8") }),
+        )
+        .route(
+            "/app.js",
+            get(|| async { static_file("app.js", APP_JS, "text/javascript; charset=utf-8") }),
+        )
+        .route(
+            "/style.css",
+            get(|| async { static_file("style.css", STYLE_CSS, "text/css; charset=utf-8") }),
+        )
+        .route("/events", get(event_stream))
+        .route("/state", get(state_json))
+        .with_state(app.clone());
+    let addr: Option<SocketAddr> = listener.local_addr().ok();
+    info!(
+        url = %addr.map_or("?".into(), |a| format!("http://{a}/")),
+        scenario = only.as_deref().unwrap_or("every scenario"),
+        connect = %cfg.endpoints,
+        "serving the live page"
+    );
+    let shutdown = app.token.clone();
+    let served = axum::serve(listener, router)
+        .with_graceful_shutdown(async move { shutdown.cancelled().await })
+        .await;
+    app.token.cancel();
+    feeder.abort();
+    let _ = feeder.await;
+    served.map_err(WebError::Serve)
+}
+
+/// Variable naming a folder to serve the page's files from instead of the
+/// copies built in: for working on the page without rebuilding.
+pub const PAGE_DIR_VAR: &str = "EMLOC_WEB_PAGE_DIR";
+
+fn static_file(name: &str, built_in: &'static str, content_type: &'static str) -> Response {
+    let body = match std::env::var_os(PAGE_DIR_VAR) {
+        Some(dir) => match std::fs::read_to_string(std::path::Path::new(&dir).join(name)) {
+            Ok(text) => text,
+            Err(e) => return (StatusCode::NOT_FOUND, format!("{PAGE_DIR_VAR}: {name}: {e}")).into_response(),
+        },
+        None => built_in.to_string(),
+    };
+    (
+        [
+            (header::CONTENT_TYPE, content_type),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        body,
+    )
+        .into_response()
+}
+
+async fn state_json(State(app): State<Arc<App>>) -> Response {
+    let snap = app.snapshot();
+    let mut v: Value = serde_json::from_str(&snap).unwrap_or(Value::Null);
+    v["pages"] = json!(app.pages.load(Ordering::SeqCst));
+    ([(header::CONTENT_TYPE, "application/json")], v.to_string()).into_response()
+}
+
+async fn event_stream(State(app): State<Arc<App>>) -> Response {
+    let Some(slot) = PageSlot::take(&app) else {
+        warn!(pages = MAX_PAGES, "too many live pages; refusing one more");
+        return (
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("emloc web serves at most {MAX_PAGES} live pages at once"),
+        )
+            .into_response();
+    };
+    // subscribe before taking the snapshot: nothing falls between them
+    let rx = app.events.subscribe();
+    let first = app.snapshot();
+    let stop = app.token.clone();
+    let stream = futures_util::stream::unfold((Some(first), rx, slot), |(first, mut rx, slot)| async move {
+        if let Some(s) = first {
+            let e = Event::default().retry(Duration::from_millis(RETRY_MS)).data(s);
+            return Some((Ok::<_, Infallible>(e), (None, rx, slot)));
+        }
+        match rx.recv().await {
+            Ok(e) => Some((Ok(Event::default().data(&*e)), (None, rx, slot))),
+            Err(broadcast::error::RecvError::Lagged(skipped)) => {
+                // skip ahead: drop what is queued, start from the state now
+                tracing::debug!(skipped, "a page fell behind; sending it a snapshot");
+                let rx = rx.resubscribe();
+                let s = slot.0.snapshot();
+                Some((Ok(Event::default().data(s)), (None, rx, slot)))
+            }
+            Err(broadcast::error::RecvError::Closed) => None,
+        }
+    })
+    .take_until(async move { stop.cancelled().await });
+    Sse::new(stream)
+        .keep_alive(KeepAlive::new().interval(KEEP_ALIVE))
+        .into_response()
+}
+
+/// The flags of `emloc web`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct WebArgs {
+    /// Address the page is served on (HTTP), e.g. 127.0.0.1:8080, or
+    /// 0.0.0.0:8080 to let other machines see it (no authentication).
+    #[arg(long, value_name = "ADDR", default_value = DEFAULT_LISTEN)]
+    pub listen: String,
+    /// Scenario file (TOML): follow the scenario it names, and take from
+    /// it the geodetic origin (origin_lat_deg / origin_lon_deg: positions
+    /// then read as latitude and longitude), the receivers expected and
+    /// the Cramér-Rao bound plotted next to the error. Without it the
+    /// page follows every scenario in the local frame, with no bound.
+    #[arg(long, short, value_name = "FILE")]
+    pub config: Option<std::path::PathBuf>,
+    /// Follow only this scenario (default: every scenario, or the one
+    /// --config names).
+    #[arg(long, value_name = "NAME", conflicts_with = "config")]
+    pub scenario: Option<String>,
+    /// Map tiles under the plot: a URL template with {z}, {x} and {y},
+    /// e.g. https://tile.openstreetmap.org/{z}/{x}/{y}.png (the browser
+    /// fetches them; mind the provider's usage policy). Needs --config
+    /// with a geodetic origin. Without it no tile is fetched: the page
+    /// works offline.
+    #[arg(long, value_name = "TEMPLATE")]
+    pub tiles: Option<String>,
+    /// Attribution drawn over the tiles, e.g. "(c) OpenStreetMap contributors".
+    #[arg(long, value_name = "TEXT", requires = "tiles")]
+    pub tiles_attribution: Option<String>,
+    /// zenoh mode: peer (default) or client (through a zenohd router).
+    #[arg(long, value_name = "MODE")]
+    pub mode: Option<transport::Mode>,
+    /// zenoh endpoint to connect to (repeatable); default tcp/127.0.0.1:7448,
+    /// where emloc-filterd listens.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// zenoh endpoint to listen on (repeatable); default an ephemeral
+    /// loopback port. (--listen is the page's HTTP address.)
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh_listen: Vec<String>,
+    /// zenoh JSON5 configuration that replaces the loopback defaults
+    /// (see config/zenoh/); --mode/--connect/--zenoh-listen still override it.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<std::path::PathBuf>,
+}
+
+impl WebArgs {
+    /// The zenoh options these flags give.
+    pub fn zenoh(&self) -> transport::ZenohOptions {
+        transport::ZenohOptions {
+            mode: self.mode,
+            connect: self.connect.clone(),
+            listen: self.zenoh_listen.clone(),
+            config_file: self.zenoh_config.clone(),
+        }
+    }
+
+    /// Where the session connects, in words.
+    pub fn endpoints(&self) -> String {
+        crate::tools::cli::ZenohArgs {
+            mode: self.mode,
+            connect: self.connect.clone(),
+            listen: self.zenoh_listen.clone(),
+            zenoh_config: self.zenoh_config.clone(),
+        }
+        .connect_description()
+    }
+}
+
+/// `emloc web`: load the scenario file, bind, open the session, print the
+/// URL on `out`, serve until `token` is cancelled.
+///
+/// # Errors
+/// A bad scenario file (as [`crate::model::scenario::ScenarioError`]), a
+/// bad flag, an address that cannot be bound, a session that cannot be
+/// opened.
+pub async fn command(
+    a: &WebArgs,
+    token: CancellationToken,
+    out: &mut (dyn std::io::Write + Send),
+) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let info = match &a.config {
+        Some(p) => Some(crate::tools::cli::load_scenario(Some(p))?),
+        None => None,
+    };
+    if let Some(name) = &a.scenario {
+        keys::Topics::new(name).with_context(|| format!("--scenario {name:?}"))?;
+    }
+    let cfg = WebConfig {
+        scenario: a.scenario.clone(),
+        info,
+        tiles: a.tiles.clone(),
+        tiles_attribution: a.tiles_attribution.clone(),
+        endpoints: a.endpoints(),
+    };
+    cfg.check()?;
+    let listener = bind(&a.listen).await?;
+    let session = transport::open(&a.zenoh(), transport::Role::Connector)
+        .await
+        .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
+    let url = listener
+        .local_addr()
+        .map_or_else(|_| a.listen.clone(), |addr| format!("http://{addr}/"));
+    writeln!(
+        out,
+        "emloc web: {url} (following {}; zenoh: {}); Ctrl-C stops",
+        cfg.scenario
+            .clone()
+            .or_else(|| cfg.info.as_ref().map(|s| s.name.clone()))
+            .unwrap_or_else(|| "every scenario".into()),
+        cfg.endpoints
+    )?;
+    out.flush()?;
+    run(session, listener, cfg, token).await?;
+    Ok(())
+}
