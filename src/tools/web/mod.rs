@@ -77,7 +77,7 @@ pub struct WebConfig {
 pub enum WebError {
     #[error(transparent)]
     Transport(#[from] TransportError),
-    #[error("cannot listen on {addr}: {source}")]
+    #[error("cannot serve the page on {addr} (--listen HOST:PORT, e.g. 127.0.0.1:8080): {source}")]
     Listen { addr: String, source: std::io::Error },
     #[error("serving HTTP: {0}")]
     Serve(std::io::Error),

@@ -609,7 +609,9 @@ mod tests {
         };
         assert!(hub.ingest(&bad).is_none());
         assert_eq!(hub.counters().undecodable, 1);
-        // a health whose uptime goes back is a restarted daemon
+        // a health whose uptime goes back is a restarted daemon (a fresh
+        // hub: this one is full)
+        let mut hub = Hub::new(None, None, Value::Null);
         let h = |up: f64| Received {
             key: topics().health(),
             encoding: "application/json".into(),
