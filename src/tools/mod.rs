@@ -8,3 +8,4 @@ pub mod demo;
 pub mod export;
 pub mod loadtest;
 pub mod record;
+pub mod web;
