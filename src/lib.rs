@@ -10,6 +10,7 @@
 //! | layer | module | what it holds | paper |
 //! |---|---|---|---|
 //! | model | [`model::scenario`] | the TOML schema, validation, one-line errors | Tables 1-2, Sect. 5.1 |
+//! | | [`model::geodetic`] | the local east-north-up frame about a WGS 84 origin | |
 //! | | [`model::propagation`] | emitter, receiver tracks, the received sample | Eq. 1-5 |
 //! | | [`model::measurement`] | the measurement model and its log-likelihoods | Eq. 7-8 |
 //! | | [`model::motion`] | still, random walk, constant velocity | Eq. 6 |
@@ -39,6 +40,7 @@
 //! | | [`tools::bench`](mod@tools::bench) | `emloc bench`: speed, threads, latency, memory | |
 //! | | [`tools::export`] | `emloc export`: GeoJSON, KML, CSV of estimates and tracks | |
 //! | | [`tools::record`](mod@tools::record) | the flags of `emloc record` and `emloc replay` | |
+//! | | [`tools::web`] | `emloc web`: the live map page (axum, Server-Sent Events) | |
 //!
 //! The filter is a pure function of its inputs: no I/O, no clock, an
 //! injected seeded RNG, and a state that serialises whole.
