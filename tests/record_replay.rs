@@ -65,24 +65,7 @@ impl Daemon {
 
 /// A watcher of the daemon's estimates, connected.
 async fn watcher(d: &Daemon, s: &Scenario) -> (Session, Subscriber) {
-    let w = session(&d.opts, Role::Connector).await;
-    let sub = within(
-        10,
-        "subscribe",
-        transport::subscribe(&w, Topics::new(&s.name).unwrap().estimate()),
-    )
-    .await
-    .expect("subscribe");
-    assert!(
-        within(
-            15,
-            "watcher connects",
-            transport::wait_for_peer(&w, Duration::from_secs(10), &d.token)
-        )
-        .await,
-        "the watcher found no peer"
-    );
-    (w, sub)
+    common::estimate_watcher(&d.opts, &s.name, &d.token).await
 }
 
 /// Wait until `s` is connected to `n` peers (the daemon and the recorder:

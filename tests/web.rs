@@ -21,7 +21,6 @@ use base64::Engine;
 use common::{free_endpoint, within};
 use emloc::model::scenario::Scenario;
 use emloc::service::daemon::{self, DaemonConfig};
-use emloc::service::keys::Topics;
 use emloc::service::receiver::{self, ReceiverConfig};
 use emloc::service::transport::{self, Role, ZenohOptions};
 use emloc::service::wire::EstimateMsg;
@@ -299,21 +298,7 @@ async fn the_page_shows_live_estimates_in_a_browser_and_survives_a_daemon_restar
     let server = tokio::spawn(web::run(web_session, listener, cfg, token.clone()));
 
     // this test's own view of the estimates, to check the page against
-    let watcher = within(10, "watcher session", transport::open(&opts, Role::Connector))
-        .await
-        .expect("watcher session");
-    let sub = transport::subscribe(&watcher, Topics::new(&s.name).unwrap().estimate())
-        .await
-        .expect("subscribe");
-    assert!(
-        within(
-            15,
-            "watcher connects",
-            transport::wait_for_peer(&watcher, Duration::from_secs(10), &token)
-        )
-        .await,
-        "no peer"
-    );
+    let (watcher, sub) = common::estimate_watcher(&opts, &s.name, &token).await;
     let means: Arc<Mutex<HashMap<u64, [f64; 3]>>> = Arc::default();
     let collect = {
         let means = means.clone();
@@ -435,4 +420,129 @@ fn http_get_json(url: &str, path: &str) -> Value {
     c.read_to_string(&mut body).expect("read the reply");
     let at = body.find("\r\n\r\n").expect("an HTTP reply");
     serde_json::from_str(&body[at + 4..]).unwrap_or_else(|e| panic!("{path}: {e}: {body}"))
+}
+
+/// An open `GET /events` of the page server: its status line, then the
+/// `data:` lines of the events as they come.
+struct EventStream {
+    lines: std::io::Lines<BufReader<TcpStream>>,
+    status: String,
+}
+
+impl EventStream {
+    fn open(url: &str) -> Self {
+        use std::io::Write;
+        let host = url.trim_start_matches("http://").trim_end_matches('/');
+        let mut c = TcpStream::connect(host).expect("connect to the page server");
+        c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        write!(
+            c,
+            "GET /events HTTP/1.1\r\nHost: {host}\r\nAccept: text/event-stream\r\n\r\n"
+        )
+        .unwrap();
+        let mut lines = BufReader::new(c).lines();
+        let status = lines.next().expect("a status line").expect("read the status line");
+        Self { lines, status }
+    }
+
+    /// The JSON of the next event (keep-alive comments skipped).
+    fn next_event(&mut self) -> Value {
+        for line in self.lines.by_ref() {
+            let line = line.expect("read an event line");
+            if let Some(data) = line.strip_prefix("data:") {
+                return serde_json::from_str(data.trim()).unwrap_or_else(|e| panic!("{e}: {data}"));
+            }
+        }
+        panic!("the event stream ended");
+    }
+}
+
+/// Wait (at most 10 s) until the server counts `n` live pages.
+fn wait_pages(url: &str, n: u64) {
+    let until = Instant::now() + Duration::from_secs(10);
+    loop {
+        let got = http_get_json(url, "/state")["pages"].as_u64();
+        if got == Some(n) {
+            return;
+        }
+        assert!(Instant::now() < until, "{got:?} live pages, want {n}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Several pages at once each get the stream; one that goes away frees
+/// its place at once; past `MAX_PAGES` a page is refused with 503 instead
+/// of growing the server, and the places come back when pages close.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn several_pages_at_once_a_page_that_leaves_and_the_page_limit() {
+    let mut s = Scenario::paper();
+    s.name = "pages".into();
+    s.steps = 400;
+    let endpoint = free_endpoint();
+    let opts = ZenohOptions::loopback(&endpoint);
+    let token = CancellationToken::new();
+    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
+        .await
+        .expect("daemon session");
+    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let web_session = within(10, "web session", transport::open(&opts, Role::Connector))
+        .await
+        .expect("web session");
+    let listener = web::bind("127.0.0.1:0").await.expect("bind the page");
+    let url = format!("http://{}/", listener.local_addr().unwrap());
+    let cfg = WebConfig {
+        info: Some(s.clone()),
+        endpoints: endpoint.clone(),
+        ..WebConfig::default()
+    };
+    let server = tokio::spawn(web::run(web_session, listener, cfg, token.clone()));
+    let mut receivers = Vec::new();
+    for r in &s.receivers {
+        let session = within(10, "receiver session", transport::open(&opts, Role::Connector))
+            .await
+            .expect("receiver session");
+        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
+        cfg.rate_hz = Some(20.0);
+        cfg.wait_for_subscriber = Duration::from_secs(10);
+        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+    }
+
+    tokio::task::block_in_place(|| {
+        // three pages: each gets the state first, then live events
+        let mut pages: Vec<EventStream> = (0..3).map(|_| EventStream::open(&url)).collect();
+        for p in &mut pages {
+            assert!(p.status.contains(" 200 "), "{}", p.status);
+            let first = p.next_event();
+            assert!(first.is_object(), "{first}");
+            for _ in 0..5 {
+                p.next_event();
+            }
+        }
+        wait_pages(&url, 3);
+        // one leaves: its place is freed, the others go on
+        drop(pages.pop());
+        wait_pages(&url, 2);
+        for p in &mut pages {
+            for _ in 0..5 {
+                p.next_event();
+            }
+        }
+        // up to the limit, and one more is refused rather than served
+        let more: Vec<EventStream> = (2..web::MAX_PAGES).map(|_| EventStream::open(&url)).collect();
+        wait_pages(&url, web::MAX_PAGES as u64);
+        let refused = EventStream::open(&url);
+        assert!(refused.status.contains(" 503 "), "{}", refused.status);
+        drop(more);
+        wait_pages(&url, 2);
+        let mut again = EventStream::open(&url);
+        assert!(again.status.contains(" 200 "), "{}", again.status);
+        again.next_event();
+    });
+
+    token.cancel();
+    for r in receivers {
+        let _ = within(30, "receiver stops", r).await;
+    }
+    within(30, "daemon stops", daemon).await.unwrap().unwrap();
+    within(30, "server stops", server).await.unwrap().expect("server run");
 }

@@ -94,6 +94,32 @@ pub struct Pipeline {
     pub daemon: DaemonReport,
 }
 
+/// A session connected to the daemon at `opts`, subscribed to the
+/// estimates of `scenario`, once it has a peer (at most 15 s).
+pub async fn estimate_watcher(
+    opts: &ZenohOptions,
+    scenario: &str,
+    token: &CancellationToken,
+) -> (transport::Session, transport::Subscriber) {
+    let watcher = within(10, "watcher session", transport::open(opts, Role::Connector))
+        .await
+        .expect("watcher session");
+    let key = Topics::new(scenario).expect("a scenario name").estimate();
+    let sub = within(10, "subscribe", transport::subscribe(&watcher, key))
+        .await
+        .expect("subscribe");
+    assert!(
+        within(
+            15,
+            "watcher connects",
+            transport::wait_for_peer(&watcher, Duration::from_secs(10), token)
+        )
+        .await,
+        "the watcher found no peer"
+    );
+    (watcher, sub)
+}
+
 /// Run a daemon and one receiver task per receiver of `s` on loopback,
 /// at `rate_hz`, and collect `s.steps` estimates with a watcher session.
 pub async fn run_pipeline(s: &Scenario, seed: u64, format: Format, rate_hz: f64) -> Pipeline {
@@ -108,22 +134,7 @@ pub async fn run_pipeline(s: &Scenario, seed: u64, format: Format, rate_hz: f64)
     cfg.format = format;
     let daemon = tokio::spawn(daemon::run(session, cfg, token.clone()));
 
-    let watcher = within(10, "watcher session", transport::open(&opts, Role::Connector))
-        .await
-        .expect("watcher session");
-    let topics = Topics::new(&s.name).unwrap();
-    let sub = within(10, "subscribe", transport::subscribe(&watcher, topics.estimate()))
-        .await
-        .expect("subscribe");
-    assert!(
-        within(
-            15,
-            "watcher connects",
-            transport::wait_for_peer(&watcher, Duration::from_secs(10), &token)
-        )
-        .await,
-        "the watcher found no peer"
-    );
+    let (watcher, sub) = estimate_watcher(&opts, &s.name, &token).await;
 
     let mut receivers = Vec::new();
     for r in &s.receivers {
