@@ -265,6 +265,47 @@ fn start_daemon(
     tokio::spawn(daemon::run(session, cfg, token.clone()))
 }
 
+/// The page server, as `emloc web --config FILE` runs it, on a port of its
+/// own: its URL and its task.
+async fn serve_page(
+    opts: &ZenohOptions,
+    endpoint: &str,
+    s: &Scenario,
+    token: &CancellationToken,
+) -> (String, tokio::task::JoinHandle<Result<(), web::WebError>>) {
+    let web_session = within(10, "web session", transport::open(opts, Role::Connector))
+        .await
+        .expect("web session");
+    let listener = web::bind("127.0.0.1:0").await.expect("bind the page");
+    let url = format!("http://{}/", listener.local_addr().unwrap());
+    let cfg = WebConfig {
+        info: Some(s.clone()),
+        endpoints: endpoint.to_string(),
+        ..WebConfig::default()
+    };
+    (url, tokio::spawn(web::run(web_session, listener, cfg, token.clone())))
+}
+
+/// One receiver task per receiver of `s`, at `rate_hz`.
+async fn spawn_receivers(
+    opts: &ZenohOptions,
+    s: &Scenario,
+    rate_hz: f64,
+    token: &CancellationToken,
+) -> Vec<tokio::task::JoinHandle<Result<receiver::ReceiverReport, receiver::ReceiverError>>> {
+    let mut receivers = Vec::new();
+    for r in &s.receivers {
+        let session = within(10, "receiver session", transport::open(opts, Role::Connector))
+            .await
+            .expect("receiver session");
+        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
+        cfg.rate_hz = Some(rate_hz);
+        cfg.wait_for_subscriber = Duration::from_secs(10);
+        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+    }
+    receivers
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn the_page_shows_live_estimates_in_a_browser_and_survives_a_daemon_restart() {
     let chromium_path = chromium(); // fail early, with the install hint
@@ -285,17 +326,7 @@ async fn the_page_shows_live_estimates_in_a_browser_and_survives_a_daemon_restar
     let daemon1 = start_daemon(&s, session, &checkpoint, &daemon_token);
 
     // the page server: what `emloc web --config FILE` runs
-    let web_session = within(10, "web session", transport::open(&opts, Role::Connector))
-        .await
-        .expect("web session");
-    let listener = web::bind("127.0.0.1:0").await.expect("bind the page");
-    let url = format!("http://{}/", listener.local_addr().unwrap());
-    let cfg = WebConfig {
-        info: Some(s.clone()),
-        endpoints: endpoint.clone(),
-        ..WebConfig::default()
-    };
-    let server = tokio::spawn(web::run(web_session, listener, cfg, token.clone()));
+    let (url, server) = serve_page(&opts, &endpoint, &s, &token).await;
 
     // this test's own view of the estimates, to check the page against
     let (watcher, sub) = common::estimate_watcher(&opts, &s.name, &token).await;
@@ -311,16 +342,7 @@ async fn the_page_shows_live_estimates_in_a_browser_and_survives_a_daemon_restar
         })
     };
 
-    let mut receivers = Vec::new();
-    for r in &s.receivers {
-        let session = within(10, "receiver session", transport::open(&opts, Role::Connector))
-            .await
-            .expect("receiver session");
-        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
-        cfg.rate_hz = Some(8.0);
-        cfg.wait_for_subscriber = Duration::from_secs(10);
-        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
-    }
+    let receivers = spawn_receivers(&opts, &s, 8.0, &token).await;
 
     let started = Instant::now();
     let shots = target_dir();
@@ -485,27 +507,8 @@ async fn several_pages_at_once_a_page_that_leaves_and_the_page_limit() {
         .await
         .expect("daemon session");
     let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
-    let web_session = within(10, "web session", transport::open(&opts, Role::Connector))
-        .await
-        .expect("web session");
-    let listener = web::bind("127.0.0.1:0").await.expect("bind the page");
-    let url = format!("http://{}/", listener.local_addr().unwrap());
-    let cfg = WebConfig {
-        info: Some(s.clone()),
-        endpoints: endpoint.clone(),
-        ..WebConfig::default()
-    };
-    let server = tokio::spawn(web::run(web_session, listener, cfg, token.clone()));
-    let mut receivers = Vec::new();
-    for r in &s.receivers {
-        let session = within(10, "receiver session", transport::open(&opts, Role::Connector))
-            .await
-            .expect("receiver session");
-        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
-        cfg.rate_hz = Some(20.0);
-        cfg.wait_for_subscriber = Duration::from_secs(10);
-        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
-    }
+    let (url, server) = serve_page(&opts, &endpoint, &s, &token).await;
+    let receivers = spawn_receivers(&opts, &s, 20.0, &token).await;
 
     tokio::task::block_in_place(|| {
         // three pages: each gets the state first, then live events
