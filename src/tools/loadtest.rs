@@ -1355,17 +1355,27 @@ pub enum Mode {
 pub struct LoadtestArgs {
     #[arg(long, value_enum, default_value_t = Mode::Run)]
     pub mode: Mode,
-    /// Receivers publishing (generated around the paper's emitter).
-    #[arg(long, default_value_t = 4)]
-    pub receivers: usize,
+    /// The mesh test (issue 13): 3 `emloc router`s in a mesh, 2 daemons
+    /// (each half of the scenarios, each with a standby sharing its
+    /// checkpoints), `--scenarios` x `--receivers` at `--rate` from this
+    /// process; router 0 and primary A are SIGKILLed mid-run. Defaults
+    /// here: 32 scenarios x 6 receivers at 10 Hz for 600 s, 1000 particles,
+    /// the default method. Reports samples lost, latency p50/p99 inside
+    /// and outside the kill windows, takeover time, CPU and RSS per process.
+    #[arg(long, conflicts_with_all = ["mode", "ticks", "in_flight", "layout", "complex", "zenoh_config", "quick"])]
+    pub mesh: bool,
+    /// Receivers publishing (generated around the paper's emitter; per
+    /// scenario with --mesh) [default: 4; 6 with --mesh].
+    #[arg(long)]
+    pub receivers: Option<usize>,
     #[arg(long, value_enum, default_value_t = Layout::Ring)]
     pub layout: Layout,
-    /// Samples per second per receiver (= ticks per second).
-    #[arg(long, value_name = "HZ", default_value_t = 50.0)]
-    pub rate: f64,
-    /// Publish for this long, s.
-    #[arg(long, value_name = "S", default_value_t = 10.0)]
-    pub duration_s: f64,
+    /// Samples per second per receiver (= ticks per second) [default: 50; 10 with --mesh].
+    #[arg(long, value_name = "HZ")]
+    pub rate: Option<f64>,
+    /// Publish for this long, s [default: 10; 600 with --mesh].
+    #[arg(long, value_name = "S")]
+    pub duration_s: Option<f64>,
     /// Stop after this many ticks, if sooner than --duration-s.
     #[arg(long, value_name = "N")]
     pub ticks: Option<u64>,
@@ -1376,8 +1386,9 @@ pub struct LoadtestArgs {
     /// Particles of the daemon's filter (memory mode: the large count, default 1e6).
     #[arg(long)]
     pub particles: Option<usize>,
-    #[arg(long, value_enum, default_value_t = Method::Paper)]
-    pub method: Method,
+    /// The daemon's method [default: paper; default with --mesh].
+    #[arg(long, value_enum)]
+    pub method: Option<Method>,
     /// Use the complex likelihood (Eq. 8 as written) instead of the amplitude one.
     #[arg(long)]
     pub complex: bool,
@@ -1390,9 +1401,53 @@ pub struct LoadtestArgs {
     /// Suite mode: the shorter set.
     #[arg(long)]
     pub quick: bool,
+    /// --mesh: scenarios, split over the two daemons.
+    #[arg(long, value_name = "N", default_value_t = 32, requires = "mesh")]
+    pub scenarios: usize,
+    /// --mesh: SIGKILL router 0 this many seconds in [default: a third of --duration-s].
+    #[arg(long, value_name = "S", requires = "mesh")]
+    pub kill_router_at_s: Option<f64>,
+    /// --mesh: SIGKILL primary A this many seconds in [default: two thirds of --duration-s].
+    #[arg(long, value_name = "S", requires = "mesh")]
+    pub kill_primary_at_s: Option<f64>,
+    /// --mesh: kill nothing.
+    #[arg(long, requires = "mesh", conflicts_with_all = ["kill_router_at_s", "kill_primary_at_s"])]
+    pub no_kills: bool,
+    /// --mesh: no standbys (a killed primary's scenarios stop).
+    #[arg(long, requires = "mesh")]
+    pub no_standbys: bool,
+    /// --mesh: a kill window lasts this long after the kill, s.
+    #[arg(long, value_name = "S", default_value_t = 10.0, requires = "mesh")]
+    pub window_s: f64,
+    /// --mesh: keep the work directory (scenarios, checkpoints, every process's log).
+    #[arg(long, requires = "mesh")]
+    pub keep: bool,
     /// Print one JSON object on stdout instead of a summary.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `emloc loadtest --mesh`: the mesh configuration `a` asks for.
+fn mesh_config(a: &LoadtestArgs, bin_dir: &Path) -> crate::tools::mesh::MeshConfig {
+    let mut m = crate::tools::mesh::MeshConfig::new(bin_dir.to_path_buf());
+    m.scenarios = a.scenarios;
+    m.receivers = a.receivers.unwrap_or(m.receivers);
+    m.rate_hz = a.rate.unwrap_or(m.rate_hz);
+    m.duration_s = a.duration_s.unwrap_or(m.duration_s);
+    m.particles = a.particles.unwrap_or(m.particles);
+    m.method = a.method.unwrap_or(m.method);
+    m.seed = a.seed;
+    m.standbys = !a.no_standbys;
+    m.window_s = a.window_s;
+    m.keep = a.keep;
+    if a.no_kills {
+        m.kill_router_at_s = None;
+        m.kill_primary_at_s = None;
+    } else {
+        m.kill_router_at_s = Some(a.kill_router_at_s.unwrap_or(m.duration_s / 3.0));
+        m.kill_primary_at_s = Some(a.kill_primary_at_s.unwrap_or(m.duration_s * 2.0 / 3.0));
+    }
+    m
 }
 
 /// `emloc loadtest`: run what `a` asks with the daemon binary in
@@ -1406,14 +1461,20 @@ pub async fn command(
     token: &CancellationToken,
     progress: &dyn Fn(&str),
 ) -> Result<(serde_json::Value, String), LoadError> {
+    if a.mesh {
+        let m = mesh_config(a, bin_dir);
+        let r = crate::tools::mesh::run(&m, token, progress).await?;
+        return Ok((json(&r), crate::tools::mesh::text(&r)));
+    }
+    let method = a.method.unwrap_or_default();
     let mut cfg = LoadConfig {
-        receivers: a.receivers,
+        receivers: a.receivers.unwrap_or(4),
         layout: a.layout,
-        rate_hz: Some(a.rate),
-        duration_s: a.duration_s,
+        rate_hz: Some(a.rate.unwrap_or(50.0)),
+        duration_s: a.duration_s.unwrap_or(10.0),
         max_ticks: a.ticks,
         particles: a.particles.unwrap_or(1000),
-        method: a.method,
+        method,
         likelihood: if a.complex {
             LikelihoodKind::Complex
         } else {
@@ -1440,14 +1501,14 @@ pub async fn command(
         }
         Mode::Memory => {
             let suite = Suite {
-                methods: vec![a.method],
+                methods: vec![method],
                 memory_particles: [1_000, a.particles.unwrap_or(1_000_000)],
                 ..Suite::full()
             };
             if suite.memory_particles[1] <= suite.memory_particles[0] {
                 return Err(LoadError::Config("--particles must exceed 1000 in memory mode".into()));
             }
-            let row = memory_row(&cfg, a.method, &suite, token, progress).await?;
+            let row = memory_row(&cfg, method, &suite, token, progress).await?;
             let line = format!(
                 "{}: peak RSS {} kB at {} particles, {} kB at {}: {:.1} bytes/particle ({:.1} gross)",
                 row.filter_method,

@@ -7,5 +7,6 @@ pub mod cli;
 pub mod demo;
 pub mod export;
 pub mod loadtest;
+pub mod mesh;
 pub mod record;
 pub mod web;
