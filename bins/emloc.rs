@@ -1,5 +1,5 @@
 //! `emloc`: the identical-twin experiment, the live demo, the estimate
-//! watcher, the accuracy report and the benchmarks.
+//! watcher, the accuracy report, the benchmarks and a zenoh router.
 
 use std::path::PathBuf;
 
@@ -106,6 +106,19 @@ enum Command {
     /// at once; pages reconnect by themselves, and a restarted daemon is
     /// picked up again. Ctrl-C stops.
     Web(emloc::tools::web::WebArgs),
+    /// Run a zenoh router, for a deployment over several hosts (docs/DEPLOY.md).
+    ///
+    /// The zenoh router of the zenoh crate, in this binary: no separate
+    /// zenoh install. Receivers, daemons and watchers connect to it as
+    /// clients (--mode client --connect tcp/<host>:7447). Routers joined by
+    /// --connect form a mesh: a client of any router reaches every other
+    /// router's clients; each router retries its --connect endpoints until
+    /// they answer, so routers may start in any order. Loopback only by
+    /// default (tcp/127.0.0.1:7447); multicast scouting is off. Prints where
+    /// it listens and whom it connects to, then logs each router and peer
+    /// that links up or goes away (RUST_LOG=warn silences that). Ctrl-C or
+    /// SIGTERM stops it.
+    Router(emloc::tools::router::RouterArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -816,6 +829,10 @@ fn main() {
             emloc::tools::export::command(&a)
         }
         Command::Web(a) => web_cmd(a),
+        Command::Router(a) => {
+            emloc::tools::cli::init_tracing("info,zenoh=warn");
+            emloc::tools::router::command(&a)
+        }
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

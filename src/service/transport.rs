@@ -22,6 +22,12 @@
 //! (`emloc loadtest --mode max-rate`); emloc's messages are a few hundred
 //! bytes, and larger ones are fragmented.
 //!
+//! A router (`emloc router`, [`Role::Router`]) gets the same defaults in
+//! router mode: it listens on [`DEFAULT_ROUTER_ENDPOINT`] (loopback) unless
+//! told otherwise and connects to the other routers of a mesh, retrying
+//! forever in the background (zenoh's default for routers) with the same
+//! fast retry, so a mesh forms whatever order its routers start in.
+//!
 //! A zenoh JSON5 file (`config/zenoh/*.json5`) replaces these defaults;
 //! `--mode`, `--connect` and `--listen` override the file only when given.
 //!
@@ -58,6 +64,10 @@ pub use zenoh::Session;
 /// Not zenoh's 7447, so that a local `zenohd` does not collide with it.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7448";
 
+/// Where `emloc router` listens by default: zenoh's usual router port, on
+/// loopback (the daemon's [`DEFAULT_ENDPOINT`] is one above it).
+pub const DEFAULT_ROUTER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
 /// Largest zenoh batch, bytes (see the module docs).
 pub const BATCH_SIZE: u16 = 8192;
 
@@ -90,7 +100,7 @@ pub enum TransportError {
 }
 
 fn zerr(e: zenoh::Error) -> TransportError {
-    TransportError::Zenoh(e.to_string().replace('\n', " "))
+    TransportError::Zenoh(zenoh_message(&e.to_string()))
 }
 
 /// zenoh's session modes.
@@ -135,6 +145,10 @@ pub enum Role {
     Listener,
     /// Connects to [`DEFAULT_ENDPOINT`] (receivers, watchers).
     Connector,
+    /// A zenoh router (`emloc router`): router mode whatever `mode` says,
+    /// listens on [`DEFAULT_ROUTER_ENDPOINT`] unless `listen` is given,
+    /// connects to `connect` (the other routers of a mesh) only.
+    Router,
 }
 
 /// The network options of a process (the `--mode`, `--connect`,
@@ -245,6 +259,43 @@ fn insert(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), Tran
         .map_err(|e| TransportError::Config(format!("{key} = {value}: {e}")))
 }
 
+/// A zenoh error on one line, without the " at <source path>:<line>."
+/// that zenoh appends to each error of a chain (a path on the build
+/// machine, no use to the reader).
+fn zenoh_message(m: &str) -> String {
+    let mut out = m.replace('\n', " ");
+    while let Some(i) = out.find(" at /") {
+        // the path runs to ".rs:<line>", then an optional "."
+        let rest = &out[i + 4..];
+        let Some(rs) = rest.find(".rs:") else { break };
+        let digits = rest[rs + 4..].chars().take_while(char::is_ascii_digit).count();
+        if digits == 0 || rest[..rs].contains(' ') {
+            break;
+        }
+        let mut end = i + 4 + rs + 4 + digits;
+        if out[end..].starts_with('.') {
+            end += 1;
+        }
+        out.replace_range(i..end, "");
+    }
+    out
+}
+
+/// Each endpoint parses as zenoh's `<protocol>/<address>[?<metadata>][#<config>]`:
+/// checked before the configuration takes the list, whose own error is a
+/// JSON5 dump.
+fn check_endpoints(what: &str, list: &[String]) -> Result<(), TransportError> {
+    for e in list {
+        e.parse::<zenoh::config::EndPoint>().map_err(|err| {
+            TransportError::Config(format!(
+                "bad {what} endpoint {e:?}: {}",
+                zenoh_message(&err.to_string())
+            ))
+        })?;
+    }
+    Ok(())
+}
+
 /// Build the zenoh configuration of a process in `role`.
 ///
 /// Without a file: mode (default peer), multicast scouting off, gossip on
@@ -253,35 +304,33 @@ fn insert(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), Tran
 /// [`DEFAULT_ENDPOINT`]) and connects to `opts.connect` only if given; a
 /// connector connects to `opts.connect` (default [`DEFAULT_ENDPOINT`]) and
 /// listens on `opts.listen` (default `tcp/127.0.0.1:0` in peer mode,
-/// nothing in client mode). With a file: the file, then the flags that are
-/// given.
+/// nothing in client mode); a router ([`Role::Router`]) is in router mode,
+/// listens on `opts.listen` (default [`DEFAULT_ROUTER_ENDPOINT`]) and
+/// connects to `opts.connect`. With a file: the file, then the flags that
+/// are given (and router mode for a router).
 ///
 /// `role` picks which of `opts.connect` / `opts.listen` apply: a listener
 /// ignores `connect` unless it is not also its `listen` (so one
 /// [`ZenohOptions::loopback`] serves both sides).
 ///
 /// # Errors
-/// A zenoh error on one line, without the " at <source path>:<line>." that
-/// zenoh appends (a path on the build machine, no use to the reader).
-fn zenoh_message(m: &str) -> String {
-    let one_line = m.replace('\n', " ");
-    match one_line.rfind(" at /") {
-        Some(i) if one_line[i..].contains(".rs:") => one_line[..i].to_string(),
-        _ => one_line,
-    }
-}
-
 /// [`TransportError::ConfigFile`] for an unreadable or invalid file,
 /// [`TransportError::Config`] for an endpoint zenoh refuses.
 pub fn build_config(opts: &ZenohOptions, role: Role) -> Result<zenoh::Config, TransportError> {
+    check_endpoints("--listen", &opts.listen)?;
+    check_endpoints("--connect", &opts.connect)?;
     let (listen, connect) = endpoints(opts, role);
+    let forced_mode = match role {
+        Role::Router => Some(Mode::Router),
+        Role::Listener | Role::Connector => opts.mode,
+    };
     let mut c = match &opts.config_file {
         Some(path) => {
             let mut c = zenoh::Config::from_file(path).map_err(|e| TransportError::ConfigFile {
                 path: path.display().to_string(),
                 message: zenoh_message(&e.to_string()),
             })?;
-            if let Some(m) = opts.mode {
+            if let Some(m) = forced_mode {
                 insert(&mut c, "mode", &format!("{:?}", m.as_str()))?;
             }
             if !opts.listen.is_empty() {
@@ -294,7 +343,7 @@ pub fn build_config(opts: &ZenohOptions, role: Role) -> Result<zenoh::Config, Tr
         }
         None => zenoh::Config::default(),
     };
-    let mode = opts.mode.unwrap_or_default();
+    let mode = forced_mode.unwrap_or_default();
     insert(&mut c, "mode", &format!("{:?}", mode.as_str()))?;
     insert(&mut c, "scouting/multicast/enabled", "false")?;
     insert(&mut c, "scouting/delay", "50")?;
@@ -355,7 +404,69 @@ fn endpoints(opts: &ZenohOptions, role: Role) -> (Vec<String>, Vec<String>) {
             };
             (listen, connect)
         }
+        Role::Router => {
+            let listen = if opts.listen.is_empty() {
+                vec![DEFAULT_ROUTER_ENDPOINT.to_string()]
+            } else {
+                opts.listen.clone()
+            };
+            let connect = opts.connect.iter().filter(|e| !listen.contains(e)).cloned().collect();
+            (listen, connect)
+        }
     }
+}
+
+/// The endpoints a configuration listens on and connects to, in `mode`
+/// (a file may give one list per mode): what a router prints at start.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Endpoints {
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+}
+
+/// The `listen/endpoints` and `connect/endpoints` of `config` for `mode`.
+pub fn configured_endpoints(config: &zenoh::Config, mode: Mode) -> Endpoints {
+    let list = |key: &str| -> Vec<String> {
+        let value: serde_json::Value = config
+            .get_json(key)
+            .ok()
+            .and_then(|j| serde_json::from_str(&j).ok())
+            .unwrap_or_default();
+        // either one list, or one per mode ({ router: [...], peer: [...] })
+        let value = match value {
+            serde_json::Value::Object(mut per_mode) => per_mode.remove(mode.as_str()).unwrap_or_default(),
+            v => v,
+        };
+        serde_json::from_value(value).unwrap_or_default()
+    };
+    Endpoints {
+        listen: list("listen/endpoints"),
+        connect: list("connect/endpoints"),
+    }
+}
+
+/// The zenoh ids of the routers and peers a session has a link with now,
+/// in text, sorted; clients are not listed (zenoh's stable API does not
+/// name them).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Neighbours {
+    pub routers: Vec<String>,
+    pub peers: Vec<String>,
+}
+
+/// This session's zenoh id, in text.
+pub async fn session_id(session: &Session) -> String {
+    session.info().zid().await.to_string()
+}
+
+/// The routers and peers `session` is linked to now (a cheap local look-up:
+/// poll it).
+pub async fn neighbours(session: &Session) -> Neighbours {
+    let mut routers: Vec<String> = session.info().routers_zid().await.map(|z| z.to_string()).collect();
+    let mut peers: Vec<String> = session.info().peers_zid().await.map(|z| z.to_string()).collect();
+    routers.sort();
+    peers.sort();
+    Neighbours { routers, peers }
 }
 
 /// Open a session for `role`. A peer returns at once and connects in the
@@ -1068,6 +1179,52 @@ mod tests {
             .map(|r| &r["key_exprs"])
             .collect();
         assert_eq!(keys, vec![&serde_json::json!(["emloc/v1/*/rx/rx-7/sample"])]);
+    }
+
+    #[test]
+    fn a_router_listens_on_loopback_and_is_a_router_whatever_the_mode() {
+        let c = build_config(&ZenohOptions::default(), Role::Router).unwrap();
+        assert_eq!(get(&c, "mode"), "router");
+        assert_eq!(get(&c, "scouting/multicast/enabled"), false);
+        assert_eq!(
+            get(&c, "listen/endpoints"),
+            serde_json::json!([DEFAULT_ROUTER_ENDPOINT])
+        );
+        assert_eq!(get(&c, "connect/endpoints"), serde_json::json!([]));
+        let o = ZenohOptions {
+            mode: Some(Mode::Client),
+            listen: vec!["tcp/127.0.0.1:9001".into()],
+            connect: vec!["tcp/127.0.0.1:9001".into(), "tcp/127.0.0.1:9002".into()],
+            config_file: None,
+        };
+        let c = build_config(&o, Role::Router).unwrap();
+        assert_eq!(get(&c, "mode"), "router");
+        // its own endpoint is not a neighbour to connect to
+        let e = configured_endpoints(&c, Mode::Router);
+        assert_eq!(e.listen, vec!["tcp/127.0.0.1:9001"]);
+        assert_eq!(e.connect, vec!["tcp/127.0.0.1:9002"]);
+        let retry = get(&c, "connect/retry").to_string();
+        assert!(retry.contains("\"period_init_ms\":50"), "{retry}");
+    }
+
+    #[test]
+    fn a_router_file_is_read_in_router_mode() {
+        let o = ZenohOptions {
+            config_file: Some(format!("{}/config/zenoh/client-to-router.json5", env!("CARGO_MANIFEST_DIR")).into()),
+            ..Default::default()
+        };
+        let c = build_config(&o, Role::Router).unwrap();
+        assert_eq!(get(&c, "mode"), "router");
+        let e = configured_endpoints(&c, Mode::Router);
+        assert_eq!(e.connect, vec!["tcp/127.0.0.1:7447"]);
+        assert!(e.listen.is_empty());
+    }
+
+    #[test]
+    fn zenoh_messages_lose_their_source_paths() {
+        let m = "Can not bind tcp/x: [x: in use (os error 98) at /r/zenoh-link-commons/src/tcp.rs:61.] at /r/unicast.rs:338.";
+        assert_eq!(zenoh_message(m), "Can not bind tcp/x: [x: in use (os error 98)]");
+        assert_eq!(zenoh_message("look at /etc/hosts"), "look at /etc/hosts");
     }
 
     #[test]

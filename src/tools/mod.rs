@@ -1,6 +1,6 @@
 //! Command tooling, not the engine: the flags the binaries share, the
-//! loopback demo, the load test, the benchmark, the exports and the record
-//! and replay commands. Nothing below imports from here.
+//! loopback demo, the load test, the benchmark, the exports, the record
+//! and replay commands and the zenoh router. Nothing below imports from here.
 
 pub mod bench;
 pub mod cli;
@@ -8,4 +8,5 @@ pub mod demo;
 pub mod export;
 pub mod loadtest;
 pub mod record;
+pub mod router;
 pub mod web;
