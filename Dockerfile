@@ -1,7 +1,8 @@
-# The emloc image: emloc, emloc-rx and emloc-filterd on a slim Debian.
-# Used by docker-compose.yml. Not built in the development environment
-# (no Docker engine there); tests/compose.rs checks that the compose file
-# names binaries and flags that exist.
+# The emloc image: emloc, emloc-rx and emloc-filterd on a slim Debian, the
+# image docker-compose.yml builds and the one to publish. It needs an image
+# registry (rust:1-bookworm, debian:bookworm-slim); where none is reachable
+# (the CI and development machines), Dockerfile.host makes the same image
+# from binaries built on the host, and that is what tests/compose.rs runs.
 FROM rust:1-bookworm AS build
 WORKDIR /src
 COPY . .
