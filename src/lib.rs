@@ -41,6 +41,7 @@
 //! | | [`tools::export`] | `emloc export`: GeoJSON, KML, CSV of estimates and tracks | |
 //! | | [`tools::record`](mod@tools::record) | the flags of `emloc record` and `emloc replay` | |
 //! | | [`tools::web`] | `emloc web`: the live map page (axum, Server-Sent Events) | |
+//! | | [`tools::router`] | `emloc router`: a zenoh router, for a mesh over several hosts | |
 //!
 //! The filter is a pure function of its inputs: no I/O, no clock, an
 //! injected seeded RNG, and a state that serialises whole.

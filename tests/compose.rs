@@ -101,7 +101,7 @@ impl Service {
                 let rel = p
                     .strip_prefix("/etc/emloc/")
                     .unwrap_or_else(|| panic!("{}: {p} is not under /etc/emloc (config/)", self.name));
-                Scenario::from_file(&Path::new(ROOT).join("config").join(rel))
+                Scenario::from_file(Path::new(ROOT).join("config").join(rel))
                     .unwrap_or_else(|e| panic!("{}: {e}", self.name))
             }
             None => Scenario::paper(),

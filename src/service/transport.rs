@@ -110,7 +110,7 @@ pub enum Mode {
     /// Talks to other peers directly (the default).
     #[default]
     Peer,
-    /// Talks through one router (`zenohd`): for several hosts.
+    /// Talks through one router (`emloc router`, or `zenohd`): for several hosts.
     Client,
     /// Is a router itself.
     Router,

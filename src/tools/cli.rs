@@ -14,7 +14,7 @@ use crate::service::wire::Format;
 /// The zenoh flags of every networked command.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ZenohArgs {
-    /// zenoh mode: peer (default) or client (through a zenohd router).
+    /// zenoh mode: peer (default) or client (through a router: emloc router, or zenohd).
     #[arg(long, value_name = "MODE")]
     pub mode: Option<Mode>,
     /// Endpoint to connect to, e.g. tcp/127.0.0.1:7448 (repeatable).

@@ -335,7 +335,7 @@ pub struct WebArgs {
     /// Attribution drawn over the tiles, e.g. "(c) OpenStreetMap contributors".
     #[arg(long, value_name = "TEXT", requires = "tiles")]
     pub tiles_attribution: Option<String>,
-    /// zenoh mode: peer (default) or client (through a zenohd router).
+    /// zenoh mode: peer (default) or client (through a router: emloc router, or zenohd).
     #[arg(long, value_name = "MODE")]
     pub mode: Option<transport::Mode>,
     /// zenoh endpoint to connect to (repeatable); default tcp/127.0.0.1:7448,
