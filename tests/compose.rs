@@ -409,6 +409,47 @@ impl Drop for Stack {
     }
 }
 
+/// The containers and images of earlier runs of this test whose process is
+/// gone (killed before its guard ran), removed so that they do not pile up
+/// on a machine CI reuses; a live run's (another worktree's) are left.
+fn remove_stale_runs() {
+    let gone = |name: &str| {
+        name.strip_prefix("emloc-test-")
+            .or_else(|| name.strip_prefix("emloc:test-"))
+            .and_then(|pid| pid.parse::<u32>().ok())
+            .is_some_and(|pid| !Path::new(&format!("/proc/{pid}")).exists())
+    };
+    let listed = |args: &[&str]| -> Vec<(String, String)> {
+        let out = Command::new("docker").args(args).output().expect("docker runs");
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .filter_map(|l| l.split_once(' '))
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+            .collect()
+    };
+    let containers = listed(&[
+        "ps",
+        "-a",
+        "--filter",
+        "label=com.docker.compose.project",
+        "--format",
+        "{{.ID}} {{.Label \"com.docker.compose.project\"}}",
+    ]);
+    let images = listed(&["images", "emloc", "--format", "{{.ID}} {{.Repository}}:{{.Tag}}"]);
+    for (kind, list) in [("container", containers), ("image", images)] {
+        for (id, name) in list.into_iter().filter(|(_, n)| gone(n)) {
+            eprintln!("removing the {kind} {name} of a dead run");
+            // an image by its tag: its id may carry a live run's tag too
+            let (rm, what) = if kind == "container" {
+                ("rm", &id)
+            } else {
+                ("rmi", &name)
+            };
+            let _ = Command::new("docker").args([rm, "--force", what]).output();
+        }
+    }
+}
+
 /// Estimates per scenario, received by a client of `endpoint` until each
 /// of `want` has `count` of them, within `secs`.
 async fn estimates(
@@ -494,6 +535,7 @@ fn the_compose_stack_runs_and_its_shards_publish_estimates() {
             .stderr(Stdio::inherit()),
         "scripts/docker-host-image.sh",
     );
+    remove_stale_runs();
     eprintln!("image {image} built in {:.1} s", t0.elapsed().as_secs_f64());
 
     let t1 = Instant::now();
