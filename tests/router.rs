@@ -98,10 +98,10 @@ async fn a_message_crosses_a_mesh_of_two_router_processes() {
     // each logs the other as a linked router
     let (zid_a, zid_b) = (zid_of(&start_a), zid_of(&start_b));
     wait_for_line(&lines_a, &mut seen_a, 20, |l| {
-        l.contains("linked") && l.contains("router") && l.contains(&zid_b)
+        l.contains("linked") && l.contains("kind=\"router\"") && l.contains(&zid_b)
     });
     wait_for_line(&lines_b, &mut seen_b, 20, |l| {
-        l.contains("linked") && l.contains("router") && l.contains(&zid_a)
+        l.contains("linked") && l.contains("kind=\"router\"") && l.contains(&zid_a)
     });
 
     // a subscriber through B, a publisher through A: clients, so nothing
