@@ -3,10 +3,12 @@
 //! estimate per tick on `emloc/v1/<scenario>/estimate`, until SIGINT/SIGTERM.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::Parser;
 
+use emloc::service::daemon::failover::FailoverConfig;
 use emloc::service::daemon::{self, DaemonConfig};
 use emloc::service::transport::{self, Role};
 use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
@@ -19,7 +21,10 @@ use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
     long_about = "The particle-filter daemon: receiver samples in, position estimates out, over zenoh.\n\n\
         A tick (step k) closes, and its estimate is published, when every receiver of the scenario \
         has delivered it, when the missing ones have moved on to later steps, or daemon.tick_timeout_s \
-        after its first sample. Runs until SIGINT or SIGTERM."
+        after its first sample. Runs until SIGINT or SIGTERM.\n\n\
+        Failover (docs/OPERATIONS.md): while it serves the scenario the daemon holds the zenoh \
+        liveliness token emloc/v1/<scenario>/daemon/primary/<id>. Started while another daemon holds \
+        one, it stands by instead of serving; with --standby it always starts standing by."
 )]
 struct Args {
     /// Scenario file (TOML); default: the built-in paper scenario.
@@ -35,6 +40,22 @@ struct Args {
     /// fresh start), written every daemon.checkpoint_every_s and on shutdown.
     #[arg(long, value_name = "PATH")]
     checkpoint: Option<PathBuf>,
+    /// Stand by: neither subscribe nor publish while a primary daemon of the scenario is alive
+    /// (its liveliness token emloc/v1/<scenario>/daemon/primary/<id>); take over, from the
+    /// --checkpoint file as the primary left it if it is shared, when no primary has been alive
+    /// for --takeover-after-s and no live standby has a smaller --daemon-id. Give it the
+    /// primary's scenario flags.
+    #[arg(long)]
+    standby: bool,
+    /// Seconds without a live primary before a standby takes over (from its start, or from the
+    /// primary's disappearance).
+    #[arg(long, value_name = "S", default_value_t = daemon::failover::DEFAULT_TAKEOVER_AFTER.as_secs_f64())]
+    takeover_after_s: f64,
+    /// This daemon's id in its liveliness tokens (letters, digits, '-', '_'; unique among the
+    /// scenario's daemons; of several standbys the smallest takes over); default the zenoh
+    /// session id.
+    #[arg(long, value_name = "ID")]
+    daemon_id: Option<String>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -53,11 +74,26 @@ async fn run(a: Args) -> Result<()> {
         );
     }
     cfg.checkpoint = a.checkpoint;
+    anyhow::ensure!(
+        a.takeover_after_s.is_finite() && a.takeover_after_s >= 0.0,
+        "--takeover-after-s {}: not a number of seconds >= 0",
+        a.takeover_after_s
+    );
+    if let Some(id) = &a.daemon_id {
+        emloc::model::scenario::check_key_chunk(id).map_err(|reason| anyhow::anyhow!("--daemon-id {id:?}: {reason}"))?;
+    }
+    let failover = FailoverConfig {
+        daemon_id: a.daemon_id,
+        standby: a.standby,
+        takeover_after: Duration::from_secs_f64(a.takeover_after_s),
+    };
     let token = cli::shutdown_token().context("installing the signal handlers")?;
     let session = transport::open(&(&a.zenoh).into(), Role::Listener)
         .await
         .context("opening the zenoh session")?;
-    daemon::run(session, cfg, token).await?;
+    let result = daemon::failover::serve_scenario(&session, cfg, &failover, &token).await;
+    transport::close(session).await;
+    result?;
     Ok(())
 }
 

@@ -6,7 +6,12 @@
 //! emloc/v1/<scenario>/truth                  simulated truth, for scoring only (TruthMsg)
 //! emloc/v1/<scenario>/health                 the daemon's health, JSON (HealthMsg); also a queryable
 //! emloc/v1/<scenario>/cloud                  a weighted subsample of the particle cloud (CloudMsg)
+//! emloc/v1/<scenario>/daemon/primary/<id>    liveliness token of the daemon serving the scenario
+//! emloc/v1/<scenario>/daemon/standby/<id>    liveliness token of a standby daemon of the scenario
 //! ```
+//!
+//! The `daemon/...` keys carry no data: they are zenoh liveliness tokens,
+//! alive as long as the declaring session (docs/OPERATIONS.md, Failover).
 //!
 //! `v1` is the version of this key space, independent of the message
 //! version inside the payloads (`wire::WIRE_VERSION`). A scenario name and
@@ -15,6 +20,7 @@
 //! wildcard or a `$` into a key.
 
 use crate::model::scenario::check_key_chunk;
+pub use crate::service::wire::FailoverRole;
 
 /// First chunk of every key.
 pub const ROOT: &str = "emloc";
@@ -92,6 +98,32 @@ impl Topics {
     pub fn cloud(&self) -> String {
         format!("{ROOT}/{KEY_VERSION}/{}/cloud", self.scenario)
     }
+
+    /// `emloc/v1/<scenario>/daemon/<role>/<daemon>`: the liveliness token
+    /// of daemon `daemon` in `role` for this scenario.
+    ///
+    /// # Errors
+    /// [`KeyError`] when `daemon` is not one key chunk.
+    pub fn daemon_token(&self, role: FailoverRole, daemon: &str) -> Result<String, KeyError> {
+        chunk("daemon id", daemon)?;
+        Ok(format!(
+            "{ROOT}/{KEY_VERSION}/{}/daemon/{}/{daemon}",
+            self.scenario,
+            role.as_str()
+        ))
+    }
+
+    /// `emloc/v1/<scenario>/daemon/*/*`: every daemon token of the scenario,
+    /// primaries and standbys (what a standby watches).
+    pub fn daemon_tokens(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/daemon/*/*", self.scenario)
+    }
+}
+
+/// `emloc/v1/*/daemon/*/*`: every daemon token of every scenario (what
+/// access control lets daemons declare and anyone watch).
+pub fn all_daemon_tokens() -> String {
+    format!("{ROOT}/{KEY_VERSION}/*/daemon/*/*")
 }
 
 /// `emloc/v1/*/estimate`: the estimates of every scenario.
@@ -165,6 +197,34 @@ pub fn parse(key: &str) -> Option<Topic> {
     }
 }
 
+/// A daemon's liveliness token, parsed (kept out of [`Topic`]: it
+/// carries no message).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DaemonToken {
+    pub scenario: String,
+    pub role: FailoverRole,
+    pub daemon: String,
+}
+
+/// Parse `emloc/v1/<scenario>/daemon/<role>/<daemon>`; `None` for any
+/// other key.
+pub fn parse_daemon_token(key: &str) -> Option<DaemonToken> {
+    let parts: Vec<&str> = key.split('/').collect();
+    let ok = |s: &str| check_key_chunk(s).is_ok();
+    match parts.as_slice() {
+        [ROOT, KEY_VERSION, s, "daemon", role, d] if ok(s) && ok(d) => Some(DaemonToken {
+            scenario: (*s).to_string(),
+            role: match *role {
+                "primary" => FailoverRole::Primary,
+                "standby" => FailoverRole::Standby,
+                _ => return None,
+            },
+            daemon: (*d).to_string(),
+        }),
+        _ => None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -215,6 +275,31 @@ mod tests {
         assert_eq!(parse(&t.estimate()), Some(Topic::Estimate { scenario: "s-1".into() }));
         assert_eq!(parse(&t.truth()), Some(Topic::Truth { scenario: "s-1".into() }));
         assert_eq!(parse(&t.health()), Some(Topic::Health { scenario: "s-1".into() }));
+        let primary = t.daemon_token(FailoverRole::Primary, "d-1").unwrap();
+        assert_eq!(primary, "emloc/v1/s-1/daemon/primary/d-1");
+        assert_eq!(
+            parse_daemon_token(&primary),
+            Some(DaemonToken {
+                scenario: "s-1".into(),
+                role: FailoverRole::Primary,
+                daemon: "d-1".into()
+            })
+        );
+        assert_eq!(parse(&primary), None);
+        assert_eq!(
+            parse_daemon_token(&t.daemon_token(FailoverRole::Standby, "x").unwrap()),
+            Some(DaemonToken {
+                scenario: "s-1".into(),
+                role: FailoverRole::Standby,
+                daemon: "x".into()
+            })
+        );
+        assert_eq!(t.daemon_tokens(), "emloc/v1/s-1/daemon/*/*");
+        assert_eq!(all_daemon_tokens(), "emloc/v1/*/daemon/*/*");
+        assert!(t.daemon_token(FailoverRole::Primary, "a/b").is_err());
+        assert_eq!(parse_daemon_token("emloc/v1/s/daemon/leader/d"), None);
+        assert_eq!(parse_daemon_token("emloc/v1/s/daemon/primary/*"), None);
+        assert_eq!(parse_daemon_token(&t.estimate()), None);
         assert_eq!(parse("emloc/v2/s/estimate"), None);
         assert_eq!(parse("emloc/v1/s/rx/a/b/sample"), None);
         assert_eq!(parse("emloc/v1/s/rx/$*/sample"), None);

@@ -634,6 +634,106 @@ impl Subscriber {
     }
 }
 
+/// The session's zenoh id, as lowercase hex (at most 32 characters, one
+/// key chunk): the default id of a daemon in failover.
+pub fn session_id(session: &Session) -> String {
+    session.zid().to_string()
+}
+
+/// A liveliness token: alive while it is held and its session is open
+/// (zenoh removes it for every peer when the link to this session closes,
+/// e.g. when the process is killed). Dropping it undeclares it.
+pub struct LivelinessToken {
+    inner: zenoh::liveliness::LivelinessToken,
+    key: String,
+}
+
+/// Declare a liveliness token on the concrete key `key`.
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key or a closed session.
+pub async fn declare_token(session: &Session, key: String) -> Result<LivelinessToken, TransportError> {
+    let inner = session.liveliness().declare_token(key.clone()).await.map_err(zerr)?;
+    Ok(LivelinessToken { inner, key })
+}
+
+impl LivelinessToken {
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// Undeclare the token now (and wait until zenoh has).
+    ///
+    /// # Errors
+    /// [`TransportError::Zenoh`] when the session is closed (the token is
+    /// gone then anyway).
+    pub async fn undeclare(self) -> Result<(), TransportError> {
+        self.inner.undeclare().await.map_err(zerr)
+    }
+}
+
+/// A change of a liveliness token: it appeared or it disappeared.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Liveliness {
+    /// The token's key.
+    pub key: String,
+    /// `true` when the token appeared (or was alive when the watch
+    /// started), `false` when it disappeared.
+    pub alive: bool,
+}
+
+/// A liveliness subscriber; dropping it undeclares it.
+pub struct LivelinessWatch {
+    inner: zenoh::pubsub::Subscriber<FifoChannelHandler<Sample>>,
+}
+
+/// Watch the liveliness tokens matching `key` (wildcards allowed): first
+/// the tokens alive now (zenoh's history, as they are learnt from the
+/// peers this session is connected to), then every change.
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key expression or a closed
+/// session.
+pub async fn watch_liveliness(session: &Session, key: String) -> Result<LivelinessWatch, TransportError> {
+    let inner = session
+        .liveliness()
+        .declare_subscriber(key)
+        .history(true)
+        .with(zenoh::handlers::FifoChannel::new(QUERY_QUEUE))
+        .await
+        .map_err(zerr)?;
+    Ok(LivelinessWatch { inner })
+}
+
+impl LivelinessWatch {
+    /// The next change; `None` once the session is closed.
+    pub async fn recv(&self) -> Option<Liveliness> {
+        self.inner.recv_async().await.ok().map(|s| Liveliness {
+            key: s.key_expr().as_str().to_string(),
+            alive: s.kind() == zenoh::sample::SampleKind::Put,
+        })
+    }
+}
+
+/// The keys of the liveliness tokens matching `key` that are alive now,
+/// as the peers answer within `timeout`.
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key expression or a closed
+/// session.
+pub async fn live_tokens(session: &Session, key: String, timeout: Duration) -> Result<Vec<String>, TransportError> {
+    let replies = session.liveliness().get(key).timeout(timeout).await.map_err(zerr)?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.into_result() {
+            out.push(sample.key_expr().as_str().to_string());
+        }
+    }
+    out.sort();
+    out.dedup();
+    Ok(out)
+}
+
 /// Common name of the daemon's certificate in the shipped TLS set-up.
 pub const DAEMON_COMMON_NAME: &str = "emloc-daemon";
 
@@ -714,8 +814,9 @@ impl PublishPolicy {
     /// The daemon's `access_control`. Every peer on a TLS link may declare
     /// subscribers and queryables in `emloc/**`, receive estimates and
     /// health, and query health; a listed receiver may also put samples
-    /// under its own id. Nothing else comes in: no samples from anyone
-    /// else, no estimates, no truth.
+    /// under its own id; another daemon (the daemon's common name) may
+    /// declare failover liveliness tokens. Nothing else comes in: no
+    /// samples from anyone else, no estimates, no truth.
     ///
     /// # Errors
     /// [`crate::service::keys::KeyError`] when a receiver id is not one key chunk (so
@@ -743,12 +844,41 @@ impl PublishPolicy {
                 &[keys::all_health(), keys::all_estimates()],
             ),
         ]);
-        let mut subjects = vec![authenticated_subject()];
-        let mut policies = vec![serde_json::json!({
-            "id": "every-peer",
-            "rules": ["declarations", "estimates-out", "health-queries-in", "health-replies-out"],
-            "subjects": ["tls-peers"],
-        })];
+        // failover (docs/OPERATIONS.md): every peer may watch and list the
+        // daemons' liveliness tokens, the daemon's tokens go out to all,
+        // and only a peer with the daemon's name may declare one here (an
+        // intruder's token could otherwise hold a standby back, or win
+        // its election)
+        rules.extend([
+            serde_json::json!({
+                "id": "daemon-tokens-watch",
+                "messages": ["declare_liveliness_subscriber", "liveliness_query"],
+                "flows": ["ingress", "egress"],
+                "key_exprs": [keys::all_daemon_tokens()],
+                "permission": "allow",
+            }),
+            acl_rule("daemon-tokens-out", &["liveliness_token"], "egress", &[keys::all_daemon_tokens()]),
+            acl_rule("daemon-tokens-in", &["liveliness_token"], "ingress", &[keys::all_daemon_tokens()]),
+        ]);
+        let mut subjects = vec![
+            authenticated_subject(),
+            serde_json::json!({ "id": "daemons", "cert_common_names": [self.daemon] }),
+        ];
+        let mut policies = vec![
+            serde_json::json!({
+                "id": "every-peer",
+                "rules": [
+                    "declarations",
+                    "estimates-out",
+                    "health-queries-in",
+                    "health-replies-out",
+                    "daemon-tokens-watch",
+                    "daemon-tokens-out",
+                ],
+                "subjects": ["tls-peers"],
+            }),
+            serde_json::json!({ "id": "daemons", "rules": ["daemon-tokens-in"], "subjects": ["daemons"] }),
+        ];
         for id in &self.receivers {
             let name = format!("receiver-{id}");
             rules.push(acl_rule(&name, &["put"], "ingress", &[keys::receiver_samples(id)?]));
@@ -1016,7 +1146,7 @@ mod tests {
         let r = shipped("tls-receiver.json5");
         assert_eq!(get(&d, "access_control"), generated(&policy.daemon_rules().unwrap()));
         assert_eq!(get(&r, "access_control"), generated(&policy.peer_rules()));
-        assert_eq!(get(&d, "access_control")["rules"].as_array().map(Vec::len), Some(8));
+        assert_eq!(get(&d, "access_control")["rules"].as_array().map(Vec::len), Some(11));
         assert_eq!(
             get(&r, "access_control")["subjects"][1]["cert_common_names"],
             serde_json::json!([DAEMON_COMMON_NAME])

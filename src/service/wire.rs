@@ -714,6 +714,64 @@ pub struct HealthMsg {
     /// The load on the filter thread and the publishers.
     #[serde(default)]
     pub overload: OverloadHealth,
+    /// Failover (docs/OPERATIONS.md): this daemon's id, role, and whether
+    /// and when it took the scenario over from another daemon. Absent when
+    /// the daemon runs without failover (the library's `daemon::run`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failover: Option<FailoverHealth>,
+}
+
+/// Failover in [`HealthMsg`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FailoverHealth {
+    /// The daemon's id: the last chunk of its liveliness token
+    /// `emloc/v1/<scenario>/daemon/<role>/<id>`.
+    pub daemon_id: String,
+    /// `primary` while it serves the scenario (the only role that
+    /// publishes health), `standby` otherwise.
+    pub role: FailoverRole,
+    /// Whether it was started with `--standby`.
+    #[serde(default)]
+    pub started_as_standby: bool,
+    /// Times this process took the scenario over after its primary's token
+    /// disappeared (0 for a daemon that was primary from its start).
+    #[serde(default)]
+    pub takeovers: u64,
+    /// When it last did, s since the Unix epoch.
+    #[serde(default)]
+    pub taken_over_at_unix_s: Option<f64>,
+    /// The tick of the checkpoint it resumed from when it started serving
+    /// (the same as `checkpoint.restored_tick`); `None`: from the prior.
+    #[serde(default)]
+    pub from_checkpoint_tick: Option<u64>,
+    /// Times it stopped serving because another primary with a smaller id
+    /// was found serving the same scenario.
+    #[serde(default)]
+    pub step_downs: u64,
+}
+
+/// A daemon's role for one scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailoverRole {
+    Primary,
+    Standby,
+}
+
+impl FailoverRole {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FailoverRole::Primary => "primary",
+            FailoverRole::Standby => "standby",
+        }
+    }
+}
+
+impl std::fmt::Display for FailoverRole {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// Load in [`HealthMsg`]: how far the filter is behind real time, the
@@ -767,6 +825,9 @@ impl Message for HealthMsg {
         finite("uptime_s", &[self.uptime_s])?;
         finite("filter_t_s", &[self.filter_t_s])?;
         finite("overload.lag_s", &[self.overload.lag_s])?;
+        if let Some(f) = &self.failover {
+            finite("failover.taken_over_at_unix_s", f.taken_over_at_unix_s.as_slice())?;
+        }
         finite("ess", self.ess.as_slice())?;
         for r in &self.receivers {
             finite("receivers.last_seen_s_ago", r.last_seen_s_ago.as_slice())?;

@@ -69,6 +69,7 @@ use tracing::{debug, info, warn};
 
 pub mod admission;
 pub mod checkpoint;
+pub mod failover;
 pub mod health;
 pub mod run;
 pub mod ticks;
@@ -806,6 +807,7 @@ impl Assimilator {
                     segments: self.filter.phase_segments() as u64,
                 }
             }),
+            failover: None,
             overload: wire::OverloadHealth {
                 merged_ticks: self.counters.merged_ticks,
                 particles_configured: self.configured_particles as u64,

@@ -47,7 +47,9 @@ use super::{Assimilator, Counters, Snapshot};
 use crate::model::scenario::Scenario;
 use crate::service::keys::Topics;
 use crate::service::transport::{self, Congestion, Publisher, Received, Session, TransportError};
-use crate::service::wire::{CheckpointHealth, CloudMsg, EstimateMsg, Format, HealthMsg, HealthStatus, OverloadHealth};
+use crate::service::wire::{
+    CheckpointHealth, CloudMsg, EstimateMsg, FailoverHealth, Format, HealthMsg, HealthStatus, OverloadHealth,
+};
 
 /// How often the filter thread refreshes the health the zenoh side serves.
 pub const SNAPSHOT_EVERY: Duration = Duration::from_millis(50);
@@ -68,6 +70,10 @@ pub struct DaemonConfig {
     /// health fail as if zenoh had refused them.
     #[doc(hidden)]
     pub fail_puts: Arc<AtomicU64>,
+    /// Failover: what health says of this daemon's role (set by
+    /// [`super::failover`] when it starts serving; `from_checkpoint_tick`
+    /// is filled in here). `None`: no `failover` in health.
+    pub failover: Option<FailoverHealth>,
 }
 
 impl DaemonConfig {
@@ -78,6 +84,7 @@ impl DaemonConfig {
             format: Format::Bincode,
             checkpoint: None,
             fail_puts: Arc::new(AtomicU64::new(0)),
+            failover: None,
         }
     }
 }
@@ -240,7 +247,9 @@ async fn put_counted<M: crate::service::wire::Message>(
     }
 }
 
-async fn serve(
+/// [`run`] without closing `session`: failover serves a scenario, stops
+/// and serves it again on one session.
+pub(crate) async fn serve(
     session: &Session,
     cfg: &DaemonConfig,
     token: &CancellationToken,
@@ -514,6 +523,10 @@ fn filter_thread(
     let health_of = |a: &Assimilator, c: &Checkpoints, now: Instant| {
         let mut h = a.health(now);
         h.checkpoint = c.health.clone();
+        h.failover = cfg.failover.clone().map(|f| FailoverHealth {
+            from_checkpoint_tick: c.health.restored_tick,
+            ..f
+        });
         h
     };
     shared.record(Some(health_of(&a, &checkpoints, Instant::now())), None);
