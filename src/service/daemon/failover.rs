@@ -46,7 +46,7 @@ use tracing::{debug, info, warn};
 
 use super::run::{self, DaemonConfig, DaemonReport};
 use crate::service::keys::{self, DaemonToken, Topics};
-use crate::service::transport::{self, LivelinessWatch, Session, TransportError};
+use crate::service::transport::{self, LivelinessToken, LivelinessWatch, Session, TransportError};
 use crate::service::wire::{FailoverHealth, FailoverRole};
 
 /// Longest a daemon started without `--standby` looks for a live primary
@@ -193,6 +193,7 @@ pub async fn serve_scenario(
             step_downs: 0,
         },
         served: None,
+        standby_token: None,
     };
     // a daemon started normally only looks for a primary, briefly, and
     // holds no standby token meanwhile
@@ -250,6 +251,9 @@ struct Supervisor<'a> {
     absent_since: Option<Instant>,
     health: FailoverHealth,
     served: Option<DaemonReport>,
+    /// The standby token between the decision to take over and the
+    /// declaration of the primary token.
+    standby_token: Option<LivelinessToken>,
 }
 
 impl Supervisor<'_> {
@@ -326,11 +330,11 @@ impl Supervisor<'_> {
                 }
             }
         };
-        if let Some(t) = held {
-            if let Err(e) = t.undeclare().await {
-                debug!(reason = %e, "standby token not undeclared");
-            }
+        if !matches!(outcome, Waited::TakeOver) {
+            undeclare(held).await;
+            return Ok(outcome);
         }
+        self.standby_token = held;
         Ok(outcome)
     }
 
@@ -344,6 +348,9 @@ impl Supervisor<'_> {
         token: &CancellationToken,
     ) -> Result<Served, TransportError> {
         let primary = transport::declare_token(self.session, self.token_key(FailoverRole::Primary)).await?;
+        // the primary token first, then the standby token goes: another
+        // standby sees one or the other all along, never neither
+        undeclare(self.standby_token.take()).await;
         self.health.role = FailoverRole::Primary;
         if takeover {
             self.health.takeovers += 1;
@@ -380,13 +387,20 @@ impl Supervisor<'_> {
                 }
             }
         };
-        if let Err(e) = primary.undeclare().await {
-            debug!(reason = %e, "primary token not undeclared");
-        }
+        undeclare(Some(primary)).await;
         self.health.role = FailoverRole::Standby;
         self.served = Some(result?);
         // serving ended by itself: the session is closing
         Ok(outcome.unwrap_or(Served::Stopped))
+    }
+}
+
+async fn undeclare(token: Option<LivelinessToken>) {
+    if let Some(t) = token {
+        let key = t.key().to_string();
+        if let Err(e) = t.undeclare().await {
+            debug!(key = %key, reason = %e, "token not undeclared (the session is closing)");
+        }
     }
 }
 
