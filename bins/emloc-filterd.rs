@@ -10,7 +10,7 @@ use clap::Parser;
 
 use emloc::service::daemon::failover::FailoverConfig;
 use emloc::service::daemon::{self, DaemonConfig};
-use emloc::service::transport::{self, Role};
+use emloc::service::transport::{self, Mode, Role};
 use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
 
 #[derive(Parser)]
@@ -23,8 +23,9 @@ use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
         has delivered it, when the missing ones have moved on to later steps, or daemon.tick_timeout_s \
         after its first sample. Runs until SIGINT or SIGTERM.\n\n\
         Failover (docs/OPERATIONS.md): while it serves the scenario the daemon holds the zenoh \
-        liveliness token emloc/v1/<scenario>/daemon/primary/<id>. Started while another daemon holds \
-        one, it stands by instead of serving; with --standby it always starts standing by."
+        liveliness token emloc/v1/<scenario>/daemon/primary/<id>. Started with somewhere to connect to \
+        (--connect, --zenoh-config, --mode client), it first waits for a link (at most 1 s); if a peer then shows a live \
+        primary token it stands by instead of serving. With --standby it always starts standing by."
 )]
 struct Args {
     /// Scenario file (TOML); default: the built-in paper scenario.
@@ -80,12 +81,20 @@ async fn run(a: Args) -> Result<()> {
         a.takeover_after_s
     );
     if let Some(id) = &a.daemon_id {
-        emloc::model::scenario::check_key_chunk(id).map_err(|reason| anyhow::anyhow!("--daemon-id {id:?}: {reason}"))?;
+        emloc::model::scenario::check_key_chunk(id)
+            .map_err(|reason| anyhow::anyhow!("--daemon-id {id:?}: {reason}"))?;
     }
     let failover = FailoverConfig {
         daemon_id: a.daemon_id,
         standby: a.standby,
         takeover_after: Duration::from_secs_f64(a.takeover_after_s),
+        // somewhere to connect to: another daemon may be found there
+        discover: if a.zenoh.connect.is_empty() && a.zenoh.zenoh_config.is_none() && a.zenoh.mode != Some(Mode::Client)
+        {
+            Duration::ZERO
+        } else {
+            daemon::failover::DISCOVERY
+        },
     };
     let token = cli::shutdown_token().context("installing the signal handlers")?;
     let session = transport::open(&(&a.zenoh).into(), Role::Listener)

@@ -29,7 +29,7 @@
 //! | service | [`service::wire`] | sample, estimate, health and truth messages; bincode and JSON (docs/WIRE.md) | |
 //! | | [`service::keys`] | every zenoh key expression, in one place | |
 //! | | [`service::transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
-//! | | [`service::daemon`] | the filter daemon: admission, ticks, receiver judgement, the filter thread | Algorithm 1, streaming |
+//! | | [`service::daemon`] | the filter daemon: admission, ticks, receiver judgement, the filter thread, failover | Algorithm 1, streaming |
 //! | | [`service::receiver`] | a simulated drone receiver task | Eq. 5 + noise |
 //! | | [`service::watch`] | printing live estimates (`emloc watch`) | |
 //! | | [`service::recording`] | recordings: the MCAP layout, writer, reader of cut files; the twin recorded | |

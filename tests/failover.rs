@@ -177,9 +177,13 @@ async fn healths(w: &Session) -> Vec<HealthMsg> {
 /// The live daemon tokens of the scenario, as `role/id`.
 async fn tokens(w: &Session) -> Vec<String> {
     let key = Topics::new("paper").unwrap().daemon_tokens();
-    let keys = within(10, "liveliness get", transport::live_tokens(w, key, Duration::from_secs(1)))
-        .await
-        .unwrap();
+    let keys = within(
+        10,
+        "liveliness get",
+        transport::live_tokens(w, key, Duration::from_secs(1)),
+    )
+    .await
+    .unwrap();
     keys.iter()
         .map(|k| k.trim_start_matches("emloc/v1/paper/daemon/").to_string())
         .collect()
@@ -193,7 +197,10 @@ async fn until_tokens(w: &Session, want: &[&str], secs: u64) {
         if got == want {
             return;
         }
-        assert!(Instant::now() < deadline, "tokens {got:?}, not {want:?} within {secs} s");
+        assert!(
+            Instant::now() < deadline,
+            "tokens {got:?}, not {want:?} within {secs} s"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -325,7 +332,10 @@ async fn check_before(w: &Session, standbys: &[&str]) {
     let h = healths(w).await;
     assert_eq!(h.len(), 1, "one daemon serves");
     let f = h[0].failover.as_ref().expect("failover in health");
-    assert_eq!((f.daemon_id.as_str(), f.role, f.takeovers), ("p1", FailoverRole::Primary, 0));
+    assert_eq!(
+        (f.daemon_id.as_str(), f.role, f.takeovers),
+        ("p1", FailoverRole::Primary, 0)
+    );
     assert!(!f.started_as_standby);
 }
 
@@ -359,7 +369,10 @@ async fn a_sigkilled_primary_is_replaced_by_its_standby_from_the_shared_checkpoi
         None
     });
     let (last, killed_at) = kill(&mut d.children, "p1", &sub, last).await;
-    let gone_at = within(10, "primary token removed", gone).await.unwrap().expect("session open");
+    let gone_at = within(10, "primary token removed", gone)
+        .await
+        .unwrap()
+        .expect("session open");
     let token_gone = gone_at.saturating_duration_since(killed_at);
     let saved: Snapshot = checkpoint::read(&s, &ckpt).unwrap().expect("the checkpoint is intact");
     let saved_tick = saved.last_closed.unwrap();
@@ -379,7 +392,10 @@ async fn a_sigkilled_primary_is_replaced_by_its_standby_from_the_shared_checkpoi
         gap.as_secs_f64(),
         after.samples_total
     );
-    assert!(gap < Duration::from_secs(10), "estimates resumed {gap:?} after the kill");
+    assert!(
+        gap < Duration::from_secs(10),
+        "estimates resumed {gap:?} after the kill"
+    );
     assert!(after.samples_total > 4 * saved_tick, "the counters were restored");
     // the step numbers go on
     let next = next_estimate(&sub, 10).await;
@@ -429,8 +445,15 @@ async fn without_shared_storage_the_standby_takes_over_from_the_prior() {
         gap.as_secs_f64(),
         after.samples_total
     );
-    assert!(gap < Duration::from_secs(10), "estimates resumed {gap:?} after the kill");
-    assert!(after.samples_total <= 8, "a fresh start: {} samples", after.samples_total);
+    assert!(
+        gap < Duration::from_secs(10),
+        "estimates resumed {gap:?} after the kill"
+    );
+    assert!(
+        after.samples_total <= 8,
+        "a fresh start: {} samples",
+        after.samples_total
+    );
     let h = healths(&w).await;
     assert_eq!(h.len(), 1);
     let f = h[0].failover.as_ref().expect("failover in health");
@@ -471,7 +494,9 @@ async fn of_two_standbys_exactly_one_takes_over_and_the_old_primary_comes_back_a
     tokio::time::sleep(Duration::from_secs(2)).await;
     assert_eq!(tokens(&w).await, ["primary/s1", "standby/s2"]);
     assert!(
-        !drain(d.log("s2"), "s2").iter().any(|l| l.contains("taking the scenario over")),
+        !drain(d.log("s2"), "s2")
+            .iter()
+            .any(|l| l.contains("taking the scenario over")),
         "s2 took over too"
     );
     let h = healths(&w).await;
@@ -494,7 +519,12 @@ async fn of_two_standbys_exactly_one_takes_over_and_the_old_primary_comes_back_a
         ],
     );
     d.children.0.push(("p1".into(), p));
-    wait_for_line(&err, "p1", "another daemon is primary for the scenario: standing by", 10);
+    wait_for_line(
+        &err,
+        "p1",
+        "another daemon is primary for the scenario: standing by",
+        10,
+    );
     until_tokens(&w, &["primary/s1", "standby/p1", "standby/s2"], 10).await;
     let before = next_estimate(&sub, 10).await;
     tokio::time::sleep(Duration::from_secs(2)).await;

@@ -174,28 +174,46 @@ async fn a_subscriber_joining_mid_run_gets_the_last_estimate_and_the_health_from
     let mut health_ms = Vec::new();
     for _ in 0..5 {
         let t = Instant::now();
-        let replies = within(10, "get", transport::get(&late, topics.estimate(), Duration::from_secs(5)))
-            .await
-            .unwrap();
+        let replies = within(
+            10,
+            "get",
+            transport::get(&late, topics.estimate(), Duration::from_secs(5)),
+        )
+        .await
+        .unwrap();
         estimate_ms.push(t.elapsed().as_secs_f64() * 1e3);
         assert_eq!(replies.len(), 1);
         let got: EstimateMsg = replies[0].decode().unwrap();
         let payload = replies[0].payload.clone();
         let t = Instant::now();
-        let replies = within(10, "get", transport::get(&late, topics.health(), Duration::from_secs(5)))
-            .await
-            .unwrap();
+        let replies = within(
+            10,
+            "get",
+            transport::get(&late, topics.health(), Duration::from_secs(5)),
+        )
+        .await
+        .unwrap();
         health_ms.push(t.elapsed().as_secs_f64() * 1e3);
         assert_eq!(replies.len(), 1);
         let h: HealthMsg = replies[0].decode().unwrap();
-        assert!(h.last_tick >= Some(got.seq), "health of tick {:?}, estimate {}", h.last_tick, got.seq);
+        assert!(
+            h.last_tick >= Some(got.seq),
+            "health of tick {:?}, estimate {}",
+            h.last_tick,
+            got.seq
+        );
         // the estimate is one the early subscriber got (a tick may have
         // closed meanwhile: take what it got since)
         while let Ok(Some(r)) = tokio::time::timeout(Duration::from_millis(20), estimates.recv()).await {
             let e: EstimateMsg = r.decode().unwrap();
             seen.insert(e.seq, r.payload);
         }
-        assert_eq!(seen.get(&got.seq), Some(&payload), "tick {}: the bytes published", got.seq);
+        assert_eq!(
+            seen.get(&got.seq),
+            Some(&payload),
+            "tick {}: the bytes published",
+            got.seq
+        );
     }
     let best = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
     eprintln!(
@@ -205,7 +223,10 @@ async fn a_subscriber_joining_mid_run_gets_the_last_estimate_and_the_health_from
     );
     // best of five: one attempt can lose its core for a while on a loaded
     // machine; the cache answers in well under the budget
-    assert!(best(&estimate_ms) < JOIN_BUDGET_S * 1e3, "estimate get {estimate_ms:?} ms");
+    assert!(
+        best(&estimate_ms) < JOIN_BUDGET_S * 1e3,
+        "estimate get {estimate_ms:?} ms"
+    );
     assert!(best(&health_ms) < JOIN_BUDGET_S * 1e3, "health get {health_ms:?} ms");
 
     token.cancel();

@@ -18,7 +18,7 @@ use common::within;
 use emloc::eval::twin;
 use emloc::model::scenario::{Scenario, PAPER_TOML};
 use emloc::service::daemon::{self, DaemonConfig, DaemonReport};
-use emloc::service::keys::Topics;
+use emloc::service::keys::{FailoverRole, Topics};
 use emloc::service::receiver::{self, ReceiverConfig, TruthPolicy};
 use emloc::service::transport::{self, Received, Role, Session, TlsFiles, ZenohOptions, DAEMON_COMMON_NAME};
 use emloc::service::wire::{EstimateMsg, Format, SampleMsg, BINCODE_ENCODING, JSON_ENCODING};
@@ -416,4 +416,113 @@ async fn only_peers_with_a_certificate_of_the_ca_get_a_link() {
     }
     within(10, "drone1 closes", transport::close(good)).await;
     within(10, "daemon closes", transport::close(daemon)).await;
+}
+
+/// The daemon tokens a standby sees over mutual TLS, with (`acl`) or
+/// without the shipped daemon rules on the standby: the primary (CN
+/// `emloc-daemon`) declares `.../daemon/primary/p1`, an intruder (a
+/// certificate of the CA, CN `intruder`, no rules of its own) declares
+/// `.../daemon/primary/0` (it would hold the standby back forever) and
+/// `.../daemon/standby/0` (it would win the election). Returns what the
+/// standby's liveliness subscriber and a liveliness `get` saw while all
+/// three lived, and whether the primary's token went when its session
+/// closed.
+async fn daemon_tokens_seen(acl: bool) -> (Vec<String>, Vec<String>, bool) {
+    let topics = Topics::new("paper").unwrap();
+    let pki = Pki::new("emloc");
+    let (primary_ep, standby_ep) = (tls_endpoint(), tls_endpoint());
+    let primary_cfg = tls_config(
+        "tls-daemon.json5",
+        Role::Listener,
+        &pki.issue(DAEMON_COMMON_NAME),
+        std::slice::from_ref(&primary_ep),
+        &[],
+        acl,
+    );
+    let primary = open("primary session", primary_cfg).await;
+    let standby_cfg = tls_config(
+        "tls-daemon.json5",
+        Role::Listener,
+        &pki.issue(DAEMON_COMMON_NAME),
+        std::slice::from_ref(&standby_ep),
+        std::slice::from_ref(&primary_ep),
+        acl,
+    );
+    let standby = open("standby session", standby_cfg).await;
+    let watch = within(
+        10,
+        "liveliness subscriber",
+        transport::watch_liveliness(&standby, topics.daemon_tokens()),
+    )
+    .await
+    .unwrap();
+    let intruder_cfg = tls_config(
+        "tls-receiver.json5",
+        Role::Connector,
+        &pki.issue("intruder"),
+        &[],
+        std::slice::from_ref(&standby_ep),
+        false,
+    );
+    let intruder = open("intruder session", intruder_cfg).await;
+    wait_for_peers(&standby, 2, "the standby links to the primary and the intruder").await;
+    let key = |role, id| topics.daemon_token(role, id).unwrap();
+    let _p1 = transport::declare_token(&primary, key(FailoverRole::Primary, "p1"))
+        .await
+        .unwrap();
+    let _forged = [
+        transport::declare_token(&intruder, key(FailoverRole::Primary, "0"))
+            .await
+            .unwrap(),
+        transport::declare_token(&intruder, key(FailoverRole::Standby, "0"))
+            .await
+            .unwrap(),
+    ];
+    // what arrives within a second
+    let mut seen = Vec::new();
+    let until = tokio::time::Instant::now() + Duration::from_secs(1);
+    while let Ok(Some(change)) = tokio::time::timeout_at(until, watch.recv()).await {
+        if change.alive {
+            seen.push(change.key);
+        }
+    }
+    seen.sort();
+    let listed = within(
+        10,
+        "liveliness get",
+        transport::live_tokens(&standby, topics.daemon_tokens(), Duration::from_secs(1)),
+    )
+    .await
+    .unwrap();
+    within(10, "close", transport::close(primary)).await;
+    let gone = within(10, "the primary's token goes", async {
+        while let Some(change) = watch.recv().await {
+            if change.key == key(FailoverRole::Primary, "p1") && !change.alive {
+                return true;
+            }
+        }
+        false
+    })
+    .await;
+    for s in [intruder, standby] {
+        within(10, "close", transport::close(s)).await;
+    }
+    (seen, listed, gone)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_daemons_liveliness_tokens_reach_a_standby() {
+    let p1 = "emloc/v1/paper/daemon/primary/p1".to_string();
+    let (seen, listed, gone) = daemon_tokens_seen(true).await;
+    assert_eq!(seen, [p1.clone()], "the standby's subscriber");
+    assert_eq!(listed, [p1.clone()], "a liveliness get at the standby");
+    assert!(gone, "the primary's token went with its session");
+    // the control: without the rules the intruder's tokens get through,
+    // so it is the rules that stop them, not the topology
+    let (seen, _, _) = daemon_tokens_seen(false).await;
+    assert!(seen.contains(&p1), "{seen:?}");
+    assert!(
+        seen.contains(&"emloc/v1/paper/daemon/primary/0".to_string()),
+        "{seen:?}"
+    );
 }

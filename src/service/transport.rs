@@ -708,10 +708,19 @@ pub async fn watch_liveliness(session: &Session, key: String) -> Result<Liveline
 impl LivelinessWatch {
     /// The next change; `None` once the session is closed.
     pub async fn recv(&self) -> Option<Liveliness> {
-        self.inner.recv_async().await.ok().map(|s| Liveliness {
-            key: s.key_expr().as_str().to_string(),
-            alive: s.kind() == zenoh::sample::SampleKind::Put,
-        })
+        self.inner.recv_async().await.ok().map(liveliness)
+    }
+
+    /// The next change if one has arrived, without waiting.
+    pub fn try_recv(&self) -> Option<Liveliness> {
+        self.inner.try_recv().ok().flatten().map(liveliness)
+    }
+}
+
+fn liveliness(s: Sample) -> Liveliness {
+    Liveliness {
+        key: s.key_expr().as_str().to_string(),
+        alive: s.kind() == zenoh::sample::SampleKind::Put,
     }
 }
 
@@ -857,8 +866,18 @@ impl PublishPolicy {
                 "key_exprs": [keys::all_daemon_tokens()],
                 "permission": "allow",
             }),
-            acl_rule("daemon-tokens-out", &["liveliness_token"], "egress", &[keys::all_daemon_tokens()]),
-            acl_rule("daemon-tokens-in", &["liveliness_token"], "ingress", &[keys::all_daemon_tokens()]),
+            acl_rule(
+                "daemon-tokens-out",
+                &["liveliness_token"],
+                "egress",
+                &[keys::all_daemon_tokens()],
+            ),
+            acl_rule(
+                "daemon-tokens-in",
+                &["liveliness_token"],
+                "ingress",
+                &[keys::all_daemon_tokens()],
+            ),
         ]);
         let mut subjects = vec![
             authenticated_subject(),

@@ -846,6 +846,39 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// The health example of docs/WIRE.md (written before `failover`
+    /// existed) parses, and so does it with the documented `failover`.
+    #[test]
+    fn health_without_failover_parses_and_with_it_round_trips() {
+        let doc = include_str!("../../docs/WIRE.md");
+        let example = doc
+            .lines()
+            .find(|l| l.starts_with(r#"{"version":1,"scenario":"paper","status""#))
+            .expect("the health example");
+        let old: HealthMsg = decode(example.as_bytes(), Format::Json).unwrap();
+        assert_eq!(old.failover, None);
+        assert!(!String::from_utf8(encode(&old, Format::Json).unwrap())
+            .unwrap()
+            .contains("failover"));
+        let fragment = doc
+            .split('`')
+            .find(|f| f.starts_with(r#""failover":{"#))
+            .expect("the documented failover object");
+        let open = example.trim_end().strip_suffix('}').expect("an object");
+        let with = format!("{open},{fragment}}}");
+        let new: HealthMsg = decode(with.as_bytes(), Format::Json).unwrap();
+        let f = new.failover.clone().expect("failover");
+        assert_eq!(
+            (f.role, f.takeovers, f.from_checkpoint_tick),
+            (FailoverRole::Primary, 1, Some(37))
+        );
+        let again: HealthMsg = decode(&encode(&new, Format::Json).unwrap(), Format::Json).unwrap();
+        assert_eq!(again, new);
+        let mut bad = new;
+        bad.failover.as_mut().unwrap().taken_over_at_unix_s = Some(f64::NAN);
+        assert!(encode(&bad, Format::Json).is_err());
+    }
+
     fn sample() -> SampleMsg {
         SampleMsg {
             version: WIRE_VERSION,

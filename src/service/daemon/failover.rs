@@ -16,10 +16,12 @@
 //!   `takeover_after` (from its start, or from the last primary's
 //!   disappearance) and its id is the smallest of the live standbys'. The
 //!   others keep waiting, now watching the new primary.
-//! - **A daemon started without `--standby`** serves at once unless it
-//!   finds a live primary within [`DISCOVERY`] (or `takeover_after` if
-//!   shorter) of its start: then it stands by instead, as if started with
-//!   `--standby`. So a primary that comes back after a standby took over
+//! - **A daemon started without `--standby`** first waits until it is
+//!   connected to a peer, at most `discover` (the binary gives
+//!   [`DISCOVERY`] when it has somewhere to connect to, zero when it only
+//!   listens), and looks at the tokens its peers hold: if a primary is
+//!   alive it stands by instead, as if started with `--standby`; else it
+//!   serves. So a primary that comes back after a standby took over
 //!   becomes the standby.
 //! - **Two primaries** (a start that missed the other's token, two
 //!   standbys that each thought they were the smallest, a network
@@ -49,8 +51,8 @@ use crate::service::keys::{self, DaemonToken, Topics};
 use crate::service::transport::{self, LivelinessToken, LivelinessWatch, Session, TransportError};
 use crate::service::wire::{FailoverHealth, FailoverRole};
 
-/// Longest a daemon started without `--standby` looks for a live primary
-/// of its scenario before it serves.
+/// Longest a daemon started without `--standby`, with somewhere to
+/// connect to, waits for a link before it looks for a live primary.
 pub const DISCOVERY: Duration = Duration::from_secs(1);
 
 /// Default of `--takeover-after-s`.
@@ -68,6 +70,10 @@ pub struct FailoverConfig {
     pub standby: bool,
     /// How long no primary must be alive before a standby takes over.
     pub takeover_after: Duration,
+    /// Started without `--standby`: how long to wait for a first link
+    /// (then for the peers' tokens) before looking for a live primary;
+    /// zero: serve at once unless a primary is already known.
+    pub discover: Duration,
 }
 
 impl Default for FailoverConfig {
@@ -76,6 +82,7 @@ impl Default for FailoverConfig {
             daemon_id: None,
             standby: false,
             takeover_after: DEFAULT_TAKEOVER_AFTER,
+            discover: Duration::ZERO,
         }
     }
 }
@@ -195,15 +202,15 @@ pub async fn serve_scenario(
         served: None,
         standby_token: None,
     };
-    // a daemon started normally only looks for a primary, briefly, and
-    // holds no standby token meanwhile
+    // a daemon started normally only looks for a primary, once it has a
+    // link (and the peers' tokens have had time to come: wait_for_peer
+    // waits a little after the first link), holding no standby token
     let mut standing_by = fo.standby;
+    if !standing_by && !fo.discover.is_zero() {
+        transport::wait_for_peer(session, fo.discover, token).await;
+    }
     let result = loop {
-        let grace = if standing_by {
-            fo.takeover_after
-        } else {
-            fo.takeover_after.min(DISCOVERY)
-        };
+        let grace = if standing_by { fo.takeover_after } else { Duration::ZERO };
         match s.wait(standing_by, grace, token).await? {
             Waited::Stopped => break Ok(()),
             Waited::PrimarySeen => {
@@ -302,6 +309,9 @@ impl Supervisor<'_> {
         }
         let mut next_log = tokio::time::Instant::now() + STANDBY_LOG_EVERY;
         let outcome = loop {
+            while let Some(change) = self.watch.try_recv() {
+                self.apply(Some(change));
+            }
             let now = Instant::now();
             let absent_for = self.absent_since.map(|t| now.saturating_duration_since(t));
             let decision = elect(&self.view, &self.me, absent_for, grace, standing_by);
@@ -438,7 +448,10 @@ mod tests {
         // even if the clock says long ago: the token is what counts
         assert_eq!(elect(&v, "b", LONG, GRACE, true), Decision::PrimaryAlive);
         // a primary token with the standby's own id (a duplicate id)
-        assert_eq!(elect(&view(&["b"], &["b"]), "b", LONG, GRACE, true), Decision::PrimaryAlive);
+        assert_eq!(
+            elect(&view(&["b"], &["b"]), "b", LONG, GRACE, true),
+            Decision::PrimaryAlive
+        );
     }
 
     #[test]
@@ -478,7 +491,10 @@ mod tests {
     fn a_daemon_started_normally_does_not_defer_to_standbys() {
         let v = view(&[], &["a"]);
         assert_eq!(elect(&v, "z", LONG, GRACE, false), Decision::TakeOver);
-        assert_eq!(elect(&view(&["p"], &[]), "z", LONG, GRACE, false), Decision::PrimaryAlive);
+        assert_eq!(
+            elect(&view(&["p"], &[]), "z", LONG, GRACE, false),
+            Decision::PrimaryAlive
+        );
     }
 
     #[test]

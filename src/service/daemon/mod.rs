@@ -59,6 +59,12 @@
 //! prior and the tick's data ([`crate::service::daemon::health`]). [`Assimilator::snapshot`]
 //! and [`Assimilator::restore`] carry the whole state through a
 //! [`crate::service::daemon::checkpoint`] file.
+//!
+//! # Failover
+//!
+//! [`failover::serve_scenario`] wraps the serving of one scenario in a
+//! zenoh-liveliness election: a standby daemon serves (from the shared
+//! checkpoint, read then) once the primary's token has gone.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
