@@ -514,8 +514,8 @@ async fn daemon_tokens_seen(acl: bool) -> (Vec<String>, Vec<String>, bool) {
 async fn only_daemons_liveliness_tokens_reach_a_standby() {
     let p1 = "emloc/v1/paper/daemon/primary/p1".to_string();
     let (seen, listed, gone) = daemon_tokens_seen(true).await;
-    assert_eq!(seen, [p1.clone()], "the standby's subscriber");
-    assert_eq!(listed, [p1.clone()], "a liveliness get at the standby");
+    assert_eq!(seen, std::slice::from_ref(&p1), "the standby's subscriber");
+    assert_eq!(listed, std::slice::from_ref(&p1), "a liveliness get at the standby");
     assert!(gone, "the primary's token went with its session");
     // the control: without the rules the intruder's tokens get through,
     // so it is the rules that stop them, not the topology
