@@ -59,6 +59,12 @@
 //! prior and the tick's data ([`crate::service::daemon::health`]). [`Assimilator::snapshot`]
 //! and [`Assimilator::restore`] carry the whole state through a
 //! [`crate::service::daemon::checkpoint`] file.
+//!
+//! # Failover
+//!
+//! [`failover::serve_scenario`] wraps the serving of one scenario in a
+//! zenoh-liveliness election: a standby daemon serves (from the shared
+//! checkpoint, read then) once the primary's token has gone.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
@@ -69,6 +75,7 @@ use tracing::{debug, info, warn};
 
 pub mod admission;
 pub mod checkpoint;
+pub mod failover;
 pub mod health;
 pub mod run;
 pub mod ticks;
@@ -806,6 +813,7 @@ impl Assimilator {
                     segments: self.filter.phase_segments() as u64,
                 }
             }),
+            failover: None,
             overload: wire::OverloadHealth {
                 merged_ticks: self.counters.merged_ticks,
                 particles_configured: self.configured_particles as u64,
