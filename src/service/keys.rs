@@ -6,6 +6,7 @@
 //! emloc/v1/<scenario>/truth                  simulated truth, for scoring only (TruthMsg)
 //! emloc/v1/<scenario>/health                 the daemon's health, JSON (HealthMsg); also a queryable
 //! emloc/v1/<scenario>/cloud                  a weighted subsample of the particle cloud (CloudMsg)
+//! emloc/v1/<scenario>/declare                a queryable: a get with a scenario document starts it
 //! ```
 //!
 //! `v1` is the version of this key space, independent of the message
@@ -91,6 +92,28 @@ impl Topics {
     /// `emloc/v1/<scenario>/cloud`: a weighted subsample of the particles.
     pub fn cloud(&self) -> String {
         format!("{ROOT}/{KEY_VERSION}/{}/cloud", self.scenario)
+    }
+
+    /// `emloc/v1/<scenario>/declare`: a `get` on it with the scenario's
+    /// document (TOML) as payload asks a daemon to run it (docs/WIRE.md).
+    pub fn declare(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/declare", self.scenario)
+    }
+}
+
+/// `emloc/v1/*/declare`: the declarations of every scenario (what a daemon
+/// that accepts declarations answers, and access control restricts).
+pub fn all_declares() -> String {
+    format!("{ROOT}/{KEY_VERSION}/*/declare")
+}
+
+/// The `<scenario>` of a concrete `emloc/v1/<scenario>/declare` key; `None`
+/// for any other key or an invalid chunk. (Not a [`Topic`]: nothing is
+/// published there, it is only queried.)
+pub fn parse_declare(key: &str) -> Option<String> {
+    match key.split('/').collect::<Vec<_>>().as_slice() {
+        [ROOT, KEY_VERSION, s, "declare"] if check_key_chunk(s).is_ok() => Some((*s).to_string()),
+        _ => None,
     }
 }
 
@@ -218,5 +241,9 @@ mod tests {
         assert_eq!(parse("emloc/v2/s/estimate"), None);
         assert_eq!(parse("emloc/v1/s/rx/a/b/sample"), None);
         assert_eq!(parse("emloc/v1/s/rx/$*/sample"), None);
+        assert_eq!(parse_declare(&t.declare()).as_deref(), Some("s-1"));
+        assert_eq!(parse_declare("emloc/v1/*/declare"), None);
+        assert_eq!(parse_declare("emloc/v1/s/health"), None);
+        assert_eq!(all_declares(), "emloc/v1/*/declare");
     }
 }

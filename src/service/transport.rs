@@ -700,7 +700,16 @@ pub struct PublishPolicy {
     /// certificate common name is its id, and it may publish under that id
     /// only: `drone1` cannot publish `drone2`'s samples.
     pub receivers: Vec<String>,
+    /// The identities that may declare scenarios at run time (queries on
+    /// `emloc/v1/*/declare`, and the daemon's replies to them), by
+    /// certificate common name: by default [`ADMIN_COMMON_NAME`]. Receivers
+    /// and watchers may not.
+    pub admins: Vec<String>,
 }
+
+/// Common name of the certificate that may declare scenarios in the
+/// shipped TLS set-up (`config/zenoh/tls-admin.json5`).
+pub const ADMIN_COMMON_NAME: &str = "emloc-admin";
 
 impl PublishPolicy {
     /// The daemon [`DAEMON_COMMON_NAME`] and these receivers.
@@ -708,14 +717,17 @@ impl PublishPolicy {
         Self {
             daemon: DAEMON_COMMON_NAME.to_string(),
             receivers: receivers.into_iter().map(Into::into).collect(),
+            admins: vec![ADMIN_COMMON_NAME.to_string()],
         }
     }
 
     /// The daemon's `access_control`. Every peer on a TLS link may declare
     /// subscribers and queryables in `emloc/**`, receive estimates and
     /// health, and query health; a listed receiver may also put samples
-    /// under its own id. Nothing else comes in: no samples from anyone
-    /// else, no estimates, no truth.
+    /// under its own id; an admin ([`Self::admins`]) may also declare
+    /// scenarios (`emloc/v1/*/declare`). Nothing else comes in: no samples
+    /// from anyone else, no estimates, no truth, no declarations from
+    /// receivers or watchers.
     ///
     /// # Errors
     /// [`crate::service::keys::KeyError`] when a receiver id is not one key chunk (so
@@ -749,6 +761,20 @@ impl PublishPolicy {
             "rules": ["declarations", "estimates-out", "health-queries-in", "health-replies-out"],
             "subjects": ["tls-peers"],
         })];
+        if !self.admins.is_empty() {
+            // declarations: queries in from the admins only, replies out
+            // to them only (every other peer's declaration is dropped)
+            rules.extend([
+                acl_rule("declare-in", &["query"], "ingress", &[keys::all_declares()]),
+                acl_rule("declare-replies-out", &["reply"], "egress", &[keys::all_declares()]),
+            ]);
+            subjects.push(serde_json::json!({ "id": "admins", "cert_common_names": self.admins }));
+            policies.push(serde_json::json!({
+                "id": "admins",
+                "rules": ["declare-in", "declare-replies-out"],
+                "subjects": ["admins"],
+            }));
+        }
         for id in &self.receivers {
             let name = format!("receiver-{id}");
             rules.push(acl_rule(&name, &["put"], "ingress", &[keys::receiver_samples(id)?]));
@@ -758,9 +784,32 @@ impl PublishPolicy {
         Ok(access_control(rules, subjects, policies))
     }
 
+    /// The `access_control` of an admin (`emloc declare`): a watcher's
+    /// ([`Self::peer_rules`]) plus declarations out to the daemon and its
+    /// replies in.
+    pub fn admin_rules(&self) -> serde_json::Value {
+        let mut acl = self.peer_rules();
+        if let Some(rules) = acl["rules"].as_array_mut() {
+            rules.extend([
+                acl_rule("declare-out", &["query"], "egress", &[keys::all_declares()]),
+                acl_rule("declare-replies-in", &["reply"], "ingress", &[keys::all_declares()]),
+            ]);
+        }
+        if let Some(daemon) = acl["policies"]
+            .as_array_mut()
+            .and_then(|p| p.iter_mut().find(|p| p["id"] == "daemon"))
+        {
+            if let Some(rules) = daemon["rules"].as_array_mut() {
+                rules.extend([serde_json::json!("declare-out"), serde_json::json!("declare-replies-in")]);
+            }
+        }
+        acl
+    }
+
     /// The `access_control` of a receiver or a watcher: declarations with
     /// every TLS peer; samples out, estimates and health in, health queries
-    /// out, with the daemon only.
+    /// out, with the daemon only. No declarations of scenarios: they would
+    /// not leave (and the daemon would not take them).
     pub fn peer_rules(&self) -> serde_json::Value {
         let mut rules = common_rules();
         rules.extend([
@@ -865,6 +914,29 @@ pub async fn queryable(session: &Session, key: String) -> Result<Queryable, Tran
     Ok(Queryable { inner, key })
 }
 
+/// Declare a *complete* queryable on `key`: it answers every key `key`
+/// matches, so a `get` with zenoh's default target (`BestMatching`)
+/// reaches the nearest one only. The daemon's declare queryable is one:
+/// of several daemons that accept declarations, only the nearest runs a
+/// declared scenario.
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key or a closed session.
+pub async fn complete_queryable(session: &Session, key: String) -> Result<Queryable, TransportError> {
+    let inner = session
+        .declare_queryable(key.clone())
+        .complete(true)
+        .with(zenoh::handlers::FifoChannel::new(QUERY_QUEUE))
+        .await
+        .map_err(zerr)?;
+    Ok(Queryable { inner, key })
+}
+
+/// This session's zenoh id (hex), e.g. to say which daemon serves what.
+pub fn session_id(session: &Session) -> String {
+    session.zid().to_string()
+}
+
 impl Queryable {
     pub fn key(&self) -> &str {
         &self.key
@@ -885,6 +957,31 @@ impl Request {
     /// The key expression asked for.
     pub fn key(&self) -> &str {
         self.inner.key_expr().as_str()
+    }
+
+    /// The query's payload (empty when it has none).
+    pub fn payload(&self) -> Vec<u8> {
+        self.inner.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default()
+    }
+
+    /// The payload's length, bytes, without copying it.
+    pub fn payload_len(&self) -> usize {
+        self.inner.payload().map_or(0, |p| p.len())
+    }
+
+    /// Reply with an error (zenoh's `reply_err`): `msg` encoded in
+    /// `format`, with its encoding. The querier sees it as an error reply,
+    /// never as a sample of the key.
+    ///
+    /// # Errors
+    /// As [`Request::reply`].
+    pub async fn reply_err<M: Message>(&self, msg: &M, format: Format) -> Result<(), TransportError> {
+        let bytes = wire::encode(msg, format)?;
+        self.inner
+            .reply_err(bytes)
+            .encoding(Encoding::from(format.encoding()))
+            .await
+            .map_err(zerr)
     }
 
     /// Reply with `msg` on `key`, encoded in `format`, with its encoding.
@@ -914,6 +1011,44 @@ pub async fn get(session: &Session, key: String, timeout: Duration) -> Result<Ve
         if let Ok(sample) = reply.into_result() {
             out.push(Received::from(sample));
         }
+    }
+    Ok(out)
+}
+
+/// Query `key` with `payload` (zenoh's default target, `BestMatching`:
+/// the nearest complete queryable if there is one, else every matching
+/// one; no consolidation) and collect the replies that arrive within
+/// `timeout`: `Ok` a reply, `Err` an error reply (its `key` is the one
+/// queried).
+///
+/// # Errors
+/// [`TransportError::Zenoh`] for an invalid key or a closed session.
+pub async fn query(
+    session: &Session,
+    key: String,
+    payload: Vec<u8>,
+    encoding: &str,
+    timeout: Duration,
+) -> Result<Vec<Result<Received, Received>>, TransportError> {
+    let replies = session
+        .get(key.clone())
+        .payload(payload)
+        .encoding(Encoding::from(encoding.to_string()))
+        .target(zenoh::query::QueryTarget::BestMatching)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(timeout)
+        .await
+        .map_err(zerr)?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        out.push(match reply.into_result() {
+            Ok(sample) => Ok(Received::from(sample)),
+            Err(e) => Err(Received {
+                key: key.clone(),
+                encoding: e.encoding().to_string(),
+                payload: e.payload().to_bytes().into_owned(),
+            }),
+        });
     }
     Ok(out)
 }
@@ -1016,7 +1151,25 @@ mod tests {
         let r = shipped("tls-receiver.json5");
         assert_eq!(get(&d, "access_control"), generated(&policy.daemon_rules().unwrap()));
         assert_eq!(get(&r, "access_control"), generated(&policy.peer_rules()));
-        assert_eq!(get(&d, "access_control")["rules"].as_array().map(Vec::len), Some(8));
+        assert_eq!(
+            get(&shipped("tls-admin.json5"), "access_control"),
+            generated(&policy.admin_rules())
+        );
+        // declarations (2), estimates out, health queries in, replies
+        // out, declare in, declare replies out, one per receiver (4)
+        assert_eq!(get(&d, "access_control")["rules"].as_array().map(Vec::len), Some(10));
+        let admins = &get(&d, "access_control")["subjects"];
+        assert!(
+            admins
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|s| s["cert_common_names"] == serde_json::json!([ADMIN_COMMON_NAME])),
+            "{admins}"
+        );
+        // a receiver's own rules send no declaration
+        let peer = get(&r, "access_control");
+        assert!(!peer.to_string().contains("emloc/v1/*/declare"), "{peer}");
         assert_eq!(
             get(&r, "access_control")["subjects"][1]["cert_common_names"],
             serde_json::json!([DAEMON_COMMON_NAME])

@@ -714,6 +714,10 @@ pub struct HealthMsg {
     /// The load on the filter thread and the publishers.
     #[serde(default)]
     pub overload: OverloadHealth,
+    /// The zenoh id of the daemon that serves this scenario (one daemon
+    /// may serve many, docs/OPERATIONS.md); absent in older daemons.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub served_by: Option<String>,
 }
 
 /// Load in [`HealthMsg`]: how far the filter is behind real time, the
@@ -742,6 +746,109 @@ pub struct OverloadHealth {
     pub particle_restores: u64,
     /// Puts of estimates or health that failed (logged; the daemon goes on).
     pub publish_failures: u64,
+}
+
+/// The keys of a scenario, in a [`DeclaredMsg`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeclaredKeys {
+    /// `emloc/v1/<scenario>/rx/*/sample`: where its receivers publish.
+    pub samples: String,
+    pub estimate: String,
+    pub health: String,
+    pub cloud: String,
+}
+
+/// The daemon's reply to an accepted declaration on
+/// `emloc/v1/<scenario>/declare` (JSON; docs/WIRE.md): the scenario runs.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeclaredMsg {
+    pub version: u16,
+    pub scenario: String,
+    /// The filter's run seed.
+    pub seed: u64,
+    /// The scenario's particle count.
+    pub particles: u64,
+    /// `true`: started by this declaration; `false`: it was running with
+    /// the same document already (a declaration is idempotent).
+    pub created: bool,
+    /// The zenoh id of the daemon that runs it.
+    pub served_by: String,
+    pub keys: DeclaredKeys,
+}
+
+impl Message for DeclaredMsg {
+    fn version(&self) -> u16 {
+        self.version
+    }
+    fn check_finite(&self) -> Result<(), WireError> {
+        Ok(())
+    }
+}
+
+/// Why a declaration was refused ([`DeclareErrorMsg::reason`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeclareRefusal {
+    /// The document is not a valid scenario (the message says where), or
+    /// the key is not `emloc/v1/<scenario>/declare`.
+    Invalid,
+    /// The document's `name` is not the key's `<scenario>`.
+    NameMismatch,
+    /// A scenario of that name runs with another document.
+    Exists,
+    /// The daemon runs `--max-scenarios` scenarios already.
+    Limit,
+    /// The document is larger than the daemon takes.
+    TooLarge,
+    /// The daemon is stopping.
+    Stopping,
+    /// The scenario was valid but could not be started (zenoh refused a
+    /// declaration, the filter did not start).
+    Failed,
+}
+
+impl DeclareRefusal {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DeclareRefusal::Invalid => "invalid",
+            DeclareRefusal::NameMismatch => "name_mismatch",
+            DeclareRefusal::Exists => "exists",
+            DeclareRefusal::Limit => "limit",
+            DeclareRefusal::TooLarge => "too_large",
+            DeclareRefusal::Stopping => "stopping",
+            DeclareRefusal::Failed => "failed",
+        }
+    }
+}
+
+impl std::fmt::Display for DeclareRefusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The daemon's error reply (a zenoh `reply_err`, JSON) to a refused
+/// declaration. The daemon's other scenarios are not affected.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeclareErrorMsg {
+    pub version: u16,
+    /// The key's `<scenario>` (empty when the key is not a declare key).
+    pub scenario: String,
+    pub reason: DeclareRefusal,
+    /// One line for a person: the validation message, naming the field.
+    pub message: String,
+}
+
+impl Message for DeclareErrorMsg {
+    fn version(&self) -> u16 {
+        self.version
+    }
+    fn check_finite(&self) -> Result<(), WireError> {
+        Ok(())
+    }
 }
 
 /// The phase stages in the health message.

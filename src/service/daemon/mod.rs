@@ -70,13 +70,16 @@ use tracing::{debug, info, warn};
 pub mod admission;
 pub mod checkpoint;
 pub mod health;
+pub mod pool;
 pub mod run;
+pub mod scenarios;
 pub mod ticks;
 pub mod warn;
 
 pub use admission::{Admission, Reject, DEDUP_WINDOW, MAX_CENTER_FREQUENCY_HZ, MAX_LNA_GAIN_DB};
 
 pub use run::{run, DaemonConfig, DaemonReport};
+pub use scenarios::{run_many, Added, Daemon, DaemonError, DeclareConfig, PoolConfig};
 pub use ticks::{CloseReason, OpenTickSnapshot, MAX_BUFFERED_SAMPLES};
 
 use crate::eval::setup::EmitterFilter;
@@ -814,6 +817,7 @@ impl Assimilator {
                 overflowed: self.counters.rejected_for(Reject::Overflow),
                 ..Default::default()
             },
+            served_by: None,
         }
     }
 

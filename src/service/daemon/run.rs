@@ -1,21 +1,30 @@
-//! The daemon's process: the zenoh side on the async runtime, the filter on
-//! its own thread, a bounded queue between them.
+//! One scenario's part of the daemon: the zenoh side on the async
+//! runtime, the filter as a task of the filter pool
+//! ([`super::pool`]), a bounded queue between them.
 //!
 //! ```text
-//!  zenoh subscriber --> intake --(bounded queue)--> filter thread (Assimilator)
+//!  zenoh subscriber --> intake --(bounded queue)--> filter task (Assimilator), run by
+//!                         |  notify the pool           |   a worker of the pool
 //!                         |                            |   checkpoints (encoded here)
 //!  health queries <-- latest health <-- snapshot ------+
 //!  estimates      <-- publisher task <-- estimates ----+
 //! ```
 //!
-//! - The intake only moves payloads into the queue: it never runs the
-//!   filter, so sample intake, health queries and timers never wait behind
-//!   a tick. A sample that finds the queue full (`daemon.queue_samples`) is
-//!   refused as `overflow`: counted, logged, in health.
-//! - Health queries are answered at once from the filter thread's latest
-//!   health (at most [`SNAPSHOT_EVERY`] old) with the live load figures.
-//! - Overload: the lag is the age of the oldest sample not yet assimilated.
-//!   Past `daemon.max_lag_s` health says `overloaded` and the filter merges
+//! - The intake only moves payloads into the queue and tells the pool: it
+//!   never runs the filter, so sample intake, health queries and timers
+//!   never wait behind a tick. A sample that finds the queue full
+//!   (`daemon.queue_samples`) is refused as `overflow`: counted, logged,
+//!   in health.
+//! - The filter runs in turns on a worker of the pool shared by every
+//!   scenario of the daemon ([`super::scenarios`]): a turn takes the queued
+//!   samples in arrival order for at most a time slice (at least one), or
+//!   closes the ticks that are due. Between turns other scenarios run, so
+//!   the filter's results never depend on the pool, only their timing.
+//! - Health queries are answered at once from the filter's latest health
+//!   (at most [`SNAPSHOT_EVERY`] old) with the live load figures.
+//! - Overload: the lag is the age of the oldest sample not yet assimilated
+//!   (with a shared pool that includes waiting for a worker). Past
+//!   `daemon.max_lag_s` health says `overloaded` and the filter merges
 //!   ticks ([`Assimilator::set_catch_up`]) until its queue is empty.
 //! - A weighted subsample of the cloud goes with an estimate at most every
 //!   `daemon.cloud_every_s` (`daemon.cloud_particles`; a queue of one: when
@@ -24,14 +33,13 @@
 //!   stalled subscriber loses its own copies, nobody else waits. A failed
 //!   put is logged and counted; the daemon goes on.
 //! - On the way out (cancellation, or the session closing) the intake
-//!   stops, the filter thread assimilates what is queued, closes the open
-//!   ticks, writes its last checkpoint and hands back its report; the
-//!   remaining estimates and a last health are published; then the session
-//!   closes.
+//!   stops, the filter assimilates what is queued, closes the open ticks,
+//!   writes its last checkpoint and hands back its report; the remaining
+//!   estimates and a last health are published; then the session closes.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, Sender};
+use std::sync::mpsc::{self, Sender, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
@@ -42,6 +50,8 @@ use tracing::{debug, info, warn};
 
 use super::checkpoint::{self, CheckpointError};
 use super::health::ReceiverState;
+use super::pool::{Pool, Task, Turn, Waker};
+use super::scenarios::{Daemon, PoolConfig};
 use super::warn::Warner;
 use super::{Assimilator, Counters, Snapshot};
 use crate::model::scenario::Scenario;
@@ -49,7 +59,7 @@ use crate::service::keys::Topics;
 use crate::service::transport::{self, Congestion, Publisher, Received, Session, TransportError};
 use crate::service::wire::{CheckpointHealth, CloudMsg, EstimateMsg, Format, HealthMsg, HealthStatus, OverloadHealth};
 
-/// How often the filter thread refreshes the health the zenoh side serves.
+/// How often the filter refreshes the health the zenoh side serves.
 pub const SNAPSHOT_EVERY: Duration = Duration::from_millis(50);
 
 /// What the daemon does.
@@ -93,28 +103,43 @@ pub struct DaemonReport {
     pub overload: OverloadHealth,
 }
 
-/// Run the daemon until `token` is cancelled (or the session closes):
-/// restore the checkpoint if there is one, subscribe to
-/// `emloc/v1/<scenario>/rx/*/sample`, feed an [`Assimilator`] on the
-/// filter thread, publish its estimates, publish and answer queries for its
-/// health on `emloc/v1/<scenario>/health`, checkpoint periodically; on the
-/// way out assimilate what is queued, close the remaining ticks, publish
-/// them, write a last checkpoint, and close `session`. Estimates are
-/// published whether or not anyone subscribes.
+/// Run the daemon for one scenario until `token` is cancelled (or the
+/// session closes): restore the checkpoint if there is one, subscribe to
+/// `emloc/v1/<scenario>/rx/*/sample`, feed an [`Assimilator`] on a
+/// filter thread of its own, publish its estimates, publish and answer
+/// queries for its health on `emloc/v1/<scenario>/health`, checkpoint
+/// periodically; on the way out assimilate what is queued, close the
+/// remaining ticks, publish them, write a last checkpoint, and close
+/// `session`. Estimates are published whether or not anyone subscribes.
+/// Several scenarios in one daemon: [`super::run_many`] or [`Daemon`].
 ///
 /// # Errors
 /// [`TransportError`] when the subscriber, publishers or queryable cannot
-/// be declared (the session is closed in every case). A put that fails and
-/// a checkpoint that cannot be read or written are not errors: they are
-/// logged, counted, and the daemon goes on.
+/// be declared, or the filter thread cannot start (the session is closed
+/// in every case). A put that fails and a checkpoint that cannot be read
+/// or written are not errors: they are logged, counted, and the daemon
+/// goes on.
 pub async fn run(
     session: Session,
     cfg: DaemonConfig,
     token: CancellationToken,
 ) -> Result<DaemonReport, TransportError> {
-    let result = serve(&session, &cfg, &token).await;
-    transport::close(session).await;
-    result
+    let pool = PoolConfig {
+        filter_threads: 1,
+        ..PoolConfig::default()
+    };
+    let daemon = Daemon::new(session, pool, 1, token)
+        .await
+        .map_err(|e| e.into_transport())?;
+    if let Err(e) = daemon.add_scenario(cfg).await {
+        daemon.close().await;
+        return Err(e.into_transport());
+    }
+    let mut reports = daemon.wait().await;
+    match reports.pop() {
+        Some((_, report)) => Ok(report),
+        None => Err(TransportError::Config("the scenario did not run".into())),
+    }
 }
 
 /// A payload and when it arrived.
@@ -123,16 +148,16 @@ struct Input {
     arrived: Instant,
 }
 
-/// The filter thread's latest health, and when its last sample was taken.
+/// The filter's latest health, and when its last sample was taken.
 struct Latest {
-    /// `None` until the filter thread has started (restored its checkpoint).
+    /// `None` until the filter has started (restored its checkpoint).
     health: Option<HealthMsg>,
     /// How long the last sample taken had waited, and when it was taken.
     waited: Duration,
     taken_at: Instant,
 }
 
-/// What the zenoh side and the filter thread share.
+/// What the zenoh side and the filter share.
 struct Shared {
     started: Instant,
     dt_s: f64,
@@ -142,12 +167,14 @@ struct Shared {
     overflowed: AtomicU64,
     published: AtomicU64,
     publish_failures: AtomicU64,
-    /// The filter thread is working on a sample (not waiting for one).
+    /// The filter is in a turn (a worker runs it).
     busy: AtomicBool,
     latest: Mutex<Latest>,
     /// The last estimate handed to the publisher: the reply to a `get` on
     /// the estimate key (a subscriber that joins mid-run).
     last_estimate: Mutex<Option<EstimateMsg>>,
+    /// The daemon's zenoh id, in health (`served_by`).
+    served_by: Option<String>,
 }
 
 impl Shared {
@@ -168,7 +195,7 @@ impl Shared {
         overflowed - std::mem::replace(seen, overflowed)
     }
 
-    /// Leave the filter thread's latest health (if given) and the wait of
+    /// Leave the filter's latest health (if given) and the wait of
     /// the sample it just took (if any), under one lock.
     fn record(&self, health: Option<HealthMsg>, taken: Option<(Duration, Instant)>) {
         let mut latest = self.latest.lock().unwrap_or_else(|p| p.into_inner());
@@ -181,17 +208,18 @@ impl Shared {
         }
     }
 
-    /// The health to publish or to answer with: the filter thread's, with
+    /// The health to publish or to answer with: the filter's, with
     /// the live load figures.
     fn health(&self, now: Instant) -> HealthMsg {
         let latest = self.latest.lock().unwrap_or_else(|p| p.into_inner());
         let mut h = latest
             .health
             .clone()
-            .expect("served only after the filter thread's first health");
+            .expect("served only after the filter's first health");
         let lag = self.lag(&latest, now);
         drop(latest);
         h.uptime_s = now.saturating_duration_since(self.started).as_secs_f64();
+        h.served_by.clone_from(&self.served_by);
         h.estimates = self.published.load(Ordering::Acquire);
         let lag_s = lag.as_secs_f64();
         h.overload.lag_s = lag_s;
@@ -240,11 +268,37 @@ async fn put_counted<M: crate::service::wire::Message>(
     }
 }
 
-async fn serve(
+/// A scenario whose topics are declared and whose filter task has started
+/// (restored its checkpoint, left its first health): what
+/// [`Started::serve`] runs until the daemon stops.
+pub(super) struct Started {
+    cfg: DaemonConfig,
+    shared: Arc<Shared>,
+    samples: transport::Subscriber,
+    in_tx: Sender<Input>,
+    waker: Waker<FilterTask>,
+    exit: tokio::sync::oneshot::Receiver<std::thread::Result<FilterExit>>,
+    publishing: tokio::task::JoinHandle<()>,
+    clouds: tokio::task::JoinHandle<()>,
+    side: tokio::task::JoinHandle<(Publisher, Warner)>,
+    aux: CancellationToken,
+}
+
+/// Declare the scenario's subscriber, publishers and queryables on
+/// `session`, hand its filter to `pool` (turns of at most `slice` of
+/// queued samples) and wait for its first health. `served_by` names the
+/// daemon in the scenario's health.
+///
+/// # Errors
+/// [`TransportError`] when a declaration fails (what was declared is
+/// undeclared), [`TransportError::Config`] when the filter does not start.
+pub(super) async fn start(
     session: &Session,
-    cfg: &DaemonConfig,
-    token: &CancellationToken,
-) -> Result<DaemonReport, TransportError> {
+    cfg: DaemonConfig,
+    pool: &Pool<FilterTask>,
+    slice: Duration,
+    served_by: Option<String>,
+) -> Result<Started, TransportError> {
     let started = Instant::now();
     let topics = Topics::new(&cfg.scenario.name)?;
     let estimates = transport::publisher_with(session, topics.estimate(), cfg.format, Congestion::Drop).await?;
@@ -270,6 +324,7 @@ async fn serve(
             taken_at: started,
         }),
         last_estimate: Mutex::new(None),
+        served_by,
     });
     // unbounded channel, bounded by `queued` (a sync_channel would allocate
     // every slot up front: 96 bytes x daemon.queue_samples)
@@ -279,16 +334,30 @@ async fn serve(
     // dropped (the cloud is the first thing a slow consumer loses)
     let (cloud_tx, cloud_rx) = tokio::sync::mpsc::channel::<CloudMsg>(1);
     let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<()>();
-    let filter = {
-        let (cfg, shared) = (cfg.clone(), shared.clone());
-        std::thread::Builder::new()
-            .name("emloc-filter".into())
-            .spawn(move || filter_thread(&cfg, &shared, &in_rx, &out_tx, &cloud_tx, ready_tx))
-            .map_err(|e| TransportError::Config(format!("cannot start the filter thread: {e}")))?
-    };
+    let (exit_tx, mut exit_rx) = tokio::sync::oneshot::channel();
+    let waker = pool.spawn(FilterTask {
+        cfg: cfg.clone(),
+        shared: shared.clone(),
+        queue: in_rx,
+        estimates: out_tx,
+        clouds: cloud_tx,
+        slice,
+        ready: Some(ready_tx),
+        exit: Some(exit_tx),
+        state: None,
+    });
     // the checkpoint is restored and the first health is there (the
     // subscriber holds what arrives meanwhile)
-    let _ = ready_rx.await;
+    if ready_rx.await.is_err() {
+        let why = match exit_rx.try_recv() {
+            Ok(Err(panic)) => panic_message(&*panic),
+            _ => "it stopped".to_string(),
+        };
+        return Err(TransportError::Config(format!(
+            "the filter of scenario {} did not start: {why}",
+            cfg.scenario.name
+        )));
+    }
     let publishing = tokio::spawn(publish_estimates(
         estimates,
         out_rx,
@@ -316,49 +385,104 @@ async fn serve(
     info!(scenario = %cfg.scenario.name, key = %topics.all_samples(), method = ?cfg.scenario.method(),
           particles = cfg.scenario.filter.particles, seed = cfg.seed, queue = d.queue_samples,
           checkpoint = %cfg.checkpoint.as_ref().map_or("-".into(), |p| p.display().to_string()), "daemon listening");
-    intake(&samples, &in_tx, &shared, token).await;
-    drop(in_tx); // the filter thread takes what is queued, then stops
-    let exit = match tokio::task::spawn_blocking(move || filter.join()).await {
-        Ok(Ok(exit)) => exit,
-        Ok(Err(panic)) => std::panic::resume_unwind(panic),
-        Err(e) => std::panic::resume_unwind(e.into_panic()),
-    };
-    if let Err(e) = publishing.await {
-        warn!(reason = %e, "estimate publisher ended abnormally");
-    }
-    if let Err(e) = clouds.await {
-        warn!(reason = %e, "cloud publisher ended abnormally");
-    }
-    aux.cancel();
-    let (health_pub, mut warner) = side.await.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()));
-    let last = shared.health(Instant::now());
-    put_counted(&health_pub, &last, &shared, &cfg.fail_puts, &mut warner).await;
-    log_health(&last);
-    let counters = exit.counters;
-    let published = shared.published.load(Ordering::Acquire);
-    info!(
-        estimates = published,
-        received = counters.received,
-        assimilated = counters.assimilated,
-        late = counters.late_assimilated,
-        rejected = counters.rejected_total(),
-        merged_ticks = counters.merged_ticks,
-        publish_failures = last.overload.publish_failures,
-        checkpoints = exit.checkpoint.writes,
-        "daemon stopped"
-    );
-    Ok(DaemonReport {
-        estimates: published,
-        counters,
-        checkpoint: exit.checkpoint,
-        overload: last.overload,
+    Ok(Started {
+        cfg,
+        shared,
+        samples,
+        in_tx,
+        waker,
+        exit: exit_rx,
+        publishing,
+        clouds,
+        side,
+        aux,
     })
 }
 
-/// Move samples from zenoh into the filter thread's queue until `token`
-/// is cancelled or the subscriber closes; refuse (and count) what finds it
-/// full.
-async fn intake(samples: &transport::Subscriber, queue: &Sender<Input>, shared: &Shared, token: &CancellationToken) {
+/// A panic's message, when it has one.
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic".into())
+}
+
+impl Started {
+    /// The scenario's name.
+    pub(super) fn name(&self) -> &str {
+        &self.cfg.scenario.name
+    }
+
+    /// Take samples until `token` is cancelled (or the session closes);
+    /// then let the filter assimilate what is queued, close the open
+    /// ticks, write its last checkpoint; publish the rest and a last
+    /// health. The session is left open (it is the daemon's).
+    pub(super) async fn serve(self, token: CancellationToken) -> DaemonReport {
+        let Started {
+            cfg,
+            shared,
+            samples,
+            in_tx,
+            waker,
+            exit,
+            publishing,
+            clouds,
+            side,
+            aux,
+        } = self;
+        intake(&samples, &in_tx, &waker, &shared, &token).await;
+        drop(in_tx); // the filter takes what is queued, then stops
+        waker.notify();
+        let exit = match exit.await {
+            Ok(Ok(exit)) => exit,
+            Ok(Err(panic)) => std::panic::resume_unwind(panic),
+            Err(_) => panic!("the filter of scenario {} vanished", cfg.scenario.name),
+        };
+        if let Err(e) = publishing.await {
+            warn!(reason = %e, "estimate publisher ended abnormally");
+        }
+        if let Err(e) = clouds.await {
+            warn!(reason = %e, "cloud publisher ended abnormally");
+        }
+        aux.cancel();
+        let (health_pub, mut warner) = side.await.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic()));
+        let last = shared.health(Instant::now());
+        put_counted(&health_pub, &last, &shared, &cfg.fail_puts, &mut warner).await;
+        log_health(&last);
+        let counters = exit.counters;
+        let published = shared.published.load(Ordering::Acquire);
+        info!(
+            scenario = %cfg.scenario.name,
+            estimates = published,
+            received = counters.received,
+            assimilated = counters.assimilated,
+            late = counters.late_assimilated,
+            rejected = counters.rejected_total(),
+            merged_ticks = counters.merged_ticks,
+            publish_failures = last.overload.publish_failures,
+            checkpoints = exit.checkpoint.writes,
+            "daemon stopped"
+        );
+        DaemonReport {
+            estimates: published,
+            counters,
+            checkpoint: exit.checkpoint,
+            overload: last.overload,
+        }
+    }
+}
+
+/// Move samples from zenoh into the filter's queue (and tell the pool)
+/// until `token` is cancelled or the subscriber closes; refuse (and
+/// count) what finds it full.
+async fn intake(
+    samples: &transport::Subscriber,
+    queue: &Sender<Input>,
+    waker: &Waker<FilterTask>,
+    shared: &Shared,
+    token: &CancellationToken,
+) {
     let mut warner = Warner::new();
     loop {
         tokio::select! {
@@ -378,18 +502,25 @@ async fn intake(samples: &transport::Subscriber, queue: &Sender<Input>, shared: 
                     }
                     continue;
                 }
-                shared.queued.fetch_add(1, Ordering::AcqRel);
-                if queue.send(Input { received, arrived: Instant::now() }).is_err() {
+                let arrived = Instant::now();
+                if shared.queued.fetch_add(1, Ordering::AcqRel) == 0 && !shared.busy.load(Ordering::Acquire) {
+                    // the oldest sample not assimilated is this one: the
+                    // lag counts from now, also while it waits for a worker
+                    shared.record(None, Some((Duration::ZERO, arrived)));
+                }
+                if queue.send(Input { received, arrived }).is_err() {
                     shared.queued.fetch_sub(1, Ordering::AcqRel);
-                    warn!("filter thread gone");
+                    warn!("filter gone");
                     return;
                 }
+                waker.notify();
             }
         }
     }
 }
 
-/// Publish the filter thread's estimates until it stops.
+
+/// Publish the filter's estimates until it stops.
 async fn publish_estimates(
     publisher: Publisher,
     mut estimates: UnboundedReceiver<EstimateMsg>,
@@ -405,7 +536,7 @@ async fn publish_estimates(
     }
 }
 
-/// Publish the filter thread's clouds until it stops.
+/// Publish the filter's clouds until it stops.
 async fn publish_clouds(
     publisher: Publisher,
     mut clouds: tokio::sync::mpsc::Receiver<CloudMsg>,
@@ -481,138 +612,243 @@ async fn serve_health(
     (publisher, warner)
 }
 
-/// What the filter thread hands back.
-struct FilterExit {
+/// What the filter hands back when it stops.
+pub(super) struct FilterExit {
     counters: Counters,
     checkpoint: CheckpointHealth,
 }
 
-/// The filter thread: restore or start the assimilator, take samples from
-/// the queue in arrival order, close ticks when due, checkpoint, refresh
-/// the shared health; when the queue is closed and empty, flush and write
-/// the last checkpoint.
-fn filter_thread(
-    cfg: &DaemonConfig,
-    shared: &Shared,
-    queue: &mpsc::Receiver<Input>,
-    estimates: &UnboundedSender<EstimateMsg>,
-    clouds: &tokio::sync::mpsc::Sender<CloudMsg>,
-    ready: tokio::sync::oneshot::Sender<()>,
-) -> FilterExit {
-    let cloud_particles = cfg.scenario.daemon.cloud_particles;
-    let cloud_every = Duration::from_secs_f64(cfg.scenario.daemon.cloud_every_s);
-    let dt_s = cfg.scenario.dt_s;
-    // the last estimate published while the filter was behind: when, and
-    // its tick (how fast estimates advance against the data's time)
-    let mut behind_from: Option<(Instant, u64)> = None;
-    let mut next_cloud = Instant::now();
-    let mut checkpoints = Checkpoints::new(cfg, shared.started);
-    let mut a = checkpoints.start(cfg, shared.started);
-    let mut overflow_seen = 0;
-    let mut lagging = false;
-    let mut next_snapshot = Instant::now();
-    let health_of = |a: &Assimilator, c: &Checkpoints, now: Instant| {
-        let mut h = a.health(now);
-        h.checkpoint = c.health.clone();
-        h
-    };
-    shared.record(Some(health_of(&a, &checkpoints, Instant::now())), None);
-    let _ = ready.send(());
-    let send = |out: Vec<EstimateMsg>| {
-        for msg in out {
-            // the publisher task ends only after this thread: never closed
-            let _ = estimates.send(msg);
+/// One scenario's filter as a [`Task`] of the pool: its queue, its
+/// assimilator and the bookkeeping of the overload policy, clouds,
+/// checkpoints and health. The first turn restores or starts the
+/// assimilator; each later turn takes queued samples in arrival order
+/// (at least one, then more while the turn is shorter than `slice`), or
+/// closes due ticks when nothing is queued; when the queue is closed and
+/// empty the last turn flushes, writes the last checkpoint and hands back
+/// the [`FilterExit`].
+pub(super) struct FilterTask {
+    cfg: DaemonConfig,
+    shared: Arc<Shared>,
+    queue: mpsc::Receiver<Input>,
+    estimates: UnboundedSender<EstimateMsg>,
+    clouds: tokio::sync::mpsc::Sender<CloudMsg>,
+    slice: Duration,
+    ready: Option<tokio::sync::oneshot::Sender<()>>,
+    exit: Option<tokio::sync::oneshot::Sender<std::thread::Result<FilterExit>>>,
+    /// `None` until the first turn.
+    state: Option<Box<FilterState>>,
+}
+
+/// The filter's state between turns.
+struct FilterState {
+    a: Assimilator,
+    checkpoints: Checkpoints,
+    /// The last estimate published while the filter was behind: when, and
+    /// its tick (how fast estimates advance against the data's time).
+    behind_from: Option<(Instant, u64)>,
+    next_cloud: Instant,
+    overflow_seen: u64,
+    lagging: bool,
+    next_snapshot: Instant,
+}
+
+impl Task for FilterTask {
+    fn turn(&mut self, now: Instant) -> Turn {
+        self.shared.busy.store(true, Ordering::Release);
+        let turn = self.run_turn(now);
+        self.shared.busy.store(false, Ordering::Release);
+        turn
+    }
+
+    fn panicked(&mut self, payload: Box<dyn std::any::Any + Send>) {
+        self.shared.busy.store(false, Ordering::Release);
+        if let Some(exit) = self.exit.take() {
+            let _ = exit.send(Err(payload));
         }
-    };
-    loop {
+    }
+}
+
+impl FilterTask {
+    fn run_turn(&mut self, begun: Instant) -> Turn {
+        if self.state.is_none() {
+            self.begin();
+            return self.next();
+        }
+        let mut took = false;
+        loop {
+            match self.queue.try_recv() {
+                Ok(input) => {
+                    took = true;
+                    self.step(Some(input));
+                    if begun.elapsed() >= self.slice {
+                        break;
+                    }
+                }
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => {
+                    self.finish();
+                    return Turn::Done;
+                }
+            }
+        }
+        if !took {
+            // woken by its timer: close the ticks that are due
+            self.step(None);
+        }
+        self.next()
+    }
+
+    /// Restore or start the assimilator, leave the first health.
+    fn begin(&mut self) {
+        let (cfg, shared) = (&self.cfg, &self.shared);
+        let mut checkpoints = Checkpoints::new(cfg, shared.started);
+        let a = checkpoints.start(cfg, shared.started);
         let now = Instant::now();
-        let wake = [a.deadline(now), checkpoints.next_due, Some(next_snapshot)]
+        shared.record(Some(health_of(&a, &checkpoints, now)), None);
+        self.state = Some(Box::new(FilterState {
+            a,
+            checkpoints,
+            behind_from: None,
+            next_cloud: now,
+            overflow_seen: 0,
+            lagging: false,
+            next_snapshot: now,
+        }));
+        if let Some(ready) = self.ready.take() {
+            let _ = ready.send(());
+        }
+    }
+
+    /// What the pool does next with this task: another turn at once while
+    /// samples are queued, else at the earliest of its tick deadline, its
+    /// checkpoint and its health refresh.
+    fn next(&self) -> Turn {
+        if self.shared.queued.load(Ordering::Acquire) > 0 {
+            return Turn::Ready;
+        }
+        let st = self.state.as_ref().expect("started in the first turn");
+        let now = Instant::now();
+        let wake = [st.a.deadline(now), st.checkpoints.next_due, Some(st.next_snapshot)]
             .into_iter()
             .flatten()
-            .min()
-            .expect("the snapshot time is always set");
-        shared.busy.store(false, Ordering::Release);
-        let got = queue.recv_timeout(wake.saturating_duration_since(now));
-        shared.busy.store(true, Ordering::Release);
+            .min();
+        Turn::Wait(wake)
+    }
+
+    fn send(&self, out: Vec<EstimateMsg>) {
+        for msg in out {
+            // the publisher task ends only after this task: never closed
+            let _ = self.estimates.send(msg);
+        }
+    }
+
+    /// One input taken (`Some`) or a poll (`None`): the body of the filter
+    /// loop, with the overload policy, clouds, checkpoints and health.
+    fn step(&mut self, got: Option<Input>) {
+        let shared = &*self.shared;
+        let cloud_particles = self.cfg.scenario.daemon.cloud_particles;
+        let cloud_every = Duration::from_secs_f64(self.cfg.scenario.daemon.cloud_every_s);
+        let dt_s = self.cfg.scenario.dt_s;
+        let st = self.state.as_mut().expect("started in the first turn");
         let now = Instant::now();
         let mut taken = None;
         let out = match got {
-            Ok(Input { received, arrived }) => {
+            Some(Input { received, arrived }) => {
                 let left = shared.queued.fetch_sub(1, Ordering::AcqRel) - 1;
                 let waited = now.saturating_duration_since(arrived);
                 taken = Some((waited, now));
                 // overload policy: merge ticks from when the lag passes
                 // max_lag_s until the queue is empty
                 if waited > shared.max_lag {
-                    if !lagging {
+                    if !st.lagging {
                         warn!(
+                            scenario = %self.cfg.scenario.name,
                             lag_s = waited.as_secs_f64(),
                             queued = left,
                             "overloaded: merging ticks until the filter has caught up"
                         );
                     }
-                    lagging = true;
-                } else if left == 0 && lagging {
-                    lagging = false;
-                    info!(merged_ticks = a.counters().merged_ticks, "caught up");
+                    st.lagging = true;
+                } else if left == 0 && st.lagging {
+                    st.lagging = false;
+                    info!(scenario = %self.cfg.scenario.name, merged_ticks = st.a.counters().merged_ticks, "caught up");
                 }
-                a.set_catch_up(lagging && left > 0);
-                a.offer_payload(&received.key, &received.encoding, &received.payload, now)
+                st.a.set_catch_up(st.lagging && left > 0);
+                st.a.offer_payload(&received.key, &received.encoding, &received.payload, now)
             }
-            Err(RecvTimeoutError::Timeout) => a.poll(now),
-            Err(RecvTimeoutError::Disconnected) => break,
+            None => st.a.poll(now),
         };
         if let Some(last) = out.last() {
             let update = now.elapsed();
             let queued = shared.queued.load(Ordering::Acquire);
             // while behind, the wall time per second of data from one
-            // estimate to the next (the thread is busy all along)
+            // estimate to the next (the filter is busy all along)
             let mut pace = None;
-            if lagging {
-                if let Some((t, seq)) = behind_from.filter(|(_, seq)| last.seq > *seq) {
+            if st.lagging {
+                if let Some((t, seq)) = st.behind_from.filter(|(_, seq)| last.seq > *seq) {
                     pace = Some(now.saturating_duration_since(t).as_secs_f64() / ((last.seq - seq) as f64 * dt_s));
                 }
-                behind_from = Some((now, last.seq));
+                st.behind_from = Some((now, last.seq));
             } else {
-                behind_from = None;
+                st.behind_from = None;
             }
-            if shed_or_restore(&mut a, update, shared.max_lag, pace, lagging, queued) {
+            if shed_or_restore(&mut st.a, update, shared.max_lag, pace, st.lagging, queued) {
                 // the next pace is measured with the new count
-                behind_from = None;
+                st.behind_from = None;
             }
         }
-        a.count_overflow(shared.overflow_since(&mut overflow_seen));
+        st.a.count_overflow(shared.overflow_since(&mut st.overflow_seen));
         let published_any = !out.is_empty();
         let last_seq = out.last().map(|e| e.seq);
-        send(out);
-        if let Some(seq) = last_seq.filter(|_| cloud_particles > 0 && now >= next_cloud) {
-            if let Some(c) = a.cloud(seq, cloud_particles) {
+        for msg in out {
+            // the publisher task ends only after this task: never closed
+            let _ = self.estimates.send(msg);
+        }
+        if let Some(seq) = last_seq.filter(|_| cloud_particles > 0 && now >= st.next_cloud) {
+            if let Some(c) = st.a.cloud(seq, cloud_particles) {
                 // full: the publisher is behind; this one is not needed
-                let _ = clouds.try_send(c);
+                let _ = self.clouds.try_send(c);
             }
-            next_cloud = now + cloud_every;
+            st.next_cloud = now + cloud_every;
         }
-        if checkpoints.due(now) && a.checkpointable() {
-            checkpoints.write(&a, &cfg.scenario, now, false);
+        if st.checkpoints.due(now) && st.a.checkpointable() {
+            st.checkpoints.write(&st.a, &self.cfg.scenario, now, false);
         }
-        let health = (published_any || now >= next_snapshot).then(|| {
-            next_snapshot = now + SNAPSHOT_EVERY;
-            health_of(&a, &checkpoints, now)
+        let health = (published_any || now >= st.next_snapshot).then(|| {
+            st.next_snapshot = now + SNAPSHOT_EVERY;
+            health_of(&st.a, &st.checkpoints, now)
         });
         shared.record(health, taken);
     }
-    a.set_catch_up(false);
-    let now = Instant::now();
-    a.count_overflow(shared.overflow_since(&mut overflow_seen));
-    send(a.flush(now));
-    checkpoints.write(&a, &cfg.scenario, now, true);
-    shared.record(Some(health_of(&a, &checkpoints, now)), None);
-    shared.busy.store(false, Ordering::Release);
-    FilterExit {
-        counters: a.counters().clone(),
-        checkpoint: checkpoints.health,
+
+    /// The queue is closed and empty: flush, write the last checkpoint,
+    /// leave the last health, hand back the exit.
+    fn finish(&mut self) {
+        let Some(mut st) = self.state.take() else {
+            return;
+        };
+        st.a.set_catch_up(false);
+        let now = Instant::now();
+        st.a.count_overflow(self.shared.overflow_since(&mut st.overflow_seen));
+        self.send(st.a.flush(now));
+        st.checkpoints.write(&st.a, &self.cfg.scenario, now, true);
+        self.shared.record(Some(health_of(&st.a, &st.checkpoints, now)), None);
+        if let Some(exit) = self.exit.take() {
+            let _ = exit.send(Ok(FilterExit {
+                counters: st.a.counters().clone(),
+                checkpoint: st.checkpoints.health.clone(),
+            }));
+        }
     }
 }
+
+/// The assimilator's health with the checkpoint's.
+fn health_of(a: &Assimilator, c: &Checkpoints, now: Instant) -> HealthMsg {
+    let mut h = a.health(now);
+    h.checkpoint = c.health.clone();
+    h
+}
+
 
 /// The fewest particles the overload policy cuts to: 1/64 of the
 /// scenario's count, and not below 1000 (or the scenario's count if less).
@@ -677,7 +913,7 @@ fn shed_or_restore(
     false
 }
 
-/// Checkpoint bookkeeping of the filter thread.
+/// Checkpoint bookkeeping of the filter task.
 struct Checkpoints {
     path: Option<PathBuf>,
     every: Option<Duration>,
@@ -740,7 +976,7 @@ impl Checkpoints {
         self.next_due.is_some_and(|d| now >= d)
     }
 
-    /// Encode and write atomically (on the filter thread: never on the
+    /// Encode and write atomically (on a filter worker: never on the
     /// async runtime).
     fn write(&mut self, a: &Assimilator, scenario: &Scenario, now: Instant, force: bool) {
         let Some(path) = self.path.clone() else {
