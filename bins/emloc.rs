@@ -106,6 +106,18 @@ enum Command {
     /// at once; pages reconnect by themselves, and a restarted daemon is
     /// picked up again. Ctrl-C stops.
     Web(emloc::tools::web::WebArgs),
+    /// Start a scenario on a running emloc-filterd, without a restart.
+    ///
+    /// Validates FILE here first (exit 2 when it is not a valid scenario),
+    /// then sends its text with a zenoh get on
+    /// emloc/v1/<scenario>/declare to the nearest daemon started with
+    /// --accept-declare. Prints the daemon's reply: one JSON line (scenario,
+    /// seed, particles, keys) on stdout when the scenario runs (again
+    /// declaring the same document is not an error); the daemon's message
+    /// and exit 1 when it refuses (an invalid document, another document
+    /// under that name, its --max-scenarios reached), or when no daemon
+    /// answers within --timeout-s (docs/WIRE.md, docs/OPERATIONS.md).
+    Declare(emloc::tools::declare::DeclareArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -816,6 +828,12 @@ fn main() {
             emloc::tools::export::command(&a)
         }
         Command::Web(a) => web_cmd(a),
+        Command::Declare(a) => {
+            emloc::tools::cli::init_tracing("warn");
+            emloc::tools::cli::runtime()
+                .context("starting the runtime")
+                .and_then(|rt| rt.block_on(emloc::tools::declare::command(&a, &mut std::io::stdout())))
+        }
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

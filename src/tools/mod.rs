@@ -5,7 +5,9 @@
 pub mod bench;
 pub mod cli;
 pub mod demo;
+pub mod declare;
 pub mod export;
+pub mod filterd;
 pub mod loadtest;
 pub mod record;
 pub mod web;
