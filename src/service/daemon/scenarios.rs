@@ -302,7 +302,10 @@ impl Inner {
             return if e.scenario == cfg.scenario {
                 Ok(Added {
                     created: false,
-                    reply: e.reply.clone(),
+                    reply: DeclaredMsg {
+                        created: false,
+                        ..e.reply.clone()
+                    },
                 })
             } else {
                 Err(DaemonError::Exists(name))
