@@ -7,7 +7,8 @@
 //! `drone1`'s key and its own, and forged estimates: with access control
 //! none of it reaches the daemon's filter or the watcher; without it (the
 //! control) it does. Certificate-less, plain-TCP and foreign-CA peers do
-//! not get a link at all.
+//! not get a link at all. Only the admin (`emloc-admin`) may declare a
+//! scenario at run time.
 
 mod common;
 
@@ -17,11 +18,13 @@ use std::time::Duration;
 use common::within;
 use emloc::eval::twin;
 use emloc::model::scenario::{Scenario, PAPER_TOML};
-use emloc::service::daemon::{self, DaemonConfig, DaemonReport};
+use emloc::service::daemon::{self, Daemon, DaemonConfig, DaemonReport, DeclareConfig, PoolConfig};
 use emloc::service::keys::Topics;
 use emloc::service::receiver::{self, ReceiverConfig, TruthPolicy};
-use emloc::service::transport::{self, Received, Role, Session, TlsFiles, ZenohOptions, DAEMON_COMMON_NAME};
-use emloc::service::wire::{EstimateMsg, Format, SampleMsg, BINCODE_ENCODING, JSON_ENCODING};
+use emloc::service::transport::{
+    self, Received, Role, Session, TlsFiles, ZenohOptions, ADMIN_COMMON_NAME, DAEMON_COMMON_NAME,
+};
+use emloc::service::wire::{DeclaredMsg, EstimateMsg, Format, SampleMsg, BINCODE_ENCODING, JSON_ENCODING};
 use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose,
 };
@@ -416,4 +419,116 @@ async fn only_peers_with_a_certificate_of_the_ca_get_a_link() {
     }
     within(10, "drone1 closes", transport::close(good)).await;
     within(10, "daemon closes", transport::close(daemon)).await;
+}
+
+/// A declaration of `name` (the paper scenario under that name) from
+/// `session`: the replies within `secs`.
+async fn declare(session: &Session, name: &str, secs: u64) -> Vec<Result<Received, Received>> {
+    let mut s = Scenario::paper();
+    s.name = name.into();
+    let key = Topics::new(name).unwrap().declare();
+    within(
+        secs + 10,
+        "declare",
+        transport::query(
+            session,
+            key,
+            s.to_toml_string().into_bytes(),
+            "application/toml",
+            Duration::from_secs(secs),
+        ),
+    )
+    .await
+    .expect("the query is sent")
+}
+
+/// Declarations of the deployment of [`declare_deployment`]: how many
+/// replies each peer's declaration got, and the scenarios that run.
+struct Declared {
+    drone1: usize,
+    intruder: usize,
+    admin: Vec<Result<Received, Received>>,
+    scenarios: Vec<String>,
+}
+
+/// The daemon (with `acl` or without its access control), drone1 and the
+/// admin with the shipped rules, an intruder without: each declares a
+/// scenario of its own.
+async fn declare_deployment(acl: bool) -> Declared {
+    let pki = Pki::new("emloc");
+    let ep = tls_endpoint();
+    let token = CancellationToken::new();
+    let c = tls_config(
+        "tls-daemon.json5",
+        Role::Listener,
+        &pki.issue(DAEMON_COMMON_NAME),
+        std::slice::from_ref(&ep),
+        &[],
+        acl,
+    );
+    let session = open("daemon session", c).await;
+    let pool = PoolConfig {
+        filter_threads: 1,
+        ..PoolConfig::default()
+    };
+    let d = Daemon::new(session, pool, 8, token.clone()).await.unwrap();
+    d.add_scenario(DaemonConfig::new(one_receiver_scenario())).await.unwrap();
+    d.accept_declarations(DeclareConfig::default()).await.unwrap();
+
+    let peer = |file: &str, cn: &str, acl: bool| {
+        tls_config(file, Role::Connector, &pki.issue(cn), &[], std::slice::from_ref(&ep), acl)
+    };
+    let drone1 = open("drone1 session", peer("tls-receiver.json5", "drone1", true)).await;
+    let intruder = open("intruder session", peer("tls-receiver.json5", "intruder", false)).await;
+    let admin = open("admin session", peer("tls-admin.json5", ADMIN_COMMON_NAME, true)).await;
+    for (s, what) in [(&drone1, "drone1"), (&intruder, "intruder"), (&admin, "admin")] {
+        wait_for_peers(s, 1, what).await;
+    }
+    // the declare queryable's declaration reaches every peer
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let out = Declared {
+        drone1: declare(&drone1, "by-drone1", 3).await.len(),
+        intruder: declare(&intruder, "by-intruder", 3).await.len(),
+        admin: declare(&admin, "by-admin", 10).await,
+        scenarios: d.scenarios().await,
+    };
+    token.cancel();
+    let reports = within(30, "daemon stops", d.wait()).await;
+    assert_eq!(reports.len(), out.scenarios.len());
+    for (s, what) in [(drone1, "drone1"), (intruder, "intruder"), (admin, "admin")] {
+        within(10, what, transport::close(s)).await;
+    }
+    out
+}
+
+/// Who may declare scenarios: with the shipped rules the daemon takes a
+/// declaration from the admin (CN `emloc-admin`, `tls-admin.json5`) and
+/// from nobody else: not from a listed receiver (whose own rules do not
+/// even send it), not from an intruder without rules of its own (the
+/// daemon's drop it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn only_an_admin_may_declare_a_scenario() {
+    let out = declare_deployment(true).await;
+    assert_eq!(out.drone1, 0, "a receiver's declaration was answered");
+    assert_eq!(out.intruder, 0, "an intruder's declaration was answered");
+    assert_eq!(out.admin.len(), 1, "the admin's declaration is answered");
+    let reply: DeclaredMsg = out.admin[0]
+        .as_ref()
+        .expect("accepted")
+        .decode()
+        .expect("a declared message");
+    assert!(reply.created);
+    assert_eq!(reply.scenario, "by-admin");
+    assert_eq!(out.scenarios, ["by-admin", "paper"], "only the admin's scenario started");
+}
+
+/// The control: without the daemon's access control the intruder's
+/// declaration is taken (drone1's own rules still keep it from sending).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn without_access_control_anyone_may_declare() {
+    let out = declare_deployment(false).await;
+    assert_eq!(out.intruder, 1, "the intruder's declaration was not answered");
+    assert_eq!(out.drone1, 0, "drone1's own rules send no declaration");
+    assert_eq!(out.admin.len(), 1);
+    assert_eq!(out.scenarios, ["by-admin", "by-intruder", "paper"]);
 }
