@@ -29,12 +29,14 @@
 //! | service | [`service::wire`] | sample, estimate, health and truth messages; bincode and JSON (docs/WIRE.md) | |
 //! | | [`service::keys`] | every zenoh key expression, in one place | |
 //! | | [`service::transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
-//! | | [`service::daemon`] | the filter daemon: admission, ticks, receiver judgement, the filter thread | Algorithm 1, streaming |
+//! | | [`service::daemon`] | the filter daemon: admission, ticks, receiver judgement, the filter task, the fair pool of filter threads many scenarios share, declarations | Algorithm 1, streaming |
 //! | | [`service::receiver`] | a simulated drone receiver task | Eq. 5 + noise |
 //! | | [`service::watch`] | printing live estimates (`emloc watch`) | |
 //! | | [`service::recording`] | recordings: the MCAP layout, writer, reader of cut files; the twin recorded | |
 //! | | [`service::record`] | `emloc record` and `emloc replay` over zenoh | |
 //! | tools | [`tools::cli`] | what the binaries share: flags, tracing, runtime, signals | |
+//! | | [`tools::filterd`] | `emloc-filterd`'s flags: scenario files and directories, seeds, checkpoints, the pool | |
+//! | | [`tools::declare`] | `emloc declare`: start a scenario on a running daemon | |
 //! | | [`tools::demo`] | the five-process loopback demo (`emloc demo`) | Sect. 5, streamed |
 //! | | [`tools::loadtest`] | `emloc loadtest`: the daemon process under load | |
 //! | | [`tools::bench`](mod@tools::bench) | `emloc bench`: speed, threads, latency, memory | |

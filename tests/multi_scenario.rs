@@ -72,9 +72,13 @@ async fn publish(
             .await
             .unwrap();
         assert!(
-            within(20, "daemon subscribes", p.wait_for_subscribers(Duration::from_secs(15), &token))
-                .await
-                .unwrap(),
+            within(
+                20,
+                "daemon subscribes",
+                p.wait_for_subscribers(Duration::from_secs(15), &token)
+            )
+            .await
+            .unwrap(),
             "{}: no subscriber",
             p.key()
         );
@@ -172,9 +176,13 @@ async fn mesh() -> (String, String, Session, Session) {
     let a = within(10, "router A", transport::open(&router(&ep_a, None), Role::Listener))
         .await
         .expect("router A");
-    let b = within(10, "router B", transport::open(&router(&ep_b, Some(&ep_a)), Role::Listener))
-        .await
-        .expect("router B");
+    let b = within(
+        10,
+        "router B",
+        transport::open(&router(&ep_b, Some(&ep_a)), Role::Listener),
+    )
+    .await
+    .expect("router B");
     within(15, "the routers link", async {
         while b.info().routers_zid().await.count() == 0 {
             tokio::time::sleep(Duration::from_millis(20)).await;
@@ -361,7 +369,10 @@ async fn heavy_and_light(threads: usize) -> std::collections::BTreeMap<String, V
     ));
     within(60, "the heavy scenario is backlogged", async {
         loop {
-            if health(&watcher, "heavy").await.is_some_and(|h| h.overload.queued_samples > 0) {
+            if health(&watcher, "heavy")
+                .await
+                .is_some_and(|h| h.overload.queued_samples > 0)
+            {
                 return;
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
@@ -388,7 +399,12 @@ async fn heavy_and_light(threads: usize) -> std::collections::BTreeMap<String, V
     let h = health(&watcher, "heavy").await.expect("heavy health");
     eprintln!(
         "heavy: {} estimates, lag {:.2} s, queued {}, overflowed {}, merged ticks {}, particles {}",
-        h.estimates, h.overload.lag_s, h.overload.queued_samples, h.overload.overflowed, h.overload.merged_ticks, h.particles
+        h.estimates,
+        h.overload.lag_s,
+        h.overload.queued_samples,
+        h.overload.overflowed,
+        h.overload.merged_ticks,
+        h.particles
     );
     assert!(h.estimates > 0, "the heavy scenario made progress too");
     heavy_stop.cancel();
@@ -437,7 +453,13 @@ async fn declare_raw(session: &Session, scenario: &str, text: &str) -> Vec<Resul
     within(
         30,
         "declare",
-        transport::query(session, key, text.as_bytes().to_vec(), "application/toml", Duration::from_secs(20)),
+        transport::query(
+            session,
+            key,
+            text.as_bytes().to_vec(),
+            "application/toml",
+            Duration::from_secs(20),
+        ),
     )
     .await
     .unwrap()
@@ -491,9 +513,7 @@ async fn a_declared_scenario_runs_without_a_restart_and_bad_ones_are_refused() {
 
     // bad declarations: each refused with the validation's message, the
     // daemon's scenarios unchanged
-    let bad = gamma
-        .to_toml_string()
-        .replace("particles = 1000", "particles = -5");
+    let bad = gamma.to_toml_string().replace("particles = 1000", "particles = -5");
     let e = refusal(&declare_raw(&admin, "gamma", &bad).await);
     assert_eq!(e.reason, DeclareRefusal::Invalid);
     assert!(e.message.contains("filter.particles"), "{}", e.message);
@@ -547,7 +567,10 @@ async fn a_declared_scenario_runs_without_a_restart_and_bad_ones_are_refused() {
     let mut out = Vec::new();
     let file = write_scenario(dir.path(), &delta);
     let args = emloc::tools::declare::DeclareArgs { file, ..args.clone() };
-    let err = emloc::tools::declare::command(&args, &mut out).await.unwrap_err().to_string();
+    let err = emloc::tools::declare::command(&args, &mut out)
+        .await
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("refused delta (limit)"), "{err}");
 
     let session = transport::open(&opts, Role::Connector).await.unwrap();

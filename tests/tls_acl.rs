@@ -472,11 +472,20 @@ async fn declare_deployment(acl: bool) -> Declared {
         ..PoolConfig::default()
     };
     let d = Daemon::new(session, pool, 8, token.clone()).await.unwrap();
-    d.add_scenario(DaemonConfig::new(one_receiver_scenario())).await.unwrap();
+    d.add_scenario(DaemonConfig::new(one_receiver_scenario()))
+        .await
+        .unwrap();
     d.accept_declarations(DeclareConfig::default()).await.unwrap();
 
     let peer = |file: &str, cn: &str, acl: bool| {
-        tls_config(file, Role::Connector, &pki.issue(cn), &[], std::slice::from_ref(&ep), acl)
+        tls_config(
+            file,
+            Role::Connector,
+            &pki.issue(cn),
+            &[],
+            std::slice::from_ref(&ep),
+            acl,
+        )
     };
     let drone1 = open("drone1 session", peer("tls-receiver.json5", "drone1", true)).await;
     let intruder = open("intruder session", peer("tls-receiver.json5", "intruder", false)).await;
@@ -519,7 +528,11 @@ async fn only_an_admin_may_declare_a_scenario() {
         .expect("a declared message");
     assert!(reply.created);
     assert_eq!(reply.scenario, "by-admin");
-    assert_eq!(out.scenarios, ["by-admin", "paper"], "only the admin's scenario started");
+    assert_eq!(
+        out.scenarios,
+        ["by-admin", "paper"],
+        "only the admin's scenario started"
+    );
 }
 
 /// The control: without the daemon's access control the intruder's

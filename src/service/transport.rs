@@ -800,7 +800,10 @@ impl PublishPolicy {
             .and_then(|p| p.iter_mut().find(|p| p["id"] == "daemon"))
         {
             if let Some(rules) = daemon["rules"].as_array_mut() {
-                rules.extend([serde_json::json!("declare-out"), serde_json::json!("declare-replies-in")]);
+                rules.extend([
+                    serde_json::json!("declare-out"),
+                    serde_json::json!("declare-replies-in"),
+                ]);
             }
         }
         acl
@@ -961,7 +964,10 @@ impl Request {
 
     /// The query's payload (empty when it has none).
     pub fn payload(&self) -> Vec<u8> {
-        self.inner.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default()
+        self.inner
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default()
     }
 
     /// The payload's length, bytes, without copying it.

@@ -70,7 +70,11 @@ pub async fn command(a: &DeclareArgs, out: &mut impl Write) -> Result<()> {
                     writeln!(out, "{line}")?;
                     eprintln!(
                         "{} scenario {} on daemon {}: seed {}, {} particles; estimates on {}, health on {}",
-                        if m.created { "started" } else { "already running (same document):" },
+                        if m.created {
+                            "started"
+                        } else {
+                            "already running (same document):"
+                        },
                         m.scenario,
                         m.served_by,
                         m.seed,
@@ -79,7 +83,10 @@ pub async fn command(a: &DeclareArgs, out: &mut impl Write) -> Result<()> {
                         m.keys.health
                     );
                 }
-                Err(e) => refused.push(format!("an unreadable reply ({e}): {}", String::from_utf8_lossy(&ok.payload))),
+                Err(e) => refused.push(format!(
+                    "an unreadable reply ({e}): {}",
+                    String::from_utf8_lossy(&ok.payload)
+                )),
             },
             Err(err) => refused.push(match err.decode::<DeclareErrorMsg>() {
                 Ok(m) => format!("the daemon refused {} ({}): {}", m.scenario, m.reason, m.message),

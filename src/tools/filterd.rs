@@ -102,7 +102,11 @@ pub fn load_scenarios(paths: &[PathBuf]) -> Result<Vec<(Scenario, Option<PathBuf
                 .filter(|f| f.extension().is_some_and(|x| x == "toml") && f.is_file())
                 .collect();
             in_dir.sort();
-            ensure!(!in_dir.is_empty(), "{}: no *.toml scenario file in this directory", p.display());
+            ensure!(
+                !in_dir.is_empty(),
+                "{}: no *.toml scenario file in this directory",
+                p.display()
+            );
             files.extend(in_dir);
         } else {
             files.push(p.clone());
@@ -323,11 +327,7 @@ mod tests {
             "--accept-declare",
         ]);
         let p = plan(&a).unwrap();
-        let got: Vec<(&str, u64)> = p
-            .scenarios
-            .iter()
-            .map(|c| (c.scenario.name.as_str(), c.seed))
-            .collect();
+        let got: Vec<(&str, u64)> = p.scenarios.iter().map(|c| (c.scenario.name.as_str(), c.seed)).collect();
         assert_eq!(got, [("gamma", 6), ("alpha", 4), ("beta", 77)]);
         for c in &p.scenarios {
             assert_eq!(c.checkpoint, Some(ck.join(format!("{}.ckpt", c.scenario.name))));
@@ -346,7 +346,11 @@ mod tests {
             v.extend_from_slice(extra);
             plan(&parse(&v)).unwrap_err().to_string()
         };
-        assert!(two(&["--seed", "3"]).contains("--seed NAME=S"), "{}", two(&["--seed", "3"]));
+        assert!(
+            two(&["--seed", "3"]).contains("--seed NAME=S"),
+            "{}",
+            two(&["--seed", "3"])
+        );
         assert!(two(&["--seed", "zeta=3"]).contains("no scenario \"zeta\""));
         assert!(two(&["--seed", "alpha=x"]).contains("not a whole number"));
         assert!(two(&["--seed", "alpha=1", "--seed", "alpha=2"]).contains("two seeds"));
@@ -357,7 +361,10 @@ mod tests {
         let dup = scenario_file(dir.path(), "c.toml", "alpha", 3);
         let e = plan(&parse(&["-c", a.to_str().unwrap(), "-c", dup.to_str().unwrap()])).unwrap_err();
         let msg = e.to_string();
-        assert!(msg.contains("c.toml") && msg.contains("a.toml") && msg.contains("unique"), "{msg}");
+        assert!(
+            msg.contains("c.toml") && msg.contains("a.toml") && msg.contains("unique"),
+            "{msg}"
+        );
         assert_eq!(cli::exit_code(&e), 2);
         let empty = dir.path().join("empty");
         std::fs::create_dir(&empty).unwrap();

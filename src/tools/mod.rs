@@ -4,8 +4,8 @@
 
 pub mod bench;
 pub mod cli;
-pub mod demo;
 pub mod declare;
+pub mod demo;
 pub mod export;
 pub mod filterd;
 pub mod loadtest;

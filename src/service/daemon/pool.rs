@@ -402,11 +402,19 @@ mod tests {
         let light = s.add("light");
         // the light task has work at its first turn, then only when
         // notified; the heavy one always has work
-        let order = drive(&mut s, 4, |name, _| if name == "heavy" { Turn::Ready } else { Turn::Wait(None) });
+        let order = drive(
+            &mut s,
+            4,
+            |name, _| if name == "heavy" { Turn::Ready } else { Turn::Wait(None) },
+        );
         assert_eq!(order, ["heavy", "light", "heavy", "heavy"]);
         assert!(s.notify(light), "an idle task is queued on notification");
         // it gets the very next turn after the heavy one's current turn
-        let order = drive(&mut s, 3, |name, _| if name == "heavy" { Turn::Ready } else { Turn::Wait(None) });
+        let order = drive(
+            &mut s,
+            3,
+            |name, _| if name == "heavy" { Turn::Ready } else { Turn::Wait(None) },
+        );
         assert_eq!(order, ["heavy", "light", "heavy"]);
     }
 
@@ -533,7 +541,10 @@ mod tests {
         let waker = pool.spawn(light);
         let t0 = Instant::now();
         while light_turns.load(Ordering::Acquire) < 1 {
-            assert!(t0.elapsed() < Duration::from_secs(10), "the light task's first turn starved");
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "the light task's first turn starved"
+            );
             std::thread::sleep(Duration::from_millis(1));
         }
         for i in 1..=20 {

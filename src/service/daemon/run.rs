@@ -519,7 +519,6 @@ async fn intake(
     }
 }
 
-
 /// Publish the filter's estimates until it stops.
 async fn publish_estimates(
     publisher: Publisher,
@@ -849,7 +848,6 @@ fn health_of(a: &Assimilator, c: &Checkpoints, now: Instant) -> HealthMsg {
     h
 }
 
-
 /// The fewest particles the overload policy cuts to: 1/64 of the
 /// scenario's count, and not below 1000 (or the scenario's count if less).
 pub fn particle_floor(configured: usize) -> usize {
@@ -1036,7 +1034,7 @@ fn log_health(h: &HealthMsg) {
         .collect();
     let c = &h.counters;
     let o = &h.overload;
-    info!(status = %h.status, tick = ?h.last_tick, ess = ?h.ess, received = c.received, used = c.used,
+    info!(scenario = %h.scenario, status = %h.status, tick = ?h.last_tick, ess = ?h.ess, received = c.received, used = c.used,
           late = c.late_used, dropped = c.dropped, rejected = c.rejected_total, recoveries = c.recoveries,
           receivers_active = active, others = %states.join(","), checkpoints = h.checkpoint.writes,
           lag_s = o.lag_s, queued = o.queued_samples, merged_ticks = o.merged_ticks, "health");
