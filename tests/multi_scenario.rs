@@ -16,7 +16,7 @@ use common::{assert_twin, free_endpoint, spawn, within, Children};
 use emloc::eval::twin;
 use emloc::model::scenario::Scenario;
 use emloc::model::simulate::SimulatedReceiver;
-use emloc::service::daemon::{Daemon, DaemonConfig, DeclareConfig, PoolConfig};
+use emloc::service::daemon::{self, Daemon, DaemonConfig, DeclareConfig, PoolConfig};
 use emloc::service::keys::{self, Topics};
 use emloc::service::transport::{self, Mode, Received, Role, Session, ZenohOptions};
 use emloc::service::wire::{DeclareErrorMsg, DeclareRefusal, DeclaredMsg, EstimateMsg, Format, HealthMsg, SampleMsg};
@@ -601,4 +601,39 @@ async fn a_declared_scenario_runs_without_a_restart_and_bad_ones_are_refused() {
         assert_eq!(r.estimates, steps, "{name}");
     }
     within(10, "admin closes", transport::close(admin)).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn run_many_refuses_two_scenarios_of_one_name_and_reports_each_scenario() {
+    let opts = ZenohOptions::loopback(&free_endpoint());
+    let token = CancellationToken::new();
+    let a = scenario("same", 1, 10, 1000);
+    let mut b = a.clone();
+    b.seed = 2;
+    let session = transport::open(&opts, Role::Listener).await.unwrap();
+    let cfgs = vec![DaemonConfig::new(a.clone()), DaemonConfig::new(b)];
+    let e = within(
+        10,
+        "run_many",
+        daemon::run_many(session, cfgs, PoolConfig::default(), token.clone()),
+    )
+    .await
+    .unwrap_err();
+    assert!(matches!(&e, daemon::DaemonError::Duplicate(n) if n == "same"), "{e}");
+    assert!(e.to_string().contains("more than once"), "{e}");
+
+    // two distinct ones: both start, both report (in the order given)
+    let session = transport::open(&opts, Role::Listener).await.unwrap();
+    let other = scenario("other", 3, 10, 1000);
+    let cfgs = vec![DaemonConfig::new(other), DaemonConfig::new(a)];
+    let run = tokio::spawn(daemon::run_many(session, cfgs, PoolConfig::default(), token.clone()));
+    let probe = transport::open(&opts, Role::Connector).await.unwrap();
+    assert!(transport::wait_for_peer(&probe, Duration::from_secs(10), &token).await);
+    for name in ["other", "same"] {
+        assert_eq!(health_when_up(&probe, name).await.scenario, name);
+    }
+    token.cancel();
+    let reports = within(30, "run_many stops", run).await.unwrap().unwrap();
+    assert_eq!(reports.len(), 2);
+    within(10, "probe closes", transport::close(probe)).await;
 }
