@@ -119,6 +119,18 @@ enum Command {
     /// that links up or goes away (RUST_LOG=warn silences that). Ctrl-C or
     /// SIGTERM stops it.
     Router(emloc::tools::router::RouterArgs),
+    /// Start a scenario on a running emloc-filterd, without a restart.
+    ///
+    /// Validates FILE here first (exit 2 when it is not a valid scenario),
+    /// then sends its text with a zenoh get on
+    /// emloc/v1/<scenario>/declare to the nearest daemon started with
+    /// --accept-declare. Prints the daemon's reply: one JSON line (scenario,
+    /// seed, particles, keys) on stdout when the scenario runs (again
+    /// declaring the same document is not an error); the daemon's message
+    /// and exit 1 when it refuses (an invalid document, another document
+    /// under that name, its --max-scenarios reached), or when no daemon
+    /// answers within --timeout-s (docs/WIRE.md, docs/OPERATIONS.md).
+    Declare(emloc::tools::declare::DeclareArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -832,6 +844,12 @@ fn main() {
         Command::Router(a) => {
             emloc::tools::cli::init_tracing("info,zenoh=warn");
             emloc::tools::router::command(&a)
+        }
+        Command::Declare(a) => {
+            emloc::tools::cli::init_tracing("warn");
+            emloc::tools::cli::runtime()
+                .context("starting the runtime")
+                .and_then(|rt| rt.block_on(emloc::tools::declare::command(&a, &mut std::io::stdout())))
         }
     };
     if let Err(e) = result {

@@ -4,8 +4,10 @@
 
 pub mod bench;
 pub mod cli;
+pub mod declare;
 pub mod demo;
 pub mod export;
+pub mod filterd;
 pub mod loadtest;
 pub mod mesh;
 pub mod record;

@@ -69,7 +69,7 @@ pub fn command(a: &RouterArgs) -> Result<()> {
             })?;
             eprintln!(
                 "emloc router {}: listening on {}; connecting to {}",
-                transport::session_id(&session).await,
+                transport::session_id(&session),
                 list_or(&endpoints.listen, "nothing"),
                 list_or(&endpoints.connect, "no other router"),
             );

@@ -30,7 +30,8 @@
 //!
 //! Taking over: declare the primary token (first, so that the other
 //! standbys see it), undeclare the standby token, then serve the scenario
-//! with [`super::run::serve`], the normal daemon path: it reads the
+//! the normal daemon path ([`ServeFn`]: in `emloc-filterd`, the shared
+//! filter pool of [`super::Daemon`]): it reads the
 //! checkpoint now (a standby never reads nor writes it before), so with a
 //! checkpoint file shared with the old primary the filter resumes from the
 //! old primary's last checkpoint, and otherwise from the prior. Its health
@@ -46,7 +47,7 @@ use std::time::{Duration, Instant, SystemTime};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
-use super::run::{self, DaemonConfig, DaemonReport};
+use super::run::{DaemonConfig, DaemonReport};
 use crate::service::keys::{self, DaemonToken, Topics};
 use crate::service::transport::{self, LivelinessToken, LivelinessWatch, Session, TransportError};
 use crate::service::wire::{FailoverHealth, FailoverRole};
@@ -163,10 +164,19 @@ pub struct FailoverReport {
     pub served: Option<DaemonReport>,
 }
 
+/// How a daemon serves a scenario once it is primary: declare its topics,
+/// run its filter until the token is cancelled, hand back its report (in
+/// a daemon of many scenarios, on the shared filter pool:
+/// [`super::Daemon::add_scenario_with_failover`]).
+pub type ServeFn<'a> = dyn Fn(DaemonConfig, CancellationToken) -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<DaemonReport, TransportError>> + Send + 'a>>
+    + Send
+    + Sync
+    + 'a;
+
 /// Serve `cfg`'s scenario with failover until `token` is cancelled or the
-/// session closes: stand by or serve as the module docs say, declaring the
-/// scenario's primary or standby token for `session`. Does not close the
-/// session (one session serves several scenarios).
+/// session closes: stand by or serve (with `serve`) as the module docs
+/// say, declaring the scenario's primary or standby token for `session`.
+/// Does not close the session (one session serves several scenarios).
 ///
 /// # Errors
 /// [`TransportError`] when the daemon id is not one key chunk, when a
@@ -177,6 +187,7 @@ pub async fn serve_scenario(
     cfg: DaemonConfig,
     fo: &FailoverConfig,
     token: &CancellationToken,
+    serve: &ServeFn<'_>,
 ) -> Result<FailoverReport, TransportError> {
     let topics = Topics::new(&cfg.scenario.name)?;
     let me = fo.daemon_id.clone().unwrap_or_else(|| transport::session_id(session));
@@ -222,7 +233,7 @@ pub async fn serve_scenario(
             Waited::TakeOver => {}
         }
         let takeover = standing_by;
-        match s.serve(&cfg, takeover, token).await? {
+        match s.serve(&cfg, takeover, token, serve).await? {
             Served::Stopped => break Ok(()),
             Served::SteppedDown => standing_by = true,
         }
@@ -356,6 +367,7 @@ impl Supervisor<'_> {
         cfg: &DaemonConfig,
         takeover: bool,
         token: &CancellationToken,
+        serve: &ServeFn<'_>,
     ) -> Result<Served, TransportError> {
         let primary = transport::declare_token(self.session, self.token_key(FailoverRole::Primary)).await?;
         // the primary token first, then the standby token goes: another
@@ -373,7 +385,7 @@ impl Supervisor<'_> {
         let mut cfg = cfg.clone();
         cfg.failover = Some(self.health.clone());
         let stop = CancellationToken::new();
-        let serving = run::serve(self.session, &cfg, &stop);
+        let serving = serve(cfg, stop.clone());
         tokio::pin!(serving);
         let mut outcome = None;
         let result = loop {
