@@ -1,7 +1,7 @@
 //! Wire messages and their two encodings. No zenoh here: bytes in, bytes
 //! out; [`crate::service::transport`] carries them.
 //!
-//! Four messages, each a plain serde struct whose first field is
+//! The messages, each a plain serde struct whose first field is
 //! `version: u16` ([`WIRE_VERSION`]):
 //!
 //! - [`SampleMsg`]: one receiver's complex sample r_i(t) (Eq. 1/5) with the
@@ -11,7 +11,9 @@
 //!   and full covariance), with its health;
 //! - [`TruthMsg`]: the simulated emitter position, for scoring only;
 //! - [`HealthMsg`]: the daemon's counters, receivers and checkpoints
-//!   (published as JSON).
+//!   (published as JSON);
+//! - [`DeclaredMsg`] and [`DeclareErrorMsg`]: a daemon's reply to a
+//!   declaration of a scenario at run time (JSON, docs/WIRE.md).
 //!
 //! Encodings ([`Format`]): bincode 2 through serde with
 //! `config::standard().with_fixed_int_encoding()` (little-endian,
@@ -715,8 +717,8 @@ pub struct HealthMsg {
     #[serde(default)]
     pub overload: OverloadHealth,
     /// The zenoh id of the daemon that serves this scenario (one daemon
-    /// may serve many, docs/OPERATIONS.md); absent in older daemons.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// may serve many, docs/OPERATIONS.md); absent from older daemons'.
+    #[serde(default)]
     pub served_by: Option<String>,
 }
 
@@ -928,6 +930,49 @@ mod tests {
             amplitude: Some(AmplitudeEstimate { mean: 200.0, std: 3.0 }),
             stage: Some(crate::filter::Stage::SecondDifference),
             stage_fell_back: false,
+        }
+    }
+
+    #[test]
+    fn declaration_replies_round_trip_in_json_with_the_documented_names() {
+        let ok = DeclaredMsg {
+            version: WIRE_VERSION,
+            scenario: "gamma".into(),
+            seed: 5,
+            particles: 1000,
+            created: true,
+            served_by: "855970dea8164e2f".into(),
+            keys: DeclaredKeys {
+                samples: "emloc/v1/gamma/rx/*/sample".into(),
+                estimate: "emloc/v1/gamma/estimate".into(),
+                health: "emloc/v1/gamma/health".into(),
+                cloud: "emloc/v1/gamma/cloud".into(),
+            },
+        };
+        let b = encode(&ok, Format::Json).unwrap();
+        assert_eq!(decode::<DeclaredMsg>(&b, Format::Json).unwrap(), ok);
+        let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+        assert_eq!(v["keys"]["estimate"], "emloc/v1/gamma/estimate");
+        for (reason, name) in [
+            (DeclareRefusal::Invalid, "invalid"),
+            (DeclareRefusal::NameMismatch, "name_mismatch"),
+            (DeclareRefusal::Exists, "exists"),
+            (DeclareRefusal::Limit, "limit"),
+            (DeclareRefusal::TooLarge, "too_large"),
+            (DeclareRefusal::Stopping, "stopping"),
+            (DeclareRefusal::Failed, "failed"),
+        ] {
+            let e = DeclareErrorMsg {
+                version: WIRE_VERSION,
+                scenario: "gamma".into(),
+                reason,
+                message: "why".into(),
+            };
+            let b = encode(&e, Format::Json).unwrap();
+            let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+            assert_eq!(v["reason"], name);
+            assert_eq!(reason.as_str(), name);
+            assert_eq!(decode::<DeclareErrorMsg>(&b, Format::Json).unwrap(), e);
         }
     }
 
