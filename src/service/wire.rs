@@ -719,7 +719,7 @@ pub struct HealthMsg {
     /// Failover (docs/OPERATIONS.md): this daemon's id, role, and whether
     /// and when it took the scenario over from another daemon. Absent when
     /// the daemon runs without failover (the library's `daemon::run`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub failover: Option<FailoverHealth>,
     /// The zenoh id of the daemon that serves this scenario (one daemon
     /// may serve many, docs/OPERATIONS.md); absent from older daemons'.

@@ -20,8 +20,8 @@ use anyhow::{bail, ensure, Context, Result};
 use tokio_util::sync::CancellationToken;
 
 use crate::model::scenario::{Scenario, ScenarioError};
-use crate::service::daemon::scenarios::{DEFAULT_MAX_SCENARIOS, DEFAULT_SLICE};
 use crate::service::daemon::failover::{self, FailoverConfig};
+use crate::service::daemon::scenarios::{DEFAULT_MAX_SCENARIOS, DEFAULT_SLICE};
 use crate::service::daemon::{Daemon, DaemonConfig, DeclareConfig, PoolConfig};
 use crate::service::transport::{self, Mode, Role};
 use crate::tools::cli::{self, EncodingArg, ZenohArgs};
@@ -253,7 +253,8 @@ pub fn plan(a: &FilterdArgs) -> Result<Plan> {
         a.takeover_after_s
     );
     if let Some(id) = &a.daemon_id {
-        crate::model::scenario::check_key_chunk(id).map_err(|reason| anyhow::anyhow!("--daemon-id {id:?}: {reason}"))?;
+        crate::model::scenario::check_key_chunk(id)
+            .map_err(|reason| anyhow::anyhow!("--daemon-id {id:?}: {reason}"))?;
     }
     let z = &a.zenoh;
     let failover = FailoverConfig {

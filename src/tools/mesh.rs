@@ -63,6 +63,9 @@ pub const ROUTERS: usize = 3;
 /// or its estimate may have been in flight through what was killed.
 const WINDOW_BEFORE_S: f64 = 1.0;
 
+/// Missing estimates listed by name in a [`Part`].
+const MISSING_EXAMPLES: usize = 40;
+
 /// What one mesh run does.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct MeshConfig {
@@ -170,13 +173,24 @@ pub struct Part {
     /// Ticks of every scenario in the part (scenario-ticks).
     pub ticks: u64,
     pub samples_published: u64,
-    /// `samples_tick` summed over the estimates of those ticks.
+    /// `samples_tick` summed over the estimates of those ticks, and the
+    /// samples of the ticks whose estimate went missing but whose samples
+    /// the next estimate's `samples_total` counts.
     pub samples_used: u64,
     /// Published minus used (0 if more were used: late samples of an
     /// earlier tick counted in a later one).
     pub samples_lost: u64,
     /// Scenario-ticks without an estimate at the subscriber.
     pub estimates_missing: u64,
+    /// Of those, the ones whose samples the daemon did use: the next
+    /// estimate's `samples_total` counts them, so the estimate itself was
+    /// dropped on its way (estimates are published droppable: each one
+    /// supersedes the last, and a congested link drops rather than
+    /// waits), or the tick was merged into the next.
+    pub estimates_missing_samples_used: u64,
+    /// The first of them: scenario, tick, s after the first tick it was
+    /// published at.
+    pub missing_examples: Vec<(String, u64, f64)>,
     /// From the put of a tick's last sample to its estimate's arrival.
     pub latency: Latency,
 }
@@ -431,6 +445,7 @@ struct Arrival {
     seq: u64,
     at: Instant,
     samples_tick: u32,
+    samples_total: u64,
 }
 
 /// What the subscriber gathered.
@@ -464,7 +479,7 @@ async fn gather(
                 let at = Instant::now();
                 let Some(r) = r else { break };
                 match r.decode::<EstimateMsg>().ok().and_then(|e| index.get(&e.scenario).map(|&i| (i, e))) {
-                    Some((scenario, e)) => g.arrivals.push(Arrival { scenario, seq: e.seq, at, samples_tick: e.samples_tick }),
+                    Some((scenario, e)) => g.arrivals.push(Arrival { scenario, seq: e.seq, at, samples_tick: e.samples_tick, samples_total: e.samples_total }),
                     None => g.undecodable += 1,
                 }
             }
@@ -905,10 +920,26 @@ fn summarise(cfg: &MeshConfig, scenarios: &[Scenario], p: Published, g: Gathered
         .map(|(_, at)| (at.checked_sub(before).unwrap_or(*at), *at + window))
         .collect();
     // the first arrival of each (scenario, tick)
-    let mut first: BTreeMap<(usize, u64), (Instant, u32)> = BTreeMap::new();
+    let mut first: BTreeMap<(usize, u64), (Instant, u32, u64)> = BTreeMap::new();
     for a in &g.arrivals {
-        first.entry((a.scenario, a.seq)).or_insert((a.at, a.samples_tick));
+        first
+            .entry((a.scenario, a.seq))
+            .or_insert((a.at, a.samples_tick, a.samples_total));
     }
+    // whether the samples of a tick without an estimate were used: the
+    // estimates around it (same daemon run: totals that grow by exactly
+    // the next estimate's own samples and the missing ones) say so
+    let used_anyway = |si: usize, k: u64, per_tick: u64| -> bool {
+        let before = first.range((si, 0)..(si, k)).next_back();
+        let after = first.range((si, k + 1)..(si, u64::MAX)).next();
+        match (before, after) {
+            (Some((&(_, kb), &(_, _, tb))), Some((&(_, ka), &(_, na, ta)))) => {
+                let gap = ka - kb - 1;
+                ta >= tb && ta - tb == u64::from(na) + gap * per_tick
+            }
+            _ => false,
+        }
+    };
     let mut outside = PartAcc::default();
     let mut inside: Vec<PartAcc> = windows.iter().map(|_| PartAcc::default()).collect();
     for (si, s) in scenarios.iter().enumerate() {
@@ -921,11 +952,21 @@ fn summarise(cfg: &MeshConfig, scenarios: &[Scenario], p: Published, g: Gathered
             acc.part.ticks += 1;
             acc.part.samples_published += s.receivers.len() as u64;
             match first.get(&(si, k)) {
-                Some(&(at, used)) => {
+                Some(&(at, used, _)) => {
                     acc.part.samples_used += u64::from(used);
                     acc.latencies.push(at.saturating_duration_since(t).as_secs_f64() * 1e3);
                 }
-                None => acc.part.estimates_missing += 1,
+                None => {
+                    acc.part.estimates_missing += 1;
+                    if used_anyway(si, k, s.receivers.len() as u64) {
+                        acc.part.estimates_missing_samples_used += 1;
+                        acc.part.samples_used += s.receivers.len() as u64;
+                    }
+                    if acc.part.missing_examples.len() < MISSING_EXAMPLES {
+                        let at = t.duration_since(p.start).as_secs_f64();
+                        acc.part.missing_examples.push((s.name.clone(), k, at));
+                    }
+                }
             }
         }
     }
@@ -1027,12 +1068,13 @@ fn summarise(cfg: &MeshConfig, scenarios: &[Scenario], p: Published, g: Gathered
 
 fn part_line(name: &str, p: &Part) -> String {
     format!(
-        "{name}: {} scenario-ticks, {} samples published, {} used, {} lost, {} estimates missing; latency p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms",
+        "{name}: {} scenario-ticks, {} samples published, {} used, {} lost, {} estimates missing ({} of them with their samples used); latency p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms",
         p.ticks,
         p.samples_published,
         p.samples_used,
         p.samples_lost,
         p.estimates_missing,
+        p.estimates_missing_samples_used,
         p.latency.p50_ms,
         p.latency.p99_ms,
         p.latency.max_ms

@@ -168,7 +168,10 @@ pub struct FailoverReport {
 /// run its filter until the token is cancelled, hand back its report (in
 /// a daemon of many scenarios, on the shared filter pool:
 /// [`super::Daemon::add_scenario_with_failover`]).
-pub type ServeFn<'a> = dyn Fn(DaemonConfig, CancellationToken) -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<DaemonReport, TransportError>> + Send + 'a>>
+pub type ServeFn<'a> = dyn Fn(
+        DaemonConfig,
+        CancellationToken,
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<DaemonReport, TransportError>> + Send + 'a>>
     + Send
     + Sync
     + 'a;

@@ -838,7 +838,10 @@ impl FilterTask {
         st.a.count_overflow(self.shared.overflow_since(&mut st.overflow_seen));
         self.send(st.a.flush(now));
         st.checkpoints.write(&st.a, &self.cfg.scenario, now, true);
-        self.shared.record(Some(health_of(&st.a, &st.checkpoints, self.cfg.failover.as_ref(), now)), None);
+        self.shared.record(
+            Some(health_of(&st.a, &st.checkpoints, self.cfg.failover.as_ref(), now)),
+            None,
+        );
         if let Some(exit) = self.exit.take() {
             let _ = exit.send(Ok(FilterExit {
                 counters: st.a.counters().clone(),

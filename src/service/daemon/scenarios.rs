@@ -397,7 +397,8 @@ impl Inner {
                 Box::pin(async move {
                     let started = run::start(&me.session, cfg, &me.pool, me.slice, Some(me.served_by.clone())).await?;
                     Ok(started.serve(stop).await)
-                }) as std::pin::Pin<Box<dyn std::future::Future<Output = Result<DaemonReport, TransportError>> + Send>>
+                })
+                    as std::pin::Pin<Box<dyn std::future::Future<Output = Result<DaemonReport, TransportError>> + Send>>
             };
             let result = failover::serve_scenario(&me.session, cfg, &fo, &me.token, &serve).await;
             me.running.fetch_sub(1, Ordering::AcqRel);
