@@ -75,7 +75,13 @@ fn a_mesh_loses_nothing_outside_its_kill_windows_and_the_standby_takes_over_from
     let ticks = u(&r, "/ticks_published");
     assert_eq!(ticks, 500, "50 s at 10 Hz");
     let out = &r["outside"];
-    assert!(u(out, "/ticks") > 4 * 300, "most ticks are outside the windows: {out}");
+    // 500 ticks, two windows of 11 s (about 110 ticks) each: about 280
+    // per scenario outside them
+    let outside = u(out, "/ticks");
+    assert!(
+        (4 * 270..=4 * 290).contains(&outside),
+        "the ticks outside the windows: {out}"
+    );
     assert_eq!(
         u(out, "/samples_published"),
         3 * u(out, "/ticks"),

@@ -1355,7 +1355,7 @@ pub enum Mode {
 pub struct LoadtestArgs {
     #[arg(long, value_enum, default_value_t = Mode::Run)]
     pub mode: Mode,
-    /// The mesh test (issue 13): 3 `emloc router`s in a mesh, 2 daemons
+    /// The mesh test: 3 `emloc router`s in a mesh, 2 daemons
     /// (each half of the scenarios, each with a standby sharing its
     /// checkpoints), `--scenarios` x `--receivers` at `--rate` from this
     /// process; router 0 and primary A are SIGKILLed mid-run. Defaults
