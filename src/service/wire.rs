@@ -966,9 +966,10 @@ mod tests {
             .expect("the health example");
         let old: HealthMsg = decode(example.as_bytes(), Format::Json).unwrap();
         assert_eq!(old.failover, None);
-        assert!(!String::from_utf8(encode(&old, Format::Json).unwrap())
+        // written as null (like every Option: bincode stays symmetric)
+        assert!(String::from_utf8(encode(&old, Format::Json).unwrap())
             .unwrap()
-            .contains("failover"));
+            .contains(r#""failover":null"#));
         let fragment = doc
             .split('`')
             .find(|f| f.starts_with(r#""failover":{"#))
