@@ -2,46 +2,11 @@
 //! emloc-filterd it starts) on loopback for about two seconds; checks the
 //! report's fields, not its timings.
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod common;
 
-/// Run `emloc` with `args`, killing it after `limit`; its stdout as JSON.
-fn emloc_json(args: &[&str], limit: Duration) -> serde_json::Value {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_emloc"))
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start emloc");
-    let deadline = Instant::now() + limit;
-    loop {
-        if child.try_wait().expect("wait for emloc").is_some() {
-            break;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("emloc {args:?} still running after {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let out = child.wait_with_output().expect("emloc output");
-    assert!(out.status.success(), "emloc {args:?}: {}", out.status);
-    let text = String::from_utf8(out.stdout).expect("utf-8 output");
-    serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("not one JSON object ({e}): {text}"))
-}
+use std::time::Duration;
 
-fn u(v: &serde_json::Value, pointer: &str) -> u64 {
-    v.pointer(pointer)
-        .and_then(serde_json::Value::as_u64)
-        .unwrap_or_else(|| panic!("{pointer} missing in {v}"))
-}
-
-fn f(v: &serde_json::Value, pointer: &str) -> f64 {
-    v.pointer(pointer)
-        .and_then(serde_json::Value::as_f64)
-        .unwrap_or_else(|| panic!("{pointer} missing in {v}"))
-}
+use common::{emloc_json, f, u};
 
 #[test]
 fn a_short_load_run_reports_every_sample_used_and_its_latency() {

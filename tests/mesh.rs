@@ -7,45 +7,11 @@
 //! an estimate may be dropped on its way, as estimates are published
 //! droppable), the standby took over from the checkpoint within 10 s.
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod common;
 
-fn emloc_json(args: &[&str], limit: Duration) -> serde_json::Value {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_emloc"))
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start emloc");
-    let deadline = Instant::now() + limit;
-    loop {
-        if child.try_wait().expect("wait for emloc").is_some() {
-            break;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("emloc {args:?} still running after {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let out = child.wait_with_output().expect("emloc output");
-    assert!(out.status.success(), "emloc {args:?}: {}", out.status);
-    let text = String::from_utf8(out.stdout).expect("utf-8 output");
-    serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("not one JSON object ({e}): {text}"))
-}
+use std::time::Duration;
 
-fn u(v: &serde_json::Value, pointer: &str) -> u64 {
-    v.pointer(pointer)
-        .and_then(serde_json::Value::as_u64)
-        .unwrap_or_else(|| panic!("{pointer} missing in {v}"))
-}
-
-fn f(v: &serde_json::Value, pointer: &str) -> f64 {
-    v.pointer(pointer)
-        .and_then(serde_json::Value::as_f64)
-        .unwrap_or_else(|| panic!("{pointer} missing in {v}"))
-}
+use common::{emloc_json, f, u};
 
 #[test]
 fn a_mesh_loses_nothing_outside_its_kill_windows_and_the_standby_takes_over_from_the_checkpoint() {

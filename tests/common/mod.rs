@@ -203,3 +203,41 @@ pub fn assert_twin(e: &EstimateMsg, w: &emloc::filter::Estimate) {
     assert_eq!(e.stage, w.stage, "tick {tick} stage");
     assert_eq!(e.status.to_filter(), w.status, "tick {tick} status");
 }
+
+/// Run `emloc` with `args`, killing it after `limit`; its stdout as JSON.
+pub fn emloc_json(args: &[&str], limit: Duration) -> serde_json::Value {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_emloc"))
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("start emloc");
+    let deadline = std::time::Instant::now() + limit;
+    loop {
+        if child.try_wait().expect("wait for emloc").is_some() {
+            break;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("emloc {args:?} still running after {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let out = child.wait_with_output().expect("emloc output");
+    assert!(out.status.success(), "emloc {args:?}: {}", out.status);
+    let text = String::from_utf8(out.stdout).expect("utf-8 output");
+    serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("not one JSON object ({e}): {text}"))
+}
+
+pub fn u(v: &serde_json::Value, pointer: &str) -> u64 {
+    v.pointer(pointer)
+        .and_then(serde_json::Value::as_u64)
+        .unwrap_or_else(|| panic!("{pointer} missing in {v}"))
+}
+
+pub fn f(v: &serde_json::Value, pointer: &str) -> f64 {
+    v.pointer(pointer)
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or_else(|| panic!("{pointer} missing in {v}"))
+}
