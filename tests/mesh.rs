@@ -92,6 +92,14 @@ fn a_mesh_loses_nothing_outside_its_kill_windows_and_the_standby_takes_over_from
     let procs = r["processes"].as_array().expect("processes");
     assert_eq!(procs.len(), 7, "3 routers, 2 primaries, 2 standbys");
     for p in procs {
-        assert!(f(p, "/cpu_s") > 0.0 && u(p, "/hwm_kb") > 1024, "{p}");
+        // every process ran (its peak RSS is a real one); routers and
+        // primaries carry traffic, so they used CPU, while an idle standby
+        // can stay below the kernel's 10 ms accounting tick for the whole run
+        let name = p["name"].as_str().unwrap_or_default();
+        let idle_standby = name == "standby-b";
+        assert!(u(p, "/hwm_kb") > 1024, "{p}");
+        if !idle_standby {
+            assert!(f(p, "/cpu_s") > 0.0, "{name} did work: {p}");
+        }
     }
 }
