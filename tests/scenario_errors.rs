@@ -270,6 +270,11 @@ fn keys_the_filter_in_force_would_ignore_are_errors() {
              in force is \"liu_west\"",
         ),
         (
+            "method = \"liu_west\"\nmcmc_delayed_acceptance = false",
+            "t.toml: filter.mcmc_delayed_acceptance: not used: only method \"resample_move\" makes MCMC moves, and \
+             the method in force is \"liu_west\"",
+        ),
+        (
             "method = \"liu_west\"\nmcmc_mixed_correlation = 0.5",
             "t.toml: filter.mcmc_mixed_correlation: not used: only method \"resample_move\" makes MCMC moves, and \
              the method in force is \"liu_west\"",
@@ -313,7 +318,7 @@ fn keys_the_filter_in_force_would_ignore_are_errors() {
             "t.toml:46: filter.likelihood_unused: unknown key; [filter] takes particles, likelihood, resampling, \
              process_noise_m, prior_min_m, prior_max_m, method, motion, process_noise_mps2, \
              prior_velocity_min_mps, prior_velocity_max_mps, ess_threshold, mcmc_moves, mcmc_mixed_correlation, \
-             estimate_amplitude, \
+             mcmc_delayed_acceptance, estimate_amplitude, \
              amplitude_prior, history_window, use_phase, amplitude_model, phase_nuisance, phase_window, \
              phase_max_gap_ticks",
         ),

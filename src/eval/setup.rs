@@ -40,6 +40,7 @@ pub fn filter_config(s: &Scenario) -> FilterConfig {
             ess_threshold: f.ess_threshold,
             mcmc_moves: f.mcmc_moves,
             mcmc_mixed_correlation: f.mcmc_mixed_correlation,
+            mcmc_delayed_acceptance: f.mcmc_delayed_acceptance,
             history_window: f.history_window,
             prior: crate::filter::Prior {
                 min_m: f.prior_min_m,

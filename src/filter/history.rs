@@ -149,6 +149,45 @@ impl<P: Copy> History<P> {
         }
     }
 
+    /// The open tick's log-likelihood (`cur[i]`) alone at a block of points
+    /// of a still emitter: [`History::log_likelihood_columns`]'s `cur`
+    /// without the completed ticks.
+    pub fn pending_columns<L: MeasurementModel<Prepared = P>>(
+        &self,
+        model: &L,
+        pos: [&[f64]; 3],
+        log_amp: Option<&[f64]>,
+        cur: &mut [f64],
+    ) {
+        cur.iter_mut().for_each(|v| *v = 0.0);
+        for s in &self.pending {
+            crate::filter::kernel::likelihood::add_log_likelihood(model, s, pos[0], pos[1], pos[2], log_amp, cur);
+        }
+    }
+
+    /// The second-order expansion of the completed ticks' log-likelihood
+    /// at `theta0`: the summary of the folded samples plus each raw sample
+    /// expanded at `theta0`. `None` when the model has no expansion of one
+    /// of them.
+    pub fn expansion<L>(
+        &self,
+        model: &L,
+        theta0: &[f64; SUMMARY_DIM],
+        amplitude_is_state: bool,
+    ) -> Option<TaylorSummary>
+    where
+        L: MeasurementModel<Prepared = P>,
+    {
+        let mut out = self.summary.clone().unwrap_or_else(|| TaylorSummary {
+            theta0: *theta0,
+            ..Default::default()
+        });
+        for s in &self.raw {
+            out.add(theta0, &model.taylor(s, theta0, amplitude_is_state)?);
+        }
+        Some(out)
+    }
+
     /// Keep at most `window` raw samples, dropping the oldest (models whose
     /// state moves: the moves then target the posterior of the window).
     pub fn drop_beyond(&mut self, window: usize, phase_keep: usize) -> usize {

@@ -61,6 +61,24 @@ const MAX_TEMPER_STAGES: usize = 64;
 /// Particles on which the moves' mixing is judged (a systematic subset).
 const MIXING_PROBE: usize = 4096;
 
+/// `resample_move` estimates a tick before its moves when the tick's
+/// importance weights keep at least this ESS / N (and the moves run after
+/// the estimate is out, [`Filter::settle`]); below it the tick is tempered
+/// and moved first, as an estimate from fewer effective particles would be
+/// noisy.
+pub const DEFER_ESS: f64 = 0.25;
+
+/// Delayed acceptance needs at least this many raw samples (below it an
+/// exact evaluation is about as cheap as the screen).
+const SCREEN_MIN_RAW: usize = 16;
+
+/// Delayed acceptance screens with the quadratic expansion once the cloud's
+/// rms spread is below this fraction of every raw sample's range: the cubic
+/// term of ln d is then (spread / d)^3 / 3 ~ 4e-5 per sample, a fraction of
+/// a nat over a 256-sample window, so the screen passes nearly the proposals
+/// the exact test would accept.
+const SCREEN_SPREAD: f64 = 0.05;
+
 /// The uniform prior of the initial particles (Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Prior {
@@ -115,6 +133,10 @@ pub struct FilterConfig {
     /// particles' correlation with their positions after the resampling is
     /// at most this (1: one sweep; 0: always `mcmc_moves`).
     pub mcmc_mixed_correlation: f64,
+    /// Screen each proposal with a quadratic expansion of the raw history
+    /// before its exact evaluation (delayed acceptance; same target).
+    #[serde(default)]
+    pub mcmc_delayed_acceptance: bool,
     pub history_window: usize,
     pub prior: Prior,
     /// The phase stages (`resample_move` on complex data), or `None`.
@@ -182,6 +204,10 @@ pub struct FilterCounters {
     /// mixed.
     #[serde(default)]
     pub mcmc_early_stops: u64,
+    /// Proposals evaluated on the raw history (all of them without delayed
+    /// acceptance; with it, those that passed the screen).
+    #[serde(default)]
+    pub mcmc_exact_evaluations: u64,
     pub degenerate_ticks: u64,
     pub folded_samples: u64,
     /// Phase stages: ticks in force per stage of the ladder.
@@ -233,6 +259,12 @@ pub struct FilterState<P, R = Xoshiro256PlusPlus> {
     /// Phase stages: no finer stage locks before this step (after noise).
     #[serde(default)]
     pub phase_hold_until: u64,
+    /// `resample_move`: the last tick closed with its estimate from the
+    /// tick's importance weights, and its tempering, resampling and moves
+    /// still to run ([`Filter::settle`]); its log-likelihoods are still in
+    /// `pending` and its samples in the history's pending tick.
+    #[serde(default)]
+    pub moves_deferred: bool,
 }
 
 /// A particle filter over motion `M`, measurement `L` and RNG `R`.
@@ -599,6 +631,7 @@ where
             stage: 0,
             phase_breaks: Vec::new(),
             phase_hold_until: 0,
+            moves_deferred: false,
         };
         Self::from_state(config, motion, model, state)
     }
@@ -649,6 +682,7 @@ where
     /// Drop the open tick's data (for benchmarks of the likelihood pass:
     /// the pass without its tick).
     pub fn discard_pending(&mut self) {
+        self.settle();
         self.state.pending.iter_mut().for_each(|x| *x = 0.0);
         self.state.pending_samples = 0;
         self.state.pending_max = f64::NEG_INFINITY;
@@ -682,6 +716,7 @@ where
     /// Apply the motion model from the filter's time to `t_s`. Earlier or
     /// equal times do nothing (a static emitter takes old data as they are).
     pub fn advance_to(&mut self, t_s: f64) {
+        self.settle();
         let dt = t_s - self.state.t_s;
         if dt > 0.0 {
             if !self.motion.is_static() {
@@ -711,9 +746,34 @@ where
         self.assimilate_batch(std::slice::from_ref(obs));
     }
 
+    /// Run the work a tick closed by [`Filter::end_tick`] left for later:
+    /// with `resample_move`, a tick whose weights call for a move but keep
+    /// an ESS of at least [`DEFER_ESS`] N has its estimate made from those
+    /// weights at once, and its tempering, resampling and MCMC moves run
+    /// here. Every other method of the filter settles first, so calling this
+    /// is never needed for correctness; the daemon calls it after publishing
+    /// the estimate, so that the moves run off the latency path. The result
+    /// is the same whenever it runs.
+    pub fn settle(&mut self) {
+        if !self.state.moves_deferred {
+            return;
+        }
+        self.state.moves_deferred = false;
+        self.weights_valid = false;
+        self.temper(&Target::amplitude(), false);
+        self.state.history.commit_pending();
+        self.fold_history();
+    }
+
+    /// Whether [`Filter::settle`] has work to do.
+    pub fn unsettled(&self) -> bool {
+        self.state.moves_deferred
+    }
+
     /// Close the open tick: weight, resample by the method's policy, and
     /// estimate (Algorithm 1, lines 10-17).
     pub fn end_tick(&mut self) -> Estimate {
+        self.settle();
         let samples = self.state.pending_samples;
         self.state.pending_samples = 0;
         self.state.step += 1;
@@ -840,6 +900,7 @@ where
         if n == 0 || n == old || self.state.pending_samples > 0 {
             return false;
         }
+        self.settle();
         let logw = &self.state.particles.logw;
         let max = crate::filter::kernel::max_of(logw);
         if !max.is_finite() {
@@ -997,9 +1058,14 @@ where
         } else {
             Target::amplitude()
         };
-        let out = self.temper(&target);
-        self.state.history.commit_pending();
-        self.fold_history();
+        // without phase stages, a tick that needs a move but keeps enough
+        // ESS is estimated now and moved later (`settle`)
+        let defer = self.config.phase.is_none();
+        let out = self.temper(&target, defer);
+        if !self.state.moves_deferred {
+            self.state.history.commit_pending();
+            self.fold_history();
+        }
         out
     }
 
@@ -1108,7 +1174,7 @@ where
             let mut inc = vec![0.0; n];
             self.phase_increment(&sw, &mut inc);
             let tick = std::mem::replace(&mut self.state.pending, inc);
-            self.temper(&sw);
+            self.temper(&sw, false);
             self.state.pending = tick;
         }
         let target = Target {
@@ -1223,7 +1289,11 @@ where
     /// Adaptive tempering of `pending` onto the cached `ll_past`, each
     /// stage followed by resampling and MCMC moves towards `target`; at the
     /// end `pending` is added to `ll_past` and cleared.
-    fn temper(&mut self, target: &Target<L::Prepared>) -> (f64, f64, bool) {
+    /// With `defer`, a tick whose whole step leaves the ESS below the target
+    /// but at least [`DEFER_ESS`] N stops after that step: the weights are
+    /// its importance weights (for the estimate), the log-weights are put
+    /// back, and `moves_deferred` is set for [`Filter::settle`].
+    fn temper(&mut self, target: &Target<L::Prepared>, defer: bool) -> (f64, f64, bool) {
         let n = self.config.particles;
         let target_ess = self.config.ess_threshold * n as f64;
         let mut phi = 0.0f64;
@@ -1243,6 +1313,15 @@ where
             let full = norm.map_or(0.0, |(_, e)| e);
             if ess_first.is_nan() {
                 ess_first = full;
+                if defer && full < target_ess && full >= DEFER_ESS * n as f64 {
+                    if let Some((lse, _)) = norm {
+                        std::mem::swap(&mut self.state.particles.logw, &mut saved);
+                        self.scratch = saved;
+                        self.weights_valid = true;
+                        self.state.moves_deferred = true;
+                        return (full, lse, true);
+                    }
+                }
             }
             let delta = if full >= target_ess || stage + 1 == MAX_TEMPER_STAGES {
                 remaining
@@ -1327,6 +1406,13 @@ where
     /// Random-walk Metropolis sweeps targeting prior x exp(ll_past + phi
     /// ll_open_tick), with a proposal from the cloud's covariance.
     fn mcmc_moves(&mut self, phi: f64, target: &Target<L::Prepared>) {
+        let screen = self.delayed_acceptance_screen(target);
+        self.mcmc_sweeps(phi, target, screen);
+    }
+
+    /// [`Filter::mcmc_moves`] with the delayed-acceptance screen given
+    /// (`None`: every proposal evaluated exactly).
+    fn mcmc_sweeps(&mut self, phi: f64, target: &Target<L::Prepared>, screen: Option<history::TaylorSummary>) {
         let sweeps = self.config.mcmc_moves;
         if sweeps == 0 {
             return;
@@ -1370,7 +1456,8 @@ where
                     per_chunk[c].push(slice);
                 }
             }
-            let sweep = |(((mut cols, ll_past), pending), mut rng): SweepChunk<'_>| -> u64 {
+            let screen = screen.as_ref();
+            let sweep = |(((mut cols, ll_past), pending), mut rng): SweepChunk<'_>| -> (u64, u64) {
                 let len = ll_past.len();
                 let mut theta: Vec<Vec<f64>> = cols.iter().map(|c| c.to_vec()).collect();
                 let mut keep = vec![false; len];
@@ -1400,6 +1487,22 @@ where
                         v >= b_lo && v <= b_hi
                     });
                 }
+                if let Some(screen) = screen {
+                    return delayed_acceptance(
+                        screen,
+                        DelayedChunk {
+                            history,
+                            model,
+                            target,
+                            phi,
+                            dim,
+                            has_log_amp,
+                        },
+                        (&mut cols, ll_past, pending),
+                        (&theta, &keep, &log_u),
+                        &mut rng,
+                    );
+                }
                 let mut past = vec![0.0; len];
                 let mut cur = vec![0.0; len];
                 {
@@ -1421,16 +1524,17 @@ where
                         accepted += 1;
                     }
                 }
-                accepted
+                (accepted, len as u64)
             };
-            let accepted: u64 = if n >= PAR_MIN {
+            let add = |a: (u64, u64), b: (u64, u64)| (a.0 + b.0, a.1 + b.1);
+            let (accepted, exact): (u64, u64) = if n >= PAR_MIN {
                 per_chunk
                     .into_par_iter()
                     .zip(st.ll_past.par_chunks_mut(CHUNK))
                     .zip(st.pending.par_chunks_mut(CHUNK))
                     .zip(rngs)
                     .map(sweep)
-                    .sum()
+                    .reduce(|| (0, 0), add)
             } else {
                 per_chunk
                     .into_iter()
@@ -1438,11 +1542,12 @@ where
                     .zip(st.pending.chunks_mut(CHUNK))
                     .zip(rngs)
                     .map(sweep)
-                    .sum()
+                    .fold((0, 0), add)
             };
             let rate = accepted as f64 / n as f64;
             self.state.counters.mcmc_proposals += n as u64;
             self.state.counters.mcmc_accepts += accepted;
+            self.state.counters.mcmc_exact_evaluations += exact;
             // keep the acceptance rate near 0.2-0.45
             if rate < 0.15 {
                 self.state.mcmc_scale *= 0.7;
@@ -1461,6 +1566,48 @@ where
                 break;
             }
         }
+    }
+
+    /// The screen of delayed acceptance for this move, when it applies: a
+    /// still emitter, the amplitude target (no phase parts), at least
+    /// [`SCREEN_MIN_RAW`] raw samples, and a cloud whose rms spread is below
+    /// [`SCREEN_SPREAD`] of every raw sample's range, where the completed
+    /// ticks' log-likelihood is close to its second-order expansion at the
+    /// cloud's mean (which is the screen). Outside those conditions every
+    /// proposal is evaluated exactly, as without the option.
+    fn delayed_acceptance_screen(&self, target: &Target<L::Prepared>) -> Option<history::TaylorSummary> {
+        let h = &self.state.history;
+        let p = &self.state.particles;
+        if !self.config.mcmc_delayed_acceptance
+            || target.from.is_some()
+            || target.to.is_some()
+            || p.vel.is_some()
+            || h.raw_len() < SCREEN_MIN_RAW
+        {
+            return None;
+        }
+        let n = p.len() as f64;
+        let mut theta0 = [0.0; history::SUMMARY_DIM];
+        for (t, c) in theta0.iter_mut().zip(&p.pos) {
+            *t = c.iter().sum::<f64>() / n;
+        }
+        if let Some(la) = &p.log_amp {
+            theta0[3] = la.iter().sum::<f64>() / n;
+        }
+        let var: f64 = (0..3)
+            .map(|k| p.pos[k].iter().map(|v| (v - theta0[k]).powi(2)).sum::<f64>() / n)
+            .sum();
+        let spread = var.max(0.0).sqrt();
+        let centre = [theta0[0], theta0[1], theta0[2]];
+        let concentrated = h.raw.iter().all(|s| {
+            self.model.receiver_position(s).is_some_and(|rp| {
+                spread < SCREEN_SPREAD * crate::model::propagation::norm(crate::model::propagation::sub(centre, rp))
+            })
+        });
+        if !concentrated || !spread.is_finite() {
+            return None;
+        }
+        h.expansion(&self.model, &theta0, p.log_amp.is_some())
     }
 
     /// Fold raw samples beyond the window into the Taylor summary once the
@@ -1648,6 +1795,7 @@ where
     /// [`Filter::advance_to`] would draw): one pass over memory for both,
     /// with the same arithmetic in the same order, so the same result.
     fn assimilate_chunks(&mut self, obs: &[L::Obs], predict: Option<(f64, Vec<Xoshiro256PlusPlus>)>) {
+        self.settle();
         let prepared: Vec<L::Prepared> = obs.iter().map(|o| self.model.prepare(o)).collect();
         let n = self.state.particles.len();
         let motion_now = self.motion_now();
@@ -1827,6 +1975,100 @@ impl<P: Copy + Sync> Target<P> {
 /// completed ticks' and of the open tick's log-likelihoods, and its stream.
 type SweepChunk<'a> = (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus);
 
+/// What a chunk of a delayed-acceptance sweep reads.
+struct DelayedChunk<'a, L: MeasurementModel> {
+    history: &'a History<L::Prepared>,
+    model: &'a L,
+    target: &'a Target<L::Prepared>,
+    phi: f64,
+    dim: usize,
+    has_log_amp: bool,
+}
+
+/// One chunk of a Metropolis sweep with delayed acceptance (Christen & Fox
+/// 2005). With the exact log-target t = ll_past + phi ll_open and the screen
+/// s = q + phi ll_open (q: the quadratic expansion of the completed ticks,
+/// `screen`; the open tick exact), a proposal passes the first stage with
+/// probability min(1, exp(s' - s)) and is then accepted with probability
+/// min(1, exp((t' - t) - (s' - s))): the product is a Metropolis-Hastings
+/// kernel with the same invariant target, as the screen is a fixed function
+/// during the sweep. Only the proposals that pass are evaluated on the raw
+/// history (gathered into dense columns). `theta` holds the proposals,
+/// `keep` whether they are inside the prior, `log_u` the first stage's
+/// uniforms; the second stage's are drawn here. Returns (accepted, proposals
+/// evaluated exactly).
+fn delayed_acceptance<L: MeasurementModel>(
+    screen: &history::TaylorSummary,
+    c: DelayedChunk<'_, L>,
+    (cols, ll_past, pending): (&mut [&mut [f64]], &mut [f64], &mut [f64]),
+    (theta, keep, log_u): (&[Vec<f64>], &[bool], &[f64]),
+    rng: &mut Xoshiro256PlusPlus,
+) -> (u64, u64)
+where
+    L::Prepared: Copy + Sync,
+{
+    let len = ll_past.len();
+    let la_new = c.has_log_amp.then(|| &theta[c.dim - 1][..]);
+    let pos_new = [&theta[0][..], &theta[1][..], &theta[2][..]];
+    let mut cur_new = vec![0.0; len];
+    if c.target.with_pending {
+        c.history.pending_columns(c.model, pos_new, la_new, &mut cur_new);
+    }
+    let mut q_new = vec![0.0; len];
+    screen.add_columns(pos_new, la_new, &mut q_new);
+    let mut q_old = vec![0.0; len];
+    {
+        let la_old = c.has_log_amp.then(|| &cols[c.dim - 1][..]);
+        screen.add_columns([&cols[0][..], &cols[1][..], &cols[2][..]], la_old, &mut q_old);
+    }
+    // first stage: the screen's ratio
+    let mut passed = Vec::with_capacity(len);
+    let mut screen_ratio = vec![0.0; len];
+    for j in 0..len {
+        let d = (q_new[j] + c.phi * cur_new[j]) - (q_old[j] + c.phi * nan_to_neg_inf(pending[j]));
+        screen_ratio[j] = d;
+        if keep[j] && cur_new[j].is_finite() && log_u[j] < d {
+            passed.push(j);
+        }
+    }
+    if passed.is_empty() {
+        return (0, 0);
+    }
+    // second stage: the exact target at the proposals that passed
+    let m = passed.len();
+    let gathered: Vec<Vec<f64>> = theta.iter().map(|t| passed.iter().map(|&j| t[j]).collect()).collect();
+    let mut past = vec![0.0; m];
+    let mut cur = vec![0.0; m];
+    {
+        let pos = [&gathered[0][..], &gathered[1][..], &gathered[2][..]];
+        let la = c.has_log_amp.then(|| &gathered[c.dim - 1][..]);
+        c.target.columns(c.history, c.model, pos, la, None, &mut past, &mut cur);
+    }
+    let mut log_u2 = vec![0.0; m];
+    crate::filter::kernel::fill_log_uniforms(rng, &mut log_u2);
+    let mut accepted = 0;
+    for (i, &j) in passed.iter().enumerate() {
+        let old = ll_past[j] + c.phi * nan_to_neg_inf(pending[j]);
+        let new = past[i] + c.phi * cur[i];
+        // an old point outside the target (old = -inf) passes the screen
+        // with an infinite ratio: any finite proposal is then accepted
+        let correction = if old == f64::NEG_INFINITY {
+            0.0
+        } else {
+            (new - old) - screen_ratio[j]
+        };
+        if new.is_finite() && log_u2[i] < correction {
+            for (col, t) in cols.iter_mut().zip(theta) {
+                col[j] = t[j];
+            }
+            ll_past[j] = past[i];
+            pending[j] = cur[i];
+            accepted += 1;
+        }
+    }
+    (accepted, m as u64)
+}
+
 /// One chunk of [`Filter::assimilate_chunks`]: its index and state, its
 /// slice of pending log-likelihoods and its motion stream (when moving).
 type ChunkWork<'a, 'b> = (
@@ -1961,6 +2203,130 @@ mod tests {
             assert_eq!(e.particles, 4000);
             assert!(e.cov_m2[0][0].is_finite());
         }
+    }
+
+    /// A tick estimated before its moves: settling at once (the daemon,
+    /// after publishing) and settling at the next call (the twin) give the
+    /// same filter, and the deferred estimate is the tick's importance
+    /// weighting of the cloud before the moves.
+    #[test]
+    fn deferred_moves_give_the_same_filter_whenever_they_run() {
+        let mut s = Scenario::paper();
+        s.filter.method = Some(MethodKind::ResampleMove);
+        s.filter.motion = None;
+        s.filter.particles = 2000;
+        let data = crate::eval::twin::simulate(&s, 5);
+        let mut lazy = crate::eval::setup::build_filter(&s, 5);
+        let mut eager = crate::eval::setup::build_filter(&s, 5);
+        let mut deferred = 0;
+        for (k, obs) in data.iter().enumerate() {
+            let t = s.dt_s * (k + 1) as f64;
+            let before = lazy.particles().clone();
+            let (a, b) = (lazy.step(t, obs), eager.step(t, obs));
+            assert_eq!(a, b, "tick {k}");
+            if eager.unsettled() {
+                deferred += 1;
+                // the estimate weighs the cloud as it was by the tick's data
+                let mut lw = before.logw.clone();
+                for (l, p) in lw.iter_mut().zip(&eager.state().pending) {
+                    *l += p;
+                }
+                let mut w = Vec::new();
+                super::normalise(&mut lw, &mut w).expect("finite weights");
+                let (m, _) = super::weighted_moments([&before.pos[0][..], &before.pos[1][..], &before.pos[2][..]], &w);
+                for ax in 0..2 {
+                    assert!(
+                        (m[ax] - a.mean_m[ax]).abs() < 1e-6 * m[ax].abs().max(1.0),
+                        "tick {k} axis {ax}"
+                    );
+                }
+                eager.settle();
+                assert!(!eager.unsettled());
+            }
+        }
+        lazy.settle();
+        assert_eq!(lazy.state(), eager.state());
+        assert!(deferred >= 3, "{deferred} ticks deferred their moves");
+    }
+
+    /// Delayed acceptance keeps the moves' target exactly: with a screen
+    /// that is plainly wrong (the history's expansion moved 3 posterior
+    /// standard deviations in y), sweeps from the same resampled cloud end
+    /// where exact sweeps do; accepting on the screen alone would carry the
+    /// cloud towards the screen's mode.
+    #[test]
+    fn delayed_acceptance_keeps_the_target_even_with_a_wrong_screen() {
+        let mut s = Scenario::paper();
+        s.filter.method = Some(MethodKind::ResampleMove);
+        s.filter.motion = None;
+        s.filter.particles = 4000;
+        let data = crate::eval::twin::simulate(&s, 3);
+        let mut f = crate::eval::setup::build_filter(&s, 3);
+        for (k, obs) in data[..40].iter().enumerate() {
+            f.step(s.dt_s * (k + 1) as f64, obs);
+        }
+        f.resample();
+        f.config.mcmc_moves = 10;
+        f.config.mcmc_mixed_correlation = 0.0;
+        let moments = |f: &super::Filter<crate::model::motion::Motion, crate::model::measurement::EmitterModel>| {
+            let p = &f.state().particles;
+            let n = p.len() as f64;
+            let m: Vec<f64> = (0..2).map(|a| p.pos[a].iter().sum::<f64>() / n).collect();
+            let sd: Vec<f64> = (0..2)
+                .map(|a| (p.pos[a].iter().map(|v| (v - m[a]).powi(2)).sum::<f64>() / n).sqrt())
+                .collect();
+            (m, sd)
+        };
+        let (m0, sd0) = moments(&f);
+        let mut theta0 = [0.0; super::history::SUMMARY_DIM];
+        theta0[..2].copy_from_slice(&m0);
+        let mut wrong = f
+            .state()
+            .history
+            .expansion(f.model(), &theta0, false)
+            .expect("expansion");
+        wrong.theta0[1] += 3.0 * sd0[1];
+        let target = super::Target::amplitude();
+        type Twin = super::Filter<crate::model::motion::Motion, crate::model::measurement::EmitterModel>;
+        let copy = |f: &Twin| -> Twin {
+            super::Filter::from_state(f.config().clone(), *f.motion(), *f.model(), f.state().clone())
+        };
+        let mut exact = copy(&f);
+        exact.mcmc_sweeps(1.0, &target, None);
+        let mut delayed = copy(&f);
+        delayed.mcmc_sweeps(1.0, &target, Some(wrong));
+        let (me, _) = moments(&exact);
+        let (md, sdd) = moments(&delayed);
+        for a in 0..2 {
+            assert!(
+                (me[a] - md[a]).abs() < 0.15 * sd0[a],
+                "axis {a}: exact sweeps end at {}, delayed ones at {} (sd {})",
+                me[a],
+                md[a],
+                sd0[a]
+            );
+            assert!(
+                (sdd[a] / sd0[a] - 1.0).abs() < 0.25,
+                "axis {a}: sd {} from {}",
+                sdd[a],
+                sd0[a]
+            );
+        }
+        // the sweeps' own counts (the run before them has its own)
+        let sweeps = |g: &Twin| {
+            let (a, b) = (&g.state().counters, &f.state().counters);
+            (
+                a.mcmc_proposals - b.mcmc_proposals,
+                a.mcmc_exact_evaluations - b.mcmc_exact_evaluations,
+            )
+        };
+        let (proposed, evaluated) = sweeps(&delayed);
+        assert!(
+            evaluated < proposed,
+            "the screen rejected some: {evaluated} of {proposed}"
+        );
+        let (proposed, evaluated) = sweeps(&exact);
+        assert_eq!(evaluated, proposed);
     }
 
     /// Only columns that no prior, noise or velocity spreads skip the

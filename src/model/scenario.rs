@@ -285,6 +285,14 @@ pub struct FilterSpec {
     /// (1: one sweep; 0: always `mcmc_moves`).
     #[serde(default = "default_mcmc_mixed_correlation")]
     pub mcmc_mixed_correlation: f64,
+    /// Delayed acceptance in the MCMC moves of `resample_move`: a proposal
+    /// is first screened with a second-order expansion of the raw history
+    /// at the cloud's mean, and only those that pass are evaluated on the
+    /// raw samples; the second stage corrects for the screen, so the moves
+    /// keep the same target exactly (Christen & Fox 2005). Used once the
+    /// cloud is concentrated; `false` evaluates every proposal exactly.
+    #[serde(default = "default_true")]
+    pub mcmc_delayed_acceptance: bool,
     /// Estimate the emitter strength k|s| jointly (log-amplitude state).
     #[serde(default)]
     pub estimate_amplitude: bool,
@@ -339,6 +347,9 @@ fn default_mcmc_moves() -> u32 {
 }
 fn default_mcmc_mixed_correlation() -> f64 {
     0.7
+}
+fn default_true() -> bool {
+    true
 }
 fn default_amplitude_prior() -> [f64; 2] {
     [1.0, 10_000.0]
@@ -1166,6 +1177,13 @@ impl Scenario {
             if f.mcmc_mixed_correlation != default_mcmc_mixed_correlation() {
                 add(
                     "filter.mcmc_mixed_correlation",
+                    true,
+                    format!("not used: only method \"resample_move\" makes MCMC moves, and {method_is}"),
+                );
+            }
+            if !f.mcmc_delayed_acceptance {
+                add(
+                    "filter.mcmc_delayed_acceptance",
                     true,
                     format!("not used: only method \"resample_move\" makes MCMC moves, and {method_is}"),
                 );

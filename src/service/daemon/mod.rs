@@ -337,6 +337,12 @@ impl Assimilator {
         self.catch_up
     }
 
+    /// Run the filter's deferred work of the last tick ([`Filter::settle`]):
+    /// called once its estimate has been handed to the publisher.
+    pub fn run_deferred(&mut self) {
+        self.filter.settle();
+    }
+
     /// Whether the state can be checkpointed now: not in the middle of a
     /// merged update (the snapshot does not hold one).
     pub fn checkpointable(&self) -> bool {

@@ -810,6 +810,8 @@ impl FilterTask {
             // the publisher task ends only after this task: never closed
             let _ = self.estimates.send(msg);
         }
+        // the last tick's moves, now that its estimate is on its way
+        st.a.run_deferred();
         if let Some(seq) = last_seq.filter(|_| cloud_particles > 0 && now >= st.next_cloud) {
             if let Some(c) = st.a.cloud(seq, cloud_particles) {
                 // full: the publisher is behind; this one is not needed
