@@ -74,10 +74,12 @@ const SCREEN_MIN_RAW: usize = 16;
 
 /// Delayed acceptance screens with the quadratic expansion once the cloud's
 /// rms spread is below this fraction of every raw sample's range: the cubic
-/// term of ln d is then (spread / d)^3 / 3 ~ 4e-5 per sample, a fraction of
-/// a nat over a 256-sample window, so the screen passes nearly the proposals
-/// the exact test would accept.
-const SCREEN_SPREAD: f64 = 0.05;
+/// term of ln d is then at most (spread / d)^3 / 3 ~ 3e-4, times a sample's
+/// curvature in ln a (400 at 5 % noise) and its residual (~0.1): about 0.01
+/// nat per sample, so the screen passes nearly the proposals the exact test
+/// would accept. (A worse screen only costs evaluations: the second stage
+/// keeps the target exact whatever the screen.)
+const SCREEN_SPREAD: f64 = 0.1;
 
 /// The uniform prior of the initial particles (Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -2205,16 +2207,22 @@ mod tests {
         }
     }
 
+    /// The paper scenario with the default method on a still emitter.
+    fn still_resample_move(particles: usize) -> Scenario {
+        let mut s = Scenario::paper();
+        s.filter.method = Some(MethodKind::ResampleMove);
+        s.filter.motion = None;
+        s.filter.particles = particles;
+        s
+    }
+
     /// A tick estimated before its moves: settling at once (the daemon,
     /// after publishing) and settling at the next call (the twin) give the
     /// same filter, and the deferred estimate is the tick's importance
     /// weighting of the cloud before the moves.
     #[test]
     fn deferred_moves_give_the_same_filter_whenever_they_run() {
-        let mut s = Scenario::paper();
-        s.filter.method = Some(MethodKind::ResampleMove);
-        s.filter.motion = None;
-        s.filter.particles = 2000;
+        let s = still_resample_move(2000);
         let data = crate::eval::twin::simulate(&s, 5);
         let mut lazy = crate::eval::setup::build_filter(&s, 5);
         let mut eager = crate::eval::setup::build_filter(&s, 5);
@@ -2256,10 +2264,7 @@ mod tests {
     /// cloud towards the screen's mode.
     #[test]
     fn delayed_acceptance_keeps_the_target_even_with_a_wrong_screen() {
-        let mut s = Scenario::paper();
-        s.filter.method = Some(MethodKind::ResampleMove);
-        s.filter.motion = None;
-        s.filter.particles = 4000;
+        let s = still_resample_move(4000);
         let data = crate::eval::twin::simulate(&s, 3);
         let mut f = crate::eval::setup::build_filter(&s, 3);
         for (k, obs) in data[..40].iter().enumerate() {

@@ -464,7 +464,7 @@ pub fn markdown(r: &BenchReport) -> String {
         })
         .collect();
     if !amortised.is_empty() {
-        s.push_str("\n## The default method against Algorithm 1\n\nThe mean step over a whole 100-step twin run of the paper scenario (amplitude likelihood; the data simulated beforehand), median over repeated runs, same run of the benchmark, runs of the two methods alternating: `default` is `resample_move` (adaptive tempering, resampling and MCMC moves only when the ESS falls below half the cloud, the history folded into its Taylor summary), `paper` Algorithm 1 with systematic resampling. Target: default at most 2x Algorithm 1 at 1e4, one thread.\n\n| particles | threads | default (ms/step) | Algorithm 1 (ms/step) | ratio |\n|---:|---:|---:|---:|---:|\n");
+        s.push_str("\n## The default method against Algorithm 1\n\nThe mean step over a whole 100-step twin run of the paper scenario (amplitude likelihood; the data simulated beforehand), median over repeated runs, same run of the benchmark, runs of the two methods alternating: `default` is `resample_move` (adaptive tempering, resampling and MCMC moves only when the ESS falls below half the cloud, the history folded into its Taylor summary, proposals screened by delayed acceptance once the cloud is concentrated), `paper` Algorithm 1 with systematic resampling. Target: default at most 2x Algorithm 1 at 1e4, one thread.\n\n| particles | threads | default (ms/step) | Algorithm 1 (ms/step) | ratio |\n|---:|---:|---:|---:|---:|\n");
         for (d, p) in amortised {
             let (dm, pm) = (d.step_ms, p.run_step_ms.unwrap_or(f64::NAN));
             s.push_str(&format!(

@@ -1249,7 +1249,9 @@ pub fn bench_markdown(latency: &serde_json::Value, memory: &serde_json::Value) -
              (`--method default` for `resample_move`).\n\n\
              What limits it: the daemon's CPU time per tick (each sample's likelihood over the cloud, each \
              sample's residual score over up to 4096 particles, the step) plus two zenoh hops on loopback (a few \
-             hundred microseconds); `resample_move` adds its MCMC moves over the recent history. The tail is the \
+             hundred microseconds); `resample_move` publishes a tick whose weights keep ESS >= N/4 before its \
+             tempering and MCMC moves, which then run while the daemon waits for the next tick, so only the \
+             ticks that fall below N/4 (the first few) carry their moves in the latency. The tail is the \
              scheduler: with other work on the two cores (see the load average) a wake-up of the daemon or of a \
              zenoh thread waits up to a few ms; the same run under `nice -n -10` has no such tail.\n\n",
         );
