@@ -38,7 +38,8 @@
 //!    CPU time and RSS (`/proc`).
 //!
 //! The logs of every child go to `<work dir>/logs/<name>.log`; the work
-//! directory is printed and removed at the end unless `keep` is set.
+//! directory is printed and removed at the end unless `keep` is set or the
+//! run failed.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -91,7 +92,8 @@ pub struct MeshConfig {
     /// from the checkpoint rolls back).
     pub checkpoint_every_s: f64,
     pub seed: u64,
-    /// Keep the work directory (scenarios, checkpoints, logs).
+    /// Keep the work directory (scenarios, checkpoints, logs); a failed run
+    /// keeps it anyway.
     pub keep: bool,
 }
 
@@ -247,6 +249,8 @@ struct Proc {
     killed: bool,
     /// Figures frozen at the kill.
     last: Option<ProcessFigures>,
+    /// Its standard error.
+    log: PathBuf,
 }
 
 impl Proc {
@@ -279,6 +283,7 @@ impl Proc {
             started: Instant::now(),
             killed: false,
             last: None,
+            log: log_path,
         })
     }
 
@@ -304,10 +309,17 @@ impl Proc {
             return Ok(());
         }
         match self.child.try_wait() {
-            Ok(Some(status)) => Err(LoadError::Config(format!(
-                "{} exited mid-run ({status}); see its log",
-                self.name
-            ))),
+            Ok(Some(status)) => {
+                // the end of its log says why (a run's CI output has no files)
+                let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+                let lines: Vec<&str> = text.lines().collect();
+                let tail = lines[lines.len().saturating_sub(5)..].join("\n  ");
+                Err(LoadError::Config(format!(
+                    "{} exited mid-run ({status}); the end of {}:\n  {tail}",
+                    self.name,
+                    self.log.display()
+                )))
+            }
             _ => Ok(()),
         }
     }
@@ -576,7 +588,7 @@ pub async fn run(
 ) -> Result<MeshReport, LoadError> {
     cfg.check()?;
     let scenarios = scenarios(cfg)?;
-    let work = WorkDir {
+    let mut work = WorkDir {
         path: std::env::temp_dir().join(format!("emloc-mesh-{}", std::process::id())),
         keep: cfg.keep,
     };
@@ -617,6 +629,12 @@ pub async fn run(
                 &layout.logs,
             )?);
         }
+        // a client's session fails at once when no router of its list
+        // answers yet: the daemons start once each router has accepted one
+        for i in 0..ROUTERS {
+            let probe = open_client(&[layout.endpoint(i)], token, &mut procs).await?;
+            transport::close(probe).await;
+        }
         layout.spawn_daemon(&mut procs, "primary-a", 0, false, [0, 1])?;
         layout.spawn_daemon(&mut procs, "primary-b", 1, false, [1, 2])?;
         // this process: the subscriber (away from router 0, the one killed)
@@ -646,6 +664,8 @@ pub async fn run(
     .await;
     procs.stop_all().await;
     if result.is_err() || cfg.keep {
+        // a failed run keeps its work directory, for its logs
+        work.keep = true;
         progress(&format!("mesh: logs in {}", layout.logs.display()));
     }
     let mut report = result?;
