@@ -55,6 +55,11 @@ pub const CHUNK: usize = 4096;
 /// work is smaller than the cost of waking a pool.
 pub const PAR_MIN: usize = 3 * CHUNK;
 
+/// Particle-sample evaluations (particles x samples of the history) from
+/// which an MCMC sweep runs its chunks in parallel even below [`PAR_MIN`]
+/// particles: about half a millisecond of one core.
+const SWEEP_PAR_WORK: usize = 1 << 18;
+
 /// Most tempering stages per tick; the last one takes what is left.
 const MAX_TEMPER_STAGES: usize = 64;
 
@@ -284,6 +289,9 @@ pub struct Filter<M, L: MeasurementModel, R = Xoshiro256PlusPlus> {
     weights_valid: bool,
     ancestors: Vec<u32>,
     scratch: Vec<f64>,
+    /// Per-chunk buffers of the MCMC sweeps, kept from sweep to sweep (not
+    /// state: every element is written before it is read).
+    sweep_scratch: Vec<SweepScratch>,
     /// This tick fell back to a coarser phase stage (for its estimate).
     fell_back: bool,
 }
@@ -649,6 +657,7 @@ where
             weights_valid: false,
             ancestors: Vec::new(),
             scratch: Vec::new(),
+            sweep_scratch: Vec::new(),
             fell_back: false,
         }
     }
@@ -944,8 +953,7 @@ where
             .particles
             .gather(&self.ancestors, &mut self.scratch, &uniform);
         // uniform after resampling
-        self.weights.clear();
-        self.weights.resize(n, 1.0 / n as f64);
+        particles::fill_column(&mut self.weights, n, 1.0 / n as f64);
         self.weights_valid = true;
         if !self.state.ll_past.is_empty() {
             for col in [&mut self.state.ll_past, &mut self.state.pending] {
@@ -1459,35 +1467,64 @@ where
                 }
             }
             let screen = screen.as_ref();
-            let sweep = |(((mut cols, ll_past), pending), mut rng): SweepChunk<'_>| -> (u64, u64) {
+            let sweep = |((((mut cols, ll_past), pending), mut rng), buf): SweepChunk<'_>| -> (u64, u64) {
                 let len = ll_past.len();
-                let mut theta: Vec<Vec<f64>> = cols.iter().map(|c| c.to_vec()).collect();
-                let mut keep = vec![false; len];
+                let SweepScratch {
+                    theta,
+                    step,
+                    keep,
+                    z,
+                    log_u,
+                    past,
+                    cur,
+                    ..
+                } = &mut *buf;
+                theta.resize_with(cols.len(), Vec::new);
+                for (t, c) in theta.iter_mut().zip(cols.iter()) {
+                    t.clear();
+                    t.extend_from_slice(c);
+                }
                 // the proposals' normals, a column per moving coordinate
                 // (vectorised draws), and the uniforms of the accept step
-                let mut z = vec![0.0; active.len() * len];
-                crate::filter::kernel::fill_normals(&mut rng, &mut z);
-                let mut log_u = vec![0.0; len];
-                crate::filter::kernel::fill_log_uniforms(&mut rng, &mut log_u);
-                for j in 0..len {
-                    for (r, &k) in active.iter().enumerate() {
-                        let step: f64 = (0..=r).map(|s| chol[r][s] * z[s * len + j]).sum();
-                        theta[k][j] += scale * step;
+                // (both written whole by the fills)
+                z.resize(active.len() * len, 0.0);
+                crate::filter::kernel::fill_normals(&mut rng, z);
+                log_u.resize(len, 0.0);
+                crate::filter::kernel::fill_log_uniforms(&mut rng, log_u);
+                // theta_k += scale * sum_{s <= r} L[r][s] z_s, a column at a
+                // time (the sum in the same order as per particle)
+                step.resize(len, 0.0);
+                for (r, &k) in active.iter().enumerate() {
+                    step.fill(0.0);
+                    for (s, lrs) in chol[r].iter().take(r + 1).enumerate() {
+                        for (acc, zs) in step.iter_mut().zip(&z[s * len..(s + 1) * len]) {
+                            *acc += lrs * zs;
+                        }
                     }
-                    // The prior is on the state at t = 0: a moving
-                    // particle's position is checked where its track was
-                    // then (the target follows samples back along the
-                    // track, exact for q = 0), so an emitter that has left
-                    // the initial box is still reachable.
-                    keep[j] = active.iter().all(|&k| {
-                        let v = if moving && k < 3 {
-                            theta[k][j] - theta[3 + k][j] * t_now
-                        } else {
-                            theta[k][j]
-                        };
-                        let (b_lo, b_hi) = bounds[k];
-                        v >= b_lo && v <= b_hi
-                    });
+                    for (t, d) in theta[k].iter_mut().zip(step.iter()) {
+                        *t += scale * d;
+                    }
+                }
+                // The prior is on the state at t = 0: a moving particle's
+                // position is checked where its track was then (the target
+                // follows samples back along the track, exact for q = 0),
+                // so an emitter that has left the initial box is still
+                // reachable.
+                keep.clear();
+                keep.resize(len, true);
+                for &k in active.iter() {
+                    let (b_lo, b_hi) = bounds[k];
+                    if moving && k < 3 {
+                        let (p, v) = (&theta[k], &theta[3 + k]);
+                        for ((kp, x), u) in keep.iter_mut().zip(p).zip(v) {
+                            let at0 = x - u * t_now;
+                            *kp &= at0 >= b_lo && at0 <= b_hi;
+                        }
+                    } else {
+                        for (kp, x) in keep.iter_mut().zip(&theta[k]) {
+                            *kp &= *x >= b_lo && *x <= b_hi;
+                        }
+                    }
                 }
                 if let Some(screen) = screen {
                     return delayed_acceptance(
@@ -1501,24 +1538,24 @@ where
                             has_log_amp,
                         },
                         (&mut cols, ll_past, pending),
-                        (&theta, &keep, &log_u),
+                        buf,
                         &mut rng,
                     );
                 }
-                let mut past = vec![0.0; len];
-                let mut cur = vec![0.0; len];
+                past.resize(len, 0.0);
+                cur.resize(len, 0.0);
                 {
                     let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
                     let la = has_log_amp.then(|| &theta[dim - 1][..]);
                     let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
-                    target.columns(history, model, pos, la, track, &mut past, &mut cur);
+                    target.columns(history, model, pos, la, track, past, cur);
                 }
                 let mut accepted = 0;
                 for j in 0..len {
                     let old = ll_past[j] + phi * nan_to_neg_inf(pending[j]);
                     let new = past[j] + phi * cur[j];
                     if keep[j] && new.is_finite() && log_u[j] < new - old {
-                        for (col, t) in cols.iter_mut().zip(&theta) {
+                        for (col, t) in cols.iter_mut().zip(theta.iter()) {
                             col[j] = t[j];
                         }
                         ll_past[j] = past[j];
@@ -1529,12 +1566,19 @@ where
                 (accepted, len as u64)
             };
             let add = |a: (u64, u64), b: (u64, u64)| (a.0 + b.0, a.1 + b.1);
-            let (accepted, exact): (u64, u64) = if n >= PAR_MIN {
+            let bufs = &mut self.sweep_scratch;
+            bufs.resize_with(rngs.len(), SweepScratch::default);
+            // a sweep costs a pass over every raw sample per particle: worth
+            // the threads long before a tick's pass is (the chunks and their
+            // streams are the same either way)
+            let work = n * (history.raw_len() + history.pending.len() + 1);
+            let (accepted, exact): (u64, u64) = if n >= PAR_MIN || (n > CHUNK && work >= SWEEP_PAR_WORK) {
                 per_chunk
                     .into_par_iter()
                     .zip(st.ll_past.par_chunks_mut(CHUNK))
                     .zip(st.pending.par_chunks_mut(CHUNK))
                     .zip(rngs)
+                    .zip(bufs.par_iter_mut())
                     .map(sweep)
                     .reduce(|| (0, 0), add)
             } else {
@@ -1543,6 +1587,7 @@ where
                     .zip(st.ll_past.chunks_mut(CHUNK))
                     .zip(st.pending.chunks_mut(CHUNK))
                     .zip(rngs)
+                    .zip(bufs.iter_mut())
                     .map(sweep)
                     .fold((0, 0), add)
             };
@@ -1975,7 +2020,32 @@ impl<P: Copy + Sync> Target<P> {
 
 /// One chunk of an MCMC sweep: its slices of the state columns, of the
 /// completed ticks' and of the open tick's log-likelihoods, and its stream.
-type SweepChunk<'a> = (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus);
+type SweepChunk<'a> = (
+    (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus),
+    &'a mut SweepScratch,
+);
+
+/// The buffers of one chunk of an MCMC sweep (see [`Filter::mcmc_sweeps`]
+/// and [`delayed_acceptance`]): sized at each use, reused across sweeps so
+/// that a move allocates nothing once the first has run.
+#[derive(Debug, Default)]
+struct SweepScratch {
+    /// The proposals, a column per state coordinate.
+    theta: Vec<Vec<f64>>,
+    step: Vec<f64>,
+    keep: Vec<bool>,
+    z: Vec<f64>,
+    log_u: Vec<f64>,
+    past: Vec<f64>,
+    cur: Vec<f64>,
+    cur_new: Vec<f64>,
+    q_new: Vec<f64>,
+    q_old: Vec<f64>,
+    ratio: Vec<f64>,
+    passed: Vec<usize>,
+    gathered: Vec<Vec<f64>>,
+    log_u2: Vec<f64>,
+}
 
 /// What a chunk of a delayed-acceptance sweep reads.
 struct DelayedChunk<'a, L: MeasurementModel> {
@@ -2003,32 +2073,52 @@ fn delayed_acceptance<L: MeasurementModel>(
     screen: &history::TaylorSummary,
     c: DelayedChunk<'_, L>,
     (cols, ll_past, pending): (&mut [&mut [f64]], &mut [f64], &mut [f64]),
-    (theta, keep, log_u): (&[Vec<f64>], &[bool], &[f64]),
+    buf: &mut SweepScratch,
     rng: &mut Xoshiro256PlusPlus,
 ) -> (u64, u64)
 where
     L::Prepared: Copy + Sync,
 {
     let len = ll_past.len();
+    let SweepScratch {
+        theta,
+        keep,
+        log_u,
+        past,
+        cur,
+        cur_new,
+        q_new,
+        q_old,
+        ratio,
+        passed,
+        gathered,
+        log_u2,
+        ..
+    } = buf;
     let la_new = c.has_log_amp.then(|| &theta[c.dim - 1][..]);
     let pos_new = [&theta[0][..], &theta[1][..], &theta[2][..]];
-    let mut cur_new = vec![0.0; len];
+    // every element written below (the columns' passes add into zeros)
+    let zeroed = |v: &mut Vec<f64>, n: usize| {
+        v.clear();
+        v.resize(n, 0.0);
+    };
+    zeroed(cur_new, len);
     if c.target.with_pending {
-        c.history.pending_columns(c.model, pos_new, la_new, &mut cur_new);
+        c.history.pending_columns(c.model, pos_new, la_new, cur_new);
     }
-    let mut q_new = vec![0.0; len];
-    screen.add_columns(pos_new, la_new, &mut q_new);
-    let mut q_old = vec![0.0; len];
+    zeroed(q_new, len);
+    screen.add_columns(pos_new, la_new, q_new);
+    zeroed(q_old, len);
     {
         let la_old = c.has_log_amp.then(|| &cols[c.dim - 1][..]);
-        screen.add_columns([&cols[0][..], &cols[1][..], &cols[2][..]], la_old, &mut q_old);
+        screen.add_columns([&cols[0][..], &cols[1][..], &cols[2][..]], la_old, q_old);
     }
     // first stage: the screen's ratio
-    let mut passed = Vec::with_capacity(len);
-    let mut screen_ratio = vec![0.0; len];
+    passed.clear();
+    ratio.resize(len, 0.0);
     for j in 0..len {
         let d = (q_new[j] + c.phi * cur_new[j]) - (q_old[j] + c.phi * nan_to_neg_inf(pending[j]));
-        screen_ratio[j] = d;
+        ratio[j] = d;
         if keep[j] && cur_new[j].is_finite() && log_u[j] < d {
             passed.push(j);
         }
@@ -2038,16 +2128,21 @@ where
     }
     // second stage: the exact target at the proposals that passed
     let m = passed.len();
-    let gathered: Vec<Vec<f64>> = theta.iter().map(|t| passed.iter().map(|&j| t[j]).collect()).collect();
-    let mut past = vec![0.0; m];
-    let mut cur = vec![0.0; m];
+    gathered.resize_with(theta.len(), Vec::new);
+    for (g, t) in gathered.iter_mut().zip(theta.iter()) {
+        g.clear();
+        g.extend(passed.iter().map(|&j| t[j]));
+    }
+    past.resize(m, 0.0);
+    cur.resize(m, 0.0);
     {
         let pos = [&gathered[0][..], &gathered[1][..], &gathered[2][..]];
         let la = c.has_log_amp.then(|| &gathered[c.dim - 1][..]);
-        c.target.columns(c.history, c.model, pos, la, None, &mut past, &mut cur);
+        c.target
+            .columns(c.history, c.model, pos, la, None, &mut past[..m], &mut cur[..m]);
     }
-    let mut log_u2 = vec![0.0; m];
-    crate::filter::kernel::fill_log_uniforms(rng, &mut log_u2);
+    log_u2.resize(m, 0.0);
+    crate::filter::kernel::fill_log_uniforms(rng, &mut log_u2[..m]);
     let mut accepted = 0;
     for (i, &j) in passed.iter().enumerate() {
         let old = ll_past[j] + c.phi * nan_to_neg_inf(pending[j]);
@@ -2057,10 +2152,10 @@ where
         let correction = if old == f64::NEG_INFINITY {
             0.0
         } else {
-            (new - old) - screen_ratio[j]
+            (new - old) - ratio[j]
         };
         if new.is_finite() && log_u2[i] < correction {
-            for (col, t) in cols.iter_mut().zip(theta) {
+            for (col, t) in cols.iter_mut().zip(theta.iter()) {
                 col[j] = t[j];
             }
             ll_past[j] = past[i];

@@ -135,7 +135,19 @@ impl Particles {
             std::mem::swap(col, scratch);
         }
         let uniform = -(ancestors.len() as f64).ln();
-        self.logw.clear();
-        self.logw.resize(ancestors.len(), uniform);
+        fill_column(&mut self.logw, ancestors.len(), uniform);
+    }
+}
+
+/// Set `col` to `n` copies of `value`: in place and chunk-parallel on a
+/// large cloud (a single-threaded fill of a 1e6 column is a millisecond of
+/// a step that is otherwise spread over every core).
+pub fn fill_column(col: &mut Vec<f64>, n: usize, value: f64) {
+    use rayon::prelude::*;
+    col.resize(n, value);
+    if n >= crate::filter::PAR_MIN {
+        col.par_chunks_mut(crate::filter::CHUNK).for_each(|c| c.fill(value));
+    } else {
+        col.fill(value);
     }
 }

@@ -87,8 +87,12 @@ pub enum Resampling {
 /// If `w` is empty.
 pub fn resample<R: Rng + ?Sized>(kind: Resampling, w: &[f64], n: usize, rng: &mut R, out: &mut Vec<u32>) {
     assert!(!w.is_empty(), "resampling needs at least one weight");
-    out.clear();
-    out.reserve(n);
+    // systematic writes every element of `out` itself: no clear and refill
+    // of a column that already has the length
+    if kind != Resampling::Systematic {
+        out.clear();
+        out.reserve(n);
+    }
     let nf = n as f64;
     match kind {
         Resampling::Systematic => {
