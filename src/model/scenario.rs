@@ -346,7 +346,7 @@ fn default_mcmc_moves() -> u32 {
     5
 }
 fn default_mcmc_mixed_correlation() -> f64 {
-    0.7
+    0.8
 }
 fn default_true() -> bool {
     true
