@@ -596,6 +596,24 @@ impl Publisher {
             .map_err(zerr)
     }
 
+    /// [`Publisher::put`] from a thread outside the async runtime (the
+    /// filter pool's): done when it returns. With droppable congestion
+    /// control it waits at most [`DROP_WAIT_US`] for room, so a slow
+    /// subscriber never holds up the caller; this saves the hop through a
+    /// runtime worker on the way out.
+    ///
+    /// # Errors
+    /// As [`Publisher::put`].
+    pub fn put_now<M: Message>(&self, msg: &M) -> Result<(), TransportError> {
+        use zenoh::Wait;
+        let bytes = wire::encode(msg, self.format)?;
+        self.inner
+            .put(bytes)
+            .encoding(Encoding::from(self.format.encoding()))
+            .wait()
+            .map_err(zerr)
+    }
+
     /// Put raw bytes with the encoding string `encoding`, unchecked: for
     /// tests and tools that must send what a faulty or hostile publisher
     /// would (the daemon's validation is what they exercise).

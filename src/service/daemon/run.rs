@@ -7,7 +7,7 @@
 //!                         |  notify the pool           |   a worker of the pool
 //!                         |                            |   checkpoints (encoded here)
 //!  health queries <-- latest health <-- snapshot ------+
-//!  estimates      <-- publisher task <-- estimates ----+
+//!  estimates      <-- put from the filter's thread ----+
 //! ```
 //!
 //! - The intake only moves payloads into the queue and tells the pool: it
@@ -44,7 +44,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
 use serde::{Deserialize, Serialize};
-use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
@@ -255,14 +254,39 @@ async fn put_counted<M: crate::service::wire::Message>(
     fail_puts: &AtomicU64,
     warner: &mut Warner,
 ) -> bool {
-    let injected = fail_puts
-        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1))
-        .is_ok();
-    let result = if injected {
+    let result = if injected_failure(fail_puts) {
         Err(TransportError::Zenoh("injected publish failure".into()))
     } else {
         publisher.put(msg).await
     };
+    counted(result, publisher, shared, warner)
+}
+
+/// [`put_counted`] from the filter's thread ([`Publisher::put_now`]).
+fn put_counted_now<M: crate::service::wire::Message>(
+    publisher: &Publisher,
+    msg: &M,
+    shared: &Shared,
+    fail_puts: &AtomicU64,
+    warner: &mut Warner,
+) -> bool {
+    let result = if injected_failure(fail_puts) {
+        Err(TransportError::Zenoh("injected publish failure".into()))
+    } else {
+        publisher.put_now(msg)
+    };
+    counted(result, publisher, shared, warner)
+}
+
+/// Whether the test hook says this put fails (and count it down).
+fn injected_failure(fail_puts: &AtomicU64) -> bool {
+    fail_puts
+        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1))
+        .is_ok()
+}
+
+/// Count and log a put's failure; whether it went out.
+fn counted(result: Result<(), TransportError>, publisher: &Publisher, shared: &Shared, warner: &mut Warner) -> bool {
     match result {
         Ok(()) => true,
         Err(e) => {
@@ -272,6 +296,25 @@ async fn put_counted<M: crate::service::wire::Message>(
             }
             false
         }
+    }
+}
+
+/// Where the filter task's estimates go: put from the filter's own thread
+/// as each is made (no hop through the runtime), counted, and kept as the
+/// last estimate for late joiners' queries.
+struct EstimateSink {
+    publisher: Publisher,
+    shared: Arc<Shared>,
+    fail_puts: Arc<AtomicU64>,
+    warner: Warner,
+}
+
+impl EstimateSink {
+    fn publish(&mut self, msg: EstimateMsg) {
+        if put_counted_now(&self.publisher, &msg, &self.shared, &self.fail_puts, &mut self.warner) {
+            self.shared.published.fetch_add(1, Ordering::AcqRel);
+        }
+        *self.shared.last_estimate.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
     }
 }
 
@@ -285,7 +328,6 @@ pub(crate) struct Started {
     in_tx: Sender<Input>,
     waker: Waker<FilterTask>,
     exit: tokio::sync::oneshot::Receiver<std::thread::Result<FilterExit>>,
-    publishing: tokio::task::JoinHandle<()>,
     clouds: tokio::task::JoinHandle<()>,
     side: tokio::task::JoinHandle<(Publisher, Warner)>,
     aux: CancellationToken,
@@ -336,7 +378,6 @@ pub(crate) async fn start(
     // unbounded channel, bounded by `queued` (a sync_channel would allocate
     // every slot up front: 96 bytes x daemon.queue_samples)
     let (in_tx, in_rx) = mpsc::channel::<Input>();
-    let (out_tx, out_rx) = unbounded_channel::<EstimateMsg>();
     // clouds: at most one waiting; a newer one replaces nothing, it is
     // dropped (the cloud is the first thing a slow consumer loses)
     let (cloud_tx, cloud_rx) = tokio::sync::mpsc::channel::<CloudMsg>(1);
@@ -346,7 +387,12 @@ pub(crate) async fn start(
         cfg: cfg.clone(),
         shared: shared.clone(),
         queue: in_rx,
-        estimates: out_tx,
+        estimates: EstimateSink {
+            publisher: estimates,
+            shared: shared.clone(),
+            fail_puts: cfg.fail_puts.clone(),
+            warner: Warner::new(),
+        },
         clouds: cloud_tx,
         slice,
         ready: Some(ready_tx),
@@ -365,12 +411,6 @@ pub(crate) async fn start(
             cfg.scenario.name
         )));
     }
-    let publishing = tokio::spawn(publish_estimates(
-        estimates,
-        out_rx,
-        shared.clone(),
-        cfg.fail_puts.clone(),
-    ));
     let clouds = tokio::spawn(publish_clouds(
         cloud_pub,
         cloud_rx,
@@ -399,7 +439,6 @@ pub(crate) async fn start(
         in_tx,
         waker,
         exit: exit_rx,
-        publishing,
         clouds,
         side,
         aux,
@@ -433,7 +472,6 @@ impl Started {
             in_tx,
             waker,
             exit,
-            publishing,
             clouds,
             side,
             aux,
@@ -446,9 +484,6 @@ impl Started {
             Ok(Err(panic)) => std::panic::resume_unwind(panic),
             Err(_) => panic!("the filter of scenario {} vanished", cfg.scenario.name),
         };
-        if let Err(e) = publishing.await {
-            warn!(reason = %e, "estimate publisher ended abnormally");
-        }
         if let Err(e) = clouds.await {
             warn!(reason = %e, "cloud publisher ended abnormally");
         }
@@ -523,22 +558,6 @@ async fn intake(
                 waker.notify();
             }
         }
-    }
-}
-
-/// Publish the filter's estimates until it stops.
-async fn publish_estimates(
-    publisher: Publisher,
-    mut estimates: UnboundedReceiver<EstimateMsg>,
-    shared: Arc<Shared>,
-    fail_puts: Arc<AtomicU64>,
-) {
-    let mut warner = Warner::new();
-    while let Some(msg) = estimates.recv().await {
-        if put_counted(&publisher, &msg, &shared, &fail_puts, &mut warner).await {
-            shared.published.fetch_add(1, Ordering::AcqRel);
-        }
-        *shared.last_estimate.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
     }
 }
 
@@ -636,7 +655,7 @@ pub(crate) struct FilterTask {
     cfg: DaemonConfig,
     shared: Arc<Shared>,
     queue: mpsc::Receiver<Input>,
-    estimates: UnboundedSender<EstimateMsg>,
+    estimates: EstimateSink,
     clouds: tokio::sync::mpsc::Sender<CloudMsg>,
     slice: Duration,
     ready: Option<tokio::sync::oneshot::Sender<()>>,
@@ -741,10 +760,9 @@ impl FilterTask {
         Turn::Wait(wake)
     }
 
-    fn send(&self, out: Vec<EstimateMsg>) {
+    fn send(&mut self, out: Vec<EstimateMsg>) {
         for msg in out {
-            // the publisher task ends only after this task: never closed
-            let _ = self.estimates.send(msg);
+            self.estimates.publish(msg);
         }
     }
 
@@ -807,8 +825,7 @@ impl FilterTask {
         let published_any = !out.is_empty();
         let last_seq = out.last().map(|e| e.seq);
         for msg in out {
-            // the publisher task ends only after this task: never closed
-            let _ = self.estimates.send(msg);
+            self.estimates.publish(msg);
         }
         // the last tick's moves, now that its estimate is on its way
         st.a.run_deferred();
