@@ -940,10 +940,11 @@ pub struct LatencyRun {
 }
 
 impl Suite {
-    /// `paper`: 1000 ticks at 1e3 and 1e4 particles (200 ticks/s);
-    /// `resample_move`: 500 ticks at 1e3 (50/s), 200 at 1e4 (10/s, its
-    /// ticks take tens of ms); both methods' sustained rate for 10 s and
-    /// memory at 1e3 and 1e6: about 1.5 minutes.
+    /// Both methods: 1000 ticks at 1e3 and 1e4 particles at 200 ticks/s
+    /// (the rows of the target), then 200 ticks at 1e4 at 10 ticks/s (an
+    /// idle machine between ticks: every hop of a tick wakes a sleeping
+    /// thread); both methods' sustained rate for 10 s and memory at 1e3 and
+    /// 1e6: about 2 minutes.
     pub fn full() -> Self {
         let run = |particles, method, rate_hz, ticks| LatencyRun {
             particles,
@@ -955,7 +956,9 @@ impl Suite {
             latency: vec![
                 run(1_000, Method::Paper, 200.0, 1_000),
                 run(10_000, Method::Paper, 200.0, 1_000),
-                run(1_000, Method::Default, 50.0, 500),
+                run(1_000, Method::Default, 200.0, 1_000),
+                run(10_000, Method::Default, 200.0, 1_000),
+                run(10_000, Method::Paper, 10.0, 200),
                 run(10_000, Method::Default, 10.0, 200),
             ],
             methods: vec![Method::Paper, Method::Default],
@@ -1244,16 +1247,21 @@ pub fn bench_markdown(latency: &serde_json::Value, memory: &serde_json::Value) -
              before the put of its last sample to the arrival of its estimate, one clock (the publisher's); \
              nearest-rank percentiles over every tick. `paper` is Algorithm 1 (fixed cost per tick), `resample_move` \
              the default method (tempering and MCMC moves when the ESS falls: variable cost). \
-             Target at 1e4 particles: p50 < 1 ms, p99 < 3 ms. \
-             Rerun one row with `emloc loadtest --particles 10000 --rate 200 --ticks 1000` \
+             Target at 1e4 particles: p50 < 1 ms, p99 < 3 ms, in the rows at 200 ticks/s (both methods at the \
+             same rate). Rerun one row with `emloc loadtest --particles 10000 --rate 200 --ticks 1000` \
              (`--method default` for `resample_move`).\n\n\
              What limits it: the daemon's CPU time per tick (each sample's likelihood over the cloud, each \
-             sample's residual score over up to 4096 particles, the step) plus two zenoh hops on loopback (a few \
-             hundred microseconds); `resample_move` publishes a tick whose weights keep ESS >= N/4 before its \
-             tempering and MCMC moves, which then run while the daemon waits for the next tick, so only the \
-             ticks that fall below N/4 (the first few) carry their moves in the latency. The tail is the \
-             scheduler: with other work on the two cores (see the load average) a wake-up of the daemon or of a \
-             zenoh thread waits up to a few ms; the same run under `nice -n -10` has no such tail.\n\n",
+             sample's residual score over up to 4096 particles, the step) plus the hops of a tick: the sample \
+             through zenoh to the daemon's runtime, to a filter worker, which puts the estimate itself, through \
+             zenoh back to the subscriber. `resample_move` publishes a tick whose weights keep ESS >= N/4 \
+             before its tempering and MCMC moves, which then run while the daemon waits for the next tick (on \
+             every core once a sweep is worth it), so only the ticks that fall below N/4 (the first few) carry \
+             their moves in the latency. The rows at 10 ticks/s show the machine rather than the daemon: \
+             between ticks both cores go idle, and each hop then waits for a sleeping core to wake (on a \
+             virtual machine an idle core halts, and waking it goes through the hypervisor), which costs \
+             Algorithm 1 as much as the default. The tail is the scheduler: with other \
+             work on the two cores (see the load average) a wake-up of the daemon or of a zenoh thread waits up \
+             to a few ms.\n\n",
         );
         s.push_str("| particles | method | ticks/s | ticks | p50 (ms) | p99 (ms) | max (ms) | mean (ms) | ticks > 3 ms | samples not used | load average |\n|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for r in &lat {
