@@ -451,16 +451,52 @@ fn shifted_moments(cols: [&[f64]; 3], w: &[f64], shift: [f64; 3]) -> ([f64; 3], 
 /// weights; returns (the log-sum-exp before, ESS), or `None` when no weight
 /// is finite. Chunked and combined in a fixed order.
 pub fn normalise(logw: &mut [f64], w: &mut Vec<f64>) -> Option<(f64, f64)> {
-    use crate::filter::kernel::{exp_shifted, max_of, rescale};
-    let n = logw.len();
-    w.resize(n, 0.0);
-    let par = n >= PAR_MIN;
-    let maxes: Vec<f64> = if par {
+    use crate::filter::kernel::max_of;
+    let maxes: Vec<f64> = if logw.len() >= PAR_MIN {
         logw.par_chunks(CHUNK).map(max_of).collect()
     } else {
         logw.chunks(CHUNK).map(max_of).collect()
     };
-    let max = maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    normalise_below(logw, w, maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max))
+}
+
+/// [`normalise`] of `out = logw + delta pending` (a pending NaN counting as
+/// -inf), written into `out`: the tempered step of a tick in the passes of
+/// the normalisation alone (no copy of the log-weights to step back to,
+/// and the largest taken as the sum is written).
+fn normalise_tempered(
+    logw: &[f64],
+    pending: &[f64],
+    delta: f64,
+    out: &mut Vec<f64>,
+    w: &mut Vec<f64>,
+) -> Option<(f64, f64)> {
+    use crate::filter::kernel::tempered;
+    let n = logw.len();
+    out.resize(n, 0.0);
+    let pending = &pending[..n];
+    let maxes: Vec<f64> = if n >= PAR_MIN {
+        logw.par_chunks(CHUNK)
+            .zip(pending.par_chunks(CHUNK))
+            .zip(out.par_chunks_mut(CHUNK))
+            .map(|((l, p), o)| tempered(l, p, delta, o))
+            .collect()
+    } else {
+        logw.chunks(CHUNK)
+            .zip(pending.chunks(CHUNK))
+            .zip(out.chunks_mut(CHUNK))
+            .map(|((l, p), o)| tempered(l, p, delta, o))
+            .collect()
+    };
+    normalise_below(out, w, maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max))
+}
+
+/// [`normalise`] given the largest log-weight.
+fn normalise_below(logw: &mut [f64], w: &mut Vec<f64>, max: f64) -> Option<(f64, f64)> {
+    use crate::filter::kernel::{exp_shifted, rescale};
+    let n = logw.len();
+    w.resize(n, 0.0);
+    let par = n >= PAR_MIN;
     if !max.is_finite() {
         return None;
     }
@@ -493,11 +529,28 @@ pub fn normalise(logw: &mut [f64], w: &mut Vec<f64>) -> Option<(f64, f64)> {
     Some((lse, 1.0 / s2))
 }
 
-/// logw_i += delta pending_i, a pending NaN counting as -inf.
-fn add_tempered(logw: &mut [f64], pending: &[f64], delta: f64) {
-    for (lw, l) in logw.iter_mut().zip(pending) {
-        *lw += delta * nan_to_neg_inf(*l);
+/// `dst[j] = src[j]` where `take[j]`: a select per element, no branch.
+fn select_into(dst: &mut [f64], src: &[f64], take: &[bool]) {
+    for ((d, s), &t) in dst.iter_mut().zip(src).zip(take) {
+        *d = if t { *s } else { *d };
     }
+}
+
+/// The next exponent to try in the search of a tempering stage, inside
+/// the bracket [lo, hi] where ln(ESS / target) is `f_lo` >= 0 and `f_hi`
+/// < 0: the secant point of ln ESS, which falls near its root in a few
+/// tries (ln ESS is close to linear in the exponent), kept at least a tenth
+/// of the bracket from either end so that the bracket shrinks by a tenth
+/// or more at every try; the midpoint when the secant is not defined (an
+/// ESS of 0 at `hi`).
+fn next_temper_point(lo: f64, hi: f64, f_lo: f64, f_hi: f64) -> f64 {
+    let width = hi - lo;
+    let secant = if f_lo.is_finite() && f_hi.is_finite() && f_lo > f_hi {
+        lo + width * f_lo / (f_lo - f_hi)
+    } else {
+        lo + 0.5 * width
+    };
+    secant.clamp(lo + 0.1 * width, hi - 0.1 * width)
 }
 
 /// ESS of the tempered weights exp(logw_i + delta pending_i) (a pending
@@ -1315,17 +1368,21 @@ where
             // the whole remaining step first: its normalisation gives its ESS
             // (most ticks stop here, without a separate ESS pass); the
             // stage's start is kept in the resampling's scratch column
+            // (the step is tried in the scratch column: the log-weights
+            // stay at the stage's start until it is taken)
             let mut saved = std::mem::take(&mut self.scratch);
-            saved.clear();
-            saved.extend_from_slice(&self.state.particles.logw);
-            add_tempered(&mut self.state.particles.logw, &self.state.pending, remaining);
-            let mut norm = normalise(&mut self.state.particles.logw, &mut self.weights);
+            let mut norm = normalise_tempered(
+                &self.state.particles.logw,
+                &self.state.pending,
+                remaining,
+                &mut saved,
+                &mut self.weights,
+            );
             let full = norm.map_or(0.0, |(_, e)| e);
             if ess_first.is_nan() {
                 ess_first = full;
                 if defer && full < target_ess && full >= DEFER_ESS * n as f64 {
                     if let Some((lse, _)) = norm {
-                        std::mem::swap(&mut self.state.particles.logw, &mut saved);
                         self.scratch = saved;
                         self.weights_valid = true;
                         self.state.moves_deferred = true;
@@ -1334,35 +1391,47 @@ where
                 }
             }
             let delta = if full >= target_ess || stage + 1 == MAX_TEMPER_STAGES {
+                std::mem::swap(&mut self.state.particles.logw, &mut saved);
                 remaining
             } else {
-                // too far: back to the stage's start, and bisection for
+                // too far: a bracketed search from the stage's start for
                 // ESS(delta) = target, ESS(lo) >= target kept, to within 2 %
-                // of the target's ESS or 1e-4 of the step
-                // (the tried step's columns serve as the bisection's scratch)
-                std::mem::swap(&mut self.state.particles.logw, &mut saved);
+                // of the target's ESS or 1e-4 of the step (the tried step's
+                // column serves as the search's scratch)
                 let (logw, pending) = (&self.state.particles.logw, &self.state.pending);
                 let w_scratch = &mut self.weights;
                 let mut ess_at = |delta: f64| tempered_ess(logw, pending, delta, &mut saved, w_scratch);
+                // f = ln(ESS / target): f(lo) >= 0 > f(hi). ESS(0) is at most
+                // N (the guess at lo until a point is tried there).
+                let gap = |e: f64| (e / target_ess).ln();
                 let (mut lo, mut hi) = (0.0, remaining);
+                let (mut f_lo, mut f_hi) = (gap(n as f64), gap(full));
                 for _ in 0..50 {
-                    let mid = 0.5 * (lo + hi);
+                    let mid = next_temper_point(lo, hi, f_lo, f_hi);
                     let e = ess_at(mid);
                     if e >= target_ess {
                         lo = mid;
+                        f_lo = gap(e);
                         if e <= 1.02 * target_ess {
                             break;
                         }
                     } else {
                         hi = mid;
+                        f_hi = gap(e);
                     }
                     if hi - lo <= 1e-4 * remaining {
                         break;
                     }
                 }
                 let delta = lo.max(remaining * 1e-9);
-                add_tempered(&mut self.state.particles.logw, &self.state.pending, delta);
-                norm = normalise(&mut self.state.particles.logw, &mut self.weights);
+                norm = normalise_tempered(
+                    &self.state.particles.logw,
+                    &self.state.pending,
+                    delta,
+                    &mut saved,
+                    &mut self.weights,
+                );
+                std::mem::swap(&mut self.state.particles.logw, &mut saved);
                 delta
             };
             self.scratch = saved;
@@ -1550,19 +1619,20 @@ where
                     let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
                     target.columns(history, model, pos, la, track, past, cur);
                 }
-                let mut accepted = 0;
+                // the accept step as selects, column by column (the
+                // decisions are coin flips: a branch per particle would
+                // mispredict half the time)
                 for j in 0..len {
                     let old = ll_past[j] + phi * nan_to_neg_inf(pending[j]);
                     let new = past[j] + phi * cur[j];
-                    if keep[j] && new.is_finite() && log_u[j] < new - old {
-                        for (col, t) in cols.iter_mut().zip(theta.iter()) {
-                            col[j] = t[j];
-                        }
-                        ll_past[j] = past[j];
-                        pending[j] = cur[j];
-                        accepted += 1;
-                    }
+                    keep[j] &= new.is_finite() && log_u[j] < new - old;
                 }
+                let accepted = keep.iter().filter(|&&a| a).count() as u64;
+                for (col, t) in cols.iter_mut().zip(theta.iter()) {
+                    select_into(col, t, keep);
+                }
+                select_into(ll_past, past, keep);
+                select_into(pending, cur, keep);
                 (accepted, len as u64)
             };
             let add = |a: (u64, u64), b: (u64, u64)| (a.0 + b.0, a.1 + b.1);

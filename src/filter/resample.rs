@@ -57,17 +57,30 @@ pub fn ess_of_log_weights(logw: &[f64]) -> f64 {
 
 /// Walk the cumulative weights once, assigning each sorted point u in
 /// [0, 1) the first index whose cumulative weight exceeds it. O(N + M).
-fn walk(w: &[f64], sorted_points: impl Iterator<Item = f64>, out: &mut Vec<u32>) {
+fn walk(w: &[f64], sorted_points: &[f64], out: &mut Vec<u32>) {
     let last = w.len() - 1;
+    let n = sorted_points.len();
+    let start = out.len();
+    // one slot past the points: the step below writes before it knows
+    // whether it emits
+    out.resize(start + n + 1, 0);
+    let slots = &mut out[start..];
     let mut i = 0usize;
     let mut cum = w[0];
-    for u in sorted_points {
-        while u >= cum && i < last {
-            i += 1;
-            cum += w[i];
-        }
-        out.push(i as u32);
+    let mut k = 0usize;
+    // A merge of the points with the cumulative weights without a
+    // data-dependent branch (the weights after a collapse put runs of
+    // points on few particles: a branch per step mispredicts): each step
+    // either moves to the next particle or emits the current one for the
+    // next point, the same sequence of sums as a nested loop.
+    while k < n {
+        let advance = sorted_points[k] >= cum && i < last;
+        slots[k] = i as u32;
+        k += usize::from(!advance);
+        i += usize::from(advance);
+        cum += if advance { w[i] } else { 0.0 };
     }
+    out.truncate(start + n);
 }
 
 /// Resampling scheme (Algorithm 1, line 14).
@@ -101,7 +114,7 @@ pub fn resample<R: Rng + ?Sized>(kind: Resampling, w: &[f64], n: usize, rng: &mu
         }
         Resampling::Stratified => {
             let pts: Vec<f64> = (0..n).map(|k| (k as f64 + rng.random::<f64>()) / nf).collect();
-            walk(w, pts.into_iter(), out);
+            walk(w, &pts, out);
         }
         Resampling::Multinomial => multinomial(w, n, rng, out),
         Resampling::Residual => {
@@ -233,7 +246,7 @@ fn multinomial<R: Rng + ?Sized>(w: &[f64], n: usize, rng: &mut R, out: &mut Vec<
         *s = acc / total;
     }
     spacings.truncate(n);
-    walk(w, spacings.into_iter(), out);
+    walk(w, &spacings, out);
 }
 
 #[cfg(test)]

@@ -444,38 +444,41 @@ pub fn rescale(logw: &mut [f64], w: &mut [f64], lse: f64, scale: f64) -> f64 {
 pub fn moments3(x: &[f64], y: &[f64], z: &[f64], w: &[f64], shift: [f64; 3]) -> [f64; 10] {
     let n = x.len();
     let (y, z, w) = (&y[..n], &z[..n], &w[..n]);
-    const B: usize = 256;
+    // eight lanes per sum (point i into lane i mod 8, in index order),
+    // straight into the accumulators: no staging buffer to clear (a macro,
+    // not a closure: a closure would not get the target's features)
     let mut acc = [[0.0f64; 8]; 10];
-    let mut start = 0;
-    while start < n {
-        let len = B.min(n - start);
-        let mut t = [[0.0f64; B]; 10];
-        for j in 0..len {
-            let i = start + j;
-            let wi = w[i];
-            let dx = x[i] - shift[0];
-            let dy = y[i] - shift[1];
-            let dz = z[i] - shift[2];
-            t[0][j] = wi * wi;
-            t[1][j] = wi * dx;
-            t[2][j] = wi * dy;
-            t[3][j] = wi * dz;
-            t[4][j] = wi * dx * dx;
-            t[5][j] = wi * dx * dy;
-            t[6][j] = wi * dx * dz;
-            t[7][j] = wi * dy * dy;
-            t[8][j] = wi * dy * dz;
-            t[9][j] = wi * dz * dz;
-        }
-        for k in 0..10 {
-            for c in 0..B / 8 {
-                for l in 0..8 {
-                    acc[k][l] += t[k][c * 8 + l];
-                }
+    macro_rules! lanes {
+        ($w:expr, $x:expr, $y:expr, $z:expr, $len:expr) => {
+            for l in 0..$len {
+                let wi = $w[l];
+                let dx = $x[l] - shift[0];
+                let dy = $y[l] - shift[1];
+                let dz = $z[l] - shift[2];
+                acc[0][l] += wi * wi;
+                acc[1][l] += wi * dx;
+                acc[2][l] += wi * dy;
+                acc[3][l] += wi * dz;
+                acc[4][l] += wi * dx * dx;
+                acc[5][l] += wi * dx * dy;
+                acc[6][l] += wi * dx * dz;
+                acc[7][l] += wi * dy * dy;
+                acc[8][l] += wi * dy * dz;
+                acc[9][l] += wi * dz * dz;
             }
-        }
-        start += len;
+        };
     }
+    let full = n / 8 * 8;
+    for (((wv, xv), yv), zv) in w[..full]
+        .chunks_exact(8)
+        .zip(x[..full].chunks_exact(8))
+        .zip(y[..full].chunks_exact(8))
+        .zip(z[..full].chunks_exact(8))
+    {
+        lanes!(wv, xv, yv, zv, 8);
+    }
+    let (wt, xt, yt, zt) = (&w[full..], &x[full..], &y[full..], &z[full..]);
+    lanes!(wt, xt, yt, zt, n - full);
     let mut out = [0.0; 10];
     for k in 0..10 {
         let a = &acc[k];
