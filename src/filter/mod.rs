@@ -471,10 +471,17 @@ fn normalise_tempered(
     out: &mut Vec<f64>,
     w: &mut Vec<f64>,
 ) -> Option<(f64, f64)> {
+    out.resize(logw.len(), 0.0);
+    let max = tempered_into(logw, pending, delta, out);
+    normalise_below(out, w, max)
+}
+
+/// `out = logw + delta pending` (a pending NaN counting as -inf) chunk by
+/// chunk; returns the largest.
+fn tempered_into(logw: &[f64], pending: &[f64], delta: f64, out: &mut [f64]) -> f64 {
     use crate::filter::kernel::tempered;
     let n = logw.len();
-    out.resize(n, 0.0);
-    let pending = &pending[..n];
+    let (pending, out) = (&pending[..n], &mut out[..n]);
     let maxes: Vec<f64> = if n >= PAR_MIN {
         logw.par_chunks(CHUNK)
             .zip(pending.par_chunks(CHUNK))
@@ -488,7 +495,7 @@ fn normalise_tempered(
             .map(|((l, p), o)| tempered(l, p, delta, o))
             .collect()
     };
-    normalise_below(out, w, maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max))
+    maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max)
 }
 
 /// [`normalise`] given the largest log-weight.
@@ -559,23 +566,10 @@ fn next_temper_point(lo: f64, hi: f64, f_lo: f64, f_hi: f64) -> f64 {
 /// it does not depend on the number of threads. `lw` and `w` are scratch
 /// columns of the cloud's length.
 fn tempered_ess(logw: &[f64], pending: &[f64], delta: f64, lw: &mut [f64], w: &mut [f64]) -> f64 {
-    use crate::filter::kernel::{exp_shifted2, tempered};
+    use crate::filter::kernel::exp_shifted2;
     let n = logw.len();
-    let (pending, lw, w) = (&pending[..n], &mut lw[..n], &mut w[..n]);
-    let maxes: Vec<f64> = if n >= PAR_MIN {
-        logw.par_chunks(CHUNK)
-            .zip(pending.par_chunks(CHUNK))
-            .zip(lw.par_chunks_mut(CHUNK))
-            .map(|((l, p), o)| tempered(l, p, delta, o))
-            .collect()
-    } else {
-        logw.chunks(CHUNK)
-            .zip(pending.chunks(CHUNK))
-            .zip(lw.chunks_mut(CHUNK))
-            .map(|((l, p), o)| tempered(l, p, delta, o))
-            .collect()
-    };
-    let max = maxes.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (lw, w) = (&mut lw[..n], &mut w[..n]);
+    let max = tempered_into(logw, pending, delta, lw);
     if !max.is_finite() {
         return 0.0;
     }
