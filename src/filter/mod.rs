@@ -289,9 +289,10 @@ pub struct Filter<M, L: MeasurementModel, R = Xoshiro256PlusPlus> {
     weights_valid: bool,
     ancestors: Vec<u32>,
     scratch: Vec<f64>,
-    /// Per-chunk buffers of the MCMC sweeps, kept from sweep to sweep (not
-    /// state: every element is written before it is read).
-    sweep_scratch: Vec<SweepScratch>,
+    /// Buffers of the MCMC sweeps, one per thread that runs chunks (slot 0
+    /// for a thread outside the pool), kept from sweep to sweep: not state
+    /// (every element is written before it is read), a chunk's size each.
+    sweep_scratch: Vec<std::sync::Mutex<SweepScratch>>,
     /// This tick fell back to a coarser phase stage (for its estimate).
     fell_back: bool,
 }
@@ -1530,108 +1531,121 @@ where
                 }
             }
             let screen = screen.as_ref();
-            let sweep = |((((mut cols, ll_past), pending), mut rng), buf): SweepChunk<'_>| -> (u64, u64) {
-                let len = ll_past.len();
-                let SweepScratch {
-                    theta,
-                    step,
-                    keep,
-                    z,
-                    log_u,
-                    past,
-                    cur,
-                    ..
-                } = &mut *buf;
-                theta.resize_with(cols.len(), Vec::new);
-                for (t, c) in theta.iter_mut().zip(cols.iter()) {
-                    t.clear();
-                    t.extend_from_slice(c);
-                }
-                // the proposals' normals, a column per moving coordinate
-                // (vectorised draws), and the uniforms of the accept step
-                // (both written whole by the fills)
-                z.resize(active.len() * len, 0.0);
-                crate::filter::kernel::fill_normals(&mut rng, z);
-                log_u.resize(len, 0.0);
-                crate::filter::kernel::fill_log_uniforms(&mut rng, log_u);
-                // theta_k += scale * sum_{s <= r} L[r][s] z_s, a column at a
-                // time (the sum in the same order as per particle)
-                step.resize(len, 0.0);
-                for (r, &k) in active.iter().enumerate() {
-                    step.fill(0.0);
-                    for (s, lrs) in chol[r].iter().take(r + 1).enumerate() {
-                        for (acc, zs) in step.iter_mut().zip(&z[s * len..(s + 1) * len]) {
-                            *acc += lrs * zs;
+            let sweep =
+                |(((mut cols, ll_past), pending), mut rng): SweepChunk<'_>, buf: &mut SweepScratch| -> (u64, u64) {
+                    let len = ll_past.len();
+                    let SweepScratch {
+                        theta,
+                        step,
+                        keep,
+                        z,
+                        log_u,
+                        past,
+                        cur,
+                        ..
+                    } = &mut *buf;
+                    theta.resize_with(cols.len(), Vec::new);
+                    for (t, c) in theta.iter_mut().zip(cols.iter()) {
+                        t.clear();
+                        t.extend_from_slice(c);
+                    }
+                    // the proposals' normals, a column per moving coordinate
+                    // (vectorised draws), and the uniforms of the accept step
+                    // (both written whole by the fills)
+                    z.resize(active.len() * len, 0.0);
+                    crate::filter::kernel::fill_normals(&mut rng, z);
+                    log_u.resize(len, 0.0);
+                    crate::filter::kernel::fill_log_uniforms(&mut rng, log_u);
+                    // theta_k += scale * sum_{s <= r} L[r][s] z_s, a column at a
+                    // time (the sum in the same order as per particle)
+                    step.resize(len, 0.0);
+                    for (r, &k) in active.iter().enumerate() {
+                        step.fill(0.0);
+                        for (s, lrs) in chol[r].iter().take(r + 1).enumerate() {
+                            for (acc, zs) in step.iter_mut().zip(&z[s * len..(s + 1) * len]) {
+                                *acc += lrs * zs;
+                            }
+                        }
+                        for (t, d) in theta[k].iter_mut().zip(step.iter()) {
+                            *t += scale * d;
                         }
                     }
-                    for (t, d) in theta[k].iter_mut().zip(step.iter()) {
-                        *t += scale * d;
-                    }
-                }
-                // The prior is on the state at t = 0: a moving particle's
-                // position is checked where its track was then (the target
-                // follows samples back along the track, exact for q = 0),
-                // so an emitter that has left the initial box is still
-                // reachable.
-                keep.clear();
-                keep.resize(len, true);
-                for &k in active.iter() {
-                    let (b_lo, b_hi) = bounds[k];
-                    if moving && k < 3 {
-                        let (p, v) = (&theta[k], &theta[3 + k]);
-                        for ((kp, x), u) in keep.iter_mut().zip(p).zip(v) {
-                            let at0 = x - u * t_now;
-                            *kp &= at0 >= b_lo && at0 <= b_hi;
-                        }
-                    } else {
-                        for (kp, x) in keep.iter_mut().zip(&theta[k]) {
-                            *kp &= *x >= b_lo && *x <= b_hi;
+                    // The prior is on the state at t = 0: a moving particle's
+                    // position is checked where its track was then (the target
+                    // follows samples back along the track, exact for q = 0),
+                    // so an emitter that has left the initial box is still
+                    // reachable.
+                    keep.clear();
+                    keep.resize(len, true);
+                    for &k in active.iter() {
+                        let (b_lo, b_hi) = bounds[k];
+                        if moving && k < 3 {
+                            let (p, v) = (&theta[k], &theta[3 + k]);
+                            for ((kp, x), u) in keep.iter_mut().zip(p).zip(v) {
+                                let at0 = x - u * t_now;
+                                *kp &= at0 >= b_lo && at0 <= b_hi;
+                            }
+                        } else {
+                            for (kp, x) in keep.iter_mut().zip(&theta[k]) {
+                                *kp &= *x >= b_lo && *x <= b_hi;
+                            }
                         }
                     }
-                }
-                if let Some(screen) = screen {
-                    return delayed_acceptance(
-                        screen,
-                        DelayedChunk {
-                            history,
-                            model,
-                            target,
-                            phi,
-                            dim,
-                            has_log_amp,
-                        },
-                        (&mut cols, ll_past, pending),
-                        buf,
-                        &mut rng,
-                    );
-                }
-                past.resize(len, 0.0);
-                cur.resize(len, 0.0);
-                {
-                    let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
-                    let la = has_log_amp.then(|| &theta[dim - 1][..]);
-                    let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
-                    target.columns(history, model, pos, la, track, past, cur);
-                }
-                // the accept step as selects, column by column (the
-                // decisions are coin flips: a branch per particle would
-                // mispredict half the time)
-                for j in 0..len {
-                    let old = ll_past[j] + phi * nan_to_neg_inf(pending[j]);
-                    let new = past[j] + phi * cur[j];
-                    keep[j] &= new.is_finite() && log_u[j] < new - old;
-                }
-                let accepted = keep.iter().filter(|&&a| a).count() as u64;
-                for (col, t) in cols.iter_mut().zip(theta.iter()) {
-                    select_into(col, t, keep);
-                }
-                select_into(ll_past, past, keep);
-                select_into(pending, cur, keep);
-                (accepted, len as u64)
-            };
+                    if let Some(screen) = screen {
+                        return delayed_acceptance(
+                            screen,
+                            DelayedChunk {
+                                history,
+                                model,
+                                target,
+                                phi,
+                                dim,
+                                has_log_amp,
+                            },
+                            (&mut cols, ll_past, pending),
+                            buf,
+                            &mut rng,
+                        );
+                    }
+                    past.resize(len, 0.0);
+                    cur.resize(len, 0.0);
+                    {
+                        let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
+                        let la = has_log_amp.then(|| &theta[dim - 1][..]);
+                        let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
+                        target.columns(history, model, pos, la, track, past, cur);
+                    }
+                    // the accept step as selects, column by column (the
+                    // decisions are coin flips: a branch per particle would
+                    // mispredict half the time)
+                    for j in 0..len {
+                        let old = ll_past[j] + phi * nan_to_neg_inf(pending[j]);
+                        let new = past[j] + phi * cur[j];
+                        keep[j] &= new.is_finite() && log_u[j] < new - old;
+                    }
+                    let accepted = keep.iter().filter(|&&a| a).count() as u64;
+                    for (col, t) in cols.iter_mut().zip(theta.iter()) {
+                        select_into(col, t, keep);
+                    }
+                    select_into(ll_past, past, keep);
+                    select_into(pending, cur, keep);
+                    (accepted, len as u64)
+                };
             let add = |a: (u64, u64), b: (u64, u64)| (a.0 + b.0, a.1 + b.1);
-            let bufs = &mut self.sweep_scratch;
-            bufs.resize_with(rngs.len(), SweepScratch::default);
+            let slots = rayon::current_num_threads() + 1;
+            if self.sweep_scratch.len() < slots {
+                self.sweep_scratch.resize_with(slots, Default::default);
+            }
+            let bufs = &self.sweep_scratch;
+            // the running thread's buffers (a fresh set if they are in use,
+            // as by a chunk that waits on this thread for a nested job)
+            let sweep = |chunk: SweepChunk<'_>| -> (u64, u64) {
+                let slot = rayon::current_thread_index().map_or(0, |i| i + 1);
+                match bufs.get(slot).and_then(|b| b.try_lock().ok()) {
+                    Some(mut buf) => sweep(chunk, &mut buf),
+                    None => sweep(chunk, &mut SweepScratch::default()),
+                }
+            };
             // a sweep costs a pass over every raw sample per particle: worth
             // the threads long before a tick's pass is (the chunks and their
             // streams are the same either way)
@@ -1642,7 +1656,6 @@ where
                     .zip(st.ll_past.par_chunks_mut(CHUNK))
                     .zip(st.pending.par_chunks_mut(CHUNK))
                     .zip(rngs)
-                    .zip(bufs.par_iter_mut())
                     .map(sweep)
                     .reduce(|| (0, 0), add)
             } else {
@@ -1651,7 +1664,6 @@ where
                     .zip(st.ll_past.chunks_mut(CHUNK))
                     .zip(st.pending.chunks_mut(CHUNK))
                     .zip(rngs)
-                    .zip(bufs.iter_mut())
                     .map(sweep)
                     .fold((0, 0), add)
             };
@@ -2084,14 +2096,12 @@ impl<P: Copy + Sync> Target<P> {
 
 /// One chunk of an MCMC sweep: its slices of the state columns, of the
 /// completed ticks' and of the open tick's log-likelihoods, and its stream.
-type SweepChunk<'a> = (
-    (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus),
-    &'a mut SweepScratch,
-);
+type SweepChunk<'a> = (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus);
 
-/// The buffers of one chunk of an MCMC sweep (see [`Filter::mcmc_sweeps`]
-/// and [`delayed_acceptance`]): sized at each use, reused across sweeps so
-/// that a move allocates nothing once the first has run.
+/// The buffers of a chunk of an MCMC sweep (see [`Filter::mcmc_sweeps`]
+/// and [`delayed_acceptance`]): sized at each use, reused by the chunks a
+/// thread runs and across sweeps, so that a move allocates nothing once the
+/// first has run and they hold a chunk's worth per thread.
 #[derive(Debug, Default)]
 struct SweepScratch {
     /// The proposals, a column per state coordinate.
