@@ -969,14 +969,15 @@ impl Suite {
         }
     }
 
-    /// `paper` only, 1000 ticks at 400/s, 3 s at full rate: about 15 s.
+    /// `paper` only, 1000 ticks at 400/s (no idle-rate row), 3 s at full
+    /// rate: about 15 s.
     pub fn quick() -> Self {
         let full = Self::full();
         Self {
             latency: full
                 .latency
                 .iter()
-                .filter(|r| r.method == Method::Paper)
+                .filter(|r| r.method == Method::Paper && r.rate_hz >= 200.0)
                 .map(|&r| LatencyRun { rate_hz: 400.0, ..r })
                 .collect(),
             methods: vec![Method::Paper],
