@@ -254,35 +254,19 @@ async fn put_counted<M: crate::service::wire::Message>(
     fail_puts: &AtomicU64,
     warner: &mut Warner,
 ) -> bool {
-    let result = if injected_failure(fail_puts) {
-        Err(TransportError::Zenoh("injected publish failure".into()))
-    } else {
-        publisher.put(msg).await
+    let result = match injected_failure(fail_puts) {
+        Some(e) => Err(e),
+        None => publisher.put(msg).await,
     };
     counted(result, publisher, shared, warner)
 }
 
-/// [`put_counted`] from the filter's thread ([`Publisher::put_now`]).
-fn put_counted_now<M: crate::service::wire::Message>(
-    publisher: &Publisher,
-    msg: &M,
-    shared: &Shared,
-    fail_puts: &AtomicU64,
-    warner: &mut Warner,
-) -> bool {
-    let result = if injected_failure(fail_puts) {
-        Err(TransportError::Zenoh("injected publish failure".into()))
-    } else {
-        publisher.put_now(msg)
-    };
-    counted(result, publisher, shared, warner)
-}
-
-/// Whether the test hook says this put fails (and count it down).
-fn injected_failure(fail_puts: &AtomicU64) -> bool {
+/// The test hook's failure for this put, if it says one (counted down).
+fn injected_failure(fail_puts: &AtomicU64) -> Option<TransportError> {
     fail_puts
         .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1))
         .is_ok()
+        .then(|| TransportError::Zenoh("injected publish failure".into()))
 }
 
 /// Count and log a put's failure; whether it went out.
@@ -300,8 +284,8 @@ fn counted(result: Result<(), TransportError>, publisher: &Publisher, shared: &S
 }
 
 /// Where the filter task's estimates go: put from the filter's own thread
-/// as each is made (no hop through the runtime), counted, and kept as the
-/// last estimate for late joiners' queries.
+/// as each is made ([`Publisher::put_now`]: no hop through the runtime),
+/// counted, and kept as the last estimate for late joiners' queries.
 struct EstimateSink {
     publisher: Publisher,
     shared: Arc<Shared>,
@@ -311,7 +295,11 @@ struct EstimateSink {
 
 impl EstimateSink {
     fn publish(&mut self, msg: EstimateMsg) {
-        if put_counted_now(&self.publisher, &msg, &self.shared, &self.fail_puts, &mut self.warner) {
+        let result = match injected_failure(&self.fail_puts) {
+            Some(e) => Err(e),
+            None => self.publisher.put_now(&msg),
+        };
+        if counted(result, &self.publisher, &self.shared, &mut self.warner) {
             self.shared.published.fetch_add(1, Ordering::AcqRel);
         }
         *self.shared.last_estimate.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
