@@ -108,35 +108,32 @@ impl<P: Copy> History<P> {
         past: &mut [f64],
         cur: &mut [f64],
     ) {
+        let Some((v, t_now)) = track else {
+            self.past_columns(model, pos, log_amp, past);
+            self.pending_columns(model, pos, log_amp, cur);
+            return;
+        };
         let n = past.len();
         past.iter_mut().for_each(|v| *v = 0.0);
         cur.iter_mut().for_each(|v| *v = 0.0);
-        // positions along the tracks at a sample's time (moving only)
-        let mut shifted: [Vec<f64>; 3] = match track {
-            Some(_) => std::array::from_fn(|_| vec![0.0; n]),
-            None => Default::default(),
-        };
-        let mut add = |s: &P, out: &mut [f64]| match track {
-            None => {
-                crate::filter::kernel::likelihood::add_log_likelihood(model, s, pos[0], pos[1], pos[2], log_amp, out)
-            }
-            Some((v, t_now)) => {
-                let back = t_now - model.sample_time(s);
-                for a in 0..3 {
-                    for ((d, &p), &w) in shifted[a].iter_mut().zip(pos[a]).zip(v[a]) {
-                        *d = p - w * back;
-                    }
+        // positions along the tracks at a sample's time
+        let mut shifted: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0; n]);
+        let mut add = |s: &P, out: &mut [f64]| {
+            let back = t_now - model.sample_time(s);
+            for a in 0..3 {
+                for ((d, &p), &w) in shifted[a].iter_mut().zip(pos[a]).zip(v[a]) {
+                    *d = p - w * back;
                 }
-                crate::filter::kernel::likelihood::add_log_likelihood(
-                    model,
-                    s,
-                    &shifted[0],
-                    &shifted[1],
-                    &shifted[2],
-                    log_amp,
-                    out,
-                );
             }
+            crate::filter::kernel::likelihood::add_log_likelihood(
+                model,
+                s,
+                &shifted[0],
+                &shifted[1],
+                &shifted[2],
+                log_amp,
+                out,
+            );
         };
         for s in &self.raw {
             add(s, past);
@@ -146,6 +143,25 @@ impl<P: Copy> History<P> {
         }
         for s in &self.pending {
             add(s, cur);
+        }
+    }
+
+    /// The completed ticks' log-likelihood (`past[i]`) alone at a block of
+    /// points of a still emitter: [`History::log_likelihood_columns`]'s
+    /// `past` without the open tick.
+    pub fn past_columns<L: MeasurementModel<Prepared = P>>(
+        &self,
+        model: &L,
+        pos: [&[f64]; 3],
+        log_amp: Option<&[f64]>,
+        past: &mut [f64],
+    ) {
+        past.iter_mut().for_each(|v| *v = 0.0);
+        for s in &self.raw {
+            crate::filter::kernel::likelihood::add_log_likelihood(model, s, pos[0], pos[1], pos[2], log_amp, past);
+        }
+        if let Some(sum) = &self.summary {
+            sum.add_columns(pos, log_amp, past);
         }
     }
 

@@ -2207,14 +2207,18 @@ where
         g.clear();
         g.extend(passed.iter().map(|&j| t[j]));
     }
+    // (the open tick's terms at the survivors are the screen's: the
+    // amplitude target has no phase parts, so `Target::columns` would add
+    // only the completed ticks to them)
+    debug_assert!(c.target.from.is_none() && c.target.to.is_none());
     past.resize(m, 0.0);
-    cur.resize(m, 0.0);
     {
         let pos = [&gathered[0][..], &gathered[1][..], &gathered[2][..]];
         let la = c.has_log_amp.then(|| &gathered[c.dim - 1][..]);
-        c.target
-            .columns(c.history, c.model, pos, la, None, &mut past[..m], &mut cur[..m]);
+        c.history.past_columns(c.model, pos, la, &mut past[..m]);
     }
+    cur.clear();
+    cur.extend(passed.iter().map(|&j| cur_new[j]));
     log_u2.resize(m, 0.0);
     crate::filter::kernel::fill_log_uniforms(rng, &mut log_u2[..m]);
     let mut accepted = 0;
