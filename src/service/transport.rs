@@ -588,19 +588,15 @@ impl Publisher {
     /// [`TransportError::Wire`] when the message cannot be encoded (e.g. a
     /// NaN), [`TransportError::Zenoh`] when the session is closed.
     pub async fn put<M: Message>(&self, msg: &M) -> Result<(), TransportError> {
-        let bytes = wire::encode(msg, self.format)?;
-        self.inner
-            .put(bytes)
-            .encoding(Encoding::from(self.format.encoding()))
-            .await
-            .map_err(zerr)
+        self.put_now(msg)
     }
 
     /// [`Publisher::put`] from a thread outside the async runtime (the
-    /// filter pool's): done when it returns. With droppable congestion
-    /// control it waits at most [`DROP_WAIT_US`] for room, so a slow
-    /// subscriber never holds up the caller; this saves the hop through a
-    /// runtime worker on the way out.
+    /// filter pool's): done when it returns. zenoh's put future is ready at
+    /// once (the put runs on the caller's thread either way), so this is
+    /// the same put without a runtime; with droppable congestion control it
+    /// waits at most [`DROP_WAIT_US`] for room, so a slow subscriber never
+    /// holds up the caller.
     ///
     /// # Errors
     /// As [`Publisher::put`].

@@ -294,15 +294,17 @@ struct EstimateSink {
 }
 
 impl EstimateSink {
-    fn publish(&mut self, msg: EstimateMsg) {
-        let result = match injected_failure(&self.fail_puts) {
-            Some(e) => Err(e),
-            None => self.publisher.put_now(&msg),
-        };
-        if counted(result, &self.publisher, &self.shared, &mut self.warner) {
-            self.shared.published.fetch_add(1, Ordering::AcqRel);
+    fn publish(&mut self, out: Vec<EstimateMsg>) {
+        for msg in out {
+            let result = match injected_failure(&self.fail_puts) {
+                Some(e) => Err(e),
+                None => self.publisher.put_now(&msg),
+            };
+            if counted(result, &self.publisher, &self.shared, &mut self.warner) {
+                self.shared.published.fetch_add(1, Ordering::AcqRel);
+            }
+            *self.shared.last_estimate.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
         }
-        *self.shared.last_estimate.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
     }
 }
 
@@ -748,12 +750,6 @@ impl FilterTask {
         Turn::Wait(wake)
     }
 
-    fn send(&mut self, out: Vec<EstimateMsg>) {
-        for msg in out {
-            self.estimates.publish(msg);
-        }
-    }
-
     /// One input taken (`Some`) or a poll (`None`): the body of the filter
     /// loop, with the overload policy, clouds, checkpoints and health.
     fn step(&mut self, got: Option<Input>) {
@@ -812,9 +808,7 @@ impl FilterTask {
         st.a.count_overflow(shared.overflow_since(&mut st.overflow_seen));
         let published_any = !out.is_empty();
         let last_seq = out.last().map(|e| e.seq);
-        for msg in out {
-            self.estimates.publish(msg);
-        }
+        self.estimates.publish(out);
         // the last tick's moves, now that its estimate is on its way
         st.a.run_deferred();
         if let Some(seq) = last_seq.filter(|_| cloud_particles > 0 && now >= st.next_cloud) {
@@ -843,7 +837,7 @@ impl FilterTask {
         st.a.set_catch_up(false);
         let now = Instant::now();
         st.a.count_overflow(self.shared.overflow_since(&mut st.overflow_seen));
-        self.send(st.a.flush(now));
+        self.estimates.publish(st.a.flush(now));
         st.checkpoints.write(&st.a, &self.cfg.scenario, now, true);
         self.shared.record(
             Some(health_of(&st.a, &st.checkpoints, self.cfg.failover.as_ref(), now)),
