@@ -72,10 +72,11 @@ enum Command {
     /// Subscribes to emloc/v1/<scenario>/** (every scenario by default) and
     /// stores each payload exactly as it arrived, one channel per topic, log
     /// time = arrival time (ns since the Unix epoch). With --config the
-    /// scenario file is stored too. Ctrl-C (or --estimates N, --duration-s T)
-    /// finishes the file; a recorder that is killed leaves a file that reads
-    /// up to its last whole record. The mcap CLI and Foxglove open it
-    /// (docs/RECORDING.md).
+    /// scenario file is stored too. It writes FILE.partial; Ctrl-C, SIGTERM,
+    /// --estimates N or --duration-s T finish it and rename it to FILE, so a
+    /// recorder that fails never truncates an existing FILE, and one that is
+    /// killed leaves a FILE.partial that reads up to its last whole record.
+    /// The mcap CLI and Foxglove open it (docs/RECORDING.md).
     Record(emloc::tools::record::RecordArgs),
     /// Publish the samples of a recording to a daemon again.
     ///

@@ -3,7 +3,10 @@
 //! the same seed, gives the recorded estimate stream byte for byte; a
 //! recording cut at any byte reads up to its last whole record, and a cut
 //! one replays up to it; the twin's recordings replay to the daemon's
-//! stream too; a recorder killed with SIGKILL leaves a readable file.
+//! stream too; a recorder writes FILE.partial and renames it to FILE when
+//! it ends (SIGINT, SIGTERM), so one that fails, stops before anything
+//! came, or is killed leaves an existing FILE as it was; a recorder
+//! killed with SIGKILL leaves a readable .partial file.
 
 mod common;
 
@@ -348,24 +351,20 @@ async fn the_twins_recording_replays_to_the_daemons_stream() {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_killed_recorder_leaves_a_file_that_reads_to_its_last_whole_record() {
-    let s = scenario(400);
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("killed.mcap");
-    let d = start_daemon(&s, 1, Format::Bincode).await;
+/// `emloc record --scenario <s> --connect <d> --out <path>` as a child
+/// process, and its zenoh id once the daemon sees it (the recorder is the
+/// daemon's only other peer).
+async fn spawn_recorder(d: &Daemon, s: &Scenario, path: &Path) -> (std::process::Child, zenoh::session::ZenohId) {
     let endpoint = d.opts.connect[0].clone();
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_emloc"))
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_emloc"))
         .args(["record", "--scenario", &s.name, "--connect", &endpoint, "--out"])
-        .arg(&path)
+        .arg(path)
         .env("RUST_LOG", "warn")
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("emloc record starts");
-    // every receiver sees the daemon and the recorder first: the recorder
-    // is the daemon's only other peer
     let probe = session(&d.opts, Role::Connector).await;
     let recorder_zid = within(20, "the recorder connects", async {
         loop {
@@ -378,12 +377,130 @@ async fn a_killed_recorder_leaves_a_file_that_reads_to_its_last_whole_record() {
     })
     .await;
     within(10, "probe closes", transport::close(probe)).await;
+    (child, recorder_zid)
+}
+
+/// A finished recording of another run, to stand in for a user's file.
+fn an_existing_recording(path: &Path) -> Vec<u8> {
+    recording::record_twin(&scenario(5), 9, Format::Json, path).expect("a twin recording");
+    std::fs::read(path).unwrap()
+}
+
+fn signal(child: &std::process::Child, sig: i32) {
+    let pid = i32::try_from(child.id()).unwrap();
+    // SAFETY: kill(2) on a child this test started and has not reaped
+    assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "kill({pid}, {sig})");
+}
+
+/// Wait for a child, at most `secs`; its exit status and stderr.
+fn finish_child(mut child: std::process::Child, secs: u64) -> (std::process::ExitStatus, String) {
+    let deadline = std::time::Instant::now() + Duration::from_secs(secs);
+    while child.try_wait().unwrap().is_none() {
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the child still runs after {secs} s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    (out.status, String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn a_recorder_that_finds_no_peer_leaves_an_existing_file_as_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("keep.mcap");
+    let before = an_existing_recording(&path);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_emloc"))
+        .args(["record", "--wait-s", "1", "--connect", &free_endpoint(), "--out"])
+        .arg(&path)
+        .env("RUST_LOG", "warn")
+        .stdin(std::process::Stdio::null())
+        .output()
+        .expect("emloc record runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("no zenoh peer"), "{stderr}");
+    assert_eq!(std::fs::read(&path).unwrap(), before, "the existing recording changed");
+    assert!(!recording::partial_path(&path).exists(), "a .partial file was left");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_interrupted_recorder_replaces_the_file_with_a_complete_recording() {
+    let s = scenario(400);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("run.mcap");
+    let before = an_existing_recording(&path);
+    let d = start_daemon(&s, 1, Format::Bincode).await;
+    let (child, recorder_zid) = spawn_recorder(&d, &s, &path).await;
+    let receivers = start_receivers(&s, 1, 100.0, &d, &[d.zid, recorder_zid]).await;
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    // while it records, the old file is still whole at its path
+    assert_eq!(std::fs::read(&path).unwrap(), before);
+    assert!(recording::partial_path(&path).exists());
+    signal(&child, libc::SIGINT);
+    let (status, stderr) = finish_child(child, 20);
+    assert!(status.success(), "{status}: {stderr}");
+    let rec = recording::read(&path).expect("the recording reads");
+    assert!(rec.truncated.is_none(), "{:?}", rec.truncated);
+    assert!(rec.samples().count() >= 100, "{} samples", rec.samples().count());
+    assert_eq!(rec.info.get("source").map(String::as_str), Some("record"));
+    assert!(!recording::partial_path(&path).exists());
+    d.token.cancel();
+    for task in receivers {
+        let _ = within(20, "receiver ends", task).await;
+    }
+    d.stop().await;
+}
+
+#[test]
+fn a_recorder_stopped_before_anything_came_leaves_an_existing_file_as_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("keep.mcap");
+    let before = an_existing_recording(&path);
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_emloc"))
+        .args(["record", "--wait-s", "30", "--connect", &free_endpoint(), "--out"])
+        .arg(&path)
+        .env("RUST_LOG", "warn")
+        .stdin(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("emloc record starts");
+    // it is waiting for a peer once its .partial file exists
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while !recording::partial_path(&path).exists() {
+        assert!(std::time::Instant::now() < deadline, "no .partial file");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    signal(&child, libc::SIGTERM);
+    let (status, stderr) = finish_child(child, 20);
+    assert!(status.success(), "{status}: {stderr}");
+    assert!(stderr.contains("left as it was"), "{stderr}");
+    assert_eq!(std::fs::read(&path).unwrap(), before, "the existing recording changed");
+    assert!(!recording::partial_path(&path).exists(), "a .partial file was left");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_killed_recorder_leaves_a_partial_file_that_reads_to_its_last_whole_record() {
+    let s = scenario(400);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("killed.mcap");
+    let before = an_existing_recording(&path);
+    let d = start_daemon(&s, 1, Format::Bincode).await;
+    let (mut child, recorder_zid) = spawn_recorder(&d, &s, &path).await;
+    // every receiver sees the daemon and the recorder first
     let receivers = start_receivers(&s, 1, 100.0, &d, &[d.zid, recorder_zid]).await;
     tokio::time::sleep(Duration::from_millis(1500)).await;
     child.kill().expect("SIGKILL the recorder");
     child.wait().unwrap();
-    let size = std::fs::metadata(&path).unwrap().len();
-    let rec = recording::read(&path).expect("a killed recording reads");
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        before,
+        "a killed recorder touched the file"
+    );
+    let partial = recording::partial_path(&path);
+    let size = std::fs::metadata(&partial).unwrap().len();
+    let rec = recording::read(&partial).expect("a killed recording reads");
     let t = rec.truncated.as_ref().expect("no footer after SIGKILL");
     assert_eq!(t.file_bytes, size);
     // ~1.5 s at 400 samples/s were sent; at most the last FLUSH_EVERY
@@ -391,6 +508,21 @@ async fn a_killed_recorder_leaves_a_file_that_reads_to_its_last_whole_record() {
     let samples = rec.samples().count();
     assert!(samples >= 200, "only {samples} samples in a killed recording ({t})");
     assert!(rec.estimates().count() >= 40, "{t}");
+    // the next recorder to that path says what the .partial is
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_emloc"))
+        .args(["record", "--wait-s", "1", "--connect", &free_endpoint(), "--out"])
+        .arg(&path)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("killed while it did"), "{stderr}");
+    assert_eq!(
+        std::fs::metadata(&partial).unwrap().len(),
+        size,
+        "the .partial was touched"
+    );
     d.token.cancel();
     for task in receivers {
         let _ = within(20, "receiver ends", task).await;

@@ -62,6 +62,9 @@ pub struct RecordReport {
     pub clouds: u64,
     /// Payloads on keys outside emloc's key space, or clouds not asked for.
     pub ignored: u64,
+    /// Nothing was recorded, and the file that was at the output path was
+    /// left as it was (not replaced by an empty recording).
+    pub kept_existing: bool,
 }
 
 /// How recording or replaying failed.
@@ -94,11 +97,13 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Open the file, subscribe, and wait for a peer.
+    /// Open the file (`cfg.out` + `.partial`), subscribe, and wait for a
+    /// peer.
     ///
     /// # Errors
     /// [`RecordError::NoPeer`] when no peer comes within
-    /// `cfg.wait_for_peer`; the file's and the transport's errors.
+    /// `cfg.wait_for_peer`; the file's and the transport's errors. On an
+    /// error the `.partial` file is removed and `cfg.out` is untouched.
     pub async fn start(session: &Session, cfg: RecordConfig, token: &CancellationToken) -> Result<Self, RecordError> {
         let key = match &cfg.scenario {
             Some(s) => format!(
@@ -115,11 +120,19 @@ impl Recorder {
             scenario: cfg.scenario.clone(),
             seed: cfg.seed,
         };
+        // the file first, so that a bad path fails before the wait; it is
+        // the `.partial` beside `cfg.out`, which stays as it is until
+        // `run` finishes
         let writer = RecordingWriter::create(&cfg.out, &info, cfg.scenario_toml.as_deref())?;
-        let sub = transport::subscribe(session, key.clone()).await?;
+        let sub = match transport::subscribe(session, key.clone()).await {
+            Ok(sub) => sub,
+            Err(e) => {
+                writer.abandon()?;
+                return Err(e.into());
+            }
+        };
         if !transport::wait_for_peer(session, cfg.wait_for_peer, token).await && !token.is_cancelled() {
-            // leave a valid, empty recording behind
-            writer.finish()?;
+            writer.abandon()?;
             return Err(RecordError::NoPeer {
                 endpoints: cfg.endpoints.clone(),
                 seconds: cfg.wait_for_peer.as_secs_f64(),
@@ -130,8 +143,10 @@ impl Recorder {
     }
 
     /// Record until `token` is cancelled, the session closes, or a stop
-    /// condition of the configuration; then finish the file (so Ctrl-C
-    /// leaves a complete file).
+    /// condition of the configuration; then finish the file and rename it
+    /// to its path (so Ctrl-C leaves a complete file there). A recorder
+    /// that stopped before any message came leaves an existing file at the
+    /// path as it was ([`RecordReport::kept_existing`]).
     ///
     /// # Errors
     /// The file's errors (the recording so far stays readable).
@@ -174,9 +189,17 @@ impl Recorder {
             }
         };
         report.messages = self.writer.messages();
-        let finished = self.writer.finish();
+        // a write failed: what was recorded stays in the `.partial` file
+        // (the mcap writer closes it on drop), and `cfg.out` is untouched
         result?;
-        finished?;
+        if report.messages == 0 && self.cfg.out.exists() {
+            // stopped before anything came: an existing file is worth more
+            // than an empty recording
+            self.writer.abandon()?;
+            report.kept_existing = true;
+            return Ok(report);
+        }
+        self.writer.finish()?;
         Ok(report)
     }
 }

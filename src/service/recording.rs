@@ -23,9 +23,14 @@
 //! - the scenario document, when known, as the attachment `scenario.toml`
 //!   (written first, so a cut file still has it).
 //!
-//! Messages are written unchunked and the file is flushed at least every
-//! [`FLUSH_EVERY`]: a killed recorder loses at most that much, and every
-//! record before the cut is whole. The reader ([`read`]) stops at the last
+//! A recording to `run.mcap` is written to `run.mcap.partial` beside it
+//! ([`partial_path`]) and renamed to `run.mcap` when it is finished
+//! ([`RecordingWriter::finish`]): a recorder that fails or is killed
+//! never truncates an existing `run.mcap`, and a finished file appears
+//! whole or not at all. Messages are written unchunked and the file is
+//! flushed at least every [`FLUSH_EVERY`]: a killed recorder loses at most
+//! that much of its `.partial` file, and every record before the cut is
+//! whole. The reader ([`read`]) stops at the last
 //! whole record of a file cut short and says where ([`Truncation`]).
 
 use std::collections::{BTreeMap, HashMap};
@@ -63,6 +68,11 @@ pub const FLUSH_EVERY: Duration = Duration::from_millis(100);
 pub enum RecordingError {
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
+    #[error(
+        "{partial} exists: another recorder is writing {path}, or one was killed while it did \
+         (that file reads up to its last whole record: rename it to keep it, or remove it)"
+    )]
+    PartialExists { path: String, partial: String },
     #[error("{path}: mcap: {message}")]
     Mcap { path: String, message: String },
     #[error("{path} is not an MCAP file (its first bytes are not the MCAP magic)")]
@@ -115,10 +125,22 @@ fn message_name(key: &str) -> &'static str {
     }
 }
 
-/// Writes a recording. Dropping it finishes the file too, but
-/// [`RecordingWriter::finish`] reports errors.
+/// The file a recording to `path` is written to until it is finished:
+/// `<path>.partial`, in the same directory (so the final rename stays on
+/// one file system).
+pub fn partial_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".partial");
+    path.with_file_name(name)
+}
+
+/// Writes a recording to [`partial_path`]; [`RecordingWriter::finish`]
+/// completes it and renames it to its path, [`RecordingWriter::abandon`]
+/// removes it. Dropping it without either leaves the `.partial` file
+/// (complete: the mcap writer finishes it on drop) and the path untouched.
 pub struct RecordingWriter {
     path: PathBuf,
+    partial: PathBuf,
     inner: Option<mcap::Writer<BufWriter<File>>>,
     channels: HashMap<(String, String), u16>,
     sequence: HashMap<u16, u32>,
@@ -136,22 +158,38 @@ impl std::fmt::Debug for RecordingWriter {
 }
 
 impl RecordingWriter {
-    /// Create (or truncate) `path` and write the header, the
-    /// `emloc.recording` metadata and, when given, the scenario document.
+    /// Create [`partial_path`]`(path)` (never `path` itself: an existing
+    /// `path` is replaced only by [`RecordingWriter::finish`]) and write the
+    /// header, the `emloc.recording` metadata and, when given, the
+    /// scenario document.
     ///
     /// # Errors
-    /// [`RecordingError::Io`] or [`RecordingError::Mcap`] naming the file.
+    /// [`RecordingError::PartialExists`] when the `.partial` file is
+    /// there already; [`RecordingError::Io`] or [`RecordingError::Mcap`]
+    /// naming the file.
     pub fn create(path: &Path, info: &RecordingInfo, scenario_toml: Option<&str>) -> Result<Self, RecordingError> {
-        let file = File::create(path).map_err(|source| RecordingError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let partial = partial_path(path);
+        let file = File::options()
+            .write(true)
+            .create_new(true)
+            .open(&partial)
+            .map_err(|source| match source.kind() {
+                std::io::ErrorKind::AlreadyExists => RecordingError::PartialExists {
+                    path: path.display().to_string(),
+                    partial: partial.display().to_string(),
+                },
+                _ => RecordingError::Io {
+                    path: partial.display().to_string(),
+                    source,
+                },
+            })?;
         let options = mcap::WriteOptions::new()
             .profile(PROFILE)
             .compression(None)
             .use_chunks(false);
         let mut w = Self {
             path: path.to_path_buf(),
+            partial,
             inner: None,
             channels: HashMap::new(),
             sequence: HashMap::new(),
@@ -194,7 +232,7 @@ impl RecordingWriter {
 
     fn mcap(&self, e: mcap::McapError) -> RecordingError {
         RecordingError::Mcap {
-            path: self.path.display().to_string(),
+            path: self.partial.display().to_string(),
             message: e.to_string(),
         }
     }
@@ -287,19 +325,46 @@ impl RecordingWriter {
         self.messages
     }
 
-    /// Write the summary and footer; returns the messages written.
+    /// The file being written ([`partial_path`] of the recording's path).
+    pub fn partial(&self) -> &Path {
+        &self.partial
+    }
+
+    /// Write the summary and footer, sync the file and rename it to its
+    /// path (replacing what was there); returns the messages written.
     ///
     /// # Errors
-    /// [`RecordingError::Mcap`] when the file cannot be written.
+    /// [`RecordingError::Mcap`] or [`RecordingError::Io`] when the file
+    /// cannot be written or renamed (it stays at [`RecordingWriter::partial`]).
     pub fn finish(mut self) -> Result<u64, RecordingError> {
         let mut inner = self.inner.take().expect("the writer is there until finish");
         inner.finish().map_err(|e| self.mcap(e))?;
-        let mut file = inner.into_inner();
-        std::io::Write::flush(&mut file).map_err(|source| RecordingError::Io {
-            path: self.path.display().to_string(),
-            source,
-        })?;
+        let io = |path: &Path| {
+            let path = path.display().to_string();
+            move |source| RecordingError::Io { path, source }
+        };
+        let file = inner
+            .into_inner()
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .map_err(io(&self.partial))?;
+        file.sync_all().map_err(io(&self.partial))?;
+        std::fs::rename(&self.partial, &self.path).map_err(io(&self.path))?;
         Ok(self.messages)
+    }
+
+    /// Give the recording up: close and remove the `.partial` file, leaving
+    /// the path as it was (for a recorder that fails before it has recorded
+    /// anything).
+    ///
+    /// # Errors
+    /// [`RecordingError::Io`] when the file cannot be removed.
+    pub fn abandon(mut self) -> Result<(), RecordingError> {
+        drop(self.inner.take());
+        std::fs::remove_file(&self.partial).map_err(|source| RecordingError::Io {
+            path: self.partial.display().to_string(),
+            source,
+        })
     }
 }
 
@@ -569,17 +634,12 @@ pub struct TwinRecording {
 /// [`RecordingError`] when the file cannot be written or a message cannot
 /// be encoded (a non-finite number).
 pub fn record_twin(s: &Scenario, seed: u64, format: Format, path: &Path) -> Result<TwinRecording, RecordingError> {
-    let encode_err = |e: crate::service::wire::WireError| RecordingError::Invalid {
-        path: path.display().to_string(),
-        message: format!("encoding a message: {e}"),
-    };
     let topics = keys::Topics::new(&s.name).map_err(|e| RecordingError::Invalid {
         path: path.display().to_string(),
         message: e.to_string(),
     })?;
     let data = twin::simulate(s, seed);
     let run = twin::run_on_data(s, seed, &data);
-    let truth = Truth::from_scenario(s);
     let info = RecordingInfo {
         source: "twin",
         clock: LogClock::Simulated,
@@ -587,9 +647,37 @@ pub fn record_twin(s: &Scenario, seed: u64, format: Format, path: &Path) -> Resu
         seed: Some(seed),
     };
     let mut w = RecordingWriter::create(path, &info, Some(&s.to_toml_string()))?;
-    let mut estimates = Vec::with_capacity(run.estimates.len());
+    match write_twin(&mut w, s, format, &topics, &data, &run.estimates, path) {
+        Ok(estimates) => Ok(TwinRecording {
+            messages: w.finish()?,
+            estimates,
+        }),
+        Err(e) => {
+            // leave `path` as it was, and no half-written file beside it
+            let _ = w.abandon();
+            Err(e)
+        }
+    }
+}
+
+/// The messages of [`record_twin`], written to `w`.
+fn write_twin(
+    w: &mut RecordingWriter,
+    s: &Scenario,
+    format: Format,
+    topics: &keys::Topics,
+    data: &[Vec<crate::model::measurement::Observation>],
+    run_estimates: &[crate::filter::Estimate],
+    path: &Path,
+) -> Result<Vec<EstimateMsg>, RecordingError> {
+    let encode_err = |e: crate::service::wire::WireError| RecordingError::Invalid {
+        path: path.display().to_string(),
+        message: format!("encoding a message: {e}"),
+    };
+    let truth = Truth::from_scenario(s);
+    let mut estimates = Vec::with_capacity(run_estimates.len());
     let mut samples_total = 0u64;
-    for (obs, est) in data.iter().zip(&run.estimates) {
+    for (obs, est) in data.iter().zip(run_estimates) {
         let t_ns = simulated_ns(est.t_s);
         for o in obs {
             let key = topics.sample(&o.receiver).map_err(|e| RecordingError::Invalid {
@@ -612,6 +700,5 @@ pub fn record_twin(s: &Scenario, seed: u64, format: Format, path: &Path) -> Resu
         w.write(&topics.estimate(), format.encoding(), &bytes, t_ns, t_ns)?;
         estimates.push(e);
     }
-    let messages = w.finish()?;
-    Ok(TwinRecording { messages, estimates })
+    Ok(estimates)
 }

@@ -14,7 +14,10 @@ use crate::service::transport::{self, Role};
 /// `emloc record`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RecordArgs {
-    /// The MCAP file to write (replaced if it exists).
+    /// The MCAP file to write. It is written as FILE.partial and renamed to
+    /// FILE when the recording ends (Ctrl-C, SIGTERM, --estimates,
+    /// --duration-s), replacing FILE if it exists; a recorder that fails, or
+    /// stops before anything came, leaves an existing FILE as it was.
     #[arg(long, short, value_name = "FILE")]
     pub out: PathBuf,
     /// Scenario file (TOML): record the scenario it names, and store the
@@ -111,6 +114,13 @@ pub fn record_command(a: &RecordArgs) -> Result<()> {
             );
             Ok::<_, anyhow::Error>(record::record(session, cfg, token).await?)
         })?;
+    if report.kept_existing {
+        eprintln!(
+            "nothing recorded: {} left as it was (no message came before the recorder stopped)",
+            a.out.display()
+        );
+        return Ok(());
+    }
     eprintln!(
         "recorded {} messages to {}: {} samples, {} estimates, {} truth, {} health, {} clouds",
         report.messages,
