@@ -50,7 +50,7 @@ fn main() {
         .context("starting the runtime")
         .and_then(|rt| rt.block_on(run(args)));
     if let Err(e) = result {
-        eprintln!("emloc-filterd: error: {e:#}");
+        eprintln!("emloc-filterd: error: {}", cli::error_line(&e));
         std::process::exit(cli::exit_code(&e));
     }
 }

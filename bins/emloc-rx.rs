@@ -28,7 +28,8 @@ struct Args {
     /// Samples per second of wall clock; default real time (1 / dt_s).
     #[arg(long, value_name = "HZ")]
     rate: Option<f64>,
-    /// Steps to publish; default the scenario's steps.
+    /// How many steps to publish, from --first-step on (a count: --first-step 101
+    /// --steps 100 publishes steps 101 to 200); default the scenario's steps.
     #[arg(long, value_name = "N")]
     steps: Option<u32>,
     /// First step to publish (a receiver joining or restarting mid-run); the steps
@@ -44,9 +45,20 @@ struct Args {
     /// Publish the truth topic: auto (only the scenario's first receiver), always, never.
     #[arg(long, default_value = "auto")]
     truth: TruthPolicy,
-    /// Seconds to wait for a subscriber (the daemon) before publishing anyway.
+    /// Seconds to wait for a subscriber (the daemon) before failing with an
+    /// error naming the endpoint (exit 1); see --publish-anyway.
     #[arg(long, value_name = "SECS", default_value_t = 30.0)]
     wait_s: f64,
+    /// Publish even when no subscriber came within --wait-s (a warning, not
+    /// an error).
+    #[arg(long)]
+    publish_anyway: bool,
+    /// Wait (within --wait-s) for an emloc record of this scenario too
+    /// before publishing, so that it records every sample: in peer mode a
+    /// receiver reaches each subscriber over its own link, which it makes
+    /// only after it found the daemon (docs/RECORDING.md).
+    #[arg(long)]
+    wait_recorder: bool,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -66,11 +78,14 @@ async fn run(a: Args) -> Result<()> {
     cfg.format = a.encoding.into();
     cfg.truth = a.truth;
     cfg.wait_for_subscriber = Duration::from_secs_f64(a.wait_s);
+    cfg.publish_anyway = a.publish_anyway;
+    cfg.wait_for_recorder = a.wait_recorder;
+    cfg.endpoints = a.zenoh.connect_description();
     cfg.check()?;
     let token = cli::shutdown_token().context("installing the signal handlers")?;
     let session = transport::open(&(&a.zenoh).into(), Role::Connector)
         .await
-        .context("opening the zenoh session")?;
+        .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
     receiver::run(session, cfg, token).await?;
     Ok(())
 }
@@ -82,7 +97,7 @@ fn main() {
         .context("starting the runtime")
         .and_then(|rt| rt.block_on(run(args)));
     if let Err(e) = result {
-        eprintln!("emloc-rx: error: {e:#}");
+        eprintln!("emloc-rx: error: {}", cli::error_line(&e));
         std::process::exit(cli::exit_code(&e));
     }
 }

@@ -854,7 +854,7 @@ fn main() {
         }
     };
     if let Err(e) = result {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", emloc::tools::cli::error_line(&e));
         // 2 for a bad scenario (or flag overriding it), 1 for the rest
         std::process::exit(emloc::tools::cli::exit_code(&e));
     }

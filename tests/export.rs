@@ -233,13 +233,20 @@ fn the_csv_has_the_documented_header_and_the_full_covariance() {
         assert!(!row[col("lat_deg")].is_empty());
         assert_eq!(&row[col("receivers")], "drone1;drone2;drone3;drone4");
     }
-    // without an origin: no latitude, and GeoJSON is refused
+    // without an origin: no latitude, and GeoJSON in local metres, saying so
     let none = export::render(&data, ExportFormat::Csv, None, false).unwrap();
     let mut r = csv::Reader::from_reader(none.as_bytes());
     let first = r.records().next().unwrap().unwrap();
     assert_eq!(&first[col("lat_deg")], "");
-    let e = export::render(&data, ExportFormat::Geojson, None, false).unwrap_err();
-    assert!(e.to_string().contains("origin_lat_deg"), "{e}");
+    let local = export::render(&data, ExportFormat::Geojson, None, false).unwrap();
+    let fc = geojson::FeatureCollection::try_from(local.parse::<geojson::GeoJson>().unwrap()).unwrap();
+    assert!(fc.foreign_members.unwrap().contains_key("emloc_coordinates"));
+    let first = fc.features[0].geometry.as_ref().unwrap();
+    let geojson::GeometryValue::Point { coordinates } = &first.value else {
+        panic!("{first:?}")
+    };
+    let want = [estimates[0].mean_m[0], estimates[0].mean_m[1]].map(|v| (v * 1e3).round() / 1e3);
+    assert_eq!(coordinates.as_slice()[..2], want);
 }
 
 #[test]
@@ -293,7 +300,8 @@ fn the_command_line_records_a_twin_and_exports_it() {
             _ => assert_eq!(text.lines().count(), 16),
         }
     }
-    // a recording without an origin: a clear error, and --local works
+    // a recording of the paper (no origin), exported as the README says:
+    // local metres, with one note saying so; --local asks for the same
     let plain = dir.path().join("plain.mcap");
     let p = Scenario::from_toml_str(
         &emloc::model::scenario::PAPER_TOML.replace("steps = 100", "steps = 5"),
@@ -301,28 +309,45 @@ fn the_command_line_records_a_twin_and_exports_it() {
     )
     .unwrap();
     recording::record_twin(&p, 1, Format::Json, &plain).unwrap();
+    let target = dir.path().join("run.geojson");
     let out = std::process::Command::new(emloc)
         .arg("export")
         .arg(&plain)
+        .args(["--format", "geojson", "--out"])
+        .arg(&target)
         .output()
         .unwrap();
-    assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--local") && err.lines().count() == 1, "{err}");
+    assert!(out.status.success(), "{err}");
+    assert_eq!(
+        err.lines().filter(|l| l.contains("no geodetic origin")).count(),
+        1,
+        "{err}"
+    );
+    let local: geojson::GeoJson = std::fs::read_to_string(&target).unwrap().parse().unwrap();
+    let fc = geojson::FeatureCollection::try_from(local).unwrap();
+    assert_eq!(fc.features.len(), 5 * 2 + 4 + 1);
     let out = std::process::Command::new(emloc)
         .args(["export", "--local"])
         .arg(&plain)
         .output()
         .unwrap();
     assert!(out.status.success());
-    let _: geojson::GeoJson = String::from_utf8(out.stdout).unwrap().parse().unwrap();
-    // not an MCAP file
-    let out = std::process::Command::new(emloc)
-        .arg("export")
-        .arg(&config)
-        .output()
-        .unwrap();
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"));
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("no geodetic origin"));
+    let again: geojson::GeoJson = String::from_utf8(out.stdout).unwrap().parse().unwrap();
+    assert_eq!(geojson::FeatureCollection::try_from(again).unwrap(), fc);
+    // not an MCAP file: a TOML file, and one shorter than the magic; for
+    // export and replay alike, one line and exit 2
+    let short = dir.path().join("x.mcap");
+    std::fs::write(&short, "hello\n").unwrap();
+    for file in [&config, &short] {
+        for cmd in ["export", "replay"] {
+            let out = std::process::Command::new(emloc).arg(cmd).arg(file).output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{cmd} {}: {err}", file.display());
+            assert!(err.contains("is not an MCAP file") && err.lines().count() == 1, "{err}");
+        }
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -342,9 +367,15 @@ async fn a_live_export_collects_the_daemons_estimates_and_tracks() {
         scenario: s.name.clone(),
         count: Some(20),
         timeout: Some(Duration::from_secs(60)),
+        wait_for_peer: Duration::from_secs(10),
+        endpoints: opts.connect[0].clone(),
     };
     let t = token.clone();
-    let live = tokio::spawn(async move { export::live(viewer, &cfg, &t).await });
+    let live = tokio::spawn(async move {
+        let mut status = Vec::new();
+        let data = export::live(viewer, &cfg, &t, &mut status).await;
+        (data, String::from_utf8(status).unwrap())
+    });
     let mut receivers = Vec::new();
     for r in &s.receivers {
         let session = within(10, "receiver", transport::open(&opts, Role::Connector))
@@ -361,7 +392,9 @@ async fn a_live_export_collects_the_daemons_estimates_and_tracks() {
         cfg.wait_for_subscriber = Duration::from_secs(10);
         receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
     }
-    let data = within(60, "live export", live).await.unwrap().unwrap();
+    let (data, status) = within(60, "live export", live).await.unwrap();
+    let data = data.unwrap();
+    assert!(status.contains(&format!("daemon of {} answered", s.name)), "{status}");
     token.cancel();
     for r in receivers {
         let _ = within(20, "receiver ends", r).await;

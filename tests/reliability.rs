@@ -70,7 +70,7 @@ async fn start_receivers(
         cfg.seed = SEED;
         cfg.rate_hz = Some(rate_hz);
         cfg.first_step = Some(first);
-        cfg.steps = Some(last);
+        cfg.steps = Some(last - first + 1);
         cfg.truth = TruthPolicy::Never;
         cfg.wait_for_subscriber = Duration::from_secs(10);
         let session = session(opts, Role::Connector).await;

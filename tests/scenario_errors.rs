@@ -59,6 +59,36 @@ fn assert_plain(e: &str) {
     }
 }
 
+/// Every key of the paper file, misspelt where it stands, is reported on
+/// its own line (the span of an unknown key starts its line: counting the
+/// lines before it once gave the line above).
+#[test]
+fn an_unknown_key_names_its_own_line() {
+    let lines: Vec<&str> = PAPER_TOML.lines().collect();
+    let mut checked = 0;
+    for (i, line) in lines.iter().enumerate() {
+        let Some((key, _)) = line.split_once(" = ") else {
+            continue;
+        };
+        if key.is_empty() || !key.bytes().all(|b| b.is_ascii_lowercase() || b == b'_') {
+            continue;
+        }
+        let mut text: Vec<String> = lines.iter().map(|l| l.to_string()).collect();
+        text[i] = line.replacen(key, &format!("{key}x"), 1);
+        let e = Scenario::from_toml_str(&text.join("\n"), "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown key"), "{key}: {e}");
+        assert!(
+            e.starts_with(&format!("t.toml:{}: ", i + 1)),
+            "{key} on line {}: {e}",
+            i + 1
+        );
+        checked += 1;
+    }
+    assert!(checked >= 20, "only {checked} keys in the paper file");
+}
+
 #[test]
 fn type_errors_name_the_field_once_in_plain_words() {
     let cases = [
@@ -118,7 +148,7 @@ fn type_errors_name_the_field_once_in_plain_words() {
         (
             "[noise]",
             "[noise]\nbogus = 1",
-            "t.toml:42: noise.bogus: unknown key; [noise] takes relative_sigma, phase_offset, \
+            "t.toml:43: noise.bogus: unknown key; [noise] takes relative_sigma, phase_offset, \
              frequency_offset_hz, receiver_position_sigma_m, receiver_position_correlation_s",
         ),
         (
@@ -315,7 +345,7 @@ fn keys_the_filter_in_force_would_ignore_are_errors() {
         ),
         (
             "method = \"paper\"\nlikelihood_unused = 1",
-            "t.toml:46: filter.likelihood_unused: unknown key; [filter] takes particles, likelihood, resampling, \
+            "t.toml:47: filter.likelihood_unused: unknown key; [filter] takes particles, likelihood, resampling, \
              process_noise_m, prior_min_m, prior_max_m, method, motion, process_noise_mps2, \
              prior_velocity_min_mps, prior_velocity_max_mps, ess_threshold, mcmc_moves, mcmc_mixed_correlation, \
              mcmc_delayed_acceptance, estimate_amplitude, \

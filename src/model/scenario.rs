@@ -646,10 +646,7 @@ impl Scenario {
         let scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
             let inner = e.into_inner();
-            let line = inner
-                .span()
-                .map(|s| text[..s.start.min(text.len())].lines().count().max(1))
-                .unwrap_or(0);
+            let line = inner.span().map(|s| line_of(text, s.start)).unwrap_or(0);
             parse_error(origin, line, path, inner.message())
         })?;
         scenario.validate(origin)?;
@@ -1400,6 +1397,14 @@ pub fn check_key_chunk(s: &str) -> Result<(), String> {
     } else {
         Err("may hold only letters, digits, '_' and '-'".into())
     }
+}
+
+/// The 1-based line of byte `offset` of `text`: one more than the line
+/// breaks before it (a span that starts a line, as an unknown key's does,
+/// is on that line, not the one before).
+fn line_of(text: &str, offset: usize) -> usize {
+    let before = &text.as_bytes()[..offset.min(text.len())];
+    before.iter().filter(|&&b| b == b'\n').count() + 1
 }
 
 /// A parse error in the reader's words: the field named once, no Rust

@@ -9,6 +9,7 @@
 //! emloc/v1/<scenario>/daemon/primary/<id>    liveliness token of the daemon serving the scenario
 //! emloc/v1/<scenario>/daemon/standby/<id>    liveliness token of a standby daemon of the scenario
 //! emloc/v1/<scenario>/declare                a queryable: a get with a scenario document starts it
+//! emloc/v1/<scenario>/recorder               no data: what `emloc-rx --wait-recorder` probes for a recorder
 //! ```
 //!
 //! The `daemon/...` keys carry no data: they are zenoh liveliness tokens,
@@ -118,6 +119,14 @@ impl Topics {
     /// primaries and standbys (what a standby watches).
     pub fn daemon_tokens(&self) -> String {
         format!("{ROOT}/{KEY_VERSION}/{}/daemon/*/*", self.scenario)
+    }
+
+    /// `emloc/v1/<scenario>/recorder`: a key nothing is published on, that
+    /// only a subscriber to the scenario's whole key space (`emloc record`'s
+    /// `emloc/v1/<scenario>/**`) matches. `emloc-rx --wait-recorder`
+    /// waits until its publisher on it has a match.
+    pub fn recorder_probe(&self) -> String {
+        format!("{ROOT}/{KEY_VERSION}/{}/recorder", self.scenario)
     }
 
     /// `emloc/v1/<scenario>/declare`: a `get` on it with the scenario's

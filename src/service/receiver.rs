@@ -62,7 +62,8 @@ pub struct ReceiverConfig {
     pub seed: u64,
     /// Samples per second of wall clock; `None`: real time (1 / `dt_s`).
     pub rate_hz: Option<f64>,
-    /// Steps to publish; `None`: the scenario's `steps`.
+    /// How many steps to publish, from `first_step` on (a count, not the
+    /// last step); `None`: the scenario's `steps`.
     pub steps: Option<u32>,
     /// The first step published (a receiver that joins or restarts
     /// mid-run); the noise of the steps before it is drawn and discarded,
@@ -70,8 +71,19 @@ pub struct ReceiverConfig {
     pub first_step: Option<u32>,
     pub format: Format,
     pub truth: TruthPolicy,
-    /// How long to wait for a subscriber before publishing anyway.
+    /// How long to wait for a subscriber (and, with `wait_for_recorder`,
+    /// a recorder) before failing ([`ReceiverError::NoSubscriber`]).
     pub wait_for_subscriber: Duration,
+    /// Publish even when nothing subscribes within `wait_for_subscriber`
+    /// (a warning instead of the error).
+    pub publish_anyway: bool,
+    /// Wait for a subscriber to the scenario's whole key space (`emloc
+    /// record`'s `emloc/v1/<scenario>/**`) too, so that a recorder gets
+    /// every sample: in peer mode each subscriber is reached over its own
+    /// link, and the daemon's is there first.
+    pub wait_for_recorder: bool,
+    /// Where the session connects, for messages.
+    pub endpoints: String,
 }
 
 impl ReceiverConfig {
@@ -88,6 +100,9 @@ impl ReceiverConfig {
             format: Format::Bincode,
             truth: TruthPolicy::Auto,
             wait_for_subscriber: Duration::from_secs(30),
+            publish_anyway: false,
+            wait_for_recorder: false,
+            endpoints: transport::DEFAULT_ENDPOINT.to_string(),
         }
     }
 
@@ -116,6 +131,16 @@ pub enum ReceiverError {
     UnknownReceiver(String, String),
     #[error("--rate must be finite and > 0, got {0}")]
     BadRate(f64),
+    #[error(
+        "no subscriber for {key} after {seconds} s ({peers}): is emloc-filterd running this \
+         scenario there? (--connect ENDPOINT; --publish-anyway publishes without one)"
+    )]
+    NoSubscriber { key: String, seconds: f64, peers: String },
+    #[error(
+        "no recorder of {scenario} after {seconds} s (--wait-recorder): start emloc record \
+         --config FILE (or --scenario {scenario}) before the receivers, at the same daemon"
+    )]
+    NoRecorder { scenario: String, seconds: f64 },
     #[error(transparent)]
     Transport(#[from] TransportError),
 }
@@ -177,13 +202,41 @@ async fn publish(
         sim.sample(k);
     }
 
+    let deadline = tokio::time::Instant::now() + cfg.wait_for_subscriber;
     if !samples.wait_for_subscribers(cfg.wait_for_subscriber, token).await? && !token.is_cancelled() {
-        warn!(receiver = %cfg.receiver, waited_s = cfg.wait_for_subscriber.as_secs_f64(), "no subscriber yet; publishing anyway");
+        if !cfg.publish_anyway {
+            let peers = transport::neighbours(session).await;
+            let peers = match peers.peers.len() + peers.routers.len() {
+                0 => format!("no zenoh peer at {}", cfg.endpoints),
+                n => format!("connected to {n} peers or routers through {}", cfg.endpoints),
+            };
+            return Err(ReceiverError::NoSubscriber {
+                key: samples.key().to_string(),
+                seconds: cfg.wait_for_subscriber.as_secs_f64(),
+                peers,
+            });
+        }
+        warn!(receiver = %cfg.receiver, waited_s = cfg.wait_for_subscriber.as_secs_f64(), "no subscriber yet; publishing anyway (--publish-anyway)");
     }
-    info!(receiver = %cfg.receiver, key = samples.key(), steps, rate_hz = rate, seed = cfg.seed, "publishing");
+    if cfg.wait_for_recorder {
+        // nobody publishes on this key, and only a subscriber to the whole
+        // scenario (a recorder's `<scenario>/**`) matches it: once it
+        // matches, that subscriber is known here, and it matches the sample
+        // and truth keys as well
+        let probe = transport::publisher(session, topics.recorder_probe(), cfg.format).await?;
+        let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+        if !probe.wait_for_subscribers(left, token).await? && !token.is_cancelled() {
+            return Err(ReceiverError::NoRecorder {
+                scenario: s.name.clone(),
+                seconds: cfg.wait_for_subscriber.as_secs_f64(),
+            });
+        }
+    }
+    let last = first.saturating_add(steps).saturating_sub(1);
+    info!(receiver = %cfg.receiver, key = samples.key(), first, last, rate_hz = rate, seed = cfg.seed, "publishing");
     let start = tokio::time::Instant::now();
     let mut published = 0;
-    for k in first..=steps {
+    for k in first..=last {
         let due = start + period * (k - first);
         tokio::select! {
             biased;

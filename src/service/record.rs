@@ -16,7 +16,7 @@
 //! on data (not on its wall-clock timeout) and it keeps up (no overflow,
 //! no merged ticks: its health says so, and the replayer prints it).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::{Duration, SystemTime};
 
@@ -24,9 +24,11 @@ use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
 use crate::service::keys::{self, Topic, Topics};
-use crate::service::recording::{self, LogClock, Recording, RecordingError, RecordingInfo, RecordingWriter};
+use crate::service::recording::{
+    self, LogClock, Recording, RecordingError, RecordingInfo, RecordingWriter, SampleLedger,
+};
 use crate::service::transport::{self, Publisher, Session, Subscriber, TransportError};
-use crate::service::wire::{self, Format, HealthMsg, SampleMsg, TruthMsg, WireError};
+use crate::service::wire::{self, EstimateMsg, Format, HealthMsg, SampleMsg, TruthMsg, WireError};
 
 /// What to record and when to stop.
 #[derive(Debug, Clone)]
@@ -50,6 +52,10 @@ pub struct RecordConfig {
     /// Where the session connects, for messages.
     pub endpoints: String,
 }
+
+/// How long a recorder stopping on `--estimates N` waits for the samples
+/// the last estimates used (they may arrive after them).
+pub const SAMPLES_AFTER_LAST_ESTIMATE: Duration = Duration::from_secs(1);
 
 /// What was recorded.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -154,14 +160,24 @@ impl Recorder {
         let mut report = RecordReport::default();
         let deadline = self.cfg.duration.map(|d| tokio::time::Instant::now() + d);
         let mut flush = tokio::time::interval(recording::FLUSH_EVERY);
+        let mut ledger = SampleLedger::default();
+        // after the last estimate asked for: until the samples it used are in
+        let mut closing: Option<tokio::time::Instant> = None;
         let result = loop {
             if self.cfg.estimates.is_some_and(|n| report.estimates >= n) {
-                break Ok(());
+                // an estimate can overtake its tick's last samples (they come
+                // over the receivers' own links): wait for them, briefly
+                let complete = ledger.gaps().iter().all(|g| g.missing.is_empty());
+                if complete || closing.is_some_and(|d| tokio::time::Instant::now() >= d) {
+                    break Ok(());
+                }
+                closing.get_or_insert(tokio::time::Instant::now() + SAMPLES_AFTER_LAST_ESTIMATE);
             }
             tokio::select! {
                 biased;
                 _ = token.cancelled() => break Ok(()),
                 _ = sleep_until(deadline) => break Ok(()),
+                _ = sleep_until(closing) => {}
                 _ = flush.tick() => {
                     if let Err(e) = self.writer.flush() {
                         break Err(e);
@@ -172,6 +188,7 @@ impl Recorder {
                     let arrival = unix_ns(SystemTime::now());
                     let counter = match keys::parse(&r.key) {
                         Some(Topic::Sample { .. }) => &mut report.samples,
+                        Some(Topic::Estimate { .. }) if closing.is_some() => continue,
                         Some(Topic::Estimate { .. }) => &mut report.estimates,
                         Some(Topic::Truth { .. }) => &mut report.truth,
                         Some(Topic::Health { .. }) => &mut report.health,
@@ -182,6 +199,7 @@ impl Recorder {
                         }
                     };
                     *counter += 1;
+                    ledger.add(&r.key, &r.encoding, &r.payload);
                     if let Err(e) = self.writer.write(&r.key, &r.encoding, &r.payload, arrival, stamp.unwrap_or(arrival)) {
                         break Err(e);
                     }
@@ -250,6 +268,13 @@ pub struct ReplayConfig {
     /// How long to wait after the last put before asking the daemon for
     /// its health (so that it has taken the last samples).
     pub settle: Duration,
+    /// Collect the daemon's estimates and compare them with the recorded
+    /// ones ([`ReplayReport::comparison`]; not under another scenario
+    /// name, whose estimates cannot be the recorded bytes).
+    pub compare: bool,
+    /// With `compare`: how long to go on waiting for the daemon's
+    /// estimates after the last put once none comes.
+    pub compare_quiet: Duration,
 }
 
 impl Default for ReplayConfig {
@@ -260,7 +285,32 @@ impl Default for ReplayConfig {
             truth: true,
             wait_for_subscriber: Duration::from_secs(10),
             settle: Duration::from_millis(500),
+            compare: true,
+            compare_quiet: Duration::from_secs(3),
         }
+    }
+}
+
+/// The replayed daemon's estimates against the recorded ones, matched by
+/// scenario and seq.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Comparison {
+    /// Estimates in the recording.
+    pub recorded: u64,
+    /// Of those, how many the daemon published again.
+    pub came: u64,
+    /// Of those, how many are identical: the same bytes (in another
+    /// encoding than recorded: the same message).
+    pub identical: u64,
+    /// The first recorded estimate (scenario, seq) that differs or did not
+    /// come.
+    pub first_difference: Option<(String, u64)>,
+}
+
+impl Comparison {
+    /// Every recorded estimate came again, identical.
+    pub fn reproduced(&self) -> bool {
+        self.identical == self.recorded
     }
 }
 
@@ -276,6 +326,53 @@ pub struct ReplayReport {
     /// The health of the daemon of each scenario replayed to, asked for
     /// after the last put (a daemon that answers).
     pub daemon_health: Vec<HealthMsg>,
+    /// The daemon's estimates against the recorded ones, with
+    /// `cfg.compare` (none when the recording holds no estimate).
+    pub comparison: Option<Comparison>,
+}
+
+type Collected = std::sync::Arc<std::sync::Mutex<HashMap<(String, u64), crate::service::transport::Received>>>;
+
+/// Collect the estimates published on `sub` (the first of each scenario
+/// and seq) into `into` until `stop`.
+async fn collect_estimates(sub: Subscriber, into: Collected, stop: CancellationToken) {
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => return,
+            r = sub.recv() => {
+                let Some(r) = r else { return };
+                if let Ok(e) = r.decode::<EstimateMsg>() {
+                    into.lock().unwrap_or_else(|p| p.into_inner()).entry((e.scenario, e.seq)).or_insert(r);
+                }
+            }
+        }
+    }
+}
+
+/// Match the collected estimates with the recorded ones.
+fn compare(recorded: &BTreeMap<(String, u64), &recording::RecordedMessage>, got: &Collected) -> Comparison {
+    let got = got.lock().unwrap_or_else(|p| p.into_inner());
+    let mut c = Comparison {
+        recorded: recorded.len() as u64,
+        ..Comparison::default()
+    };
+    for (key, m) in recorded {
+        let same = got.get(key).map(|r| {
+            c.came += 1;
+            if r.encoding == m.encoding {
+                r.payload == m.payload
+            } else {
+                let mine = m.format().and_then(|f| wire::decode::<EstimateMsg>(&m.payload, f).ok());
+                mine.is_some() && mine == r.decode::<EstimateMsg>().ok()
+            }
+        });
+        if same == Some(true) {
+            c.identical += 1;
+        } else if c.first_difference.is_none() {
+            c.first_difference = Some(key.clone());
+        }
+    }
+    c
 }
 
 /// The key and payload to publish for a recorded message, renamed to
@@ -307,7 +404,9 @@ fn renamed(m: &recording::RecordedMessage, scenario: Option<&str>) -> Result<Opt
 
 /// Publish the samples (and, with `cfg.truth`, the truth) of `rec` on
 /// `session`, in recorded order, with their recorded encodings. Waits for
-/// a subscriber on the first key first; after the last put, asks each
+/// a subscriber on the first key first; after the last put, with
+/// `cfg.compare`, collects the daemon's estimates and compares them with
+/// the recorded ones ([`ReplayReport::comparison`]), then asks each
 /// replayed scenario's daemon for its health.
 ///
 /// # Errors
@@ -324,6 +423,24 @@ pub async fn replay(
         return Err(RecordError::BadSpeed(cfg.speed));
     }
     let mut report = ReplayReport::default();
+    // the recorded estimates, and a collector of the daemon's, subscribed
+    // before the first put
+    let mut recorded: BTreeMap<(String, u64), &recording::RecordedMessage> = BTreeMap::new();
+    if cfg.compare && cfg.scenario.is_none() {
+        for m in rec.estimates() {
+            if let Some(e) = m.format().and_then(|f| wire::decode::<EstimateMsg>(&m.payload, f).ok()) {
+                recorded.entry((e.scenario, e.seq)).or_insert(m);
+            }
+        }
+    }
+    let collected: Collected = Default::default();
+    let stop = token.child_token();
+    let collector = if recorded.is_empty() {
+        None
+    } else {
+        let sub = transport::subscribe(session, keys::all_estimates()).await?;
+        Some(tokio::spawn(collect_estimates(sub, collected.clone(), stop.clone())))
+    };
     let mut publishers: HashMap<String, Publisher> = HashMap::new();
     let mut scenarios: Vec<String> = Vec::new();
     let mut first: Option<(u64, tokio::time::Instant)> = None;
@@ -390,6 +507,31 @@ pub async fn replay(
             _ = token.cancelled() => {}
             _ = tokio::time::sleep(cfg.settle) => {}
         }
+    }
+    if let Some(task) = collector {
+        // until every recorded estimate came again, or none came for a while
+        let mut seen = 0;
+        let mut quiet_until = tokio::time::Instant::now() + cfg.compare_quiet;
+        while !report.cancelled && tokio::time::Instant::now() < quiet_until {
+            let (n, complete) = {
+                let got = collected.lock().unwrap_or_else(|p| p.into_inner());
+                (got.len(), recorded.keys().all(|k| got.contains_key(k)))
+            };
+            if complete {
+                break;
+            }
+            if n > seen {
+                seen = n;
+                quiet_until = tokio::time::Instant::now() + cfg.compare_quiet;
+            }
+            tokio::select! {
+                _ = token.cancelled() => break,
+                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+            }
+        }
+        stop.cancel();
+        let _ = task.await;
+        report.comparison = Some(compare(&recorded, &collected));
     }
     for scenario in &scenarios {
         let key = Topics::new(scenario).map_err(TransportError::from)?.health();

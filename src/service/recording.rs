@@ -462,6 +462,131 @@ impl Recording {
     }
 }
 
+/// The samples the estimates of one scenario used, against the samples
+/// recorded: what a replay needs to reproduce those estimates. Fed message
+/// by message ([`SampleLedger::add`]); an estimate's tick used a sample of
+/// each of its `receivers` at its `seq`, and its `samples_total` less its
+/// `samples_tick` counts the samples the daemon had used before it.
+#[derive(Debug, Clone, Default)]
+pub struct SampleLedger {
+    scenarios: BTreeMap<String, ScenarioLedger>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct ScenarioLedger {
+    /// (receiver, seq) of every sample recorded.
+    samples: std::collections::HashSet<(String, u64)>,
+    /// (receiver, seq) used by a recorded estimate.
+    used: std::collections::BTreeSet<(u64, String)>,
+    /// The first estimate recorded: its seq and the samples used before it.
+    first: Option<(u64, u64)>,
+}
+
+/// Samples that the recorded estimates of a scenario used and the
+/// recording lacks ([`SampleLedger::gaps`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SampleGap {
+    pub scenario: String,
+    /// (receiver, seq) of each sample a recorded estimate used, not recorded.
+    pub missing: Vec<(String, u64)>,
+    /// The first recorded estimate's seq, the samples the daemon had used
+    /// before its tick, and how many samples of earlier steps the
+    /// recording holds; `None` when it holds them all.
+    pub before_first: Option<(u64, u64, u64)>,
+}
+
+impl std::fmt::Display for SampleGap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut parts = Vec::new();
+        if !self.missing.is_empty() {
+            let shown: Vec<String> = self
+                .missing
+                .iter()
+                .take(4)
+                .map(|(r, k)| format!("{r} seq {k}"))
+                .collect();
+            let more = self.missing.len().saturating_sub(shown.len());
+            parts.push(format!(
+                "{} samples its estimates used are not in it ({}{})",
+                self.missing.len(),
+                shown.join(", "),
+                if more > 0 {
+                    format!(" and {more} more")
+                } else {
+                    String::new()
+                }
+            ));
+        }
+        if let Some((seq, used, held)) = self.before_first {
+            parts.push(format!(
+                "its first estimate (seq {seq}) came after the daemon had used {used} samples, of which it holds {held}"
+            ));
+        }
+        write!(f, "{}: {}", self.scenario, parts.join("; "))
+    }
+}
+
+impl SampleLedger {
+    /// Take one recorded payload (other topics, and payloads that do not
+    /// decode, are left out).
+    pub fn add(&mut self, key: &str, encoding: &str, payload: &[u8]) {
+        let Ok(format) = Format::from_encoding(encoding) else {
+            return;
+        };
+        match keys::parse(key) {
+            Some(Topic::Sample { scenario, receiver }) => {
+                if let Ok(m) = wire::decode::<SampleMsg>(payload, format) {
+                    let l = self.scenarios.entry(scenario).or_default();
+                    l.samples.insert((receiver, m.seq));
+                }
+            }
+            Some(Topic::Estimate { scenario }) => {
+                if let Ok(e) = wire::decode::<EstimateMsg>(payload, format) {
+                    let l = self.scenarios.entry(scenario).or_default();
+                    l.first
+                        .get_or_insert((e.seq, e.samples_total.saturating_sub(u64::from(e.samples_tick))));
+                    l.used.extend(e.receivers.into_iter().map(|r| (e.seq, r)));
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// Every message of `rec`.
+    pub fn of(rec: &Recording) -> Self {
+        let mut l = Self::default();
+        for m in &rec.messages {
+            l.add(&m.key, &m.encoding, &m.payload);
+        }
+        l
+    }
+
+    /// The scenarios whose recorded estimates used samples not recorded.
+    pub fn gaps(&self) -> Vec<SampleGap> {
+        let mut out = Vec::new();
+        for (scenario, l) in &self.scenarios {
+            let missing: Vec<(String, u64)> = l
+                .used
+                .iter()
+                .filter(|(k, r)| !l.samples.contains(&(r.clone(), *k)))
+                .map(|(k, r)| (r.clone(), *k))
+                .collect();
+            let before_first = l.first.and_then(|(seq, used)| {
+                let held = l.samples.iter().filter(|(_, k)| *k < seq).count() as u64;
+                (held < used).then_some((seq, used, held))
+            });
+            if !missing.is_empty() || before_first.is_some() {
+                out.push(SampleGap {
+                    scenario: scenario.clone(),
+                    missing,
+                    before_first,
+                });
+            }
+        }
+        out
+    }
+}
+
 /// Read a recording file. A file cut short (a killed recorder) reads up to
 /// its last whole record, with [`Recording::truncated`] saying where.
 ///
@@ -481,7 +606,23 @@ pub fn read(path: &Path) -> Result<Recording, RecordingError> {
 ///
 /// # Errors
 /// As [`read`].
-pub fn read_from(mut source: impl Read, name: &str) -> Result<Recording, RecordingError> {
+pub fn read_from(source: impl Read, name: &str) -> Result<Recording, RecordingError> {
+    // the magic first, by hand: a file shorter than it would otherwise
+    // read as a cut recording; only a prefix of the magic (a recording cut
+    // in its first bytes) may be that
+    let mut head = Vec::with_capacity(mcap::MAGIC.len());
+    let mut source = source;
+    (&mut source)
+        .take(mcap::MAGIC.len() as u64)
+        .read_to_end(&mut head)
+        .map_err(|e| RecordingError::Io {
+            path: name.to_string(),
+            source: e,
+        })?;
+    if !mcap::MAGIC.starts_with(&head) {
+        return Err(RecordingError::NotMcap { path: name.to_string() });
+    }
+    let mut source = std::io::Cursor::new(head).chain(source);
     let invalid = |message: String| RecordingError::Invalid {
         path: name.to_string(),
         message,

@@ -11,7 +11,9 @@
 //! ([`WatchError::NoPeer`]); once connected, whether a daemon answers a
 //! health query, and a line when no estimate has come after the same wait
 //! ("connected, but no estimate yet"), so a mistyped port never looks
-//! like a slow daemon.
+//! like a slow daemon. A watcher that starts after a run (or in the middle
+//! of one) first prints each daemon's last estimate, which a daemon sends
+//! as the reply to a get on its estimate key, as late joiners get it.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -68,15 +70,8 @@ pub enum WatchError {
     Transport(#[from] TransportError),
     #[error("writing the output: {0}")]
     Io(#[from] std::io::Error),
-    #[error(
-        "no zenoh peer at {endpoints} after {seconds} s (watching {key}): \
-         is emloc-filterd running and listening there? (--connect ENDPOINT)"
-    )]
-    NoPeer {
-        endpoints: String,
-        seconds: f64,
-        key: String,
-    },
+    #[error(transparent)]
+    NoPeer(#[from] NoPeer),
     #[error("timed out after {seconds} s with {got} of {want} estimates on {key}{why}")]
     Timeout {
         seconds: f64,
@@ -86,6 +81,76 @@ pub enum WatchError {
         /// Why none came, when none did.
         why: String,
     },
+}
+
+/// No zenoh peer within the wait: the message every viewer (watch,
+/// `export --live`, the page server) gives, naming where it dialled.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "no zenoh peer at {endpoints} after {seconds} s ({what}): \
+     is emloc-filterd running and listening there? (--connect ENDPOINT)"
+)]
+pub struct NoPeer {
+    pub endpoints: String,
+    pub seconds: f64,
+    /// What the viewer was after, e.g. `watching emloc/v1/paper/estimate`.
+    pub what: String,
+}
+
+/// What a viewer found once connected: the scenarios whose daemon
+/// answered a health query (none: a peer, but no daemon of that key yet).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Reached {
+    pub daemons: Vec<String>,
+}
+
+impl Reached {
+    /// `daemon of paper answered`, or `no daemon answered on <key> yet`.
+    pub fn describe(&self, health_key: &str) -> String {
+        if self.daemons.is_empty() {
+            format!("no daemon answered on {health_key} yet")
+        } else {
+            format!("daemon of {} answered", self.daemons.join(", "))
+        }
+    }
+}
+
+/// Wait up to `wait` for a zenoh peer (a daemon, a router), then ask
+/// `health_key` (wildcards allowed) which daemons answer: what `emloc
+/// watch`, `emloc export --live` and `emloc web` do first, so that a
+/// mistyped port is one clear error, not a silent wait. `Ok(None)` when
+/// `token` is cancelled meanwhile.
+///
+/// # Errors
+/// [`NoPeer`] when no peer is connected within `wait` (`endpoints` and
+/// `what` fill its message).
+pub async fn reach(
+    session: &Session,
+    wait: Duration,
+    health_key: &str,
+    endpoints: &str,
+    what: &str,
+    token: &CancellationToken,
+) -> Result<Option<Reached>, NoPeer> {
+    if !transport::wait_for_peer(session, wait, token).await {
+        if token.is_cancelled() {
+            return Ok(None);
+        }
+        return Err(NoPeer {
+            endpoints: endpoints.to_string(),
+            seconds: wait.as_secs_f64(),
+            what: what.to_string(),
+        });
+    }
+    let replies = tokio::select! {
+        _ = token.cancelled() => return Ok(None),
+        r = transport::get(session, health_key.to_string(), HEALTH_QUERY) => r.unwrap_or_default(),
+    };
+    let daemons = replies
+        .iter()
+        .map(|r| r.decode::<HealthMsg>().map_or_else(|_| r.key.clone(), |h| h.scenario))
+        .collect();
+    Ok(Some(Reached { daemons }))
 }
 
 /// What was watched.
@@ -160,37 +225,18 @@ async fn watch(
     let estimates = transport::subscribe(session, estimate_key.clone()).await?;
     let truths = transport::subscribe(session, truth_key).await?;
     let wait = cfg.timeout.map_or(cfg.wait_for_peer, |t| t.min(cfg.wait_for_peer));
-    let connected = transport::wait_for_peer(session, wait, token).await;
-    info!(key = %estimate_key, connected, "watching");
     let mut report = WatchReport::default();
-    if !connected {
-        if token.is_cancelled() {
-            return Ok(report);
-        }
-        return Err(WatchError::NoPeer {
-            endpoints: cfg.endpoints.clone(),
-            seconds: wait.as_secs_f64(),
-            key: estimate_key,
-        });
-    }
-    // a peer is there: is it a daemon of the scenario watched?
-    let replies = tokio::select! {
-        _ = token.cancelled() => return Ok(report),
-        r = transport::get(session, health_key.clone(), HEALTH_QUERY) => r.unwrap_or_default(),
+    let what = format!("watching {estimate_key}");
+    let Some(reached) = reach(session, wait, &health_key, &cfg.endpoints, &what, token).await? else {
+        return Ok(report);
     };
-    let daemons: Vec<String> = replies
-        .iter()
-        .map(|r| r.decode::<HealthMsg>().map_or_else(|_| r.key.clone(), |h| h.scenario))
-        .collect();
-    let found = if daemons.is_empty() {
-        format!("no daemon answered on {health_key} yet")
-    } else {
-        format!("daemon of {} answered", daemons.join(", "))
-    };
+    info!(key = %estimate_key, connected = true, "watching");
+    let daemons = &reached.daemons;
     writeln!(
         status,
-        "connected to {}; {found}; waiting for estimates on {estimate_key}",
-        cfg.endpoints
+        "connected to {}; {}; waiting for estimates on {estimate_key}",
+        cfg.endpoints,
+        reached.describe(&health_key)
     )?;
     status.flush()?;
     let none_yet = |waited: f64| {
@@ -207,6 +253,25 @@ async fn watch(
     let deadline = cfg.timeout.map(|t| started + t);
     // truth by scenario and step, the most recent few hundred
     let mut truth: HashMap<String, BTreeMap<u64, [f64; 3]>> = HashMap::new();
+    // a late joiner starts from each daemon's last estimate (a daemon
+    // answers a get on its estimate key with it), then goes on live; the
+    // live copy of an estimate shown that way is not shown again
+    let replies = tokio::select! {
+        _ = token.cancelled() => return Ok(report),
+        r = transport::get(session, estimate_key.clone(), HEALTH_QUERY) => r.unwrap_or_default(),
+    };
+    let mut last: Vec<EstimateMsg> = replies.iter().filter_map(|r| r.decode().ok()).collect();
+    last.sort_by(|a, b| a.scenario.cmp(&b.scenario));
+    let mut shown_last: HashMap<String, u64> = HashMap::new();
+    for e in last {
+        if cfg.count.is_some_and(|n| report.estimates >= n) {
+            break;
+        }
+        shown_last.insert(e.scenario.clone(), e.seq);
+        show(out, cfg.json, &e, &truth)?;
+        report.estimates += 1;
+        report.last = Some(e);
+    }
     loop {
         if cfg.count.is_some_and(|n| report.estimates >= n) {
             break;
@@ -248,13 +313,10 @@ async fn watch(
                 let Some(r) = r else { break };
                 match r.decode::<EstimateMsg>() {
                     Ok(e) => {
-                        if cfg.json {
-                            writeln!(out, "{}", serde_json::to_string(&e).expect("an estimate serialises"))?;
-                        } else {
-                            let g = truth.get(&e.scenario).and_then(|m| m.get(&e.seq)).copied();
-                            writeln!(out, "{}", format_estimate(&e, g))?;
+                        if shown_last.remove(&e.scenario) == Some(e.seq) {
+                            continue;
                         }
-                        out.flush()?;
+                        show(out, cfg.json, &e, &truth)?;
                         report.estimates += 1;
                         report.last = Some(e);
                     }
@@ -267,6 +329,23 @@ async fn watch(
         }
     }
     Ok(report)
+}
+
+/// Print one estimate: a JSON line, or a text line with its error against
+/// the truth of its step when that has been seen.
+fn show(
+    out: &mut (dyn Write + Send),
+    json: bool,
+    e: &EstimateMsg,
+    truth: &HashMap<String, BTreeMap<u64, [f64; 3]>>,
+) -> std::io::Result<()> {
+    if json {
+        writeln!(out, "{}", serde_json::to_string(e).expect("an estimate serialises"))?;
+    } else {
+        let g = truth.get(&e.scenario).and_then(|m| m.get(&e.seq)).copied();
+        writeln!(out, "{}", format_estimate(e, g))?;
+    }
+    out.flush()
 }
 
 async fn sleep_until(deadline: Option<tokio::time::Instant>) {

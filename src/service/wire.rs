@@ -581,6 +581,10 @@ pub enum HealthStatus {
     /// Samples arrive faster than the filter takes them: the oldest one not
     /// yet assimilated is older than `daemon.max_lag_s` (see `overload`).
     Overloaded,
+    /// Every receiver of the scenario has been silent for
+    /// `daemon.stale_after_s` and the filter is sound: a run that ended
+    /// (appended after `overloaded`, as docs/WIRE.md's rules ask).
+    Idle,
 }
 
 impl HealthStatus {
@@ -590,6 +594,7 @@ impl HealthStatus {
             HealthStatus::Degraded => "degraded",
             HealthStatus::Lost => "lost",
             HealthStatus::Overloaded => "overloaded",
+            HealthStatus::Idle => "idle",
         }
     }
 }

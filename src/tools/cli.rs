@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use tokio_util::sync::CancellationToken;
 
 use crate::model::scenario::{Scenario, ScenarioError};
+use crate::service::recording::RecordingError;
 use crate::service::transport::{Mode, ZenohOptions, DEFAULT_ENDPOINT};
 use crate::service::wire::Format;
 
@@ -105,16 +106,40 @@ pub fn scenario_notes(s: &Scenario, path: Option<&Path>) -> Vec<String> {
 /// daemon, which is expected here (emloc says so itself, once).
 pub const QUIET_ZENOH: &str = "zenoh::net::runtime::orchestrator=error";
 
-/// Log to stderr, filtered by `RUST_LOG` (default: `default_filter` plus
-/// [`QUIET_ZENOH`]).
-/// The exit status for a failed run: 2 when the scenario (or a flag that
-/// overrides it) is bad, as for `emloc`; 1 for anything else.
+/// The exit status for a failed run: 2 for bad input (a bad scenario, or
+/// a flag that overrides it; a file given as a recording that is not
+/// MCAP), as for `emloc`; 1 for anything else.
 pub fn exit_code(e: &anyhow::Error) -> i32 {
-    if e.chain().any(|c| c.is::<ScenarioError>()) {
+    let bad_input = |c: &(dyn std::error::Error + 'static)| {
+        c.is::<ScenarioError>() || matches!(c.downcast_ref(), Some(RecordingError::NotMcap { .. }))
+    };
+    if e.chain().any(bad_input) {
         2
     } else {
         1
     }
+}
+
+/// An error and its causes on one line, each said once: what the binaries
+/// print after `error: `. The library's error types put their cause in
+/// their own message (so that a log line with `%e` says why), and also
+/// expose it as their source; anyhow's `{:#}` prints both, so the cause
+/// came twice ("...: No such file or directory (os error 2): No such file
+/// or directory (os error 2)"). Here a cause whose text the line already
+/// holds is left out.
+pub fn error_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if text.is_empty() || line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
 }
 
 /// Restore the default SIGPIPE action, so `emloc twin | head -1` ends
@@ -127,6 +152,8 @@ pub fn default_sigpipe() {
     }
 }
 
+/// Log to stderr, filtered by `RUST_LOG` (default: `default_filter` plus
+/// [`QUIET_ZENOH`]).
 pub fn init_tracing(default_filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("{default_filter},{QUIET_ZENOH}")));
@@ -186,6 +213,30 @@ mod tests {
         assert_eq!(o.mode, Some(Mode::Client));
         assert_eq!(o.connect, vec!["tcp/a:1", "tcp/b:2"]);
         assert!(T::try_parse_from(["t", "--mode", "bogus"]).is_err());
+    }
+
+    #[test]
+    fn an_error_line_says_each_cause_once() {
+        #[derive(Debug, thiserror::Error)]
+        #[error("{path}: {source}")]
+        struct Shown {
+            path: String,
+            source: std::io::Error,
+        }
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let e = anyhow::Error::new(Shown {
+            path: "x.mcap".into(),
+            source: io,
+        })
+        .context("reading the recording");
+        assert_eq!(
+            format!("{e:#}"),
+            "reading the recording: x.mcap: no such file: no such file"
+        );
+        assert_eq!(error_line(&e), "reading the recording: x.mcap: no such file");
+        // a cause that its context does not print is kept
+        let e = anyhow::anyhow!("port 7448 is taken").context("starting the daemon");
+        assert_eq!(error_line(&e), "starting the daemon: port 7448 is taken");
     }
 
     #[test]

@@ -11,10 +11,13 @@
 //!
 //! Longitude and latitude need the scenario's geodetic origin
 //! (`origin_lat_deg`, `origin_lon_deg`), from the recording's scenario or
-//! `--config`. Without one GeoJSON and KML are refused, unless `--local`
-//! asks for the local frame: coordinates are then east and north metres
-//! (not RFC 7946; for plotting tools that take planar coordinates). CSV
-//! always has the local metres, and latitude and longitude when known.
+//! `--config`. Without one (the paper has none: its frame is local, and
+//! no shipped scenario invents a place for it) GeoJSON and KML are written
+//! in the local frame, east and north metres, with a note on stderr and an
+//! `emloc_coordinates` member saying so (not RFC 7946; for plotting tools
+//! that take planar coordinates); `--local` asks for that frame even with
+//! an origin. CSV always has the local metres, and latitude and longitude
+//! when known.
 //!
 //! The 2-sigma ellipse is that of the horizontal (east, north) 2x2 block of
 //! the covariance: semi-axes twice the square roots of its eigenvalues. For
@@ -34,6 +37,7 @@ use crate::model::scenario::Scenario;
 use crate::service::keys::{self, Topic, Topics};
 use crate::service::recording::{self, Recording};
 use crate::service::transport::{self, Role};
+use crate::service::watch;
 use crate::service::wire::{self, EstimateMsg, Format, SampleMsg, TruthMsg};
 
 /// Probability inside the 2-sigma ellipse of a 2-D Gaussian: 1 - e^-2.
@@ -498,27 +502,30 @@ pub fn csv(data: &ExportData, frame: Option<&LocalFrame>) -> Result<String> {
     String::from_utf8(bytes).context("the CSV writer wrote invalid UTF-8")
 }
 
+/// The frame GeoJSON and KML are written in: the geodetic one when there
+/// is an origin and `local` is not asked for, else the local metres.
+pub fn frame_for(frame: Option<LocalFrame>, local: bool) -> Frame {
+    match (frame, local) {
+        (Some(f), false) => Frame::Geodetic(f),
+        _ => Frame::Local,
+    }
+}
+
+/// What `emloc export` says on stderr when GeoJSON or KML come out in
+/// local metres because the scenario has no origin.
+pub const NO_ORIGIN_NOTE: &str = "note: the scenario has no geodetic origin (origin_lat_deg, origin_lon_deg): \
+     coordinates are local east/north/up metres, not WGS 84 (not RFC 7946; the file says so in \
+     \"emloc_coordinates\"); give --config FILE with an origin for longitude and latitude";
+
 /// Write `data` in `format`. `frame`: the geodetic frame, if any; `local`
-/// allows GeoJSON and KML in the local frame without one.
+/// writes the local frame even with one ([`frame_for`]).
 ///
 /// # Errors
-/// GeoJSON or KML without a geodetic frame and without `local`: a
-/// one-line error saying how to give one.
+/// The KML and CSV writers' errors (none expected).
 pub fn render(data: &ExportData, format: ExportFormat, frame: Option<LocalFrame>, local: bool) -> Result<String> {
-    let planar = || -> Result<Frame> {
-        match (frame, local) {
-            (_, true) => Ok(Frame::Local),
-            (Some(f), false) => Ok(Frame::Geodetic(f)),
-            (None, false) => bail!(
-                "no geodetic origin to give longitude and latitude: the scenario has no \
-                 origin_lat_deg / origin_lon_deg (give --config FILE with them, or --local \
-                 for east/north metres, which is not RFC 7946)"
-            ),
-        }
-    };
     match format {
-        ExportFormat::Geojson => Ok(geojson(data, &planar()?)),
-        ExportFormat::Kml => kml(data, &planar()?),
+        ExportFormat::Geojson => Ok(geojson(data, &frame_for(frame, local))),
+        ExportFormat::Kml => kml(data, &frame_for(frame, local)),
         ExportFormat::Csv => csv(data, if local { None } else { frame.as_ref() }),
     }
 }
@@ -540,8 +547,9 @@ pub struct ExportArgs {
     /// scenario's name); overrides the scenario stored in the recording.
     #[arg(long, short, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Write GeoJSON / KML coordinates as local east/north/up metres when
-    /// the scenario has no geodetic origin (not RFC 7946); CSV leaves
+    /// Write GeoJSON / KML coordinates as local east/north/up metres even
+    /// when the scenario has a geodetic origin (not RFC 7946; without an
+    /// origin that is what they get anyway, with a note); CSV leaves
     /// latitude and longitude empty.
     #[arg(long)]
     pub local: bool,
@@ -558,6 +566,10 @@ pub struct ExportArgs {
     /// With --live: stop after T seconds.
     #[arg(long, value_name = "T")]
     pub timeout_s: Option<f64>,
+    /// With --live: seconds to wait for a zenoh peer (the daemon, or a
+    /// router) before failing with an error that names the endpoints tried.
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    pub wait_s: f64,
     #[command(flatten)]
     pub zenoh: crate::tools::cli::ZenohArgs,
 }
@@ -568,20 +580,51 @@ pub struct LiveConfig {
     pub scenario: String,
     pub count: Option<u64>,
     pub timeout: Option<Duration>,
+    /// Fail when no zenoh peer is connected after this long.
+    pub wait_for_peer: Duration,
+    /// Where the session connects, for messages.
+    pub endpoints: String,
 }
 
 /// Collect the estimates, samples and truth of a scenario from `session`
 /// until `cfg.count` estimates, `cfg.timeout` or cancellation (what was
-/// collected is returned in every case), then close `session`.
+/// collected is returned in every case), then close `session`. Says on
+/// `status` whether it reached a peer and a daemon first, as `emloc watch`
+/// does.
 ///
 /// # Errors
-/// Transport errors (a bad scenario name, a closed session).
-pub async fn live(session: transport::Session, cfg: &LiveConfig, token: &CancellationToken) -> Result<ExportData> {
+/// [`crate::service::watch::NoPeer`] when no peer comes within
+/// `cfg.wait_for_peer`; transport errors (a bad scenario name, a closed
+/// session).
+pub async fn live(
+    session: transport::Session,
+    cfg: &LiveConfig,
+    token: &CancellationToken,
+    status: &mut (dyn Write + Send),
+) -> Result<ExportData> {
     let result = async {
         let topics = Topics::new(&cfg.scenario)?;
         let estimates = transport::subscribe(&session, topics.estimate()).await?;
         let samples = transport::subscribe(&session, topics.all_samples()).await?;
         let truth = transport::subscribe(&session, topics.truth()).await?;
+        let what = format!("exporting {}", topics.estimate());
+        let wait = cfg.timeout.map_or(cfg.wait_for_peer, |t| t.min(cfg.wait_for_peer));
+        let reached = watch::reach(&session, wait, &topics.health(), &cfg.endpoints, &what, token).await?;
+        if let Some(r) = reached {
+            let until = match (cfg.count, cfg.timeout) {
+                (Some(n), Some(t)) => format!("{n} estimates or {} s", t.as_secs_f64()),
+                (Some(n), None) => format!("{n} estimates"),
+                (None, Some(t)) => format!("{} s", t.as_secs_f64()),
+                (None, None) => "Ctrl-C".to_string(),
+            };
+            writeln!(
+                status,
+                "connected to {}; {}; collecting {} until {until}",
+                cfg.endpoints,
+                r.describe(&topics.health()),
+                topics.estimate()
+            )?;
+        }
         let deadline = cfg.timeout.map(|t| tokio::time::Instant::now() + t);
         let mut data = ExportData::default();
         loop {
@@ -636,7 +679,15 @@ pub fn command(a: &ExportArgs) -> Result<()> {
             scenario: name,
             count: a.count,
             timeout,
+            wait_for_peer: Duration::try_from_secs_f64(a.wait_s)
+                .context("--wait-s must be a number of seconds >= 0")?,
+            endpoints: a.zenoh.connect_description(),
         };
+        let frame = config.as_ref().and_then(Scenario::geodetic_frame);
+        if frame.is_none() && !a.local && a.format != ExportFormat::Csv {
+            // said now, not after the run
+            eprintln!("{NO_ORIGIN_NOTE}");
+        }
         let data = crate::tools::cli::runtime()
             .context("starting the runtime")?
             .block_on(async {
@@ -648,7 +699,7 @@ pub fn command(a: &ExportArgs) -> Result<()> {
                         a.zenoh.connect_description()
                     )
                 })?;
-                live(session, &cfg, &token).await
+                live(session, &cfg, &token, &mut std::io::stderr()).await
             })?;
         (data, config)
     } else {
@@ -667,6 +718,9 @@ pub fn command(a: &ExportArgs) -> Result<()> {
         eprintln!("warning: {} payloads did not decode and are left out", data.undecodable);
     }
     let frame = scenario.as_ref().and_then(Scenario::geodetic_frame);
+    if !a.live && frame.is_none() && !a.local && a.format != ExportFormat::Csv {
+        eprintln!("{NO_ORIGIN_NOTE}");
+    }
     let text = render(&data, a.format, frame, a.local)?;
     write_out(a.out.as_deref(), &text)?;
     eprintln!(
@@ -721,10 +775,10 @@ mod tests {
     }
 
     #[test]
-    fn geojson_without_an_origin_is_refused_with_a_way_out() {
-        let e = render(&ExportData::default(), ExportFormat::Geojson, None, false).unwrap_err();
-        assert!(e.to_string().contains("--local"), "{e}");
-        assert!(render(&ExportData::default(), ExportFormat::Kml, None, true).is_ok());
+    fn geojson_without_an_origin_is_in_local_metres_and_says_so() {
+        let text = render(&ExportData::default(), ExportFormat::Geojson, None, false).unwrap();
+        assert!(text.contains("emloc_coordinates"), "{text}");
+        assert!(render(&ExportData::default(), ExportFormat::Kml, None, false).is_ok());
         assert!(render(&ExportData::default(), ExportFormat::Csv, None, false).is_ok());
     }
 }

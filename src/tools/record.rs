@@ -4,11 +4,11 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 
 use crate::model::scenario::Scenario;
 use crate::service::record::{self, RecordConfig, ReplayConfig};
-use crate::service::recording;
+use crate::service::recording::{self, SampleLedger};
 use crate::service::transport::{self, Role};
 
 /// `emloc record`.
@@ -69,6 +69,11 @@ pub struct ReplayArgs {
     /// Seconds to wait for a subscriber (the daemon) before failing.
     #[arg(long, value_name = "SECS", default_value_t = 10.0)]
     pub wait_s: f64,
+    /// Do not collect the daemon's estimates and compare them with the
+    /// recorded ones (by default a replay that does not reproduce them, or
+    /// whose recording lacks samples they used, exits 1 saying so).
+    #[arg(long)]
+    pub no_compare: bool,
     #[command(flatten)]
     pub zenoh: crate::tools::cli::ZenohArgs,
 }
@@ -144,11 +149,23 @@ pub fn replay_command(a: &ReplayArgs) -> Result<()> {
     if let Some(t) = &rec.truncated {
         eprintln!("warning: {}: {t}; replaying what it holds", a.file.display());
     }
+    // samples the recorded estimates used and the file lacks: a replay
+    // cannot reproduce those estimates (a recorder started after the
+    // receivers, or without their --wait-recorder)
+    let gaps = SampleLedger::of(&rec).gaps();
+    for g in &gaps {
+        eprintln!(
+            "warning: {}: {g}: the replayed estimates will differ from the recorded ones from there on \
+             (start the recorder before the receivers, and the receivers with --wait-recorder: docs/RECORDING.md)",
+            a.file.display()
+        );
+    }
     let cfg = ReplayConfig {
         speed: a.speed,
         scenario: a.scenario.clone(),
         truth: !a.no_truth,
         wait_for_subscriber: secs("--wait-s", a.wait_s)?,
+        compare: !a.no_compare,
         ..ReplayConfig::default()
     };
     let samples = rec.samples().count();
@@ -190,5 +207,43 @@ pub fn replay_command(a: &ReplayArgs) -> Result<()> {
     if report.daemon_health.is_empty() {
         eprintln!("no daemon answered a health query after the replay");
     }
-    Ok(())
+    if report.cancelled || a.no_compare {
+        return Ok(());
+    }
+    let lacking = match gaps.len() {
+        0 => String::new(),
+        n => format!("; the recording lacks samples its estimates used ({n} scenario(s), above)"),
+    };
+    match &report.comparison {
+        Some(c) if c.reproduced() && gaps.is_empty() => {
+            eprintln!(
+                "estimates: all {} recorded ones came again, identical (byte for byte)",
+                c.recorded
+            );
+            Ok(())
+        }
+        Some(c) => {
+            let (scenario, seq) = c.first_difference.clone().unwrap_or_default();
+            let first = if c.first_difference.is_some() {
+                format!(", the first at {scenario} seq {seq}")
+            } else {
+                String::new()
+            };
+            bail!(
+                "the replay did not reproduce the recording: {} of {} recorded estimates came again identical, \
+                 {} differ and {} did not come{first}{lacking} (a daemon with another seed than the recorded \
+                 run's, one that already had these steps, or a recorded run whose ticks closed on the clock: \
+                 docs/RECORDING.md, Replay)",
+                c.identical,
+                c.recorded,
+                c.came - c.identical,
+                c.recorded - c.came
+            )
+        }
+        None if !gaps.is_empty() => bail!("the replay cannot reproduce the recording{lacking}"),
+        None => {
+            eprintln!("estimates: the recording holds none to compare with");
+            Ok(())
+        }
+    }
 }

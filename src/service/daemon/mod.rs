@@ -781,7 +781,13 @@ impl Assimilator {
             .collect();
         let expected: Vec<&ReceiverHealth> = receivers.iter().filter(|r| r.expected).collect();
         let live = expected.iter().filter(|r| r.state.awaited()).count();
-        let status = if self.monitor.recovering || live == 0 {
+        let status = if self.monitor.recovering {
+            HealthStatus::Lost
+        } else if !expected.is_empty() && expected.iter().all(|r| r.state == ReceiverState::Stale) {
+            // every receiver went quiet with the filter sound: a run that
+            // ended, not a divergence
+            HealthStatus::Idle
+        } else if live == 0 {
             HealthStatus::Lost
         } else if expected.iter().all(|r| r.state == ReceiverState::Active) {
             HealthStatus::Ok

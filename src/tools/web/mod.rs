@@ -39,6 +39,7 @@ use tracing::{info, warn};
 use crate::model::scenario::Scenario;
 use crate::service::keys;
 use crate::service::transport::{self, Session, TransportError};
+use crate::service::watch;
 use state::{Hub, ScenarioInfo};
 
 /// Where `emloc web` listens by default.
@@ -350,6 +351,15 @@ pub struct WebArgs {
     /// (see config/zenoh/); --mode/--connect/--zenoh-listen still override it.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<std::path::PathBuf>,
+    /// Seconds to wait for a zenoh peer (the daemon, or a router) before
+    /// failing with an error that names the endpoints tried (exit 1), as
+    /// emloc watch does; see --serve-anyway.
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    pub wait_s: f64,
+    /// Serve the page even when no peer came within --wait-s (a warning,
+    /// not an error; the page picks the daemon up when it comes).
+    #[arg(long)]
+    pub serve_anyway: bool,
 }
 
 impl WebArgs {
@@ -410,13 +420,32 @@ pub async fn command(
     let url = listener
         .local_addr()
         .map_or_else(|_| a.listen.clone(), |addr| format!("http://{addr}/"));
+    let followed = cfg
+        .scenario
+        .clone()
+        .or_else(|| cfg.info.as_ref().map(|s| s.name.clone()));
+    let health_key = match &followed {
+        Some(name) => keys::Topics::new(name)?.health(),
+        None => keys::all_health(),
+    };
+    let wait = Duration::try_from_secs_f64(a.wait_s).context("--wait-s must be a number of seconds >= 0")?;
+    let what = format!("serving {url}");
+    match watch::reach(&session, wait, &health_key, &cfg.endpoints, &what, &token).await {
+        Ok(Some(r)) => eprintln!("connected to {}; {}", cfg.endpoints, r.describe(&health_key)),
+        Ok(None) => {
+            transport::close(session).await;
+            return Ok(());
+        }
+        Err(e) if a.serve_anyway => eprintln!("warning: {e}; serving anyway (--serve-anyway)"),
+        Err(e) => {
+            transport::close(session).await;
+            return Err(e.into());
+        }
+    }
     writeln!(
         out,
         "emloc web: {url} (following {}; zenoh: {}); Ctrl-C stops",
-        cfg.scenario
-            .clone()
-            .or_else(|| cfg.info.as_ref().map(|s| s.name.clone()))
-            .unwrap_or_else(|| "every scenario".into()),
+        followed.unwrap_or_else(|| "every scenario".into()),
         cfg.endpoints
     )?;
     out.flush()?;

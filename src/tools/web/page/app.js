@@ -400,7 +400,7 @@ function drawPanel(sc) {
     setText('ess', e.ess.toFixed(1) + ' / ' + e.particles);
     setText('samples', e.samples_tick + ' / ' + e.samples_total);
     setText('est-en', metres(e.mean_m[0]) + ', ' + metres(e.mean_m[1]));
-    setText('est-ll', ev.geo ? latlon(ev.geo, 6) : 'no origin (--config)');
+    setText('est-ll', ev.geo ? latlon(ev.geo, 6) : (sc.info ? 'the scenario has no origin' : 'no origin (--config)'));
     setText('est-sd', metres(ev.ellipse.a_m) + ', ' + metres(ev.ellipse.b_m));
     setText('err', ev.error.err_m != null ? metres(ev.error.err_m) : (sc.truth ? 'no truth of this step' : 'no truth topic'));
     setText('bound', ev.error.bound_m != null ? metres(ev.error.bound_m) : (sc.info ? 'past the scenario\'s steps' : 'needs --config'));
