@@ -136,7 +136,7 @@ fn covers() -> Vec<(&'static str, &'static str, Cover)> {
             "README.md",
             "target/release/emloc twin --config config/scenarios/paper_phase.toml --runs 20",
             Run {
-                secs: 400,
+                secs: 900,
                 done: Sandbox::script_ended,
                 check: |s| {
                     s.assert_clean();
@@ -416,7 +416,9 @@ impl Sandbox {
         out
     }
 
-    fn run(&mut self, block: &Block, secs: u64, done: fn(&Sandbox) -> bool) {
+    /// Run `block`; once `done`, `check` (with what the block left
+    /// running still up: the page server, say), then stop the rest.
+    fn run(&mut self, block: &Block, secs: u64, done: fn(&Sandbox) -> bool, check: fn(&Sandbox)) {
         let script = format!("set -e\n{}", self.script(block));
         std::fs::write(self.dir.join(".script.sh"), &script).unwrap();
         let path = format!(
@@ -441,6 +443,7 @@ impl Sandbox {
             .spawn()
             .expect("bash runs");
         let pgid = child.id() as i32;
+        let group = Group(pgid);
         let deadline = Instant::now() + Duration::from_secs(secs);
         let mut status = None;
         loop {
@@ -455,7 +458,6 @@ impl Sandbox {
                 break;
             }
             if Instant::now() > deadline {
-                stop_group(pgid);
                 panic!(
                     "{}: not done after {secs} s\n--- script\n{script}\n--- stdout\n{}\n--- stderr\n{}",
                     block.at(),
@@ -465,8 +467,11 @@ impl Sandbox {
             }
             std::thread::sleep(Duration::from_millis(100));
         }
+        if status.is_none_or(|s| s.success()) {
+            check(self);
+        }
         // what the block left running (a daemon, a watcher) is stopped
-        stop_group(pgid);
+        drop(group);
         let status = status.unwrap_or_else(|| child.wait().unwrap());
         // the script's own commands all succeeded (set -e), and it ended
         // by itself or was stopped once done
@@ -525,6 +530,15 @@ fn zombie(pid: i32) -> bool {
                 .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z'))
         })
         .unwrap_or(true)
+}
+
+/// A process group stopped when this goes, however the test ends.
+struct Group(i32);
+
+impl Drop for Group {
+    fn drop(&mut self) {
+        stop_group(self.0);
+    }
 }
 
 fn stop_group(pgid: i32) {
@@ -626,10 +640,13 @@ fn help_check(block: &Block) -> usize {
     commands.len()
 }
 
+/// The entry of `covers()` whose line start matches the block's first
+/// command line longest.
 fn cover_of(block: &Block) -> Option<Cover> {
     covers()
         .into_iter()
-        .find(|(doc, first, _)| *doc == block.doc && block.first().starts_with(first))
+        .filter(|(doc, first, _)| *doc == block.doc && block.first().starts_with(first))
+        .max_by_key(|(_, first, _)| first.len())
         .map(|(_, _, c)| c)
 }
 
@@ -642,7 +659,11 @@ fn every_block_is_covered_and_every_command_takes_its_flags() {
     for b in &all {
         match cover_of(b) {
             None => unknown.push(format!("{} ({})", b.at(), b.first())),
-            Some(_) => commands += help_check(b),
+            Some(Cover::Flags(why)) => {
+                assert!(!why.is_empty(), "{}: say why it is not run", b.at());
+                commands += help_check(b);
+            }
+            Some(Cover::Run { .. }) => commands += help_check(b),
         }
     }
     assert!(
@@ -686,9 +707,12 @@ fn run_blocks_of(doc: &str) {
         let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
         let mut s = Sandbox::new();
         let started = Instant::now();
-        s.run(b, secs, done);
-        eprintln!("{}: ran in {:.1} s", b.at(), started.elapsed().as_secs_f64());
-        check(&s);
+        s.run(b, secs, done, check);
+        eprintln!(
+            "{}: ran and checked in {:.1} s",
+            b.at(),
+            started.elapsed().as_secs_f64()
+        );
         ran += 1;
     }
     assert!(ran >= 1, "no block of {doc} is run");

@@ -152,9 +152,10 @@ fn type_errors_name_the_field_once_in_plain_words() {
              frequency_offset_hz, receiver_position_sigma_m, receiver_position_correlation_s",
         ),
         (
+            // a missing key is reported on the header of its table
             "amplitude = 200.0   # |s|, \"200 W\"",
             "",
-            "t.toml:7: emitter.amplitude: missing: this key is required",
+            "t.toml:8: emitter.amplitude: missing: this key is required",
         ),
         ("name = \"paper\"", "name = 5", "t.toml:3: name: must be a string in quotes, got 5"),
         ("[noise]", "[noise\n", "t.toml:42: TOML syntax: invalid table header: expected `.`, `]`"),

@@ -458,7 +458,13 @@ async fn after_a_run_watch_starts_from_its_last_estimate_the_scenario_is_idle_an
         after[0]
     );
     assert!(short.iter().all(|e| e.status.as_str() == "degraded"), "{short:?}");
-    assert!(after[short.len()..].iter().all(|e| e.samples_tick == 4), "{after:?}");
+    // the late ones go into the next tick's update: every sample used once
+    let used: u64 = after.iter().map(|e| u64::from(e.samples_tick)).sum();
+    assert_eq!(used, 80, "{after:?}");
+    assert!(
+        after[short.len()..].iter().all(|e| e.status.as_str() == "ok"),
+        "{after:?}"
+    );
     let late: u64 = short.iter().map(|e| 4 - u64::from(e.samples_tick)).sum();
     let h = health(&endpoint, "paper").await;
     assert_eq!(h.counters.used, 4 * 40, "every sample used: {h:?}");

@@ -254,20 +254,37 @@ async fn watch(
     // truth by scenario and step, the most recent few hundred
     let mut truth: HashMap<String, BTreeMap<u64, [f64; 3]>> = HashMap::new();
     // a late joiner starts from each daemon's last estimate (a daemon
-    // answers a get on its estimate key with it), then goes on live; the
-    // live copy of an estimate shown that way is not shown again
+    // answers a get on its estimate key with it), unless the live stream
+    // already holds it: what the subscriber queued meanwhile comes first,
+    // then a last estimate newer than all of those; its live copy, if one
+    // comes, is not shown again
     let replies = tokio::select! {
         _ = token.cancelled() => return Ok(report),
         r = transport::get(session, estimate_key.clone(), HEALTH_QUERY) => r.unwrap_or_default(),
     };
+    let mut first: Vec<EstimateMsg> = Vec::new();
+    while let Ok(Some(r)) = tokio::time::timeout(Duration::ZERO, estimates.recv()).await {
+        match r.decode::<EstimateMsg>() {
+            Ok(e) => first.push(e),
+            Err(err) => {
+                report.undecodable += 1;
+                warn!(key = %r.key, reason = %err, "undecodable estimate");
+            }
+        }
+    }
     let mut last: Vec<EstimateMsg> = replies.iter().filter_map(|r| r.decode().ok()).collect();
     last.sort_by(|a, b| a.scenario.cmp(&b.scenario));
     let mut shown_last: HashMap<String, u64> = HashMap::new();
     for e in last {
+        if !first.iter().any(|q| q.scenario == e.scenario && q.seq >= e.seq) {
+            shown_last.insert(e.scenario.clone(), e.seq);
+            first.push(e);
+        }
+    }
+    for e in first {
         if cfg.count.is_some_and(|n| report.estimates >= n) {
             break;
         }
-        shown_last.insert(e.scenario.clone(), e.seq);
         show(out, cfg.json, &e, &truth)?;
         report.estimates += 1;
         report.last = Some(e);
@@ -313,8 +330,13 @@ async fn watch(
                 let Some(r) = r else { break };
                 match r.decode::<EstimateMsg>() {
                     Ok(e) => {
-                        if shown_last.remove(&e.scenario) == Some(e.seq) {
-                            continue;
+                        if let Some(shown) = shown_last.get(&e.scenario).copied() {
+                            if e.seq >= shown {
+                                shown_last.remove(&e.scenario);
+                            }
+                            if e.seq == shown {
+                                continue;
+                            }
                         }
                         show(out, cfg.json, &e, &truth)?;
                         report.estimates += 1;
