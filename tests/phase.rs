@@ -169,3 +169,47 @@ fn no_nuisances_keep_the_data_and_offsets_change_only_the_phase() {
     }
     assert!(moved > 0.5 && moved < 20.0, "{moved}");
 }
+
+/// The physical phase model (`[model] phase = "physical"`, the complex
+/// envelope an SDR records) with unknown phase offsets: the twin simulates
+/// it, the phase stages filter with it, and over 20 seeds the final error
+/// reaches that model's own first-difference bound as the paper's reading
+/// does (docs/ACCURACY.md, "Phase-aided localization": paper, phase
+/// offset, 20 seeds: 1.07 / 0.79 of the bound). The two readings' bounds
+/// differ only by the paper's Doppler term, a few parts in 1e4 of the
+/// delay's gradient, so they agree to 1 %.
+#[test]
+fn the_physical_phase_model_reaches_its_stage_bound() {
+    use emloc::eval::crlb;
+    use emloc::model::scenario::PhaseReading;
+    let mut s = paper_offsets(0.0, 1000);
+    s.model.phase = PhaseReading::Physical;
+    s.validate("physical").unwrap();
+    let r = twin::run_twin(&s, 20, &|_| {});
+    let fin = r.stages.last().unwrap();
+    assert_eq!(fin.name, "phase_first_difference", "{:?}", r.stages);
+    assert_eq!(fin.final_in_runs, 20, "every run ends in first differences: {:?}", r.stages);
+    let own = crlb::stage_bound(&s, Stage::FirstDifference);
+    assert_eq!((r.crlb_x_m, r.crlb_y_m), (own.x_m, own.y_m), "the report's bound is the physical model's");
+    let paper = crlb::stage_bound(&paper_offsets(0.0, 1000), Stage::FirstDifference);
+    for (a, b) in [(own.x_m, paper.x_m), (own.y_m, paper.y_m)] {
+        assert!((a / b - 1.0).abs() < 0.01, "physical bound {a} vs paper reading's {b}");
+    }
+    eprintln!(
+        "physical, 20 seeds: final {:.3} / {:.3} m, bound {:.3} / {:.3} m, ratio {:.2} / {:.2}, steps per stage {:?}",
+        r.final_error_x_m,
+        r.final_error_y_m,
+        r.crlb_x_m,
+        r.crlb_y_m,
+        r.final_over_crlb[0],
+        r.final_over_crlb[1],
+        r.stages.iter().map(|st| st.steps_in_force).collect::<Vec<_>>()
+    );
+    // the paper reading's row is 1.07 / 0.79 over 20 seeds; with 20 runs
+    // the RMS's own spread is about 16 %, so 1.5 is a miss, not noise
+    assert!(
+        r.final_over_crlb[0] < 1.5 && r.final_over_crlb[1] < 1.5,
+        "final / bound {:?}",
+        r.final_over_crlb
+    );
+}

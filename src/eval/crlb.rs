@@ -581,12 +581,15 @@ mod tests {
 
     #[test]
     fn gradients_match_finite_differences_of_the_model() {
-        for doppler in [
-            crate::model::scenario::DopplerReading::Eq5,
-            crate::model::scenario::DopplerReading::Eq1,
+        use crate::model::scenario::{DopplerReading, PhaseReading};
+        for (doppler, phase) in [
+            (DopplerReading::Eq5, PhaseReading::Paper),
+            (DopplerReading::Eq1, PhaseReading::Paper),
+            (DopplerReading::Eq5, PhaseReading::Physical),
         ] {
             let mut s = short(40);
             s.model.doppler = doppler;
+            s.model.phase = phase;
             let model = EmitterModel::from_scenario(&s);
             let samples = truth_samples(&s);
             for k in [0, 17, 39] {

@@ -498,11 +498,24 @@ mod tests {
 
     #[test]
     fn prediction_matches_propagation() {
-        let s = Scenario::paper();
-        for kind in [LikelihoodKind::Amplitude, LikelihoodKind::Complex] {
+        for (kind, phase) in [
+            (LikelihoodKind::Amplitude, crate::model::scenario::PhaseReading::Paper),
+            (LikelihoodKind::Complex, crate::model::scenario::PhaseReading::Paper),
+            (LikelihoodKind::Complex, crate::model::scenario::PhaseReading::Physical),
+        ] {
+            let mut s = Scenario::paper();
+            s.model.phase = phase;
             let mut m = EmitterModel::from_scenario(&s);
             m.kind = kind;
-            let (obs, truth) = paper_obs(&m, 2, 7.0);
+            let truth = Truth::from_scenario(&s);
+            let (rx, r) = truth.received(2, 7.0);
+            let obs = Observation {
+                receiver: s.receivers[2].id.clone(),
+                seq: 7,
+                t_s: 7.0,
+                rx,
+                value: r.complex(),
+            };
             let p = m.prepare(&obs);
             let (a, turns) = m.predict(&p, truth.emitter.position_m, None);
             let (_, r) = truth.received(2, 7.0);

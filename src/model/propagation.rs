@@ -5,14 +5,20 @@
 //!
 //! with d_i(t) = |P_i(t) - G|, k_i = 10^(gain_db / 20) and the Doppler term
 //! D_i = v_i f cos(theta_i) / c (Eq. 4, Sect. 3.3), multiplied by t in the
-//! `eq1` reading. The phase reaches ~6e10 rad, so it is computed in turns,
+//! `eq1` reading. With `[model] phase = "physical"` it is the complex
+//! envelope an SDR tuned to f_r records instead:
+//!
+//! x_i(t) = k_i |s| / d_i(t) * exp(j 2 pi [ (f - f_r) t - f d_i(t) / c ])
+//!
+//! (no separate Doppler term: the Doppler is the rate of the range term).
+//! The phase reaches ~6e10 rad, so it is computed in turns,
 //! each product reduced modulo 1 with an exact two-product, and only then
 //! turned into radians. Everything is `f64`.
 
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 
-use crate::model::scenario::{DopplerReading, ReceiverSpec, Scenario};
+use crate::model::scenario::{DopplerReading, PhaseReading, ReceiverSpec, Scenario};
 
 /// Speed of light in vacuum, m/s (the paper gives none).
 pub const SPEED_OF_LIGHT_MPS: f64 = 299_792_458.0;
@@ -132,6 +138,7 @@ pub struct ReceiverState {
 pub struct Propagation {
     pub speed_of_light_mps: f64,
     pub doppler: DopplerReading,
+    pub phase: PhaseReading,
 }
 
 impl Default for Propagation {
@@ -139,6 +146,7 @@ impl Default for Propagation {
         Self {
             speed_of_light_mps: SPEED_OF_LIGHT_MPS,
             doppler: DopplerReading::Eq5,
+            phase: PhaseReading::Paper,
         }
     }
 }
@@ -163,24 +171,33 @@ impl Propagation {
         Self {
             speed_of_light_mps: s.model.speed_of_light_mps,
             doppler: s.model.doppler,
+            phase: s.model.phase,
         }
     }
 
     /// The phase terms that do not depend on the emitter position, in turns:
-    /// frac(f - f_r) + frac(f t).
+    /// frac(f - f_r) + frac(f t) in the paper's reading, frac((f - f_r) t)
+    /// in the physical one (the envelope's rotation at the tuning offset).
     #[inline]
     pub fn constant_turns(&self, frequency_hz: f64, rx: &ReceiverState, t_s: f64) -> f64 {
-        frac(frac(frequency_hz - rx.center_frequency_hz) + frac_product(frequency_hz, t_s))
+        match self.phase {
+            PhaseReading::Paper => {
+                frac(frac(frequency_hz - rx.center_frequency_hz) + frac_product(frequency_hz, t_s))
+            }
+            PhaseReading::Physical => frac_product(frequency_hz - rx.center_frequency_hz, t_s),
+        }
     }
 
     /// The factor that multiplies v_i cos(theta_i) to give the Doppler term
-    /// in turns: f / c (Eq. 5) or f t / c (Eq. 1 reading).
+    /// in turns: f / c (Eq. 5) or f t / c (Eq. 1 reading); 0 in the
+    /// physical reading, whose Doppler is already in the range term.
     #[inline]
     pub fn doppler_factor(&self, frequency_hz: f64, t_s: f64) -> f64 {
         let f_over_c = frequency_hz / self.speed_of_light_mps;
-        match self.doppler {
-            DopplerReading::Eq5 => f_over_c,
-            DopplerReading::Eq1 => f_over_c * t_s,
+        match (self.phase, self.doppler) {
+            (PhaseReading::Physical, _) => 0.0,
+            (PhaseReading::Paper, DopplerReading::Eq5) => f_over_c,
+            (PhaseReading::Paper, DopplerReading::Eq1) => f_over_c * t_s,
         }
     }
 
@@ -313,6 +330,39 @@ mod tests {
         );
         let diff = (r.phase_turns - want).abs();
         assert!(diff.min(1.0 - diff) < 1e-9, "phase {} vs {}", r.phase_turns, want);
+    }
+
+    /// The physical reading for drone 1 of Table 2 at t = 1.25 s: the
+    /// envelope turns at f - f_r = -215.425 MHz (a quarter turn at 1.25 s:
+    /// -269 281 250 turns, whole) less the delay f d / c, and no Doppler
+    /// term; and the envelope's phase rate is f_e - f_r plus the Doppler
+    /// -f (dd/dt) / c, the closing speed over the wavelength.
+    #[test]
+    fn physical_phase_is_the_complex_envelope() {
+        let mut s = Scenario::paper();
+        s.model.phase = PhaseReading::Physical;
+        let truth = Truth::from_scenario(&s);
+        let t = 1.25;
+        let (rx, r) = truth.received(0, t);
+        let f = s.emitter.frequency_hz;
+        let d = norm(sub(truth.emitter.position_m, rx.position_m));
+        let want = frac((f - rx.center_frequency_hz) * t - f * d / SPEED_OF_LIGHT_MPS);
+        let diff = (r.phase_turns - want).abs();
+        assert!(diff.min(1.0 - diff) < 1e-6, "phase {} vs {want}", r.phase_turns);
+        // and the paper's reading of the same sample differs by its Doppler term
+        let (_, paper) = Truth::from_scenario(&Scenario::paper()).received(0, t);
+        let vcos = -dot(sub(truth.emitter.position_m, rx.position_m), rx.velocity_mps) / d;
+        let gap = wrap_turns(paper.phase_turns - r.phase_turns - f * vcos / SPEED_OF_LIGHT_MPS - frac_product(f, t));
+        assert!(gap.abs() < 1e-6, "paper - physical - doppler = {gap}");
+        // the rate of the phase over 1 ms is f - f_r + Doppler (mod whole turns per ms)
+        let h = 1e-3;
+        let (_, r2) = truth.received(0, t + h);
+        let (rx2, _) = truth.received(0, t + h);
+        let d2 = norm(sub(truth.emitter.position_m, rx2.position_m));
+        let doppler_hz = -f * (d2 - d) / h / SPEED_OF_LIGHT_MPS;
+        let step = wrap_turns(r2.phase_turns - r.phase_turns - frac_product(f - rx.center_frequency_hz, h));
+        assert!((step - doppler_hz * h).abs() < 1e-6, "{step} vs {}", doppler_hz * h);
+        assert!(doppler_hz.abs() > 10.0, "the drone moves: {doppler_hz} Hz");
     }
 
     /// The phase in turns agrees with a double-double (~106-bit) evaluation

@@ -366,9 +366,16 @@ pub struct ModelSpec {
     #[serde(default = "default_c")]
     pub speed_of_light_mps: f64,
     /// `eq5`: Doppler phase 2 pi f_i as written in Eq. 5 (no factor t);
-    /// `eq1`: 2 pi f_i t as in Eq. 1.
+    /// `eq1`: 2 pi f_i t as in Eq. 1. Only the `paper` phase reads it.
     #[serde(default)]
     pub doppler: DopplerReading,
+    /// `paper`: Eq. 5's phase as written (docs/MODEL.md); `physical`: the
+    /// complex envelope an SDR tuned to f_r records, 2 pi (f - f_r) t -
+    /// 2 pi f d(t) / c, whose Doppler is the rate of the range term.
+    /// Written to TOML only when not `paper`, so the scenario hash (and the
+    /// checkpoints) of existing scenarios are unchanged.
+    #[serde(default, skip_serializing_if = "PhaseReading::is_paper")]
+    pub phase: PhaseReading,
 }
 
 fn default_c() -> f64 {
@@ -380,6 +387,32 @@ impl Default for ModelSpec {
         Self {
             speed_of_light_mps: SPEED_OF_LIGHT_MPS,
             doppler: DopplerReading::Eq5,
+            phase: PhaseReading::Paper,
+        }
+    }
+}
+
+/// Which model of the received phase (docs/MODEL.md, "Two readings of the
+/// phase").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhaseReading {
+    /// Eq. 5 as the paper writes it: 2 pi [(f - f_r) + f t - f d / c + D].
+    #[default]
+    Paper,
+    /// The complex envelope: 2 pi [(f - f_r) t - f d(t) / c].
+    Physical,
+}
+
+impl PhaseReading {
+    pub fn is_paper(&self) -> bool {
+        *self == PhaseReading::Paper
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PhaseReading::Paper => "paper",
+            PhaseReading::Physical => "physical",
         }
     }
 }
@@ -979,6 +1012,14 @@ impl Scenario {
             ));
         }
         positive(self.model.speed_of_light_mps).map_err(|m| bad("model.speed_of_light_mps", m))?;
+        if self.model.phase == PhaseReading::Physical && self.model.doppler != DopplerReading::Eq5 {
+            return Err(bad(
+                "model.doppler",
+                "is a reading of the paper's Doppler term; the \"physical\" phase has none (its Doppler is the \
+                 rate of the range term): drop the key"
+                    .into(),
+            ));
+        }
         let d = &self.daemon;
         // wall-clock durations become `Duration`s and `Instant` offsets:
         // bounded so that neither can overflow
