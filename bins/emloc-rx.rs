@@ -1,6 +1,7 @@
-//! `emloc-rx`: one simulated drone receiver. Publishes its noisy sample of
-//! Eq. 5 and its own track each step on `emloc/v1/<scenario>/rx/<id>/sample`
-//! (the same samples `emloc twin` uses for the same seed).
+//! `emloc-rx`: one drone receiver. Publishes its sample and its own track
+//! each step on `emloc/v1/<scenario>/rx/<id>/sample`: simulated (the same
+//! samples `emloc twin` uses for the same seed), or estimated from a SigMF
+//! IQ recording (`--sigmf`, docs/SIGNALS.md).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -8,15 +9,22 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::Parser;
 
-use emloc::service::receiver::{self, ReceiverConfig, TruthPolicy};
+use emloc::service::iq::IqConfig;
+use emloc::service::receiver::{self, ReceiverConfig, SampleSource, TruthPolicy};
+use emloc::service::track::Epoch;
 use emloc::service::transport::{self, Role};
 use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
 
 #[derive(Parser)]
+#[command(group(clap::ArgGroup::new("iq").args(["sigmf", "rtl_tcp"]).multiple(false)))]
 #[command(
     name = "emloc-rx",
     version,
-    about = "One simulated drone receiver publishing its samples over zenoh"
+    about = "One drone receiver publishing its samples over zenoh: simulated, or from a SigMF IQ recording",
+    long_about = "One drone receiver publishing its samples over zenoh. By default it simulates the scenario's \
+receiver (the twin's samples for the seed). With --sigmf it reads a SigMF recording instead: per tick t_k it fits \
+the emitter's tone in the IQ around t_k (--integration-s), publishes the complex envelope at t_k with its measured \
+noise, and takes its position from the captures' core:geolocation or --track (docs/SIGNALS.md)."
 )]
 struct Args {
     /// Scenario file (TOML); default: the built-in paper scenario.
@@ -47,6 +55,80 @@ struct Args {
     /// Seconds to wait for a subscriber (the daemon) before publishing anyway.
     #[arg(long, value_name = "SECS", default_value_t = 30.0)]
     wait_s: f64,
+    /// A SigMF recording (NAME.sigmf-meta, its data in NAME.sigmf-data) to
+    /// make into samples instead of simulating; the scenario needs
+    /// [model] phase = "physical" and a geodetic origin.
+    #[arg(long, value_name = "FILE.sigmf-meta")]
+    sigmf: Option<PathBuf>,
+    /// The receiver's track (GPX, or CSV with t_s|unix_s|time and
+    /// x_m,y_m,z_m or lat_deg,lon_deg,alt_m); default: the recording's
+    /// capture geolocations.
+    #[arg(long, value_name = "FILE", requires = "iq")]
+    track: Option<PathBuf>,
+    /// Integration time: the IQ window about each tick, s.
+    #[arg(long, value_name = "SECS", default_value_t = 0.02, requires = "iq")]
+    integration_s: f64,
+    /// Half-width of the tone search about f_e - f_r, Hz; default: the
+    /// Doppler of the track's top speed, 4 sd of the scenario's frequency
+    /// offset and two grid cells.
+    #[arg(long, value_name = "HZ", requires = "iq")]
+    search_hz: Option<f64>,
+    /// Data units per model unit (what the recording's integers or floats
+    /// are, times the scenario's k |s| / d).
+    #[arg(long, value_name = "X", default_value_t = 1.0, requires = "iq")]
+    iq_scale: f64,
+    /// UTC of the scenario's t = 0 (RFC 3339); default: the recording's
+    /// first sample.
+    #[arg(long, value_name = "TIME", requires = "iq")]
+    epoch: Option<String>,
+    /// One channel of a wideband recording: the emitter at FREQ Hz is
+    /// published to the scenario of FILE (whose emitter it must be, and
+    /// whose receiver --receiver names). Repeat for each emitter; the
+    /// multi-scenario daemon (emloc-filterd --config a.toml --config b.toml)
+    /// localises them side by side. Replaces --config for the samples.
+    #[arg(long, value_name = "FREQ=FILE", requires = "sigmf")]
+    channel: Vec<String>,
+    /// Channel of a multi-channel recording.
+    #[arg(long, value_name = "N", default_value_t = 0, requires = "sigmf")]
+    sigmf_channel: u64,
+    /// Live IQ from an rtl_tcp server at HOST:PORT (needs --track): the
+    /// receiver tunes it to its centre frequency and --rtl-rate, and
+    /// publishes each tick's sample as its window completes; a lost or
+    /// stalled server is reconnected.
+    #[arg(long, value_name = "HOST:PORT")]
+    rtl_tcp: Option<String>,
+    /// The rtl_tcp sample rate, S/s (rtl-sdr: 225001-300000 or 900001-3200000).
+    #[arg(long, value_name = "HZ", default_value_t = 240_000.0, requires = "rtl_tcp")]
+    rtl_rate: f64,
+    /// Manual tuner gain, dB (sent in tenths); default: automatic gain.
+    #[arg(long, value_name = "DB", requires = "rtl_tcp")]
+    rtl_gain_db: Option<f64>,
+    /// Frequency correction, ppm.
+    #[arg(
+        long,
+        value_name = "PPM",
+        default_value_t = 0,
+        allow_negative_numbers = true,
+        requires = "rtl_tcp"
+    )]
+    rtl_ppm: i32,
+    /// No IQ for this long is a stalled server: reconnect.
+    #[arg(long, value_name = "SECS", default_value_t = 5.0, requires = "rtl_tcp")]
+    rtl_stall_s: f64,
+    /// Reconnect at most this many times (default: until stopped).
+    #[arg(long, value_name = "N", requires = "rtl_tcp")]
+    rtl_reconnects: Option<u32>,
+    /// Where the reported positions come from instead of the source's own
+    /// track: mavlink:udpin:ADDR (GLOBAL_POSITION_INT, GPS_RAW_INT with its
+    /// accuracy) or gpsd:HOST:PORT (TPV with epx, epy, epv); each sample
+    /// carries the position at its tick and the accuracy (position_sigma_m).
+    /// Needs the scenario's geodetic origin.
+    #[arg(long, value_name = "SOURCE")]
+    position: Option<emloc::service::position::PositionSource>,
+    /// Seconds of IQ the buffer between the socket and the tone fits holds;
+    /// beyond it chunks are dropped and counted as overruns.
+    #[arg(long, value_name = "SECS", default_value_t = 2.0, requires = "rtl_tcp")]
+    rtl_buffer_s: f64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -66,7 +148,119 @@ async fn run(a: Args) -> Result<()> {
     cfg.format = a.encoding.into();
     cfg.truth = a.truth;
     cfg.wait_for_subscriber = Duration::from_secs_f64(a.wait_s);
+    let epoch = match &a.epoch {
+        Some(e) => Some(Epoch::parse(e).ok_or_else(|| {
+            cli::usage_error(format!(
+                "--epoch {e:?} is not an RFC 3339 time (e.g. 2026-01-01T00:00:00Z)"
+            ))
+        })?),
+        None => None,
+    };
+    let iq = IqConfig {
+        integration_s: a.integration_s,
+        search_hz: a.search_hz,
+        iq_scale: a.iq_scale,
+        epoch,
+        channel: a.sigmf_channel,
+        ..IqConfig::default()
+    };
+    if let Some(meta) = &a.sigmf {
+        cfg.source = SampleSource::Sigmf {
+            meta: meta.clone(),
+            track: a.track.clone(),
+            iq: iq.clone(),
+        };
+        if !a.channel.is_empty() {
+            let mut cfgs = Vec::new();
+            for ch in &a.channel {
+                let (freq, file) = ch
+                    .split_once('=')
+                    .and_then(|(f, p)| {
+                        f.trim()
+                            .parse::<f64>()
+                            .ok()
+                            .filter(|f| f.is_finite() && *f > 0.0)
+                            .map(|f| (f, p))
+                    })
+                    .ok_or_else(|| {
+                        cli::usage_error(format!("--channel {ch:?}: expected FREQ=FILE, e.g. 100e6=a.toml"))
+                    })?;
+                let scenario = cli::load_scenario(Some(std::path::Path::new(file)))?;
+                let width = 1.0 / a.integration_s;
+                if (scenario.emitter.frequency_hz - freq).abs() > width {
+                    return Err(cli::usage_error(format!(
+                        "--channel {ch:?}: the scenario's emitter is at {} Hz, not {freq} Hz",
+                        scenario.emitter.frequency_hz
+                    )));
+                }
+                let mut c = cfg.clone();
+                c.scenario = scenario;
+                c.source = SampleSource::Sigmf {
+                    meta: meta.clone(),
+                    track: a.track.clone(),
+                    iq: IqConfig {
+                        emitter_frequency_hz: Some(freq),
+                        ..iq.clone()
+                    },
+                };
+                c.check()?;
+                receiver::check_source(&c)?;
+                cfgs.push(c);
+            }
+            let token = cli::shutdown_token().context("installing the signal handlers")?;
+            let session = transport::open(&(&a.zenoh).into(), Role::Connector)
+                .await
+                .context("opening the zenoh session")?;
+            receiver::run_channels(session, cfgs, token).await?;
+            return Ok(());
+        }
+    } else if let Some(address) = &a.rtl_tcp {
+        let track = a
+            .track
+            .clone()
+            .ok_or_else(|| cli::usage_error("--rtl-tcp needs the receiver's track: --track FILE".into()))?;
+        let spec = cfg.scenario.receivers.iter().find(|r| r.id == a.receiver);
+        let center = spec.map_or(0.0, |r| r.center_frequency_hz);
+        let gain = match a.rtl_gain_db {
+            Some(g) if g.is_finite() && (0.0..=100.0).contains(&g) => Some((g * 10.0).round() as u32),
+            Some(g) => return Err(cli::usage_error(format!("--rtl-gain-db must be 0 to 100 dB, got {g}"))),
+            None => None,
+        };
+        let stall = Duration::try_from_secs_f64(a.rtl_stall_s)
+            .ok()
+            .filter(|d| !d.is_zero())
+            .ok_or_else(|| cli::usage_error(format!("--rtl-stall-s must be > 0, got {}", a.rtl_stall_s)))?;
+        if !(a.rtl_rate.is_finite() && a.rtl_rate > 0.0 && a.rtl_rate < 1e8) {
+            return Err(cli::usage_error(format!(
+                "--rtl-rate must be > 0 S/s, got {}",
+                a.rtl_rate
+            )));
+        }
+        cfg.source = SampleSource::RtlTcp {
+            rtl: emloc::service::rtl_tcp::RtlConfig {
+                address: address.clone(),
+                commands: emloc::service::rtl_tcp::commands_for(center, a.rtl_rate, gain, a.rtl_ppm),
+                sample_rate_hz: a.rtl_rate,
+                stall_timeout: stall,
+                reconnect_delay: Duration::from_secs(1),
+                max_reconnects: a.rtl_reconnects,
+                buffer_chunks: emloc::service::rtl_tcp::buffer_chunks(a.rtl_buffer_s, a.rtl_rate),
+            },
+            track,
+            iq,
+        };
+    }
     cfg.check()?;
+    if let Some(p) = &a.position {
+        if cfg.scenario.geodetic_frame().is_none() {
+            return Err(cli::usage_error(format!(
+                "--position {p:?} reports latitude and longitude: the scenario needs a geodetic origin \
+                 (origin_lat_deg, origin_lon_deg)"
+            )));
+        }
+        cfg.position = Some(p.clone());
+    }
+    receiver::check_source(&cfg)?;
     let token = cli::shutdown_token().context("installing the signal handlers")?;
     let session = transport::open(&(&a.zenoh).into(), Role::Connector)
         .await

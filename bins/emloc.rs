@@ -7,6 +7,10 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use emloc::eval::twin;
+use emloc::tools::cli::usage_error;
+
+/// `config/scenarios/iq.toml`: the scenario of `emloc demo --sigmf`.
+const IQ_TOML: &str = include_str!("../config/scenarios/iq.toml");
 use emloc::model::scenario::{LikelihoodKind, MethodKind, MotionKind, Scenario, ScenarioError};
 
 #[derive(Parser)]
@@ -283,6 +287,27 @@ struct TwinArgs {
     /// dt_s = 1), or the last step of a shorter run.
     #[arg(long, value_name = "K", requires = "plot")]
     plot_step: Option<u64>,
+    /// Also write run 0's receivers as SigMF IQ recordings into DIR
+    /// (DIR/<receiver>.sigmf-meta and .sigmf-data): the physical phase model
+    /// with the scenario's nuisances, one capture per tick (docs/SIGNALS.md),
+    /// for emloc-rx --sigmf. Only with --runs 1.
+    #[arg(long, value_name = "DIR")]
+    sigmf: Option<PathBuf>,
+    /// The recordings' sample rate, S/s.
+    #[arg(long, value_name = "HZ", default_value_t = 48_000.0, requires = "sigmf")]
+    sigmf_rate: f64,
+    /// The recordings' core:datatype: cf32_le, ci16_le, ci8, cu8, ...
+    #[arg(long, value_name = "TYPE", default_value = "cf32_le", requires = "sigmf")]
+    sigmf_datatype: String,
+    /// The IQ window about each tick, s (the receiver integrates the same).
+    #[arg(long, value_name = "SECS", default_value_t = 0.02, requires = "sigmf")]
+    integration_s: f64,
+    /// Data units per model unit.
+    #[arg(long, value_name = "X", default_value_t = 1.0, requires = "sigmf")]
+    iq_scale: f64,
+    /// UTC of the scenario's t = 0 (RFC 3339).
+    #[arg(long, value_name = "TIME", default_value = emloc::service::sigmf_twin::DEFAULT_EPOCH, requires = "sigmf")]
+    epoch: String,
 }
 
 /// The scenario file, or the built-in paper scenario, with a note on
@@ -430,8 +455,42 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
         "--record writes one run: use it with --runs 1 (got --runs {})",
         a.runs
     );
+    anyhow::ensure!(
+        a.sigmf.is_none() || a.runs == 1,
+        "--sigmf writes one run: use it with --runs 1 (got --runs {})",
+        a.runs
+    );
+    let sigmf_cfg = match &a.sigmf {
+        Some(_) => Some(emloc::service::sigmf_twin::SigmfTwinConfig {
+            sample_rate_hz: a.sigmf_rate,
+            datatype: emloc::service::sigmf::DataType::parse(&a.sigmf_datatype)
+                .map_err(|why| usage_error(format!("--sigmf-datatype {:?}: {why}", a.sigmf_datatype)))?,
+            integration_s: a.integration_s,
+            iq_scale: a.iq_scale,
+            epoch: emloc::service::track::Epoch::parse(&a.epoch)
+                .ok_or_else(|| usage_error(format!("--epoch {:?} is not an RFC 3339 time", a.epoch)))?,
+        }),
+        None => None,
+    };
     let report = twin::run_twin_with(&s, a.runs, !a.no_baselines, &|_| bar.inc(1));
     bar.finish_and_clear();
+    if let (Some(dir), Some(cfg)) = (&a.sigmf, &sigmf_cfg) {
+        let w = emloc::service::sigmf_twin::write(&s, s.seed, dir, cfg)
+            .map_err(|e| usage_error(e.to_string()))
+            .with_context(|| format!("writing SigMF recordings into {}", dir.display()))?;
+        eprintln!(
+            "wrote {} SigMF recordings ({} samples each, {}) into {}{}",
+            w.meta_files.len(),
+            w.samples_per_receiver,
+            cfg.datatype.name(),
+            dir.display(),
+            if w.clipped > 0 {
+                format!("; {} values clipped: lower --iq-scale", w.clipped)
+            } else {
+                String::new()
+            }
+        );
+    }
     if let Some(path) = &a.record {
         let rec = emloc::service::recording::record_twin(&s, s.seed, emloc::service::wire::Format::Json, path)?;
         eprintln!("recorded run 0 ({} messages) to {}", rec.messages, path.display());
@@ -710,6 +769,12 @@ struct DemoArgs {
     /// Seconds the page stays up after the run, with --web.
     #[arg(long, value_name = "SECS", default_value_t = 300.0, requires = "web")]
     web_linger_s: f64,
+    /// The real IQ path: write every receiver's SigMF recording into DIR
+    /// (default: a new directory under the system's temp dir), then run each
+    /// emloc-rx on its recording (--sigmf) instead of its simulator. Without
+    /// --config the scenario is config/scenarios/iq.toml (built in).
+    #[arg(long, value_name = "DIR", num_args = 0..=1, default_missing_value = "")]
+    sigmf: Option<PathBuf>,
 }
 
 fn watch_cmd(a: WatchArgs) -> Result<()> {
@@ -749,7 +814,21 @@ fn watch_cmd(a: WatchArgs) -> Result<()> {
 
 fn demo_cmd(a: DemoArgs) -> Result<()> {
     emloc::tools::cli::init_tracing("warn");
-    let scenario = load_scenario(a.config.as_ref())?;
+    let sigmf = a.sigmf.as_ref().map(|d| match d.as_os_str().is_empty() {
+        true => std::env::temp_dir().join(format!("emloc-demo-sigmf-{}", std::process::id())),
+        false => d.clone(),
+    });
+    let (scenario, scenario_file) = match (&sigmf, &a.config) {
+        (Some(dir), None) => {
+            // the built-in IQ scenario, written where the children read it
+            let s = Scenario::from_toml_str(IQ_TOML, "the built-in iq scenario")?;
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let file = dir.join("iq.toml");
+            std::fs::write(&file, IQ_TOML).with_context(|| format!("writing {}", file.display()))?;
+            (s, Some(file))
+        }
+        _ => (load_scenario(a.config.as_ref())?, a.config.clone()),
+    };
     anyhow::ensure!(a.steps != Some(0), "--steps must be at least 1");
     anyhow::ensure!(
         a.rate.is_finite() && a.rate > 0.0,
@@ -760,7 +839,8 @@ fn demo_cmd(a: DemoArgs) -> Result<()> {
     let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
     let cfg = emloc::tools::demo::DemoConfig {
         bin_dir,
-        scenario_file: a.config,
+        scenario_file,
+        sigmf,
         steps: a.steps.unwrap_or(scenario.steps),
         seed: a.seed.unwrap_or(scenario.seed),
         scenario,

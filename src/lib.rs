@@ -14,7 +14,8 @@
 //! | | [`model::propagation`] | emitter, receiver tracks, the received sample | Eq. 1-5 |
 //! | | [`model::measurement`] | the measurement model and its log-likelihoods | Eq. 7-8 |
 //! | | [`model::motion`] | still, random walk, constant velocity | Eq. 6 |
-//! | | [`model::simulate`] | simulated receivers: noise, phase and frequency offsets, position errors; the seeds | Eq. 5, Sect. 5.1 |
+//! | | [`model::simulate`] | simulated receivers: noise, phase and frequency offsets, position errors; the seeds; the complex envelope as IQ | Eq. 5, Sect. 5.1 |
+//! | | [`model::tone`] | the tone fit: the complex envelope at t_k from the IQ around it (physical phase model) | |
 //! | filter | [`filter`] | particles (struct of arrays), prediction, resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
 //! | | [`filter::kernel`] | vector reductions, and the vectorised Eq. 8 pass (runtime SIMD dispatch) | Eq. 8 |
 //! | | [`filter::phase`] | the phase stages' likelihood (differences, nuisances marginalised) | |
@@ -30,7 +31,13 @@
 //! | | [`service::keys`] | every zenoh key expression, in one place | |
 //! | | [`service::transport`] | the zenoh session, publishers, subscribers (the only zenoh user) | |
 //! | | [`service::daemon`] | the filter daemon: admission, ticks, receiver judgement, the filter task, the fair pool of filter threads many scenarios share, declarations, failover | Algorithm 1, streaming |
-//! | | [`service::receiver`] | a simulated drone receiver task | Eq. 5 + noise |
+//! | | [`service::receiver`] | a drone receiver task: simulated, from a SigMF recording, or live rtl_tcp | Eq. 5 + noise |
+//! | | [`service::sigmf`] | SigMF 1.x metadata types, the windowed data reader, the writer | |
+//! | | [`service::iq`] | a SigMF recording made into tick samples (tone fit, track, measured noise) | |
+//! | | [`service::track`] | receiver tracks from GPX, CSV or capture geolocations, interpolated | |
+//! | | [`service::rtl_tcp`] | the rtl_tcp protocol, a reconnecting bounded reader, tick windows of a live stream | |
+//! | | [`service::sigmf_twin`] | `emloc twin --sigmf`: the twin's receivers written as SigMF IQ | |
+//! | | [`service::position`] | receiver positions from MAVLink (UDP) and gpsd, interpolated to the ticks | |
 //! | | [`service::watch`] | printing live estimates (`emloc watch`) | |
 //! | | [`service::recording`] | recordings: the MCAP layout, writer, reader of cut files; the twin recorded | |
 //! | | [`service::record`] | `emloc record` and `emloc replay` over zenoh | |

@@ -81,7 +81,7 @@ fn cases(default: u32) -> ProptestConfig {
 fn decode_all(bytes: &[u8]) {
     for f in [Format::Bincode, Format::Json] {
         if let Ok(m) = wire::decode::<SampleMsg>(bytes, f) {
-            assert!(m.check_finite().is_ok() && m.version == wire::WIRE_VERSION);
+            assert!(m.check_finite().is_ok() && m.version == wire::SAMPLE_VERSION);
         }
         if let Ok(m) = wire::decode::<EstimateMsg>(bytes, f) {
             assert!(m.check_finite().is_ok());
@@ -327,7 +327,7 @@ fn raw_sample() -> impl Strategy<Value = (Vec<u8>, bool)> {
     )
         .prop_map(|(receiver, seq, v, honest_time, json)| {
             let m = SampleMsg {
-                version: wire::WIRE_VERSION,
+                version: wire::SAMPLE_VERSION,
                 scenario: "paper".into(),
                 receiver: receiver.into(),
                 seq,
@@ -337,6 +337,8 @@ fn raw_sample() -> impl Strategy<Value = (Vec<u8>, bool)> {
                 center_frequency_hz: if v[5].is_finite() { 315.425e6 } else { v[5] },
                 lna_gain_db: if v[6].abs() < 400.0 { 160.0 } else { v[6] },
                 value: wire::Iq { re: v[7], im: v[8] },
+                noise_sigma: if v[9].is_finite() { Some(v[9].abs()) } else { None },
+                position_sigma_m: None,
             };
             let bytes = if json {
                 serde_json::to_vec(&m).unwrap_or_else(|_| b"{}".to_vec())
@@ -780,18 +782,23 @@ fn mutate_body(seed: &BodySeed, muts: &[BodyMutation]) -> Vec<u8> {
     b
 }
 
-/// Whether `decode` gets past the version check on these bytes: bincode
-/// starts with the version as a u16; a JSON document parses and has
-/// `"version": 1`.
-fn passes_version_check(bytes: &[u8], format: Format) -> bool {
+/// The version these bytes claim: bincode starts with it as a u16; a JSON
+/// document parses and has `"version"`.
+fn claimed_version(bytes: &[u8], format: Format) -> Option<u16> {
     #[derive(serde::Deserialize)]
     struct Head {
         version: u16,
     }
     match format {
-        Format::Bincode => bytes.len() >= 2 && u16::from_le_bytes([bytes[0], bytes[1]]) == wire::WIRE_VERSION,
-        Format::Json => serde_json::from_slice::<Head>(bytes).is_ok_and(|h| h.version == wire::WIRE_VERSION),
+        Format::Bincode => (bytes.len() >= 2).then(|| u16::from_le_bytes([bytes[0], bytes[1]])),
+        Format::Json => serde_json::from_slice::<Head>(bytes).ok().map(|h| h.version),
     }
+}
+
+/// Whether `decode` gets past the version check on these bytes: the
+/// version claimed is `M`'s current one or one it still reads.
+fn passes_version_check<M: Message>(bytes: &[u8], format: Format) -> bool {
+    claimed_version(bytes, format).is_some_and(|v| v == M::CURRENT || M::OLDER.contains(&v))
 }
 
 /// Decode `bytes` as an `M` and check the outcome is consistent; returns
@@ -800,17 +807,19 @@ fn decode_checked<M>(bytes: &[u8], format: Format) -> &'static str
 where
     M: Message + PartialEq + std::fmt::Debug,
 {
-    let past_header = passes_version_check(bytes, format);
+    let past_header = passes_version_check::<M>(bytes, format);
+    let older = claimed_version(bytes, format) != Some(M::CURRENT);
     match wire::decode::<M>(bytes, format) {
         Ok(m) => {
             assert!(past_header, "decoded without a valid version: {m:?}");
-            assert_eq!(m.version(), wire::WIRE_VERSION);
+            assert_eq!(m.version(), M::CURRENT, "an older version decodes as the current one");
             assert!(m.check_finite().is_ok(), "decoded a non-finite message: {m:?}");
             // what decodes encodes again: to the same bytes in bincode (a
             // canonical form), to the same message in JSON
             let again = wire::encode(&m, format).expect("a decoded message encodes");
             match format {
-                Format::Bincode => assert_eq!(again, bytes, "bincode re-encoding of {m:?}"),
+                Format::Bincode if !older => assert_eq!(again, bytes, "bincode re-encoding of {m:?}"),
+                Format::Bincode => assert_eq!(wire::decode::<M>(&again, format).unwrap(), m),
                 Format::Json => assert_eq!(wire::decode::<M>(&again, format).unwrap(), m),
             }
             "ok"
@@ -1277,4 +1286,157 @@ fn the_largest_windows_allowed_are_not_allocated_up_front() {
         assert!(a.health(now).check_finite().is_ok());
     });
     assert!(largest < 4 << 20, "an allocation of {largest} bytes");
+}
+
+/// A valid SigMF meta (three captures with datetime, frequency and
+/// geolocation, an annotation) and the size of its data file: the seed
+/// the signal parsers' fuzzing mutates.
+fn sigmf_seed() -> String {
+    r#"{"global": {"core:datatype": "ci16_le", "core:version": "1.2.0", "core:sample_rate": 48000.0,
+        "core:num_channels": 1, "core:description": "seed"},
+       "captures": [
+         {"core:sample_start": 0, "core:frequency": 99988000.0, "core:datetime": "2026-01-01T00:00:00Z",
+          "core:geolocation": {"type": "Point", "coordinates": [7.0, 45.0, 12000.0]}},
+         {"core:sample_start": 40, "core:datetime": "2026-01-01T00:00:00.99Z",
+          "core:geolocation": {"type": "Point", "coordinates": [7.001, 45.001, 12000.0]}},
+         {"core:sample_start": 80, "core:header_bytes": 0, "core:global_index": 3}],
+       "annotations": [{"core:sample_start": 40, "core:sample_count": 40, "core:label": "emitter"}]}"#
+        .to_string()
+}
+
+fn gpx_seed() -> String {
+    r#"<?xml version="1.0"?><gpx version="1.1" xmlns="http://www.topografix.com/GPX/1/1"><trk><trkseg>
+<trkpt lat="45.0" lon="7.0"><ele>12000</ele><time>2026-01-01T00:00:00Z</time></trkpt>
+<trkpt lat="45.001" lon="7.001"><ele>12000.5</ele><time>2026-01-01T00:00:01.5Z</time></trkpt>
+</trkseg></trk></gpx>"#
+        .to_string()
+}
+
+proptest! {
+    #![proptest_config(cases(400))]
+
+    /// Mutated SigMF metadata with a data file of any size: the reader
+    /// refuses it with an error, or opens it and reads every capture
+    /// whole, never panics, never allocates what the meta claims.
+    #[test]
+    fn the_sigmf_reader_takes_mutated_recordings(
+        muts in prop::collection::vec(mutation(), 0..6),
+        data_len in prop_oneof![Just(480usize), 0usize..1000],
+    ) {
+        let dir = tempfile::tempdir().unwrap();
+        let meta = dir.path().join("x.sigmf-meta");
+        let bytes = mutate(sigmf_seed().into_bytes(), &muts);
+        std::fs::write(&meta, &bytes).unwrap();
+        std::fs::write(dir.path().join("x.sigmf-data"), vec![7u8; data_len]).unwrap();
+        let (r, largest) = largest_allocation(|| emloc::service::sigmf::Reader::open(&meta));
+        prop_assert!(largest < 1 << 24, "allocated {largest} bytes");
+        match r {
+            Ok(mut r) => {
+                for seg in 0..r.segments.len() {
+                    let n = r.segments[seg].samples;
+                    let mut out = Vec::new();
+                    prop_assert!(r.read(seg, 0, n, 0, &mut out).is_ok());
+                    prop_assert_eq!(out.len() as u64, n);
+                }
+            }
+            Err(e) => prop_assert!(!e.to_string().contains('\n'), "one line: {}", e),
+        }
+    }
+
+    /// Mutated GPX and CSV tracks parse or are refused with one line.
+    #[test]
+    fn the_track_parsers_take_mutated_files(muts in prop::collection::vec(mutation(), 0..6), csv in any::<bool>()) {
+        let frame = emloc::model::geodetic::LocalFrame::new(emloc::model::geodetic::Geodetic {
+            lat_deg: 45.0, lon_deg: 7.0, alt_m: 0.0,
+        });
+        let epoch = emloc::service::track::Epoch::parse("2026-01-01T00:00:00Z");
+        let seed = if csv { "t_s,x_m,y_m,z_m,sigma_h_m,sigma_v_m\n0,1,2,3,4,5\n1.5,2,3,4,5,6\n".to_string() } else { gpx_seed() };
+        let text = String::from_utf8_lossy(&mutate(seed.into_bytes(), &muts)).into_owned();
+        let r = if csv {
+            emloc::service::track::parse_csv(&text, &frame, epoch)
+        } else {
+            emloc::service::track::parse_gpx(&text, &frame, epoch)
+        };
+        match r {
+            Ok(points) => {
+                let track = emloc::service::track::Track::new(points);
+                for t in [-1.0, 0.0, 0.7, 1.5, 99.0] {
+                    if let Some(s) = track.state_at(t) {
+                        prop_assert!(s.position_m.iter().all(|v| v.is_finite()));
+                    }
+                }
+            }
+            Err(e) => prop_assert!(!e.contains('\n'), "one line: {}", e),
+        }
+    }
+}
+
+/// A pymavlink-shaped GPS_RAW_INT v2 frame (CRC and all) and a GPS_RAW_INT
+/// v1 frame, for the position parsers' fuzzing.
+fn mavlink_seed() -> Vec<u8> {
+    // captured from pymavlink: gps_raw_int_send(7, 3, 450000000, 70000000, 11000000, 120, 200, 0, 0, 12,
+    // alt_ellipsoid=12345678, h_acc=1500, v_acc=2500) over MAVLink 2, and the same over MAVLink 1
+    let mut f = Vec::new();
+    let payload: Vec<u8> = [
+        &7u64.to_le_bytes()[..],
+        &450_000_000i32.to_le_bytes(),
+        &70_000_000i32.to_le_bytes(),
+        &11_000_000i32.to_le_bytes(),
+        &120u16.to_le_bytes(),
+        &200u16.to_le_bytes(),
+        &[0, 0, 0, 0, 3, 12],
+        &12_345_678i32.to_le_bytes(),
+        &1500u32.to_le_bytes(),
+        &2500u32.to_le_bytes(),
+    ]
+    .concat();
+    for v2 in [true, false] {
+        let body = if v2 { payload.clone() } else { payload[..30].to_vec() };
+        let mut frame = if v2 {
+            vec![0xFD, body.len() as u8, 0, 0, 1, 1, 1, 24, 0, 0]
+        } else {
+            vec![0xFE, body.len() as u8, 1, 1, 1, 24]
+        };
+        frame.extend_from_slice(&body);
+        let mut crc: u16 = 0xffff;
+        for &b in frame[1..].iter().chain(std::iter::once(&24u8)) {
+            let mut t = b ^ (crc & 0xff) as u8;
+            t ^= t << 4;
+            crc = (crc >> 8) ^ (u16::from(t) << 8) ^ (u16::from(t) << 3) ^ (u16::from(t) >> 4);
+        }
+        frame.extend_from_slice(&crc.to_le_bytes());
+        f.extend_from_slice(&frame);
+    }
+    f
+}
+
+proptest! {
+    #![proptest_config(cases(2000))]
+
+    /// Garbage and mutated MAVLink: no panic; every fix decoded is a
+    /// position in range with finite accuracy. The seed itself decodes.
+    #[test]
+    fn the_mavlink_decoder_takes_mutated_frames(muts in prop::collection::vec(mutation(), 0..6), raw in prop::collection::vec(any::<u8>(), 0..300)) {
+        prop_assert_eq!(emloc::service::position::parse_mavlink(&mavlink_seed()).len(), 2);
+        for bytes in [mutate(mavlink_seed(), &muts), raw] {
+            for f in emloc::service::position::parse_mavlink(&bytes) {
+                prop_assert!((-90.0..=90.0).contains(&f.lat_deg) && (-180.0..=180.0).contains(&f.lon_deg));
+                prop_assert!(f.alt_m.is_finite());
+                prop_assert!(f.sigma_m.is_none_or(|s| s.iter().all(|v| v.is_finite() && *v >= 0.0)));
+            }
+        }
+    }
+
+    /// gpsd junk (mutated TPV reports, NMEA, any text): no panic, and a fix
+    /// only with a position in range.
+    #[test]
+    fn the_gpsd_parser_takes_junk(muts in prop::collection::vec(mutation(), 0..6), text in ".{0,120}") {
+        let seed = r#"{"class":"TPV","device":"/dev/ttyUSB0","mode":3,"time":"2026-03-01T12:00:00.000Z","lat":45.012345,"lon":7.065432,"altHAE":11998.0,"epx":3.1,"epy":4.2,"epv":7.0}"#;
+        for line in [String::from_utf8_lossy(&mutate(seed.as_bytes().to_vec(), &muts)).into_owned(), text] {
+            if let Some(f) = emloc::service::position::parse_gpsd_line(&line) {
+                prop_assert!((-90.0..=90.0).contains(&f.lat_deg) && (-180.0..=180.0).contains(&f.lon_deg));
+                prop_assert!(f.alt_m.is_finite());
+            }
+        }
+    }
 }

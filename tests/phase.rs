@@ -188,9 +188,17 @@ fn the_physical_phase_model_reaches_its_stage_bound() {
     let r = twin::run_twin(&s, 20, &|_| {});
     let fin = r.stages.last().unwrap();
     assert_eq!(fin.name, "phase_first_difference", "{:?}", r.stages);
-    assert_eq!(fin.final_in_runs, 20, "every run ends in first differences: {:?}", r.stages);
+    assert_eq!(
+        fin.final_in_runs, 20,
+        "every run ends in first differences: {:?}",
+        r.stages
+    );
     let own = crlb::stage_bound(&s, Stage::FirstDifference);
-    assert_eq!((r.crlb_x_m, r.crlb_y_m), (own.x_m, own.y_m), "the report's bound is the physical model's");
+    assert_eq!(
+        (r.crlb_x_m, r.crlb_y_m),
+        (own.x_m, own.y_m),
+        "the report's bound is the physical model's"
+    );
     let paper = crlb::stage_bound(&paper_offsets(0.0, 1000), Stage::FirstDifference);
     for (a, b) in [(own.x_m, paper.x_m), (own.y_m, paper.y_m)] {
         assert!((a / b - 1.0).abs() < 0.01, "physical bound {a} vs paper reading's {b}");

@@ -7,7 +7,9 @@ mod common;
 
 use common::run_pipeline;
 use emloc::model::scenario::Scenario;
-use emloc::service::wire::{self, EstimateMsg, EstimateStatus, Format, Iq, SampleMsg, BINCODE_ENCODING, WIRE_VERSION};
+use emloc::service::wire::{
+    self, EstimateMsg, EstimateStatus, Format, Iq, SampleMsg, BINCODE_ENCODING, SAMPLE_VERSION, WIRE_VERSION,
+};
 
 /// The rules of docs/WIRE.md: little-endian fixed-width integers, f64 LE,
 /// strings and sequences = u64 length + items, Option = u8 tag, enum = u32.
@@ -154,7 +156,7 @@ async fn published_estimates_decode_by_the_wire_document() {
 #[test]
 fn a_sample_decodes_by_the_wire_document() {
     let m = SampleMsg {
-        version: WIRE_VERSION,
+        version: SAMPLE_VERSION,
         scenario: "paper".into(),
         receiver: "drone1".into(),
         seq: 42,
@@ -167,11 +169,17 @@ fn a_sample_decodes_by_the_wire_document() {
             re: 123456.75,
             im: -65432.5,
         },
+        noise_sigma: None,
+        position_sigma_m: None,
     };
     let b = wire::encode(&m, Format::Bincode).unwrap();
-    assert_eq!(b.len(), 125, "docs/WIRE.md: 125 bytes for paper / drone1");
+    assert_eq!(
+        b.len(),
+        127,
+        "docs/WIRE.md: 127 bytes for paper / drone1 without the optional fields"
+    );
     let mut r = Reader { b: &b, at: 0 };
-    assert_eq!(r.u16(), 1);
+    assert_eq!(r.u16(), 2);
     assert_eq!(r.string(), "paper");
     assert_eq!(r.string(), "drone1");
     assert_eq!(r.u64(), 42);
@@ -181,9 +189,58 @@ fn a_sample_decodes_by_the_wire_document() {
     assert_eq!(r.f64(), 315.425e6);
     assert_eq!(r.f64(), 160.0);
     assert_eq!(r.f64s::<2>(), [123456.75, -65432.5]);
+    assert_eq!(r.u8(), 0, "noise_sigma absent");
+    assert_eq!(r.u8(), 0, "position_sigma_m absent");
     assert!(r.done());
     // and the JSON form has the documented names
     let j: serde_json::Value = serde_json::from_slice(&wire::encode(&m, Format::Json).unwrap()).unwrap();
     assert_eq!(j["value"]["im"], -65432.5);
     assert_eq!(j["center_frequency_hz"], 315.425e6);
+    assert!(j["noise_sigma"].is_null());
+
+    // version 2's optional fields: 1 + 8 and 1 + 16 bytes
+    let full = SampleMsg {
+        noise_sigma: Some(61.25),
+        position_sigma_m: Some([2.5, 4.75]),
+        ..m.clone()
+    };
+    let b2 = wire::encode(&full, Format::Bincode).unwrap();
+    assert_eq!(b2.len(), 125 + 9 + 17, "docs/WIRE.md: 151 bytes with both");
+    let mut r = Reader { b: &b2[125..], at: 0 };
+    assert_eq!(r.u8(), 1);
+    assert_eq!(r.f64(), 61.25);
+    assert_eq!(r.u8(), 1);
+    assert_eq!(r.f64s::<2>(), [2.5, 4.75]);
+    assert!(r.done());
+    assert_eq!(wire::decode::<SampleMsg>(&b2, Format::Bincode).unwrap(), full);
+    let j = wire::encode(&full, Format::Json).unwrap();
+    assert_eq!(wire::decode::<SampleMsg>(&j, Format::Json).unwrap(), full);
+
+    // version 1 still decodes: its bytes are version 2's first 125 with
+    // the version 1, and its JSON has no optional fields; both decode as
+    // version 2 with the fields absent
+    let mut v1 = b[..125].to_vec();
+    v1[..2].copy_from_slice(&1u16.to_le_bytes());
+    let old = wire::decode::<SampleMsg>(&v1, Format::Bincode).unwrap();
+    assert_eq!(old, m, "a version 1 sample decodes as version 2 without the new fields");
+    let mut j1: serde_json::Value = serde_json::from_slice(&wire::encode(&m, Format::Json).unwrap()).unwrap();
+    j1["version"] = 1.into();
+    j1.as_object_mut().unwrap().remove("noise_sigma");
+    j1.as_object_mut().unwrap().remove("position_sigma_m");
+    assert_eq!(
+        wire::decode::<SampleMsg>(&serde_json::to_vec(&j1).unwrap(), Format::Json).unwrap(),
+        m
+    );
+    // a version 1 sample with trailing bytes, or a version 3, is refused
+    let mut long = v1.clone();
+    long.push(0);
+    assert!(wire::decode::<SampleMsg>(&long, Format::Bincode).is_err());
+    let mut v3 = b.clone();
+    v3[..2].copy_from_slice(&3u16.to_le_bytes());
+    assert!(matches!(
+        wire::decode::<SampleMsg>(&v3, Format::Bincode),
+        Err(wire::WireError::Version { got: 3, want: 2 })
+    ));
+    // estimates stay version 1
+    assert_eq!(WIRE_VERSION, 1);
 }

@@ -9,3 +9,4 @@ pub mod motion;
 pub mod propagation;
 pub mod scenario;
 pub mod simulate;
+pub mod tone;

@@ -181,9 +181,7 @@ impl Propagation {
     #[inline]
     pub fn constant_turns(&self, frequency_hz: f64, rx: &ReceiverState, t_s: f64) -> f64 {
         match self.phase {
-            PhaseReading::Paper => {
-                frac(frac(frequency_hz - rx.center_frequency_hz) + frac_product(frequency_hz, t_s))
-            }
+            PhaseReading::Paper => frac(frac(frequency_hz - rx.center_frequency_hz) + frac_product(frequency_hz, t_s)),
             PhaseReading::Physical => frac_product(frequency_hz - rx.center_frequency_hz, t_s),
         }
     }

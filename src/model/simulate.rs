@@ -188,3 +188,77 @@ impl SimulatedReceiver {
         }
     }
 }
+
+/// Seed of receiver `id`'s IQ noise in the run seeded `run_seed`: its own
+/// stream, apart from the tick samples' noise.
+pub fn iq_noise_seed(run_seed: u64, receiver_id: &str) -> u64 {
+    noise_seed(run_seed, receiver_id) ^ 0x1A5E_F00D_0000_0001
+}
+
+/// One receiver's complex envelope as an SDR would record it (the
+/// physical phase model, docs/MODEL.md): Eq. 5's amplitude and the
+/// envelope's phase at every IQ sample time, the receiver's nuisances
+/// (phase and frequency offset), complex Gaussian noise, and the reported
+/// positions with their error. What `emloc twin --sigmf` writes.
+#[derive(Debug, Clone)]
+pub struct EnvelopeSimulator {
+    index: usize,
+    truth: Truth,
+    nuisances: Nuisances,
+    rng: Xoshiro256PlusPlus,
+}
+
+impl EnvelopeSimulator {
+    /// Receiver `index` of `s` in the run seeded `run_seed`: the same
+    /// nuisances as [`SimulatedReceiver::new`]'s, its own noise stream.
+    pub fn new(s: &Scenario, index: usize, run_seed: u64) -> Self {
+        let truth = Truth::from_scenario(s);
+        let id = truth.receivers[index].id.clone();
+        Self {
+            index,
+            nuisances: Nuisances::draw(s, run_seed, &id),
+            rng: Xoshiro256PlusPlus::seed_from_u64(iq_noise_seed(run_seed, &id)),
+            truth,
+        }
+    }
+
+    pub fn id(&self) -> &str {
+        &self.truth.receivers[self.index].id
+    }
+
+    /// The noise-free envelope's amplitude at t (model units).
+    pub fn amplitude_at(&self, t_s: f64) -> f64 {
+        self.truth.received(self.index, t_s).1.amplitude
+    }
+
+    /// `n` samples at `t0_s + m / rate_hz`, with noise `sigma` per part,
+    /// appended to `out` (model units).
+    pub fn window(&mut self, t0_s: f64, rate_hz: f64, n: usize, sigma: f64, out: &mut Vec<num_complex::Complex64>) {
+        let noise = Normal::new(0.0, sigma.max(0.0)).ok();
+        for m in 0..n {
+            let t = t0_s + m as f64 / rate_hz;
+            let (_, r) = self.truth.received(self.index, t);
+            let mut r = r;
+            r.phase_turns = crate::model::propagation::frac(r.phase_turns + self.nuisances.phase_turns(t));
+            let mut v = r.complex();
+            if let Some(nd) = &noise {
+                v.re += nd.sample(&mut self.rng);
+                v.im += nd.sample(&mut self.rng);
+            }
+            out.push(v);
+        }
+    }
+
+    /// The position the receiver reports at t (its track plus the
+    /// scenario's reported-position error; times in increasing order).
+    pub fn reported_position_m(&mut self, t_s: f64) -> [f64; 3] {
+        let mut p = self.truth.receivers[self.index].state_at(t_s).position_m;
+        if self.nuisances.position_sigma_m > 0.0 {
+            let e = self.nuisances.position_error_m(t_s);
+            for a in 0..3 {
+                p[a] += e[a];
+            }
+        }
+        p
+    }
+}

@@ -5,10 +5,16 @@
 //! Imports `eval`, `filter` and `model`.
 
 pub mod daemon;
+pub mod iq;
 pub mod keys;
+pub mod position;
 pub mod receiver;
 pub mod record;
 pub mod recording;
+pub mod rtl_tcp;
+pub mod sigmf;
+pub mod sigmf_twin;
+pub mod track;
 pub mod transport;
 pub mod watch;
 pub mod wire;

@@ -33,8 +33,14 @@ use crate::filter::{Estimate, FilterStatus};
 use crate::model::measurement::Observation;
 use crate::model::propagation::ReceiverState;
 
-/// The message version this build writes and reads.
+/// The version of every message but [`SampleMsg`] this build writes and
+/// reads.
 pub const WIRE_VERSION: u16 = 1;
+
+/// The version of [`SampleMsg`] this build writes (2: the optional
+/// `noise_sigma` and `position_sigma_m` at the end); version 1 samples
+/// still decode, with both absent.
+pub const SAMPLE_VERSION: u16 = 2;
 
 /// Largest message the bincode decoder accepts, bytes; a length prefix
 /// beyond it fails instead of allocating.
@@ -137,6 +143,10 @@ impl std::fmt::Display for Format {
 
 /// A wire message: versioned, with finite numbers.
 pub trait Message: Serialize + DeserializeOwned {
+    /// The version this build writes.
+    const CURRENT: u16 = WIRE_VERSION;
+    /// Older versions this build still reads.
+    const OLDER: &'static [u16] = &[];
     /// The message's version field.
     fn version(&self) -> u16;
     /// Every number finite.
@@ -144,6 +154,29 @@ pub trait Message: Serialize + DeserializeOwned {
     /// # Errors
     /// [`WireError::NonFinite`] naming the first bad field.
     fn check_finite(&self) -> Result<(), WireError>;
+    /// Decode the bincode of `version`, one of [`Message::OLDER`], as the
+    /// current message.
+    ///
+    /// # Errors
+    /// [`WireError`]; the default refuses the version.
+    fn decode_older_bincode(version: u16, _bytes: &[u8]) -> Result<Self, WireError> {
+        Err(WireError::Version {
+            got: version,
+            want: Self::CURRENT,
+        })
+    }
+    /// Make a message decoded from an older version's JSON the current one
+    /// (its new fields took their defaults).
+    fn upgrade(&mut self) {}
+}
+
+/// Decode exactly `bytes` as one bincode value.
+fn bincode_exact<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, WireError> {
+    let (msg, used) = bincode::serde::decode_from_slice(bytes, bincode_config())?;
+    if used != bytes.len() {
+        return Err(WireError::TrailingBytes(bytes.len() - used));
+    }
+    Ok(msg)
 }
 
 fn finite(name: &'static str, values: &[f64]) -> Result<(), WireError> {
@@ -161,10 +194,10 @@ fn finite(name: &'static str, values: &[f64]) -> Result<(), WireError> {
 /// [`WireError::Version`] when the message's version is not
 /// [`WIRE_VERSION`].
 pub fn encode<M: Message>(msg: &M, format: Format) -> Result<Vec<u8>, WireError> {
-    if msg.version() != WIRE_VERSION {
+    if msg.version() != M::CURRENT {
         return Err(WireError::Version {
             got: msg.version(),
-            want: WIRE_VERSION,
+            want: M::CURRENT,
         });
     }
     msg.check_finite()?;
@@ -186,12 +219,13 @@ pub fn decode<M: Message>(bytes: &[u8], format: Format) -> Result<M, WireError> 
                 .get(..2)
                 .and_then(|h| h.try_into().ok())
                 .ok_or(WireError::Truncated(bytes.len()))?;
-            check_version(u16::from_le_bytes(head))?;
-            let (msg, used) = bincode::serde::decode_from_slice(bytes, bincode_config())?;
-            if used != bytes.len() {
-                return Err(WireError::TrailingBytes(bytes.len() - used));
+            let version = u16::from_le_bytes(head);
+            check_version::<M>(version)?;
+            if version == M::CURRENT {
+                bincode_exact(bytes)?
+            } else {
+                M::decode_older_bincode(version, bytes)?
             }
-            msg
         }
         Format::Json => {
             #[derive(Deserialize)]
@@ -199,22 +233,23 @@ pub fn decode<M: Message>(bytes: &[u8], format: Format) -> Result<M, WireError> 
                 version: u16,
             }
             let head: Head = serde_json::from_slice(bytes)?;
-            check_version(head.version)?;
-            serde_json::from_slice(bytes)?
+            check_version::<M>(head.version)?;
+            let mut msg: M = serde_json::from_slice(bytes)?;
+            if head.version != M::CURRENT {
+                msg.upgrade();
+            }
+            msg
         }
     };
     msg.check_finite()?;
     Ok(msg)
 }
 
-fn check_version(got: u16) -> Result<(), WireError> {
-    if got == WIRE_VERSION {
+fn check_version<M: Message>(got: u16) -> Result<(), WireError> {
+    if got == M::CURRENT || M::OLDER.contains(&got) {
         Ok(())
     } else {
-        Err(WireError::Version {
-            got,
-            want: WIRE_VERSION,
-        })
+        Err(WireError::Version { got, want: M::CURRENT })
     }
 }
 
@@ -247,13 +282,38 @@ pub struct SampleMsg {
     pub lna_gain_db: f64,
     /// The complex sample r_i(t) (Eq. 5 plus noise).
     pub value: Iq,
+    /// Since version 2: the standard deviation of `value`'s noise per part,
+    /// as the receiver measured it (a tone fit's residual); absent: the
+    /// scenario's `relative_sigma` of the amplitude.
+    #[serde(default)]
+    pub noise_sigma: Option<f64>,
+    /// Since version 2: the 1-sigma accuracy of `position_m` that the
+    /// position source reported, horizontal and vertical, m.
+    #[serde(default)]
+    pub position_sigma_m: Option<[f64; 2]>,
+}
+
+/// The layout of [`SampleMsg`] version 1: the same fields without the two
+/// optional ones at the end.
+#[derive(Deserialize)]
+struct SampleMsgV1 {
+    version: u16,
+    scenario: String,
+    receiver: String,
+    seq: u64,
+    t_s: f64,
+    position_m: [f64; 3],
+    velocity_mps: [f64; 3],
+    center_frequency_hz: f64,
+    lna_gain_db: f64,
+    value: Iq,
 }
 
 impl SampleMsg {
     /// The message carrying `obs` of scenario `scenario`.
     pub fn from_observation(scenario: &str, obs: &Observation) -> Self {
         Self {
-            version: WIRE_VERSION,
+            version: SAMPLE_VERSION,
             scenario: scenario.to_string(),
             receiver: obs.receiver.clone(),
             seq: obs.seq,
@@ -266,6 +326,8 @@ impl SampleMsg {
                 re: obs.value.re,
                 im: obs.value.im,
             },
+            noise_sigma: None,
+            position_sigma_m: None,
         }
     }
 
@@ -287,6 +349,8 @@ impl SampleMsg {
 }
 
 impl Message for SampleMsg {
+    const CURRENT: u16 = SAMPLE_VERSION;
+    const OLDER: &'static [u16] = &[1];
     fn version(&self) -> u16 {
         self.version
     }
@@ -296,7 +360,36 @@ impl Message for SampleMsg {
         finite("velocity_mps", &self.velocity_mps)?;
         finite("center_frequency_hz", &[self.center_frequency_hz])?;
         finite("lna_gain_db", &[self.lna_gain_db])?;
-        finite("value", &[self.value.re, self.value.im])
+        finite("value", &[self.value.re, self.value.im])?;
+        if let Some(s) = self.noise_sigma {
+            finite("noise_sigma", &[s])?;
+        }
+        if let Some(s) = self.position_sigma_m {
+            finite("position_sigma_m", &s)?;
+        }
+        Ok(())
+    }
+    fn decode_older_bincode(version: u16, bytes: &[u8]) -> Result<Self, WireError> {
+        debug_assert_eq!(version, 1);
+        let v1: SampleMsgV1 = bincode_exact(bytes)?;
+        let _ = v1.version;
+        Ok(Self {
+            version: SAMPLE_VERSION,
+            scenario: v1.scenario,
+            receiver: v1.receiver,
+            seq: v1.seq,
+            t_s: v1.t_s,
+            position_m: v1.position_m,
+            velocity_mps: v1.velocity_mps,
+            center_frequency_hz: v1.center_frequency_hz,
+            lna_gain_db: v1.lna_gain_db,
+            value: v1.value,
+            noise_sigma: None,
+            position_sigma_m: None,
+        })
+    }
+    fn upgrade(&mut self) {
+        self.version = SAMPLE_VERSION;
     }
 }
 
@@ -991,7 +1084,7 @@ mod tests {
 
     fn sample() -> SampleMsg {
         SampleMsg {
-            version: WIRE_VERSION,
+            version: SAMPLE_VERSION,
             scenario: "paper".into(),
             receiver: "drone1".into(),
             seq: 7,
@@ -1001,6 +1094,8 @@ mod tests {
             center_frequency_hz: 315.425e6,
             lna_gain_db: 160.0,
             value: Iq { re: 1.0e5, im: -2.5e4 },
+            noise_sigma: None,
+            position_sigma_m: None,
         }
     }
 
@@ -1075,15 +1170,26 @@ mod tests {
     fn sample_bincode_layout_is_fixed_width_little_endian() {
         let b = encode(&sample(), Format::Bincode).unwrap();
         // version, then "paper" as u64 length + bytes
-        assert_eq!(&b[..2], &1u16.to_le_bytes());
+        assert_eq!(&b[..2], &2u16.to_le_bytes());
         assert_eq!(&b[2..10], &5u64.to_le_bytes());
         assert_eq!(&b[10..15], b"paper");
         assert_eq!(&b[15..23], &6u64.to_le_bytes());
         assert_eq!(&b[23..29], b"drone1");
         assert_eq!(&b[29..37], &7u64.to_le_bytes());
         assert_eq!(&b[37..45], &7.0f64.to_le_bytes());
-        // 2 + (8+5) + (8+6) + 8 + 8 + 3*8 + 3*8 + 8 + 8 + 2*8
-        assert_eq!(b.len(), 2 + 13 + 14 + 8 + 8 + 24 + 24 + 8 + 8 + 16);
+        // 2 + (8+5) + (8+6) + 8 + 8 + 3*8 + 3*8 + 8 + 8 + 2*8 + two absent options
+        assert_eq!(b.len(), 2 + 13 + 14 + 8 + 8 + 24 + 24 + 8 + 8 + 16 + 1 + 1);
+        assert_eq!(&b[b.len() - 2..], &[0, 0]);
+        let mut full = sample();
+        full.noise_sigma = Some(12.5);
+        full.position_sigma_m = Some([2.5, 4.0]);
+        let f = encode(&full, Format::Bincode).unwrap();
+        assert_eq!(&f[..125], &b[..125]);
+        assert_eq!(f[125], 1);
+        assert_eq!(&f[126..134], &12.5f64.to_le_bytes());
+        assert_eq!(f[134], 1);
+        assert_eq!(f.len(), 135 + 16);
+        assert_eq!(decode::<SampleMsg>(&f, Format::Bincode).unwrap(), full);
     }
 
     #[test]
@@ -1140,10 +1246,17 @@ mod tests {
             decode::<SampleMsg>(&long, Format::Bincode),
             Err(WireError::TrailingBytes(1))
         ));
-        let mut v2 = b.clone();
-        v2[0] = 2;
+        let mut v3 = b.clone();
+        v3[0] = 3;
         assert!(matches!(
-            decode::<SampleMsg>(&v2, Format::Bincode),
+            decode::<SampleMsg>(&v3, Format::Bincode),
+            Err(WireError::Version { got: 3, want: 2 })
+        ));
+        // an estimate is still version 1
+        let mut e2 = encode(&estimate(), Format::Bincode).unwrap();
+        e2[0] = 2;
+        assert!(matches!(
+            decode::<EstimateMsg>(&e2, Format::Bincode),
             Err(WireError::Version { got: 2, want: 1 })
         ));
         // a huge string length fails on the limit, without allocating
@@ -1162,7 +1275,7 @@ mod tests {
         // a NaN smuggled into bincode bytes is refused on decode
         let good = encode(&sample(), Format::Bincode).unwrap();
         let mut bad = good.clone();
-        let at = good.len() - 16;
+        let at = good.len() - 18;
         bad[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
         assert!(matches!(
             decode::<SampleMsg>(&bad, Format::Bincode),
@@ -1216,11 +1329,14 @@ mod tests {
 
     prop_compose! {
         fn any_sample()(scenario in name(), receiver in name(), seq in any::<u64>(),
-                        v in prop::array::uniform10(finite_f64()), re in finite_f64(), im in finite_f64()) -> SampleMsg {
+                        v in prop::array::uniform10(finite_f64()), re in finite_f64(), im in finite_f64(),
+                        noise_sigma in prop::option::of(finite_f64()),
+                        position_sigma_m in prop::option::of(prop::array::uniform2(finite_f64()))) -> SampleMsg {
             SampleMsg {
-                version: WIRE_VERSION, scenario, receiver, seq, t_s: v[0],
+                version: SAMPLE_VERSION, scenario, receiver, seq, t_s: v[0],
                 position_m: [v[1], v[2], v[3]], velocity_mps: [v[4], v[5], v[6]],
                 center_frequency_hz: v[7], lna_gain_db: v[8], value: Iq { re, im },
+                noise_sigma, position_sigma_m,
             }
         }
     }

@@ -107,10 +107,36 @@ pub const QUIET_ZENOH: &str = "zenoh::net::runtime::orchestrator=error";
 
 /// Log to stderr, filtered by `RUST_LOG` (default: `default_filter` plus
 /// [`QUIET_ZENOH`]).
-/// The exit status for a failed run: 2 when the scenario (or a flag that
-/// overrides it) is bad, as for `emloc`; 1 for anything else.
+/// Bad input given on the command line (a flag's value), as one line.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BadInput(pub String);
+
+/// An error that exits 2, like a bad scenario.
+pub fn usage_error(message: String) -> anyhow::Error {
+    BadInput(message).into()
+}
+
+/// The exit status for a failed run: 2 when the input is bad (the scenario
+/// or a flag that overrides it, a recording, a track, a flag's value), as
+/// for `emloc`; 1 for anything else.
 pub fn exit_code(e: &anyhow::Error) -> i32 {
-    if e.chain().any(|c| c.is::<ScenarioError>()) {
+    let bad_input = e.chain().any(|c| {
+        c.is::<ScenarioError>()
+            || c.is::<BadInput>()
+            || c.is::<crate::service::sigmf::SigmfError>()
+            || c.is::<crate::service::track::TrackError>()
+            || c.is::<crate::service::iq::IqError>()
+            || c.downcast_ref::<crate::service::receiver::ReceiverError>()
+                .is_some_and(|r| {
+                    !matches!(
+                        r,
+                        crate::service::receiver::ReceiverError::Transport(_)
+                            | crate::service::receiver::ReceiverError::Stream(_)
+                    )
+                })
+    });
+    if bad_input {
         2
     } else {
         1

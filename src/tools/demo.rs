@@ -48,6 +48,10 @@ pub struct DemoConfig {
     pub live: bool,
     /// Also serve the live map page (`emloc demo --web`).
     pub web: Option<DemoWeb>,
+    /// The real IQ path (`emloc demo --sigmf`): write every receiver's SigMF
+    /// recording into this directory first, and run each `emloc-rx` on its
+    /// recording instead of its simulator.
+    pub sigmf: Option<PathBuf>,
 }
 
 /// The live page of a demo (`emloc demo --web`).
@@ -75,6 +79,8 @@ pub enum DemoError {
     Timeout { seconds: f64, got: usize, want: u32 },
     #[error("interrupted; children stopped")]
     Interrupted,
+    #[error("the SigMF recordings: {0}")]
+    Sigmf(String),
     #[error("--rate must be finite and > 0, got {0}")]
     BadRate(f64),
     #[error("no free loopback port: {0}")]
@@ -225,6 +231,22 @@ pub async fn run(
     if let Some(f) = &cfg.scenario_file {
         common.extend(["--config".to_string(), f.display().to_string()]);
     }
+    if let Some(dir) = &cfg.sigmf {
+        let w = crate::service::sigmf_twin::write(
+            &cfg.scenario,
+            cfg.seed,
+            dir,
+            &crate::service::sigmf_twin::SigmfTwinConfig::default(),
+        )
+        .map_err(|e| DemoError::Sigmf(e.to_string()))?;
+        writeln!(
+            out,
+            "wrote {} SigMF recordings ({} samples each) into {}",
+            w.meta_files.len(),
+            w.samples_per_receiver,
+            dir.display()
+        )?;
+    }
     let mut launch = Launch {
         rx_bin: binary(&cfg.bin_dir, "emloc-rx")?,
         daemon_bin: binary(&cfg.bin_dir, "emloc-filterd")?,
@@ -347,7 +369,7 @@ impl Launch<'_> {
                 .unwrap_or_else(|| DemoError::NoDaemon(self.endpoint.clone())));
         }
         let start = Instant::now();
-        for r in &s.receivers {
+        for (i, r) in s.receivers.iter().enumerate() {
             let mut args = vec![
                 "--receiver".to_string(),
                 r.id.clone(),
@@ -358,6 +380,14 @@ impl Launch<'_> {
                 "--steps".into(),
                 cfg.steps.to_string(),
             ];
+            if let Some(dir) = &cfg.sigmf {
+                let meta = crate::service::sigmf_twin::meta_path(dir, &r.id);
+                args.extend(["--sigmf".to_string(), meta.display().to_string()]);
+                if i == 0 {
+                    // the recording's truth is the scenario's here: score it
+                    args.extend(["--truth".to_string(), "always".into()]);
+                }
+            }
             args.extend(self.common.iter().cloned());
             let rx_bin = self.rx_bin.clone();
             self.children.spawn(format!("emloc-rx {}", r.id), &rx_bin, &args)?;
@@ -417,7 +447,17 @@ fn summarise(
     s_n.steps = cfg.steps;
     let streamed =
         crate::eval::metrics::score(&s_n, cfg.seed, estimates.iter().map(EstimateMsg::to_estimate).collect());
-    let offline = twin::run_once(&s_n, cfg.seed);
+    // the same filter offline on the same data: the twin's samples, or the
+    // tick samples of the recordings as emloc-rx reads them
+    let offline = match &cfg.sigmf {
+        None => twin::run_once(&s_n, cfg.seed),
+        Some(dir) => {
+            let data =
+                crate::service::sigmf_twin::read_back(s, dir, cfg.steps, &crate::service::iq::IqConfig::default())
+                    .map_err(|e| DemoError::Sigmf(e.to_string()))?;
+            twin::run_on_data(&s_n, cfg.seed, &data)
+        }
+    };
     let mut max_rel: f64 = 0.0;
     for e in &estimates {
         if let Some(w) = offline.estimates.get((e.seq as usize).wrapping_sub(1)) {
@@ -479,7 +519,12 @@ fn summarise(
     )?;
     writeln!(
         out,
-        "offline twin, same seed:     x {} m  y {} m  distance {} m",
+        "{}x {} m  y {} m  distance {} m",
+        if cfg.sigmf.is_some() {
+            "offline, same tick samples:  "
+        } else {
+            "offline twin, same seed:     "
+        },
         m9(tx),
         m9(ty),
         m9(td)

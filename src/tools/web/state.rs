@@ -552,7 +552,7 @@ mod tests {
         let mut hub = Hub::new(Some("paper".into()), None, Value::Null);
         for k in 1..=(TRACK_POINTS as u64 + 50) {
             let m = SampleMsg {
-                version: wire::WIRE_VERSION,
+                version: wire::SAMPLE_VERSION,
                 scenario: "paper".into(),
                 receiver: "drone1".into(),
                 seq: k,
@@ -562,6 +562,8 @@ mod tests {
                 center_frequency_hz: 1e8,
                 lna_gain_db: 0.0,
                 value: wire::Iq { re: 1.0, im: 0.0 },
+                noise_sigma: None,
+                position_sigma_m: None,
             };
             hub.ingest(&received(topics().sample("drone1").unwrap(), &m)).unwrap();
         }
