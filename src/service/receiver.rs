@@ -420,6 +420,11 @@ async fn publish_live(
         first,
         steps,
     );
+    // the stream's first ticks go out within milliseconds: wait until the
+    // daemon hears this key, as the paced receivers do
+    if !samples.wait_for_subscribers(cfg.wait_for_subscriber, token).await? && !token.is_cancelled() {
+        warn!(receiver = %cfg.receiver, waited_s = cfg.wait_for_subscriber.as_secs_f64(), "no subscriber yet; reading anyway");
+    }
     let positions = Positions::start(cfg, token);
     let (tx, mut rx) = tokio::sync::mpsc::channel(rtl.buffer_chunks.max(1));
     let reader_token = token.child_token();
