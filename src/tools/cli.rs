@@ -106,14 +106,40 @@ pub fn scenario_notes(s: &Scenario, path: Option<&Path>) -> Vec<String> {
 /// daemon, which is expected here (emloc says so itself, once).
 pub const QUIET_ZENOH: &str = "zenoh::net::runtime::orchestrator=error";
 
-/// The exit status for a failed run: 2 for bad input (a bad scenario, or
-/// a flag that overrides it; a file given as a recording that is not
-/// MCAP), as for `emloc`; 1 for anything else.
+/// Bad input given on the command line (a flag's value), as one line.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BadInput(pub String);
+
+/// An error that exits 2, like a bad scenario.
+pub fn usage_error(message: String) -> anyhow::Error {
+    BadInput(message).into()
+}
+
+/// The exit status for a failed run: 2 when the input is bad (the scenario
+/// or a flag that overrides it, a file given as a recording that is not
+/// MCAP, a SigMF recording, a track, a flag's value), as for `emloc`; 1 for
+/// anything else (no peer, a transport or stream failure).
 pub fn exit_code(e: &anyhow::Error) -> i32 {
-    let bad_input = |c: &(dyn std::error::Error + 'static)| {
-        c.is::<ScenarioError>() || matches!(c.downcast_ref(), Some(RecordingError::NotMcap { .. }))
-    };
-    if e.chain().any(bad_input) {
+    use crate::service::receiver::ReceiverError;
+    let bad_input = e.chain().any(|c| {
+        c.is::<ScenarioError>()
+            || c.is::<BadInput>()
+            || matches!(c.downcast_ref(), Some(RecordingError::NotMcap { .. }))
+            || c.is::<crate::service::sigmf::SigmfError>()
+            || c.is::<crate::service::track::TrackError>()
+            || c.is::<crate::service::iq::IqError>()
+            || c.downcast_ref::<ReceiverError>().is_some_and(|r| {
+                !matches!(
+                    r,
+                    ReceiverError::Transport(_)
+                        | ReceiverError::Stream(_)
+                        | ReceiverError::NoSubscriber { .. }
+                        | ReceiverError::NoRecorder { .. }
+                )
+            })
+    });
+    if bad_input {
         2
     } else {
         1
