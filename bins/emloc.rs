@@ -85,13 +85,15 @@ enum Command {
     /// the recorded estimates byte for byte. Ends with the daemon's counters.
     Replay(emloc::tools::record::ReplayArgs),
     /// Export estimates (points, 2-sigma ellipses) and receiver tracks as
-    /// GeoJSON, KML or CSV.
+    /// GeoJSON, KML, CSV or GPX.
     ///
     /// From a recording, or --live from a running daemon (written after
-    /// --count N estimates, --timeout-s, or Ctrl-C). GeoJSON and KML need the
-    /// scenario's geodetic origin (from the recording's scenario or --config),
-    /// or --local for planar metres. CSV: one row per estimate with the full
-    /// covariance (header in docs/RECORDING.md).
+    /// --count N estimates, --timeout-s, or Ctrl-C). GeoJSON, KML and GPX
+    /// need the scenario's geodetic origin (from the recording's scenario or
+    /// --config); GeoJSON and KML take --local for planar metres instead.
+    /// CSV: one row per estimate with the full covariance (header in
+    /// docs/RECORDING.md). GPX (for handheld GNSS units): each receiver's
+    /// track, the estimates as a track, and waypoints (--waypoints).
     Export(emloc::tools::export::ExportArgs),
     /// Serve a live map page of the streaming service (docs/WEB.md).
     ///
@@ -106,6 +108,18 @@ enum Command {
     /// at once; pages reconnect by themselves, and a restarted daemon is
     /// picked up again. Ctrl-C stops.
     Web(emloc::tools::web::WebArgs),
+    /// Send live estimates to TAK as Cursor-on-Target events (docs/TAK.md).
+    ///
+    /// Subscribes to the estimates of the scenarios of --config (each needs
+    /// a geodetic origin) and sends one CoT XML event per estimate to --cot
+    /// udp://HOST:PORT (a datagram each; multicast works) or tcp://HOST:PORT
+    /// (a TAK Server's CoT input; reconnects with backoff, a bounded queue
+    /// in between). One marker per scenario (uid PREFIX-<scenario>), at the
+    /// estimate's latitude and longitude, with ce / le from its covariance
+    /// and the 2-sigma error ellipse. A bad --cot, a scenario without an
+    /// origin or a TCP server that cannot be reached at start: one line,
+    /// exit 2. Ctrl-C stops.
+    Tak(emloc::tools::tak::TakArgs),
     /// Run a zenoh router, for a deployment over several hosts (docs/DEPLOY.md).
     ///
     /// The zenoh router of the zenoh crate, in this binary: no separate
@@ -434,7 +448,12 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
     bar.finish_and_clear();
     if let Some(path) = &a.record {
         let rec = emloc::service::recording::record_twin(&s, s.seed, emloc::service::wire::Format::Json, path)?;
-        eprintln!("recorded run 0 ({} messages) to {}", rec.messages, path.display());
+        eprintln!(
+            "recorded run 0 ({} messages; {}) to {}",
+            rec.messages,
+            emloc::tools::record::location_fix_note(rec.location_fixes),
+            path.display()
+        );
     }
     if a.json {
         println!("{}", serde_json::to_string(&report).context("serialising the report")?);
@@ -841,6 +860,10 @@ fn main() {
             emloc::tools::export::command(&a)
         }
         Command::Web(a) => web_cmd(a),
+        Command::Tak(a) => {
+            emloc::tools::cli::init_tracing("warn");
+            emloc::tools::tak::command(&a)
+        }
         Command::Router(a) => {
             emloc::tools::cli::init_tracing("info,zenoh=warn");
             emloc::tools::router::command(&a)

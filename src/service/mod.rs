@@ -5,6 +5,8 @@
 //! Imports `eval`, `filter` and `model`.
 
 pub mod daemon;
+pub mod foxglove;
+pub mod geo;
 pub mod keys;
 pub mod receiver;
 pub mod record;

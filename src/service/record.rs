@@ -62,6 +62,9 @@ pub struct RecordReport {
     pub clouds: u64,
     /// Payloads on keys outside emloc's key space, or clouds not asked for.
     pub ignored: u64,
+    /// `foxglove.LocationFix` messages written besides the payloads
+    /// (`None`: no geodetic origin, no such channel; docs/RECORDING.md).
+    pub location_fixes: Option<u64>,
 }
 
 /// How recording or replaying failed.
@@ -174,6 +177,7 @@ impl Recorder {
             }
         };
         report.messages = self.writer.messages();
+        report.location_fixes = self.writer.location_fixes();
         let finished = self.writer.finish();
         result?;
         finished?;

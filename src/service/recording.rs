@@ -21,7 +21,15 @@
 //!   the `emloc.recording` metadata record (`log_time`); publish time is
 //!   the publisher's zenoh timestamp when it sent one, else the log time;
 //! - the scenario document, when known, as the attachment `scenario.toml`
-//!   (written first, so a cut file still has it).
+//!   (written first, so a cut file still has it);
+//! - when that scenario has a geodetic origin, each of its estimates also
+//!   as a `foxglove.LocationFix` ([`crate::service::foxglove`]) on the
+//!   channel `emloc/v1/<scenario>/estimate/location_fix`
+//!   ([`location_fix_topic`]): message encoding `json`, schema encoding
+//!   `jsonschema` with Foxglove's published schema, same log and publish
+//!   time as the estimate. That channel is not a zenoh key (nothing is
+//!   published there) and has no `zenoh_encoding`; without an origin it
+//!   is left out, with a note in the log.
 //!
 //! Messages are written unchunked and the file is flushed at least every
 //! [`FLUSH_EVERY`]: a killed recorder loses at most that much, and every
@@ -38,8 +46,10 @@ use mcap::records::{op, MessageHeader, Metadata, Record};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::eval::twin;
+use crate::model::geodetic::LocalFrame;
 use crate::model::propagation::Truth;
 use crate::model::scenario::{Scenario, ScenarioError};
+use crate::service::foxglove::{self, LocationFix};
 use crate::service::keys::{self, Topic};
 use crate::service::wire::{self, EstimateMsg, EstimateStatus, Format, SampleMsg, TruthMsg, BINCODE_ENCODING};
 
@@ -115,6 +125,22 @@ fn message_name(key: &str) -> &'static str {
     }
 }
 
+/// The MCAP topic of a scenario's `foxglove.LocationFix` channel:
+/// `emloc/v1/<scenario>/estimate/location_fix` (next to the estimate's
+/// channel in a topic list; not a zenoh key).
+pub fn location_fix_topic(estimate_key: &str) -> String {
+    format!("{estimate_key}/location_fix")
+}
+
+/// The estimates of one scenario, turned into `foxglove.LocationFix`.
+#[derive(Debug)]
+struct LocationFixes {
+    scenario: String,
+    frame: LocalFrame,
+    channel: Option<u16>,
+    written: u64,
+}
+
 /// Writes a recording. Dropping it finishes the file too, but
 /// [`RecordingWriter::finish`] reports errors.
 pub struct RecordingWriter {
@@ -123,6 +149,7 @@ pub struct RecordingWriter {
     channels: HashMap<(String, String), u16>,
     sequence: HashMap<u16, u32>,
     messages: u64,
+    fixes: Option<LocationFixes>,
     flushed: Instant,
 }
 
@@ -156,6 +183,7 @@ impl RecordingWriter {
             channels: HashMap::new(),
             sequence: HashMap::new(),
             messages: 0,
+            fixes: None,
             flushed: Instant::now(),
         };
         let inner = options.create(BufWriter::new(file)).map_err(|e| w.mcap(e))?;
@@ -188,8 +216,15 @@ impl RecordingWriter {
             let r = w.writer().attach(&attachment);
             r.map_err(|e| w.mcap(e))?;
         }
+        w.fixes = location_fixes(&w.path, scenario_toml);
         w.flush()?;
         Ok(w)
+    }
+
+    /// How many `foxglove.LocationFix` messages were written; `None` when
+    /// the recording has no such channel (no scenario with an origin).
+    pub fn location_fixes(&self) -> Option<u64> {
+        self.fixes.as_ref().map(|f| f.written)
     }
 
     fn mcap(&self, e: mcap::McapError) -> RecordingError {
@@ -265,8 +300,73 @@ impl RecordingWriter {
         let r = self.writer().write_to_known_channel(&header, payload);
         r.map_err(|e| self.mcap(e))?;
         self.messages += 1;
+        self.write_location_fix(key, encoding, payload, log_time_ns, publish_time_ns)?;
         if self.flushed.elapsed() >= FLUSH_EVERY {
             self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// The `foxglove.LocationFix` of an estimate of the scenario with an
+    /// origin, on its channel; nothing for other payloads. An estimate that
+    /// does not decode, or has non-finite numbers, gets none (it is in the
+    /// recording as it came).
+    fn write_location_fix(
+        &mut self,
+        key: &str,
+        encoding: &str,
+        payload: &[u8],
+        log_time_ns: u64,
+        publish_time_ns: u64,
+    ) -> Result<(), RecordingError> {
+        let Some(fixes) = &self.fixes else { return Ok(()) };
+        let ours = matches!(keys::parse(key), Some(Topic::Estimate { scenario }) if scenario == fixes.scenario);
+        let Some(format) = Format::from_encoding(encoding).ok().filter(|_| ours) else {
+            return Ok(());
+        };
+        let Ok(estimate) = wire::decode::<EstimateMsg>(payload, format) else {
+            return Ok(());
+        };
+        let Some(fix) = LocationFix::from_estimate(&estimate, &fixes.frame, log_time_ns) else {
+            return Ok(());
+        };
+        let channel_id = match fixes.channel {
+            Some(id) => id,
+            None => {
+                let schema = self.writer().add_schema(
+                    foxglove::LOCATION_FIX_SCHEMA_NAME,
+                    "jsonschema",
+                    foxglove::LOCATION_FIX_SCHEMA.as_bytes(),
+                );
+                let schema = schema.map_err(|e| self.mcap(e))?;
+                let mut meta = BTreeMap::new();
+                meta.insert("message".to_string(), foxglove::LOCATION_FIX_SCHEMA_NAME.to_string());
+                meta.insert("derived_from".to_string(), key.to_string());
+                let topic = location_fix_topic(key);
+                let r = self.writer().add_channel(schema, &topic, JSON_MESSAGE_ENCODING, &meta);
+                let id = r.map_err(|e| self.mcap(e))?;
+                if let Some(f) = self.fixes.as_mut() {
+                    f.channel = Some(id);
+                }
+                id
+            }
+        };
+        let data = serde_json::to_vec(&fix).map_err(|e| RecordingError::Invalid {
+            path: self.path.display().to_string(),
+            message: format!("encoding a location fix: {e}"),
+        })?;
+        let seq = self.sequence.entry(channel_id).or_insert(0);
+        *seq = seq.wrapping_add(1);
+        let header = MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time: log_time_ns,
+            publish_time: publish_time_ns,
+        };
+        let r = self.writer().write_to_known_channel(&header, &data);
+        r.map_err(|e| self.mcap(e))?;
+        if let Some(f) = self.fixes.as_mut() {
+            f.written += 1;
         }
         Ok(())
     }
@@ -301,6 +401,32 @@ impl RecordingWriter {
         })?;
         Ok(self.messages)
     }
+}
+
+/// The location fixes of the recorded scenario when it has a geodetic
+/// origin; otherwise none, with a note in the log saying why.
+fn location_fixes(path: &Path, scenario_toml: Option<&str>) -> Option<LocationFixes> {
+    let why = match scenario_toml.map(|t| Scenario::from_toml_str(t, "the recorded scenario")) {
+        None => "no scenario document (record with --config FILE)".to_string(),
+        Some(Err(e)) => format!("the scenario document does not parse: {e}"),
+        Some(Ok(s)) => match s.geodetic_frame() {
+            Some(frame) => {
+                return Some(LocationFixes {
+                    scenario: s.name,
+                    frame,
+                    channel: None,
+                    written: 0,
+                })
+            }
+            None => format!("scenario {:?} has no origin_lat_deg / origin_lon_deg", s.name),
+        },
+    };
+    tracing::info!(
+        out = %path.display(),
+        reason = %why,
+        "no foxglove.LocationFix channel: the estimates need a geodetic origin"
+    );
+    None
 }
 
 /// One recorded message.
@@ -553,6 +679,9 @@ pub fn simulated_ns(t_s: f64) -> u64 {
 #[derive(Debug, Clone)]
 pub struct TwinRecording {
     pub messages: u64,
+    /// `foxglove.LocationFix` messages written besides (`None`: the
+    /// scenario has no geodetic origin, so the recording has none).
+    pub location_fixes: Option<u64>,
     /// The run's estimates, as a daemon with the same seed publishes them.
     pub estimates: Vec<EstimateMsg>,
 }
@@ -612,6 +741,11 @@ pub fn record_twin(s: &Scenario, seed: u64, format: Format, path: &Path) -> Resu
         w.write(&topics.estimate(), format.encoding(), &bytes, t_ns, t_ns)?;
         estimates.push(e);
     }
+    let location_fixes = w.location_fixes();
     let messages = w.finish()?;
-    Ok(TwinRecording { messages, estimates })
+    Ok(TwinRecording {
+        messages,
+        location_fixes,
+        estimates,
+    })
 }

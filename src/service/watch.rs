@@ -97,6 +97,18 @@ pub struct WatchReport {
     pub last: Option<EstimateMsg>,
 }
 
+/// The key of the estimates watched: one scenario's
+/// (`emloc/v1/<scenario>/estimate`), or every scenario's.
+///
+/// # Errors
+/// [`TransportError`] when `scenario` is not a valid key chunk.
+pub fn estimate_key(scenario: Option<&str>) -> Result<String, TransportError> {
+    match scenario {
+        Some(s) => Ok(Topics::new(s).map_err(TransportError::from)?.estimate()),
+        None => Ok(keys::all_estimates()),
+    }
+}
+
 /// One human-readable line for an estimate; with the truth position, the
 /// error (estimate minus truth) in x and y.
 pub fn format_estimate(e: &EstimateMsg, truth_m: Option<[f64; 3]>) -> String {
@@ -150,12 +162,13 @@ async fn watch(
     status: &mut (dyn Write + Send),
 ) -> Result<WatchReport, WatchError> {
     let started = tokio::time::Instant::now();
-    let (estimate_key, truth_key, health_key) = match &cfg.scenario {
+    let estimate_key = estimate_key(cfg.scenario.as_deref())?;
+    let (truth_key, health_key) = match &cfg.scenario {
         Some(s) => {
             let t = Topics::new(s).map_err(TransportError::from)?;
-            (t.estimate(), t.truth(), t.health())
+            (t.truth(), t.health())
         }
-        None => (keys::all_estimates(), keys::all_truths(), keys::all_health()),
+        None => (keys::all_truths(), keys::all_health()),
     };
     let estimates = transport::subscribe(session, estimate_key.clone()).await?;
     let truths = transport::subscribe(session, truth_key).await?;

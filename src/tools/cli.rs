@@ -105,12 +105,24 @@ pub fn scenario_notes(s: &Scenario, path: Option<&Path>) -> Vec<String> {
 /// daemon, which is expected here (emloc says so itself, once).
 pub const QUIET_ZENOH: &str = "zenoh::net::runtime::orchestrator=error";
 
-/// Log to stderr, filtered by `RUST_LOG` (default: `default_filter` plus
-/// [`QUIET_ZENOH`]).
-/// The exit status for a failed run: 2 when the scenario (or a flag that
-/// overrides it) is bad, as for `emloc`; 1 for anything else.
+/// A flag or an input file that cannot be used: exit status 2, like a bad
+/// scenario ([`exit_code`]).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BadInput(pub String);
+
+/// The exit status for a failed run: 2 when the input is bad (the scenario,
+/// a flag that overrides it, a [`BadInput`], a `--cot` target or a
+/// `--tiles` source that cannot be used), as for `emloc`; 1 for anything
+/// else.
 pub fn exit_code(e: &anyhow::Error) -> i32 {
-    if e.chain().any(|c| c.is::<ScenarioError>()) {
+    let bad = |c: &(dyn std::error::Error + 'static)| {
+        c.is::<ScenarioError>()
+            || c.is::<BadInput>()
+            || c.downcast_ref::<crate::tools::tak::TakError>().is_some_and(|t| t.is_bad_input())
+            || c.downcast_ref::<crate::tools::web::WebError>().is_some_and(|w| w.is_bad_input())
+    };
+    if e.chain().any(bad) {
         2
     } else {
         1
@@ -127,6 +139,8 @@ pub fn default_sigpipe() {
     }
 }
 
+/// Log to stderr, filtered by `RUST_LOG` (default: `default_filter` plus
+/// [`QUIET_ZENOH`]).
 pub fn init_tracing(default_filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("{default_filter},{QUIET_ZENOH}")));

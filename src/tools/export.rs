@@ -8,13 +8,23 @@
 //! - KML: the same, as Placemarks in three Folders.
 //! - CSV: one row per estimate with all nine covariance entries
 //!   ([`CSV_HEADER`]).
+//! - GPX 1.1, for handheld GNSS units: each receiver's track and the
+//!   estimates of each scenario as `trk`s, the truth as a `trk` (or a
+//!   `wpt` when it stands still), and the last estimate of each scenario
+//!   (or every estimate, or none: [`Waypoints`]) as a `wpt` to navigate
+//!   to. `ele` is the height above the WGS 84 ellipsoid (GPX does not say
+//!   which datum; a unit that reads it as above sea level is off by the
+//!   local geoid height, tens of metres). No `time`: a recording's steps
+//!   have no wall-clock time in every case; step and error are in `desc`.
 //!
 //! Longitude and latitude need the scenario's geodetic origin
 //! (`origin_lat_deg`, `origin_lon_deg`), from the recording's scenario or
 //! `--config`. Without one GeoJSON and KML are refused, unless `--local`
 //! asks for the local frame: coordinates are then east and north metres
-//! (not RFC 7946; for plotting tools that take planar coordinates). CSV
-//! always has the local metres, and latitude and longitude when known.
+//! (not RFC 7946; for plotting tools that take planar coordinates); GPX
+//! is refused (it has latitude and longitude only). CSV always has the
+//! local metres, and latitude and longitude when known. A refusal is one
+//! line and exit status 2.
 //!
 //! The 2-sigma ellipse is that of the horizontal (east, north) 2x2 block of
 //! the covariance: semi-axes twice the square roots of its eigenvalues. For
@@ -80,6 +90,20 @@ pub enum ExportFormat {
     Kml,
     /// CSV, one row per estimate, full covariance.
     Csv,
+    /// GPX 1.1: tracks and waypoints, for handheld GNSS units.
+    Gpx,
+}
+
+/// Which estimates a GPX export also writes as waypoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Waypoints {
+    /// The last estimate of each scenario.
+    #[default]
+    Last,
+    /// Every estimate.
+    All,
+    /// None (the estimates' track only).
+    None,
 }
 
 /// What an export shows: the estimates, the receivers' reported tracks and
@@ -456,6 +480,151 @@ pub fn kml(data: &ExportData, frame: &Frame) -> Result<String> {
     String::from_utf8(out).context("the KML writer wrote invalid UTF-8")
 }
 
+/// GPX's namespace (version 1.1).
+pub const GPX_NAMESPACE: &str = "http://www.topografix.com/GPX/1/1";
+
+/// A `wpt` or `trkpt` element: position, then `name` and `desc` when given.
+fn gpx_point(
+    w: &mut quick_xml::Writer<Vec<u8>>,
+    tag: &str,
+    frame: &Frame,
+    enu_m: [f64; 3],
+    name: Option<&str>,
+    desc: Option<&str>,
+) -> std::io::Result<()> {
+    use quick_xml::events::BytesText;
+    let [lon, lat, ele] = written(frame, enu_m);
+    w.create_element(tag)
+        .with_attributes([("lat", lat.to_string().as_str()), ("lon", lon.to_string().as_str())])
+        .write_inner_content(|w| {
+            w.create_element("ele").write_text_content(BytesText::new(&ele.to_string()))?;
+            if let Some(n) = name {
+                w.create_element("name").write_text_content(BytesText::new(n))?;
+            }
+            if let Some(d) = desc {
+                w.create_element("desc").write_text_content(BytesText::new(d))?;
+            }
+            Ok(())
+        })?;
+    Ok(())
+}
+
+/// A `trk` of one segment.
+fn gpx_track(
+    w: &mut quick_xml::Writer<Vec<u8>>,
+    frame: &Frame,
+    name: &str,
+    kind: &str,
+    points: &[(String, [f64; 3])],
+) -> std::io::Result<()> {
+    use quick_xml::events::BytesText;
+    w.create_element("trk").write_inner_content(|w| {
+        w.create_element("name").write_text_content(BytesText::new(name))?;
+        w.create_element("type").write_text_content(BytesText::new(kind))?;
+        w.create_element("trkseg").write_inner_content(|w| {
+            for (n, p) in points {
+                gpx_point(w, "trkpt", frame, *p, Some(n), None)?;
+            }
+            Ok(())
+        })?;
+        Ok(())
+    })?;
+    Ok(())
+}
+
+fn estimate_desc(e: &EstimateMsg) -> String {
+    let el = ellipse_2sigma(&e.cov_m2);
+    format!(
+        "emloc estimate of {}: step {}, t {} s, status {}; 2-sigma ellipse ({:.1} %) {:.1} m by {:.1} m, \
+         major axis {:.1} deg from east; height sd {:.1} m; {} receivers",
+        e.scenario,
+        e.seq,
+        e.t_s,
+        e.status,
+        100.0 * ELLIPSE_CONFIDENCE,
+        el.semi_major_m,
+        el.semi_minor_m,
+        el.orientation_deg,
+        e.cov_m2[2][2].max(0.0).sqrt(),
+        e.receivers.len()
+    )
+}
+
+/// The GPX 1.1 document of `data` (see the module docs), in the geodetic
+/// frame `frame`.
+///
+/// # Errors
+/// The XML writer's error (none expected).
+pub fn gpx(data: &ExportData, frame: &LocalFrame, waypoints: Waypoints) -> Result<String> {
+    use quick_xml::events::{BytesDecl, BytesText, Event};
+    let frame = Frame::Geodetic(*frame);
+    let mut by_scenario: BTreeMap<&str, Vec<&EstimateMsg>> = BTreeMap::new();
+    for e in &data.estimates {
+        by_scenario.entry(&e.scenario).or_default().push(e);
+    }
+    for list in by_scenario.values_mut() {
+        list.sort_by_key(|e| e.seq);
+        list.dedup_by_key(|e| e.seq);
+    }
+    let truth = by_seq(&data.truth);
+    let still = truth.first().is_some_and(|f| truth.iter().all(|p| p.1 == f.1));
+    let name = by_scenario.keys().copied().collect::<Vec<_>>().join(", ");
+    let mut w = quick_xml::Writer::new_with_indent(Vec::new(), b' ', 1);
+    let creator = format!("emloc {}", env!("CARGO_PKG_VERSION"));
+    let written: std::io::Result<()> = (|| {
+        w.write_event(Event::Decl(BytesDecl::new("1.0", Some("UTF-8"), None)))?;
+        w.create_element("gpx")
+            .with_attributes([("version", "1.1"), ("creator", creator.as_str()), ("xmlns", GPX_NAMESPACE)])
+            .write_inner_content(|w| {
+                w.create_element("metadata").write_inner_content(|w| {
+                    let title = if name.is_empty() { "emloc".to_string() } else { format!("emloc {name}") };
+                    w.create_element("name").write_text_content(BytesText::new(&title))?;
+                    w.create_element("desc").write_text_content(BytesText::new(
+                        "emloc: estimated emitter positions and the receivers' tracks; \
+                         ele is the height above the WGS 84 ellipsoid",
+                    ))?;
+                    Ok(())
+                })?;
+                for (scenario, list) in &by_scenario {
+                    let chosen: &[&EstimateMsg] = match waypoints {
+                        Waypoints::All => list,
+                        Waypoints::Last => &list[list.len().saturating_sub(1)..],
+                        Waypoints::None => &[],
+                    };
+                    for e in chosen {
+                        let n = format!("{scenario} estimate {}", e.seq);
+                        gpx_point(w, "wpt", &frame, e.mean_m, Some(&n), Some(&estimate_desc(e)))?;
+                    }
+                }
+                if let (true, Some(t)) = (still, truth.first()) {
+                    gpx_point(w, "wpt", &frame, t.1, Some("truth"), Some("the simulated emitter"))?;
+                }
+                for (id, points) in &data.tracks {
+                    let pts: Vec<(String, [f64; 3])> =
+                        by_seq(points).iter().map(|p| (format!("{id} step {}", p.0), p.1)).collect();
+                    if !pts.is_empty() {
+                        gpx_track(w, &frame, &format!("receiver {id}"), "receiver", &pts)?;
+                    }
+                }
+                for (scenario, list) in &by_scenario {
+                    let pts: Vec<(String, [f64; 3])> =
+                        list.iter().map(|e| (format!("estimate {}", e.seq), e.mean_m)).collect();
+                    gpx_track(w, &frame, &format!("{scenario} estimates"), "estimate", &pts)?;
+                }
+                if !still && !truth.is_empty() {
+                    let pts: Vec<(String, [f64; 3])> = truth.iter().map(|p| (format!("truth step {}", p.0), p.1)).collect();
+                    gpx_track(w, &frame, "truth", "truth", &pts)?;
+                }
+                Ok(())
+            })?;
+        Ok(())
+    })();
+    written.context("writing GPX")?;
+    let mut out = w.into_inner();
+    out.push(b'\n');
+    String::from_utf8(out).context("the GPX writer wrote invalid UTF-8")
+}
+
 /// The CSV of `data`: [`CSV_HEADER`], one row per estimate; latitude,
 /// longitude and height empty without a geodetic frame.
 ///
@@ -499,27 +668,50 @@ pub fn csv(data: &ExportData, frame: Option<&LocalFrame>) -> Result<String> {
 }
 
 /// Write `data` in `format`. `frame`: the geodetic frame, if any; `local`
-/// allows GeoJSON and KML in the local frame without one.
+/// allows GeoJSON and KML in the local frame without one. GPX writes the
+/// last estimate of each scenario as a waypoint ([`render_with`] chooses).
 ///
 /// # Errors
-/// GeoJSON or KML without a geodetic frame and without `local`: a
-/// one-line error saying how to give one.
+/// GeoJSON or KML without a geodetic frame and without `local`, GPX
+/// without a geodetic frame or with `local`: a one-line
+/// [`BadInput`](crate::tools::cli::BadInput) saying how to give one.
 pub fn render(data: &ExportData, format: ExportFormat, frame: Option<LocalFrame>, local: bool) -> Result<String> {
+    render_with(data, format, frame, local, Waypoints::default())
+}
+
+/// [`render`], with the GPX waypoints chosen.
+///
+/// # Errors
+/// As [`render`].
+pub fn render_with(
+    data: &ExportData,
+    format: ExportFormat,
+    frame: Option<LocalFrame>,
+    local: bool,
+    waypoints: Waypoints,
+) -> Result<String> {
+    use crate::tools::cli::BadInput;
+    let no_origin = "no geodetic origin to give longitude and latitude: the scenario has no \
+                     origin_lat_deg / origin_lon_deg (give --config FILE with them";
     let planar = || -> Result<Frame> {
         match (frame, local) {
             (_, true) => Ok(Frame::Local),
             (Some(f), false) => Ok(Frame::Geodetic(f)),
-            (None, false) => bail!(
-                "no geodetic origin to give longitude and latitude: the scenario has no \
-                 origin_lat_deg / origin_lon_deg (give --config FILE with them, or --local \
-                 for east/north metres, which is not RFC 7946)"
-            ),
+            (None, false) => Err(BadInput(format!(
+                "{no_origin}, or --local for east/north metres, which is not RFC 7946)"
+            ))
+            .into()),
         }
     };
     match format {
         ExportFormat::Geojson => Ok(geojson(data, &planar()?)),
         ExportFormat::Kml => kml(data, &planar()?),
         ExportFormat::Csv => csv(data, if local { None } else { frame.as_ref() }),
+        ExportFormat::Gpx => match (frame, local) {
+            (_, true) => Err(BadInput("--local: GPX holds latitude and longitude only".into()).into()),
+            (None, false) => Err(BadInput(format!("GPX: {no_origin})")).into()),
+            (Some(f), false) => gpx(data, &f, waypoints),
+        },
     }
 }
 
@@ -533,6 +725,9 @@ pub struct ExportArgs {
     /// Output format.
     #[arg(long, value_enum, default_value_t = ExportFormat::Geojson)]
     pub format: ExportFormat,
+    /// With --format gpx: which estimates are also waypoints.
+    #[arg(long, value_enum, default_value_t = Waypoints::Last)]
+    pub waypoints: Waypoints,
     /// Where to write; default: standard output.
     #[arg(long, short, value_name = "FILE")]
     pub out: Option<PathBuf>,
@@ -667,7 +862,7 @@ pub fn command(a: &ExportArgs) -> Result<()> {
         eprintln!("warning: {} payloads did not decode and are left out", data.undecodable);
     }
     let frame = scenario.as_ref().and_then(Scenario::geodetic_frame);
-    let text = render(&data, a.format, frame, a.local)?;
+    let text = render_with(&data, a.format, frame, a.local, a.waypoints)?;
     write_out(a.out.as_deref(), &text)?;
     eprintln!(
         "exported {} estimates and {} receiver tracks{}",

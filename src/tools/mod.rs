@@ -1,6 +1,7 @@
 //! Command tooling, not the engine: the flags the binaries share, the
-//! loopback demo, the load test, the benchmark, the exports, the record
-//! and replay commands and the zenoh router. Nothing below imports from here.
+//! loopback demo, the load test, the benchmark, the exports (GeoJSON, KML,
+//! CSV, GPX), the record and replay commands, the TAK bridge, the live
+//! page with its offline tiles, and the zenoh router. Nothing below imports from here.
 
 pub mod bench;
 pub mod cli;
@@ -12,4 +13,5 @@ pub mod loadtest;
 pub mod mesh;
 pub mod record;
 pub mod router;
+pub mod tak;
 pub mod web;

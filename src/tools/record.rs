@@ -112,16 +112,27 @@ pub fn record_command(a: &RecordArgs) -> Result<()> {
             Ok::<_, anyhow::Error>(record::record(session, cfg, token).await?)
         })?;
     eprintln!(
-        "recorded {} messages to {}: {} samples, {} estimates, {} truth, {} health, {} clouds",
+        "recorded {} messages to {}: {} samples, {} estimates, {} truth, {} health, {} clouds; {}",
         report.messages,
         a.out.display(),
         report.samples,
         report.estimates,
         report.truth,
         report.health,
-        report.clouds
+        report.clouds,
+        location_fix_note(report.location_fixes)
     );
     Ok(())
+}
+
+/// What a recording holds for Foxglove's map, in words.
+pub fn location_fix_note(fixes: Option<u64>) -> String {
+    match fixes {
+        Some(n) => format!("{n} estimates as foxglove.LocationFix"),
+        None => "no foxglove.LocationFix channel (it needs the scenario's geodetic origin: \
+                 origin_lat_deg / origin_lon_deg; emloc record takes the scenario from --config FILE)"
+            .to_string(),
+    }
 }
 
 /// Run `emloc replay`: prints what was published, and the daemon's

@@ -5,6 +5,9 @@
 //! CDN) and pushes the hub's events to each open page over Server-Sent
 //! Events (`GET /events`); `GET /state` is the same state as one JSON
 //! object, for scripts. docs/WEB.md describes the page and the events.
+//! With `--tiles mbtiles:FILE` or `--tiles dir:PATH` it also serves the
+//! map tiles, at `GET /tiles/{z}/{x}/{y}` ([`tiles`]), so that a map shows
+//! with no network at all.
 //!
 //! Memory stays bounded whatever the peers and browsers do: the hub's
 //! parts are capped ([`state`]), the events go through one bounded
@@ -17,6 +20,7 @@
 //! or estimate seq going back).
 
 pub mod state;
+pub mod tiles;
 
 use std::convert::Infallible;
 use std::net::SocketAddr;
@@ -24,7 +28,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use axum::extract::State;
+use axum::extract::{Path, State};
 use axum::http::{header, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -40,6 +44,7 @@ use crate::model::scenario::Scenario;
 use crate::service::keys;
 use crate::service::transport::{self, Session, TransportError};
 use state::{Hub, ScenarioInfo};
+use tiles::{LocalTiles, TileError, TileSource};
 
 /// Where `emloc web` listens by default.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:8080";
@@ -63,8 +68,9 @@ pub struct WebConfig {
     pub scenario: Option<String>,
     /// The scenario file: origin (lat/lon), receivers, bound per step.
     pub info: Option<Scenario>,
-    /// A map tile URL template with `{z}`, `{x}` and `{y}` (the page's
-    /// browser fetches the tiles; needs a geodetic origin).
+    /// Map tiles (needs a geodetic origin): a URL template with `{z}`,
+    /// `{x}` and `{y}` (the page's browser fetches the tiles), or
+    /// `mbtiles:FILE` / `dir:PATH`, served here ([`TileSource::parse`]).
     pub tiles: Option<String>,
     /// Attribution text drawn with the tiles.
     pub tiles_attribution: Option<String>,
@@ -85,23 +91,46 @@ pub enum WebError {
     TileTemplate(String),
     #[error("--tiles needs a geodetic origin: a scenario file (--config FILE) with origin_lat_deg and origin_lon_deg")]
     TilesWithoutOrigin,
+    #[error("{0}")]
+    Tiles(#[source] TileError),
+}
+
+impl WebError {
+    /// A flag or a file that cannot work (exit status 2), as opposed to a
+    /// failure while serving.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(
+            self,
+            WebError::TileTemplate(_) | WebError::TilesWithoutOrigin | WebError::Tiles(_)
+        )
+    }
 }
 
 impl WebConfig {
-    /// Check the options that do not need the network.
+    /// Check the options that do not need the network (opening a local
+    /// tile source to see that it serves).
     ///
     /// # Errors
-    /// [`WebError::TileTemplate`], [`WebError::TilesWithoutOrigin`].
+    /// [`WebError::TileTemplate`], [`WebError::TilesWithoutOrigin`],
+    /// [`WebError::Tiles`].
     pub fn check(&self) -> Result<(), WebError> {
-        if let Some(t) = &self.tiles {
+        self.local_tiles().map(|_| ())
+    }
+
+    /// The local tile source of `--tiles mbtiles:` / `dir:`, opened (none
+    /// for a template or no tiles), after the checks of [`Self::check`].
+    fn local_tiles(&self) -> Result<Option<LocalTiles>, WebError> {
+        let Some(t) = &self.tiles else { return Ok(None) };
+        let source = TileSource::parse(t);
+        if let TileSource::Template(t) = &source {
             if !["{z}", "{x}", "{y}"].iter().all(|p| t.contains(p)) {
                 return Err(WebError::TileTemplate(t.clone()));
             }
-            if self.info.as_ref().and_then(Scenario::geodetic_frame).is_none() {
-                return Err(WebError::TilesWithoutOrigin);
-            }
         }
-        Ok(())
+        if self.info.as_ref().and_then(Scenario::geodetic_frame).is_none() {
+            return Err(WebError::TilesWithoutOrigin);
+        }
+        LocalTiles::open(&source).map_err(WebError::Tiles)
     }
 }
 
@@ -123,6 +152,7 @@ struct App {
     events: broadcast::Sender<Arc<str>>,
     pages: AtomicUsize,
     token: CancellationToken,
+    tiles: Option<Arc<LocalTiles>>,
 }
 
 impl App {
@@ -172,23 +202,36 @@ async fn serve(
     cfg: &WebConfig,
     token: &CancellationToken,
 ) -> Result<(), WebError> {
-    cfg.check()?;
+    let local = cfg.local_tiles()?.map(Arc::new);
     let only = cfg
         .scenario
         .clone()
         .or_else(|| cfg.info.as_ref().map(|s| s.name.clone()));
     let info = cfg.info.as_ref().map(ScenarioInfo::new);
-    let page = json!({
-        "tiles": cfg.tiles,
-        "tiles_attribution": cfg.tiles_attribution,
-        "endpoints": cfg.endpoints,
-    });
+    let page = match &local {
+        Some(t) => json!({
+            "tiles": tiles::LOCAL_TEMPLATE,
+            "tiles_min_zoom": t.min_zoom,
+            "tiles_max_zoom": t.max_zoom,
+            "tiles_attribution": cfg.tiles_attribution.clone().or_else(|| t.attribution.clone()),
+            "endpoints": cfg.endpoints,
+        }),
+        None => json!({
+            "tiles": cfg.tiles,
+            "tiles_attribution": cfg.tiles_attribution,
+            "endpoints": cfg.endpoints,
+        }),
+    };
+    if let Some(t) = &local {
+        info!(tiles = %t.name, min_zoom = t.min_zoom, max_zoom = t.max_zoom, "serving map tiles");
+    }
     let (events, _) = broadcast::channel(EVENT_QUEUE);
     let app = Arc::new(App {
         hub: Mutex::new(Hub::new(only.clone(), info, page)),
         events,
         pages: AtomicUsize::new(0),
         token: token.child_token(),
+        tiles: local,
     });
     let sub = transport::subscribe(session, keys::everything()).await?;
     let feeder = {
@@ -224,6 +267,7 @@ async fn serve(
         )
         .route("/events", get(event_stream))
         .route("/state", get(state_json))
+        .route("/tiles/{z}/{x}/{y}", get(tile))
         .with_state(app.clone());
     let addr: Option<SocketAddr> = listener.local_addr().ok();
     info!(
@@ -268,7 +312,35 @@ async fn state_json(State(app): State<Arc<App>>) -> Response {
     let snap = app.snapshot();
     let mut v: Value = serde_json::from_str(&snap).unwrap_or(Value::Null);
     v["pages"] = json!(app.pages.load(Ordering::SeqCst));
+    if let Some(t) = &app.tiles {
+        let (served, missing) = t.counts();
+        v["tiles"] = json!({ "source": t.name, "served": served, "missing": missing });
+    }
     ([(header::CONTENT_TYPE, "application/json")], v.to_string()).into_response()
+}
+
+/// `GET /tiles/{z}/{x}/{y}`: a tile of the local source (XYZ scheme), 404
+/// when it holds none there (or there is no local source).
+async fn tile(State(app): State<Arc<App>>, Path((z, x, y)): Path<(u8, u32, u32)>) -> Response {
+    let Some(tiles) = app.tiles.clone() else {
+        return (StatusCode::NOT_FOUND, "no local tiles (--tiles mbtiles:FILE or dir:PATH)").into_response();
+    };
+    match tokio::task::spawn_blocking(move || tiles.get(z, x, y)).await {
+        Ok(Ok(Some(t))) => (
+            [
+                (header::CONTENT_TYPE, t.content_type),
+                (header::CACHE_CONTROL, "max-age=3600"),
+            ],
+            t.data,
+        )
+            .into_response(),
+        Ok(Ok(None)) => (StatusCode::NOT_FOUND, format!("no tile {z}/{x}/{y}")).into_response(),
+        Ok(Err(e)) => {
+            warn!(reason = %e, "cannot read a tile");
+            (StatusCode::INTERNAL_SERVER_ERROR, e).into_response()
+        }
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
 }
 
 async fn event_stream(State(app): State<Arc<App>>) -> Response {
@@ -325,12 +397,14 @@ pub struct WebArgs {
     /// --config names).
     #[arg(long, value_name = "NAME", conflicts_with = "config")]
     pub scenario: Option<String>,
-    /// Map tiles under the plot: a URL template with {z}, {x} and {y},
-    /// e.g. https://tile.openstreetmap.org/{z}/{x}/{y}.png (the browser
-    /// fetches them; mind the provider's usage policy). Needs --config
-    /// with a geodetic origin. Without it no tile is fetched: the page
-    /// works offline.
-    #[arg(long, value_name = "TEMPLATE")]
+    /// Map tiles under the plot (needs --config with a geodetic origin):
+    /// mbtiles:FILE, an MBTiles file of image tiles, or dir:PATH, a folder
+    /// of Z/X/Y.png tiles, both served by this server (no network); or a
+    /// URL template with {z}, {x} and {y}, e.g.
+    /// https://tile.openstreetmap.org/{z}/{x}/{y}.png, which the browser
+    /// fetches (mind the provider's usage policy). Without it no tile is
+    /// drawn and nothing is fetched.
+    #[arg(long, value_name = "SOURCE")]
     pub tiles: Option<String>,
     /// Attribution drawn over the tiles, e.g. "(c) OpenStreetMap contributors".
     #[arg(long, value_name = "TEXT", requires = "tiles")]

@@ -166,7 +166,8 @@ function fit(sc) {
   view.mpp = Math.max((b[1] - b[0]) / Math.max(w - 200, 50), (b[3] - b[2]) / Math.max(h - 110, 50), 0.001);
 }
 
-// ---- tiles (only with --tiles and a geodetic origin)
+// ---- tiles (only with --tiles and a geodetic origin; local ones come from
+// this server at tiles/{z}/{x}/{y}, with the zoom levels the source holds)
 const tileCache = new Map();
 function tile(z, x, y) {
   const key = z + '/' + x + '/' + y;
@@ -183,7 +184,9 @@ function tile(z, x, y) {
 function drawTiles(sc, w, h) {
   if (!S.page.tiles || !sc.frame) return;
   const c = toGeodetic(sc.frame, view.cx, view.cy, 0);
-  const z = Math.max(0, Math.min(19, Math.round(Math.log2(156543.034 * Math.cos(rad(c.lat)) / view.mpp))));
+  // the level nearest the view's resolution, within the levels the source holds
+  const zmin = S.page.tiles_min_zoom ?? 0, zmax = S.page.tiles_max_zoom ?? 19;
+  const z = Math.max(zmin, Math.min(zmax, Math.round(Math.log2(156543.034 * Math.cos(rad(c.lat)) / view.mpp))));
   const n = Math.pow(2, z);
   const tx = (lon) => (lon + 180) / 360 * n;
   const ty = (lat) => (1 - Math.log(Math.tan(rad(lat)) + 1 / Math.cos(rad(lat))) / Math.PI) / 2 * n;
