@@ -242,6 +242,72 @@ fn the_csv_has_the_documented_header_and_the_full_covariance() {
     assert!(e.to_string().contains("origin_lat_deg"), "{e}");
 }
 
+/// A GPX point as a geodetic position.
+fn gpx_geodetic(w: &gpx::Waypoint) -> Geodetic {
+    let p = w.point();
+    Geodetic {
+        lon_deg: p.x(),
+        lat_deg: p.y(),
+        alt_m: w.elevation.expect("an ele"),
+    }
+}
+
+#[test]
+fn the_gpx_parses_and_holds_the_tracks_and_the_estimates() {
+    let s = scenario(40);
+    let frame = s.geodetic_frame().unwrap();
+    let (_dir, path, estimates) = recorded(&s, 1);
+    let rec = recording::read(&path).unwrap();
+    let data = ExportData::from_recording(&rec);
+    let text = export::render(&data, ExportFormat::Gpx, s.geodetic_frame(), false).unwrap();
+    let doc = gpx::read(text.as_bytes()).expect("the GPX parses");
+    assert_eq!(doc.version, gpx::GpxVersion::Gpx11);
+    // the default: the last estimate as the one waypoint (the truth is still: a waypoint too)
+    let names: Vec<&str> = doc.waypoints.iter().filter_map(|w| w.name.as_deref()).collect();
+    assert_eq!(names, ["paper estimate 40", "truth"], "{names:?}");
+    let near = |w: &gpx::Waypoint, enu: [f64; 3], what: &str| {
+        let back = frame.to_enu(gpx_geodetic(w));
+        for a in 0..3 {
+            assert!((back[a] - enu[a]).abs() < 2e-3, "{what}: {back:?} vs {enu:?}");
+        }
+    };
+    near(&doc.waypoints[0], estimates[39].mean_m, "last estimate");
+    near(&doc.waypoints[1], s.emitter.position_m, "truth");
+    // a track per receiver, at the positions of its samples, then the estimates'
+    let tracks: Vec<(&str, usize)> = doc
+        .tracks
+        .iter()
+        .map(|t| (t.name.as_deref().unwrap_or(""), t.segments[0].points.len()))
+        .collect();
+    let mut want: Vec<(String, usize)> = s.receivers.iter().map(|r| (format!("receiver {}", r.id), 40)).collect();
+    want.sort();
+    want.push(("paper estimates".into(), 40));
+    assert_eq!(tracks, want.iter().map(|(n, k)| (n.as_str(), *k)).collect::<Vec<_>>());
+    for t in &doc.tracks[..4] {
+        let id = t.name.as_deref().unwrap().strip_prefix("receiver ").unwrap();
+        let samples = &data.tracks[id];
+        for (p, (seq, pos)) in t.segments[0].points.iter().zip(samples) {
+            assert_eq!(p.name.as_deref(), Some(format!("{id} step {seq}").as_str()));
+            near(p, *pos, id);
+        }
+    }
+    for (p, e) in doc.tracks[4].segments[0].points.iter().zip(&estimates) {
+        assert_eq!(p.name.as_deref(), Some(format!("estimate {}", e.seq).as_str()));
+        near(p, e.mean_m, "estimate track");
+    }
+    // every estimate as a waypoint, or none
+    let all = export::render_with(&data, ExportFormat::Gpx, s.geodetic_frame(), false, export::Waypoints::All).unwrap();
+    assert_eq!(gpx::read(all.as_bytes()).unwrap().waypoints.len(), 41);
+    let none = export::render_with(&data, ExportFormat::Gpx, s.geodetic_frame(), false, export::Waypoints::None).unwrap();
+    assert_eq!(gpx::read(none.as_bytes()).unwrap().waypoints.len(), 1);
+    // no origin, or --local: refused, as bad input
+    for (frame, local) in [(None, false), (s.geodetic_frame(), true)] {
+        let e = export::render(&data, ExportFormat::Gpx, frame, local).unwrap_err();
+        assert!(e.is::<emloc::tools::cli::BadInput>(), "{e}");
+        assert_eq!(emloc::tools::cli::exit_code(&e), 2);
+    }
+}
+
 #[test]
 fn the_command_line_records_a_twin_and_exports_it() {
     let dir = tempfile::tempdir().unwrap();
@@ -265,7 +331,7 @@ fn the_command_line_records_a_twin_and_exports_it() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--runs 1"));
-    for (format, file) in [("geojson", "x.geojson"), ("kml", "x.kml"), ("csv", "x.csv")] {
+    for (format, file) in [("geojson", "x.geojson"), ("kml", "x.kml"), ("csv", "x.csv"), ("gpx", "x.gpx")] {
         let target = dir.path().join(file);
         let out = std::process::Command::new(emloc)
             .args(["export", "--format", format, "--out"])
@@ -290,6 +356,10 @@ fn the_command_line_records_a_twin_and_exports_it() {
             "kml" => {
                 text.parse::<kml::Kml>().unwrap();
             }
+            "gpx" => {
+                let g = gpx::read(text.as_bytes()).unwrap();
+                assert_eq!((g.waypoints.len(), g.tracks.len()), (2, 5));
+            }
             _ => assert_eq!(text.lines().count(), 16),
         }
     }
@@ -306,9 +376,17 @@ fn the_command_line_records_a_twin_and_exports_it() {
         .arg(&plain)
         .output()
         .unwrap();
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--local") && err.lines().count() == 1, "{err}");
+    let out = std::process::Command::new(emloc)
+        .args(["export", "--format", "gpx"])
+        .arg(&plain)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("GPX") && err.lines().count() == 1, "{err}");
     let out = std::process::Command::new(emloc)
         .args(["export", "--local"])
         .arg(&plain)

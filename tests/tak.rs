@@ -433,7 +433,7 @@ fn bad_input_is_one_line_and_exit_status_2() {
         (vec!["--cot", "udp://127.0.0.1:70000", "--config", config], "not a number"),
         (vec!["--cot", "udp://127.0.0.1:6969"], "has no geodetic origin"),
         (vec!["--cot", "udp://127.0.0.1:6969", "--config", no_origin.to_str().unwrap()], "has no geodetic origin"),
-        (vec!["--cot", "udp://127.0.0.1:6969", "--config", config, "--stale-s", "-1"], "--stale-s"),
+        (vec!["--cot", "udp://127.0.0.1:6969", "--config", config, "--stale-s=-1"], "--stale-s"),
         (vec!["--cot", &refused, "--config", config, "--wait-s", "0"], "cannot reach the TAK server"),
     ];
     for (args, want) in cases {

@@ -549,3 +549,192 @@ async fn several_pages_at_once_a_page_that_leaves_and_the_page_limit() {
     within(30, "daemon stops", daemon).await.unwrap().unwrap();
     within(30, "server stops", server).await.unwrap().expect("server run");
 }
+
+/// A solid `rgb` PNG tile of 256 x 256 pixels.
+fn solid_png(rgb: [u8; 3]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, 256, 256);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut w = enc.write_header().unwrap();
+    w.write_image_data(&rgb.repeat(256 * 256)).unwrap();
+    w.finish().unwrap();
+    out
+}
+
+/// Web Mercator tile column and row (XYZ: from the north) of a point.
+fn tile_of(lat: f64, lon: f64, z: u8) -> (u32, u32) {
+    let n = f64::from(1u32 << z);
+    let x = (lon + 180.0) / 360.0 * n;
+    let r = lat.to_radians();
+    let y = (1.0 - (r.tan() + 1.0 / r.cos()).ln() / std::f64::consts::PI) / 2.0 * n;
+    (x.floor() as u32, y.floor() as u32)
+}
+
+/// The tiles' colour, and the colour of the rows a server that forgot
+/// MBTiles' south-up rows would send.
+const TILE_RGB: [u8; 3] = [40, 170, 90];
+const FLIPPED_RGB: [u8; 3] = [220, 30, 30];
+
+/// An MBTiles file covering `lat`, `lon` +- `span_deg` at `zooms`: the
+/// right rows in [`TILE_RGB`], the same XYZ numbers taken as TMS rows in
+/// [`FLIPPED_RGB`].
+fn make_mbtiles(path: &Path, lat: f64, lon: f64, span_deg: f64, zooms: std::ops::RangeInclusive<u8>) -> usize {
+    let c = rusqlite::Connection::open(path).unwrap();
+    c.execute_batch(
+        "CREATE TABLE metadata (name text, value text);
+         CREATE TABLE tiles (zoom_level integer, tile_column integer, tile_row integer, tile_data blob);
+         CREATE UNIQUE INDEX tile_index ON tiles (zoom_level, tile_column, tile_row);
+         INSERT INTO metadata VALUES ('name', 'emloc test'), ('format', 'png'), ('attribution', 'test tiles');",
+    )
+    .unwrap();
+    let (good, flipped) = (solid_png(TILE_RGB), solid_png(FLIPPED_RGB));
+    let mut n = 0;
+    for z in zooms {
+        let (x0, y0) = tile_of(lat + span_deg, lon - span_deg, z);
+        let (x1, y1) = tile_of(lat - span_deg, lon + span_deg, z);
+        let last = (1u32 << z) - 1;
+        for x in x0..=x1 {
+            for y in y0..=y1 {
+                let row = last - y;
+                c.execute(
+                    "INSERT INTO tiles VALUES (?1, ?2, ?3, ?4)",
+                    rusqlite::params![z, x, row, good],
+                )
+                .unwrap();
+                n += 1;
+                if !(y0..=y1).contains(&row) {
+                    c.execute(
+                        "INSERT OR IGNORE INTO tiles VALUES (?1, ?2, ?3, ?4)",
+                        rusqlite::params![z, x, y, flipped],
+                    )
+                    .unwrap();
+                }
+            }
+        }
+    }
+    n
+}
+
+/// Pixels of exactly `rgb` in an RGBA or RGB PNG.
+fn pixels_of(png_path: &Path, rgb: [u8; 3]) -> (usize, usize) {
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(png_path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    let channels = info.color_type.samples();
+    let data = &buf[..info.buffer_size()];
+    let total = data.len() / channels;
+    let hits = data.chunks(channels).filter(|p| p[..3] == rgb).count();
+    (hits, total)
+}
+
+/// `emloc web --tiles mbtiles:FILE`: the page draws the tiles of a file
+/// made here, which the page server serves itself (its counters say so),
+/// with MBTiles' rows flipped the right way (no tile of the wrong rows'
+/// colour shows). The screenshot is `target/web-screenshot-mbtiles.png`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_page_shows_the_tiles_of_an_mbtiles_file() {
+    let chromium_path = chromium();
+    let mut s = Scenario::paper();
+    s.name = "tiles".into();
+    s.steps = 400;
+    s.origin_lat_deg = Some(48.137);
+    s.origin_lon_deg = Some(11.575);
+    let dir = tempfile::tempdir().unwrap();
+    let mbtiles = dir.path().join("test.mbtiles");
+    // the paper's receivers and emitter lie up to 150 km west and 200 km
+    // north of the origin: 3 degrees around a point 1 degree north covers them
+    let made = make_mbtiles(&mbtiles, 49.1, 11.0, 3.0, 5..=10);
+    assert!(made > 100, "{made} tiles");
+
+    let endpoint = free_endpoint();
+    let opts = ZenohOptions::loopback(&endpoint);
+    let token = CancellationToken::new();
+    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
+        .await
+        .expect("daemon session");
+    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let web_session = within(10, "web session", transport::open(&opts, Role::Connector))
+        .await
+        .expect("web session");
+    let listener = web::bind("127.0.0.1:0").await.expect("bind the page");
+    let url = format!("http://{}/", listener.local_addr().unwrap());
+    let cfg = WebConfig {
+        info: Some(s.clone()),
+        tiles: Some(format!("mbtiles:{}", mbtiles.display())),
+        endpoints: endpoint.clone(),
+        ..WebConfig::default()
+    };
+    let server = tokio::spawn(web::run(web_session, listener, cfg, token.clone()));
+    let receivers = spawn_receivers(&opts, &s, 8.0, &token).await;
+
+    let shot = target_dir().join("web-screenshot-mbtiles.png");
+    tokio::task::block_in_place(|| {
+        let mut b = Browser::launch(&url);
+        wait_page(&mut b, 20, "a first estimate", |p| p.seq >= 3);
+        // the tiles of the view are asked for and served
+        let until = Instant::now() + Duration::from_secs(15);
+        let served = loop {
+            let t = http_get_json(&url, "/state")["tiles"].clone();
+            let served = t["served"].as_u64().unwrap_or(0);
+            if served >= 4 {
+                break t;
+            }
+            assert!(Instant::now() < until, "tiles served: {t}");
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        // drawn: give the images a moment to decode and the map to repaint
+        std::thread::sleep(Duration::from_millis(1500));
+        b.screenshot(&shot);
+        eprintln!("tiles: {served}");
+        let attribution = b.eval("document.getElementById('attribution').textContent");
+        assert_eq!(attribution, "test tiles", "the file's attribution");
+    });
+    let (green, total) = pixels_of(&shot, TILE_RGB);
+    let (red, _) = pixels_of(&shot, FLIPPED_RGB);
+    eprintln!("{green} of {total} pixels in the tiles' colour, {red} in the flipped rows'");
+    assert!(green * 5 > total, "the tiles cover the map: {green} of {total} pixels");
+    assert_eq!(red, 0, "tiles of the wrong rows show: {red} pixels");
+
+    token.cancel();
+    for r in receivers {
+        let _ = within(15, "receiver stops", r).await;
+    }
+    within(15, "daemon stops", daemon).await.unwrap().unwrap();
+    within(15, "page server stops", server).await.unwrap().expect("server run");
+    let _ = chromium_path;
+}
+
+/// A bad `--tiles` source stops `emloc web` before it serves: one line,
+/// exit status 2.
+#[test]
+fn a_corrupt_mbtiles_or_a_missing_tile_folder_is_one_line_and_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenario = dir.path().join("s.toml");
+    std::fs::write(
+        &scenario,
+        emloc::model::scenario::PAPER_TOML.replacen("seed = 1 ", "seed = 1\norigin_lat_deg = 48.1\norigin_lon_deg = 11.5\n", 1),
+    )
+    .unwrap();
+    let junk = dir.path().join("junk.mbtiles");
+    std::fs::write(&junk, b"this is not SQLite at all, just some bytes".repeat(100)).unwrap();
+    let cases = [
+        (format!("mbtiles:{}", junk.display()), "not an MBTiles file"),
+        (format!("mbtiles:{}", dir.path().join("none.mbtiles").display()), "No such file"),
+        (format!("dir:{}", dir.path().join("nowhere").display()), "no such folder"),
+        ("https://example.invalid/tiles".to_string(), "must contain {z}, {x} and {y}"),
+    ];
+    for (tiles, want) in cases {
+        let out = Command::new(env!("CARGO_BIN_EXE_emloc"))
+            .args(["web", "--listen", "127.0.0.1:0", "--tiles", &tiles, "--config"])
+            .arg(&scenario)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{tiles}: {err}");
+        assert_eq!(err.lines().count(), 1, "{tiles}: {err}");
+        assert!(err.contains(want) && !err.contains("panicked"), "{tiles}: {err}");
+    }
+}
