@@ -33,6 +33,8 @@
 //! | | [`service::receiver`] | a simulated drone receiver task | Eq. 5 + noise |
 //! | | [`service::watch`] | printing live estimates (`emloc watch`) | |
 //! | | [`service::recording`] | recordings: the MCAP layout, writer, reader of cut files; the twin recorded | |
+//! | | [`service::geo`] | an estimate on the Earth: lat/lon/height and the covariance in the ENU frame at the estimate | |
+//! | | [`service::foxglove`] | an estimate as Foxglove's `foxglove.LocationFix`, for the recordings | |
 //! | | [`service::record`] | `emloc record` and `emloc replay` over zenoh | |
 //! | tools | [`tools::cli`] | what the binaries share: flags, tracing, runtime, signals | |
 //! | | [`tools::filterd`] | `emloc-filterd`'s flags: scenario files and directories, seeds, checkpoints, the pool | |
@@ -40,9 +42,10 @@
 //! | | [`tools::demo`] | the five-process loopback demo (`emloc demo`) | Sect. 5, streamed |
 //! | | [`tools::loadtest`] | `emloc loadtest`: the daemon process under load | |
 //! | | [`tools::bench`](mod@tools::bench) | `emloc bench`: speed, threads, latency, memory | |
-//! | | [`tools::export`] | `emloc export`: GeoJSON, KML, CSV of estimates and tracks | |
+//! | | [`tools::export`] | `emloc export`: GeoJSON, KML, CSV, GPX of estimates and tracks | |
+//! | | [`tools::tak`] | `emloc tak`: estimates as Cursor-on-Target events over UDP or TCP (docs/TAK.md) | |
 //! | | [`tools::record`](mod@tools::record) | the flags of `emloc record` and `emloc replay` | |
-//! | | [`tools::web`] | `emloc web`: the live map page (axum, Server-Sent Events) | |
+//! | | [`tools::web`] | `emloc web`: the live map page (axum, Server-Sent Events); offline MBTiles and z/x/y tiles ([`tools::web::tiles`]) | |
 //! | | [`tools::router`] | `emloc router`: a zenoh router, for a mesh over several hosts | |
 //!
 //! The filter is a pure function of its inputs: no I/O, no clock, an
