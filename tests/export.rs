@@ -296,9 +296,23 @@ fn the_gpx_parses_and_holds_the_tracks_and_the_estimates() {
         near(p, e.mean_m, "estimate track");
     }
     // every estimate as a waypoint, or none
-    let all = export::render_with(&data, ExportFormat::Gpx, s.geodetic_frame(), false, export::Waypoints::All).unwrap();
+    let all = export::render_with(
+        &data,
+        ExportFormat::Gpx,
+        s.geodetic_frame(),
+        false,
+        export::Waypoints::All,
+    )
+    .unwrap();
     assert_eq!(gpx::read(all.as_bytes()).unwrap().waypoints.len(), 41);
-    let none = export::render_with(&data, ExportFormat::Gpx, s.geodetic_frame(), false, export::Waypoints::None).unwrap();
+    let none = export::render_with(
+        &data,
+        ExportFormat::Gpx,
+        s.geodetic_frame(),
+        false,
+        export::Waypoints::None,
+    )
+    .unwrap();
     assert_eq!(gpx::read(none.as_bytes()).unwrap().waypoints.len(), 1);
     // no origin, or --local: refused, as bad input
     for (frame, local) in [(None, false), (s.geodetic_frame(), true)] {
@@ -331,7 +345,12 @@ fn the_command_line_records_a_twin_and_exports_it() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--runs 1"));
-    for (format, file) in [("geojson", "x.geojson"), ("kml", "x.kml"), ("csv", "x.csv"), ("gpx", "x.gpx")] {
+    for (format, file) in [
+        ("geojson", "x.geojson"),
+        ("kml", "x.kml"),
+        ("csv", "x.csv"),
+        ("gpx", "x.gpx"),
+    ] {
         let target = dir.path().join(file);
         let out = std::process::Command::new(emloc)
             .args(["export", "--format", format, "--out"])

@@ -68,11 +68,20 @@ fn channels(path: &Path) -> Channels {
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.expect("a whole MCAP file");
         let c = &m.channel;
-        let schema = c.schema.as_ref().map_or((String::new(), String::new(), Vec::new()), |s| {
-            (s.name.clone(), s.encoding.clone(), s.data.to_vec())
-        });
-        meta.insert(c.topic.clone(), (c.message_encoding.clone(), schema.0, schema.1, schema.2));
-        by_topic.entry(c.topic.clone()).or_default().push((m.log_time, m.data.to_vec()));
+        let schema = c
+            .schema
+            .as_ref()
+            .map_or((String::new(), String::new(), Vec::new()), |s| {
+                (s.name.clone(), s.encoding.clone(), s.data.to_vec())
+            });
+        meta.insert(
+            c.topic.clone(),
+            (c.message_encoding.clone(), schema.0, schema.1, schema.2),
+        );
+        by_topic
+            .entry(c.topic.clone())
+            .or_default()
+            .push((m.log_time, m.data.to_vec()));
     }
     Channels { by_topic, meta }
 }
@@ -167,7 +176,10 @@ fn location_fixes_validate_against_foxglove_schema_and_sit_on_the_estimates() {
     short["position_covariance"].as_array_mut().unwrap().pop();
     let (ok, said) = validate(
         dir.path(),
-        &[serde_json::to_vec(&broken).unwrap(), serde_json::to_vec(&short).unwrap()],
+        &[
+            serde_json::to_vec(&broken).unwrap(),
+            serde_json::to_vec(&short).unwrap(),
+        ],
     );
     assert!(!ok, "{said}");
     assert!(said.contains("invalid 1") && said.contains("latitude"), "{said}");

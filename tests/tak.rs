@@ -63,7 +63,10 @@ fn scenario(name: &str, steps: u32) -> (String, Scenario) {
         .replace("name = \"paper\"", &format!("name = \"{name}\""))
         .replace("method = \"paper\"", "")
         .replace("steps = 100", &format!("steps = {steps}"))
-        .replace("prior_max_m = [100000.0, 200000.0, 0.0]", "prior_max_m = [100000.0, 200000.0, 400.0]")
+        .replace(
+            "prior_max_m = [100000.0, 200000.0, 0.0]",
+            "prior_max_m = [100000.0, 200000.0, 400.0]",
+        )
         .replace(
             "seed = 1 ",
             "seed = 1\norigin_lat_deg = 48.137\norigin_lon_deg = 11.575\norigin_alt_m = 520.0\n",
@@ -171,7 +174,11 @@ fn check_event(ev: &Value, e: &EstimateMsg, frame: &LocalFrame) {
     // le: the height's standard deviation at the point
     let le = ev["le"].as_f64().unwrap();
     assert!(e.cov_m2[2][2] > 0.0, "the test scenario estimates the height");
-    assert!((le - c[2][2].sqrt()).abs() <= 1e-9 * le, "step {seq}: le {le} vs {}", c[2][2].sqrt());
+    assert!(
+        (le - c[2][2].sqrt()).abs() <= 1e-9 * le,
+        "step {seq}: le {le} vs {}",
+        c[2][2].sqrt()
+    );
     // ce: the circle that holds 1 - e^-1/2 of the horizontal Gaussian
     let ce = ev["ce"].as_f64().unwrap();
     let inside = monte_carlo_inside(h, ce, 200_000);
@@ -182,8 +189,14 @@ fn check_event(ev: &Value, e: &EstimateMsg, frame: &LocalFrame) {
     // the 2-sigma ellipse: semi-axes twice the square roots of the eigenvalues
     let (l1, l2) = eigenvalues(h);
     let el = &ev["ellipse"];
-    assert!((attr(el, "major") - 2.0 * l1.sqrt()).abs() < 1e-6 * l1.sqrt(), "step {seq}: {el}");
-    assert!((attr(el, "minor") - 2.0 * l2.max(0.0).sqrt()).abs() < 1e-6 * l1.sqrt(), "step {seq}: {el}");
+    assert!(
+        (attr(el, "major") - 2.0 * l1.sqrt()).abs() < 1e-6 * l1.sqrt(),
+        "step {seq}: {el}"
+    );
+    assert!(
+        (attr(el, "minor") - 2.0 * l2.max(0.0).sqrt()).abs() < 1e-6 * l1.sqrt(),
+        "step {seq}: {el}"
+    );
     // angle clockwise from east, bearing from north: they agree
     let angle = attr(el, "angle");
     let bearing = attr(&ev["emloc"], "major_axis_bearing_deg");
@@ -192,7 +205,10 @@ fn check_event(ev: &Value, e: &EstimateMsg, frame: &LocalFrame) {
     let (s, co) = bearing.to_radians().sin_cos();
     let v = [s, co]; // east, north
     let cv = [h[0][0] * v[0] + h[0][1] * v[1], h[1][0] * v[0] + h[1][1] * v[1]];
-    assert!((cv[0] - l1 * v[0]).abs() + (cv[1] - l1 * v[1]).abs() < 1e-6 * l1, "step {seq}: axis {bearing}");
+    assert!(
+        (cv[0] - l1 * v[0]).abs() + (cv[1] - l1 * v[1]).abs() < 1e-6 * l1,
+        "step {seq}: axis {bearing}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -222,11 +238,21 @@ async fn cot_events_over_udp_parse_with_takproto_and_land_on_the_estimates() {
     let py_out = lines(py.stdout.take().unwrap());
     let mut py_err = py.stderr.take().unwrap();
     children.0.push(("listener".into(), py));
-    let ready = py_out.recv_timeout(Duration::from_secs(20)).expect("the listener says ready");
+    let ready = py_out
+        .recv_timeout(Duration::from_secs(20))
+        .expect("the listener says ready");
     let port = ready.strip_prefix("ready ").expect("ready PORT").to_string();
     let cot = format!("udp://127.0.0.1:{port}");
     let mut tak_child = Command::new(env!("CARGO_BIN_EXE_emloc"))
-        .args(["tak", "--cot", &cot, "--connect", &endpoint, "--count", &steps.to_string()])
+        .args([
+            "tak",
+            "--cot",
+            &cot,
+            "--connect",
+            &endpoint,
+            "--count",
+            &steps.to_string(),
+        ])
         .arg("--config")
         .arg(&config)
         .env("RUST_LOG", "warn")
@@ -237,7 +263,9 @@ async fn cot_events_over_udp_parse_with_takproto_and_land_on_the_estimates() {
         .expect("start emloc tak");
     let tak_err = lines(tak_child.stderr.take().unwrap());
     children.0.push(("tak".into(), tak_child));
-    let first = tak_err.recv_timeout(Duration::from_secs(20)).expect("emloc tak's status line");
+    let first = tak_err
+        .recv_timeout(Duration::from_secs(20))
+        .expect("emloc tak's status line");
     assert!(first.starts_with("connected to ") && first.contains(&cot), "{first}");
 
     let rx = receivers(&s, &opts, 10.0, &token).await;
@@ -271,7 +299,8 @@ async fn cot_events_over_udp_parse_with_takproto_and_land_on_the_estimates() {
     assert!(status.success(), "{status}");
     let last: Vec<String> = tak_err.try_iter().collect();
     assert!(
-        last.iter().any(|l| l.starts_with(&format!("sent {steps} CoT events to {cot}"))),
+        last.iter()
+            .any(|l| l.starts_with(&format!("sent {steps} CoT events to {cot}"))),
         "{last:?}"
     );
 
@@ -283,12 +312,17 @@ async fn cot_events_over_udp_parse_with_takproto_and_land_on_the_estimates() {
         assert_eq!(ev["type"], tak::DEFAULT_TYPE);
         assert_eq!(ev["how"], tak::DEFAULT_HOW);
         assert_eq!(ev["callsign"], "emloc takudp");
-        assert_eq!(ev["proto_agrees"], true, "the TAK protobuf of the event says the same: {ev}");
+        assert_eq!(
+            ev["proto_agrees"], true,
+            "the TAK protobuf of the event says the same: {ev}"
+        );
         let (send, stale) = (ev["send_ms"].as_u64().unwrap(), ev["stale_ms"].as_u64().unwrap());
         assert_eq!(ev["start_ms"].as_u64(), Some(send));
         assert_eq!(stale - send, tak::DEFAULT_STALE.as_millis() as u64);
         let seq: u64 = ev["emloc"]["seq"].as_str().unwrap().parse().unwrap();
-        let e = seen.get(&seq).unwrap_or_else(|| panic!("an event of step {seq}, which was never published"));
+        let e = seen
+            .get(&seq)
+            .unwrap_or_else(|| panic!("an event of step {seq}, which was never published"));
         check_event(ev, e, &frame);
         seqs.push(seq);
     }
@@ -374,9 +408,18 @@ async fn cot_over_tcp_comes_back_after_the_server_drops_the_connection() {
         assert!(e.contains("uid=\"emloc-taktcp\""), "{e}");
         assert!(e.starts_with("<?xml"), "one whole event after another: {e}");
     }
-    let (b, a): (Vec<u64>, Vec<u64>) = (before.iter().map(|e| seq_of(e)).collect(), after.iter().map(|e| seq_of(e)).collect());
-    assert!(b.windows(2).all(|w| w[0] < w[1]) && a.windows(2).all(|w| w[0] < w[1]), "{b:?} {a:?}");
-    assert!(a[0] > b[b.len() - 1], "the events go on after the reconnection: {b:?} then {a:?}");
+    let (b, a): (Vec<u64>, Vec<u64>) = (
+        before.iter().map(|e| seq_of(e)).collect(),
+        after.iter().map(|e| seq_of(e)).collect(),
+    );
+    assert!(
+        b.windows(2).all(|w| w[0] < w[1]) && a.windows(2).all(|w| w[0] < w[1]),
+        "{b:?} {a:?}"
+    );
+    assert!(
+        a[0] > b[b.len() - 1],
+        "the events go on after the reconnection: {b:?} then {a:?}"
+    );
     tak_token.cancel();
     let report = within(15, "tak stops", tak_task).await.unwrap().expect("tak run");
     assert!(report.reconnects >= 1, "{report:?}");
@@ -424,17 +467,36 @@ fn bad_input_is_one_line_and_exit_status_2() {
     let no_origin = dir.path().join("plain.toml");
     std::fs::write(&no_origin, emloc::model::scenario::PAPER_TOML).unwrap();
     // a port with nothing listening: bound, then freed
-    let closed = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let closed = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let refused = format!("tcp://127.0.0.1:{closed}");
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["--cot", "127.0.0.1:6969", "--config", config], "no scheme"),
-        (vec!["--cot", "http://127.0.0.1:6969", "--config", config], "unknown scheme"),
+        (
+            vec!["--cot", "http://127.0.0.1:6969", "--config", config],
+            "unknown scheme",
+        ),
         (vec!["--cot", "udp://127.0.0.1", "--config", config], "no port"),
-        (vec!["--cot", "udp://127.0.0.1:70000", "--config", config], "not a number"),
+        (
+            vec!["--cot", "udp://127.0.0.1:70000", "--config", config],
+            "not a number",
+        ),
         (vec!["--cot", "udp://127.0.0.1:6969"], "has no geodetic origin"),
-        (vec!["--cot", "udp://127.0.0.1:6969", "--config", no_origin.to_str().unwrap()], "has no geodetic origin"),
-        (vec!["--cot", "udp://127.0.0.1:6969", "--config", config, "--stale-s=-1"], "--stale-s"),
-        (vec!["--cot", &refused, "--config", config, "--wait-s", "0"], "cannot reach the TAK server"),
+        (
+            vec!["--cot", "udp://127.0.0.1:6969", "--config", no_origin.to_str().unwrap()],
+            "has no geodetic origin",
+        ),
+        (
+            vec!["--cot", "udp://127.0.0.1:6969", "--config", config, "--stale-s=-1"],
+            "--stale-s",
+        ),
+        (
+            vec!["--cot", &refused, "--config", config, "--wait-s", "0"],
+            "cannot reach the TAK server",
+        ),
     ];
     for (args, want) in cases {
         let (code, err) = tak_cli(&args);

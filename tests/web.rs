@@ -702,7 +702,10 @@ async fn the_page_shows_the_tiles_of_an_mbtiles_file() {
         let _ = within(15, "receiver stops", r).await;
     }
     within(15, "daemon stops", daemon).await.unwrap().unwrap();
-    within(15, "page server stops", server).await.unwrap().expect("server run");
+    within(15, "page server stops", server)
+        .await
+        .unwrap()
+        .expect("server run");
     let _ = chromium_path;
 }
 
@@ -714,16 +717,29 @@ fn a_corrupt_mbtiles_or_a_missing_tile_folder_is_one_line_and_exit_2() {
     let scenario = dir.path().join("s.toml");
     std::fs::write(
         &scenario,
-        emloc::model::scenario::PAPER_TOML.replacen("seed = 1 ", "seed = 1\norigin_lat_deg = 48.1\norigin_lon_deg = 11.5\n", 1),
+        emloc::model::scenario::PAPER_TOML.replacen(
+            "seed = 1 ",
+            "seed = 1\norigin_lat_deg = 48.1\norigin_lon_deg = 11.5\n",
+            1,
+        ),
     )
     .unwrap();
     let junk = dir.path().join("junk.mbtiles");
     std::fs::write(&junk, b"this is not SQLite at all, just some bytes".repeat(100)).unwrap();
     let cases = [
         (format!("mbtiles:{}", junk.display()), "not an MBTiles file"),
-        (format!("mbtiles:{}", dir.path().join("none.mbtiles").display()), "No such file"),
-        (format!("dir:{}", dir.path().join("nowhere").display()), "no such folder"),
-        ("https://example.invalid/tiles".to_string(), "must contain {z}, {x} and {y}"),
+        (
+            format!("mbtiles:{}", dir.path().join("none.mbtiles").display()),
+            "No such file",
+        ),
+        (
+            format!("dir:{}", dir.path().join("nowhere").display()),
+            "no such folder",
+        ),
+        (
+            "https://example.invalid/tiles".to_string(),
+            "must contain {z}, {x} and {y}",
+        ),
     ];
     for (tiles, want) in cases {
         let out = Command::new(env!("CARGO_BIN_EXE_emloc"))

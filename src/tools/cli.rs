@@ -119,8 +119,10 @@ pub fn exit_code(e: &anyhow::Error) -> i32 {
     let bad = |c: &(dyn std::error::Error + 'static)| {
         c.is::<ScenarioError>()
             || c.is::<BadInput>()
-            || c.downcast_ref::<crate::tools::tak::TakError>().is_some_and(|t| t.is_bad_input())
-            || c.downcast_ref::<crate::tools::web::WebError>().is_some_and(|w| w.is_bad_input())
+            || c.downcast_ref::<crate::tools::tak::TakError>()
+                .is_some_and(|t| t.is_bad_input())
+            || c.downcast_ref::<crate::tools::web::WebError>()
+                .is_some_and(|w| w.is_bad_input())
     };
     if e.chain().any(bad) {
         2

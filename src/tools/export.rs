@@ -497,7 +497,8 @@ fn gpx_point(
     w.create_element(tag)
         .with_attributes([("lat", lat.to_string().as_str()), ("lon", lon.to_string().as_str())])
         .write_inner_content(|w| {
-            w.create_element("ele").write_text_content(BytesText::new(&ele.to_string()))?;
+            w.create_element("ele")
+                .write_text_content(BytesText::new(&ele.to_string()))?;
             if let Some(n) = name {
                 w.create_element("name").write_text_content(BytesText::new(n))?;
             }
@@ -574,10 +575,18 @@ pub fn gpx(data: &ExportData, frame: &LocalFrame, waypoints: Waypoints) -> Resul
     let written: std::io::Result<()> = (|| {
         w.write_event(Event::Decl(BytesDecl::new("1.0", Some("UTF-8"), None)))?;
         w.create_element("gpx")
-            .with_attributes([("version", "1.1"), ("creator", creator.as_str()), ("xmlns", GPX_NAMESPACE)])
+            .with_attributes([
+                ("version", "1.1"),
+                ("creator", creator.as_str()),
+                ("xmlns", GPX_NAMESPACE),
+            ])
             .write_inner_content(|w| {
                 w.create_element("metadata").write_inner_content(|w| {
-                    let title = if name.is_empty() { "emloc".to_string() } else { format!("emloc {name}") };
+                    let title = if name.is_empty() {
+                        "emloc".to_string()
+                    } else {
+                        format!("emloc {name}")
+                    };
                     w.create_element("name").write_text_content(BytesText::new(&title))?;
                     w.create_element("desc").write_text_content(BytesText::new(
                         "emloc: estimated emitter positions and the receivers' tracks; \
@@ -600,8 +609,10 @@ pub fn gpx(data: &ExportData, frame: &LocalFrame, waypoints: Waypoints) -> Resul
                     gpx_point(w, "wpt", &frame, t.1, Some("truth"), Some("the simulated emitter"))?;
                 }
                 for (id, points) in &data.tracks {
-                    let pts: Vec<(String, [f64; 3])> =
-                        by_seq(points).iter().map(|p| (format!("{id} step {}", p.0), p.1)).collect();
+                    let pts: Vec<(String, [f64; 3])> = by_seq(points)
+                        .iter()
+                        .map(|p| (format!("{id} step {}", p.0), p.1))
+                        .collect();
                     if !pts.is_empty() {
                         gpx_track(w, &frame, &format!("receiver {id}"), "receiver", &pts)?;
                     }
@@ -612,7 +623,8 @@ pub fn gpx(data: &ExportData, frame: &LocalFrame, waypoints: Waypoints) -> Resul
                     gpx_track(w, &frame, &format!("{scenario} estimates"), "estimate", &pts)?;
                 }
                 if !still && !truth.is_empty() {
-                    let pts: Vec<(String, [f64; 3])> = truth.iter().map(|p| (format!("truth step {}", p.0), p.1)).collect();
+                    let pts: Vec<(String, [f64; 3])> =
+                        truth.iter().map(|p| (format!("truth step {}", p.0), p.1)).collect();
                     gpx_track(w, &frame, "truth", "truth", &pts)?;
                 }
                 Ok(())

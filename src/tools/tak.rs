@@ -154,10 +154,15 @@ impl std::str::FromStr for CotUrl {
         let authority = rest.strip_suffix('/').unwrap_or(rest);
         let (host, port) = authority.rsplit_once(':').ok_or_else(|| bad("no port"))?;
         let host = host.strip_prefix('[').and_then(|h| h.strip_suffix(']')).unwrap_or(host);
-        if host.is_empty() || host.contains(['/', '?', '#', '@', ' ']) || (host.contains(':') && !authority.starts_with('[')) {
+        if host.is_empty()
+            || host.contains(['/', '?', '#', '@', ' '])
+            || (host.contains(':') && !authority.starts_with('['))
+        {
             return Err(bad("no usable host"));
         }
-        let port: u16 = port.parse().map_err(|_| bad(&format!("port {port:?} is not a number from 1 to 65535")))?;
+        let port: u16 = port
+            .parse()
+            .map_err(|_| bad(&format!("port {port:?} is not a number from 1 to 65535")))?;
         if port == 0 {
             return Err(bad("port 0"));
         }
@@ -505,7 +510,12 @@ async fn connect(addr: SocketAddr, timeout: Duration) -> std::io::Result<TcpStre
 }
 
 impl Sink {
-    async fn open(url: &CotUrl, queue: usize, connect_timeout: Duration, token: &CancellationToken) -> Result<Self, TakError> {
+    async fn open(
+        url: &CotUrl,
+        queue: usize,
+        connect_timeout: Duration,
+        token: &CancellationToken,
+    ) -> Result<Self, TakError> {
         let addr = resolve(url).await?;
         let socket_err = |source| TakError::Socket {
             url: url.to_string(),
@@ -530,10 +540,12 @@ impl Sink {
                 })
             }
             Protocol::Tcp => {
-                let stream = connect(addr, connect_timeout).await.map_err(|e| TakError::Unreachable {
-                    url: url.to_string(),
-                    why: e.to_string(),
-                })?;
+                let stream = connect(addr, connect_timeout)
+                    .await
+                    .map_err(|e| TakError::Unreachable {
+                        url: url.to_string(),
+                        why: e.to_string(),
+                    })?;
                 let queue = Arc::new(EventQueue::new(queue));
                 let counters = Arc::new(TcpCounters::default());
                 let task = tokio::spawn(tcp_sender(
@@ -552,7 +564,11 @@ impl Sink {
 
     async fn send(&mut self, url: &CotUrl, event: Arc<str>) {
         match self {
-            Sink::Udp { socket, failing, failed } => match socket.send(event.as_bytes()).await {
+            Sink::Udp {
+                socket,
+                failing,
+                failed,
+            } => match socket.send(event.as_bytes()).await {
                 Ok(_) => {
                     if *failing {
                         info!(cot = %url, failed = *failed, "sending CoT again");
@@ -582,7 +598,10 @@ impl Sink {
                 }
                 task.abort();
                 let _ = task.await;
-                (queue.dropped() + queue.len() as u64, counters.reconnects.load(Ordering::Relaxed))
+                (
+                    queue.dropped() + queue.len() as u64,
+                    counters.reconnects.load(Ordering::Relaxed),
+                )
             }
         }
     }
@@ -722,7 +741,12 @@ async fn send_estimates(
     let connected = transport::wait_for_peer(session, cfg.wait_for_peer, token).await;
     let names: Vec<&str> = cfg.frames.keys().map(String::as_str).collect();
     let line = if connected {
-        format!("connected to {}; sending CoT of {} to {}", cfg.endpoints, names.join(", "), cfg.url)
+        format!(
+            "connected to {}; sending CoT of {} to {}",
+            cfg.endpoints,
+            names.join(", "),
+            cfg.url
+        )
     } else {
         format!(
             "no zenoh peer at {} yet (is emloc-filterd running there? --connect ENDPOINT); \
@@ -890,7 +914,10 @@ mod tests {
     #[test]
     fn urls_parse_and_bad_ones_say_why() {
         let u: CotUrl = "udp://239.2.3.1:6969".parse().unwrap();
-        assert_eq!((u.protocol, u.host.as_str(), u.port), (Protocol::Udp, "239.2.3.1", 6969));
+        assert_eq!(
+            (u.protocol, u.host.as_str(), u.port),
+            (Protocol::Udp, "239.2.3.1", 6969)
+        );
         let u: CotUrl = "tcp://[::1]:8087".parse().unwrap();
         assert_eq!((u.protocol, u.host.as_str(), u.port), (Protocol::Tcp, "::1", 8087));
         assert_eq!(u.to_string(), "tcp://[::1]:8087");
@@ -905,7 +932,11 @@ mod tests {
         ] {
             let e = bad.parse::<CotUrl>().unwrap_err().to_string();
             assert!(e.contains(why) && !e.contains('\n'), "{bad}: {e}");
-            assert!(TakError::BadUrl { url: bad.into(), why: why.into() }.is_bad_input());
+            assert!(TakError::BadUrl {
+                url: bad.into(),
+                why: why.into()
+            }
+            .is_bad_input());
         }
     }
 
@@ -919,7 +950,10 @@ mod tests {
         }
         // a line: the circle is the interval holding p, erf(r / s sqrt 2) = p
         let r = circular_error_m(10.0, 0.0, CE_PROBABILITY);
-        assert!((libm::erf(r / (10.0 * std::f64::consts::SQRT_2)) - CE_PROBABILITY).abs() < 1e-9, "{r}");
+        assert!(
+            (libm::erf(r / (10.0 * std::f64::consts::SQRT_2)) - CE_PROBABILITY).abs() < 1e-9,
+            "{r}"
+        );
         // in between, and monotone in the minor axis
         let mid = circular_error_m(10.0, 3.0, CE_PROBABILITY);
         assert!(r < mid && mid < 10.0, "{r} {mid}");

@@ -323,7 +323,11 @@ async fn state_json(State(app): State<Arc<App>>) -> Response {
 /// when it holds none there (or there is no local source).
 async fn tile(State(app): State<Arc<App>>, Path((z, x, y)): Path<(u8, u32, u32)>) -> Response {
     let Some(tiles) = app.tiles.clone() else {
-        return (StatusCode::NOT_FOUND, "no local tiles (--tiles mbtiles:FILE or dir:PATH)").into_response();
+        return (
+            StatusCode::NOT_FOUND,
+            "no local tiles (--tiles mbtiles:FILE or dir:PATH)",
+        )
+            .into_response();
     };
     match tokio::task::spawn_blocking(move || tiles.get(z, x, y)).await {
         Ok(Ok(Some(t))) => (

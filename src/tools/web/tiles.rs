@@ -152,8 +152,9 @@ impl LocalTiles {
             Ok(_) => return Err(err("not a file".into())),
             Err(e) => return Err(err(e.to_string())),
         }
-        let conn = Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX)
-            .map_err(|e| err(format!("cannot open it as SQLite: {e}")))?;
+        let conn =
+            Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+                .map_err(|e| err(format!("cannot open it as SQLite: {e}")))?;
         let zooms: (Option<i64>, Option<i64>) = conn
             .query_row("SELECT min(zoom_level), max(zoom_level) FROM tiles", [], |r| {
                 Ok((r.get(0)?, r.get(1)?))
@@ -222,9 +223,14 @@ impl LocalTiles {
                 let files = std::fs::read_dir(&xdir).map_err(|e| err(e.to_string()))?;
                 for f in files.filter_map(|e| e.ok()) {
                     let p = f.path();
-                    let stem_is_number = p.file_stem().and_then(|s| s.to_str()).is_some_and(|s| s.parse::<u32>().is_ok());
+                    let stem_is_number = p
+                        .file_stem()
+                        .and_then(|s| s.to_str())
+                        .is_some_and(|s| s.parse::<u32>().is_ok());
                     let e = p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
-                    if let Some(e) = e.filter(|e| stem_is_number && ["png", "jpg", "jpeg", "webp"].contains(&e.as_str())) {
+                    if let Some(e) =
+                        e.filter(|e| stem_is_number && ["png", "jpg", "jpeg", "webp"].contains(&e.as_str()))
+                    {
                         ext = Some(e);
                         break 'find;
                     }
@@ -290,7 +296,10 @@ impl LocalTiles {
 
     /// Tiles served and tiles asked for but not held, so far.
     pub fn counts(&self) -> (u64, u64) {
-        (self.served.load(Ordering::Relaxed), self.missing.load(Ordering::Relaxed))
+        (
+            self.served.load(Ordering::Relaxed),
+            self.missing.load(Ordering::Relaxed),
+        )
     }
 }
 
@@ -309,14 +318,20 @@ mod tests {
         )
         .unwrap();
         for (z, x, row, data) in rows {
-            c.execute("INSERT INTO tiles VALUES (?1, ?2, ?3, ?4)", rusqlite::params![z, x, row, data])
-                .unwrap();
+            c.execute(
+                "INSERT INTO tiles VALUES (?1, ?2, ?3, ?4)",
+                rusqlite::params![z, x, row, data],
+            )
+            .unwrap();
         }
         if let Some(f) = format {
             c.execute("INSERT INTO metadata VALUES ('format', ?1)", [f]).unwrap();
         }
-        c.execute("INSERT INTO metadata VALUES ('attribution', '<a href=\"x\">(c) Someone</a>')", [])
-            .unwrap();
+        c.execute(
+            "INSERT INTO metadata VALUES ('attribution', '<a href=\"x\">(c) Someone</a>')",
+            [],
+        )
+        .unwrap();
         p
     }
 
@@ -324,7 +339,11 @@ mod tests {
     fn mbtiles_rows_count_from_the_south() {
         let dir = tempfile::tempdir().unwrap();
         // zoom 2: four rows; the XYZ tile y = 0 (north) is TMS row 3
-        let p = mbtiles(dir.path(), &[(2, 1, 3, PNG), (2, 1, 0, b"\xff\xd8\xffjpeg")], Some("png"));
+        let p = mbtiles(
+            dir.path(),
+            &[(2, 1, 3, PNG), (2, 1, 0, b"\xff\xd8\xffjpeg")],
+            Some("png"),
+        );
         let t = LocalTiles::open(&TileSource::MbTiles(p)).unwrap().unwrap();
         assert_eq!((t.min_zoom, t.max_zoom), (2, 2));
         assert_eq!(t.attribution.as_deref(), Some("(c) Someone"));
@@ -369,7 +388,9 @@ mod tests {
             std::fs::create_dir_all(&d).unwrap();
             std::fs::write(d.join(format!("{y}.png")), PNG).unwrap();
         }
-        let t = LocalTiles::open(&TileSource::Dir(dir.path().to_path_buf())).unwrap().unwrap();
+        let t = LocalTiles::open(&TileSource::Dir(dir.path().to_path_buf()))
+            .unwrap()
+            .unwrap();
         assert_eq!((t.min_zoom, t.max_zoom), (3, 5));
         assert_eq!(t.get(3, 4, 2).unwrap().unwrap().data, PNG);
         assert_eq!(t.get(3, 4, 3).unwrap(), None);
