@@ -7,6 +7,8 @@
 //! origin there is no such channel. Without Python's `jsonschema` the
 //! schema check says so and passes, except in CI (`CI` set).
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -19,23 +21,6 @@ use emloc::service::wire::{self, EstimateMsg, Format};
 
 const SCHEMA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/foxglove.LocationFix.json");
 const VALIDATE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/validate_jsonschema.py");
-
-fn python_has_jsonschema() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import jsonschema"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI must install jsonschema (.ci/python-requirements.txt)"
-        );
-        eprintln!("skipped: python3 cannot import jsonschema (pip install jsonschema)");
-    }
-    ok
-}
 
 /// The moving emitter (constant velocity: the fixes carry a velocity)
 /// about a geodetic origin, `steps` steps.
@@ -162,7 +147,7 @@ fn location_fixes_validate_against_foxglove_schema_and_sit_on_the_estimates() {
         assert_eq!(seq, Some(e.seq.to_string()));
     }
 
-    if !python_has_jsonschema() {
+    if !common::python_imports("jsonschema", "jsonschema") {
         return;
     }
     let all: Vec<Vec<u8>> = fixes.iter().map(|(_, d)| d.clone()).collect();

@@ -22,12 +22,11 @@ use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, lines, within, Children};
+use common::{free_endpoint, lines, spawn_receivers, within, Children};
 use emloc::model::geodetic::LocalFrame;
 use emloc::model::scenario::Scenario;
 use emloc::service::daemon::{self, DaemonConfig};
 use emloc::service::geo::OnEarth;
-use emloc::service::receiver::{self, ReceiverConfig};
 use emloc::service::transport::{self, Role, ZenohOptions};
 use emloc::service::wire::EstimateMsg;
 use emloc::tools::tak::{self, CotOptions, TakConfig, CE_PROBABILITY};
@@ -37,23 +36,6 @@ use serde_json::Value;
 use tokio_util::sync::CancellationToken;
 
 const LISTENER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/cot_listener.py");
-
-fn python_has_takproto() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import takproto"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI must install takproto (.ci/python-requirements.txt)"
-        );
-        eprintln!("skipped: python3 cannot import takproto (pip install takproto)");
-    }
-    ok
-}
 
 /// The paper's geometry about a geodetic origin, the default static
 /// method, the height estimated too (a prior 0 to 400 m high), `steps`
@@ -108,25 +90,6 @@ async fn daemon_and_watcher(
         }
     });
     (daemon, watcher, seen)
-}
-
-async fn receivers(
-    s: &Scenario,
-    opts: &ZenohOptions,
-    rate_hz: f64,
-    token: &CancellationToken,
-) -> Vec<tokio::task::JoinHandle<Result<receiver::ReceiverReport, receiver::ReceiverError>>> {
-    let mut out = Vec::new();
-    for r in &s.receivers {
-        let session = within(10, "receiver session", transport::open(opts, Role::Connector))
-            .await
-            .expect("receiver session");
-        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
-        cfg.rate_hz = Some(rate_hz);
-        cfg.wait_for_subscriber = Duration::from_secs(10);
-        out.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
-    }
-    out
 }
 
 /// The fraction of `n` draws of N(0, cov_h) within `r` of the mean.
@@ -213,7 +176,7 @@ fn check_event(ev: &Value, e: &EstimateMsg, frame: &LocalFrame) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn cot_events_over_udp_parse_with_takproto_and_land_on_the_estimates() {
-    if !python_has_takproto() {
+    if !common::python_imports("takproto", "takproto") {
         return;
     }
     let steps = 25;
@@ -268,7 +231,7 @@ async fn cot_events_over_udp_parse_with_takproto_and_land_on_the_estimates() {
         .expect("emloc tak's status line");
     assert!(first.starts_with("connected to ") && first.contains(&cot), "{first}");
 
-    let rx = receivers(&s, &opts, 10.0, &token).await;
+    let rx = spawn_receivers(&opts, &s, 10.0, &token).await;
     let mut events = Vec::new();
     let until = Instant::now() + Duration::from_secs(60);
     while events.len() < steps as usize {
@@ -389,7 +352,7 @@ async fn cot_over_tcp_comes_back_after_the_server_drops_the_connection() {
         let t = tak_token.clone();
         tokio::spawn(async move { tak::run(session, cfg, t, &mut std::io::sink()).await })
     };
-    let rx = receivers(&s, &opts, 20.0, &token).await;
+    let rx = spawn_receivers(&opts, &s, 20.0, &token).await;
     let (before, after) = tokio::task::block_in_place(|| {
         let mut buf = String::new();
         let (mut conn, _) = server.accept().unwrap();

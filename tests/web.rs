@@ -18,10 +18,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use base64::Engine;
-use common::{free_endpoint, within};
+use common::{free_endpoint, spawn_receivers, within};
 use emloc::model::scenario::Scenario;
 use emloc::service::daemon::{self, DaemonConfig};
-use emloc::service::receiver::{self, ReceiverConfig};
 use emloc::service::transport::{self, Role, ZenohOptions};
 use emloc::service::wire::EstimateMsg;
 use emloc::tools::web::{self, WebConfig};
@@ -284,26 +283,6 @@ async fn serve_page(
         ..WebConfig::default()
     };
     (url, tokio::spawn(web::run(web_session, listener, cfg, token.clone())))
-}
-
-/// One receiver task per receiver of `s`, at `rate_hz`.
-async fn spawn_receivers(
-    opts: &ZenohOptions,
-    s: &Scenario,
-    rate_hz: f64,
-    token: &CancellationToken,
-) -> Vec<tokio::task::JoinHandle<Result<receiver::ReceiverReport, receiver::ReceiverError>>> {
-    let mut receivers = Vec::new();
-    for r in &s.receivers {
-        let session = within(10, "receiver session", transport::open(opts, Role::Connector))
-            .await
-            .expect("receiver session");
-        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
-        cfg.rate_hz = Some(rate_hz);
-        cfg.wait_for_subscriber = Duration::from_secs(10);
-        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
-    }
-    receivers
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

@@ -289,6 +289,23 @@ impl RecordingWriter {
         publish_time_ns: u64,
     ) -> Result<(), RecordingError> {
         let channel_id = self.channel(key, encoding)?;
+        self.put(channel_id, payload, log_time_ns, publish_time_ns)?;
+        self.messages += 1;
+        self.write_location_fix(key, encoding, payload, log_time_ns, publish_time_ns)?;
+        if self.flushed.elapsed() >= FLUSH_EVERY {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Append `data` to a channel, with the channel's next sequence number.
+    fn put(
+        &mut self,
+        channel_id: u16,
+        data: &[u8],
+        log_time_ns: u64,
+        publish_time_ns: u64,
+    ) -> Result<(), RecordingError> {
         let seq = self.sequence.entry(channel_id).or_insert(0);
         *seq = seq.wrapping_add(1);
         let header = MessageHeader {
@@ -297,14 +314,8 @@ impl RecordingWriter {
             log_time: log_time_ns,
             publish_time: publish_time_ns,
         };
-        let r = self.writer().write_to_known_channel(&header, payload);
-        r.map_err(|e| self.mcap(e))?;
-        self.messages += 1;
-        self.write_location_fix(key, encoding, payload, log_time_ns, publish_time_ns)?;
-        if self.flushed.elapsed() >= FLUSH_EVERY {
-            self.flush()?;
-        }
-        Ok(())
+        let r = self.writer().write_to_known_channel(&header, data);
+        r.map_err(|e| self.mcap(e))
     }
 
     /// The `foxglove.LocationFix` of an estimate of the scenario with an
@@ -355,16 +366,7 @@ impl RecordingWriter {
             path: self.path.display().to_string(),
             message: format!("encoding a location fix: {e}"),
         })?;
-        let seq = self.sequence.entry(channel_id).or_insert(0);
-        *seq = seq.wrapping_add(1);
-        let header = MessageHeader {
-            channel_id,
-            sequence: *seq,
-            log_time: log_time_ns,
-            publish_time: publish_time_ns,
-        };
-        let r = self.writer().write_to_known_channel(&header, &data);
-        r.map_err(|e| self.mcap(e))?;
+        self.put(channel_id, &data, log_time_ns, publish_time_ns)?;
         if let Some(f) = self.fixes.as_mut() {
             f.written += 1;
         }

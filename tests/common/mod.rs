@@ -241,3 +241,43 @@ pub fn f(v: &serde_json::Value, pointer: &str) -> f64 {
         .and_then(serde_json::Value::as_f64)
         .unwrap_or_else(|| panic!("{pointer} missing in {v}"))
 }
+
+/// Whether `python3` imports `module`; when it does not, says so (with the
+/// pip package to install), and fails in CI (`CI` set), where `.ci/run`
+/// installs it.
+pub fn python_imports(module: &str, package: &str) -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", &format!("import {module}")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must install {package} (.ci/python-requirements.txt)"
+        );
+        eprintln!("skipped: python3 cannot import {module} (pip install {package})");
+    }
+    ok
+}
+
+/// One receiver task per receiver of `s`, at `rate_hz`, connected to `opts`.
+pub async fn spawn_receivers(
+    opts: &ZenohOptions,
+    s: &Scenario,
+    rate_hz: f64,
+    token: &CancellationToken,
+) -> Vec<tokio::task::JoinHandle<Result<receiver::ReceiverReport, receiver::ReceiverError>>> {
+    let mut out = Vec::new();
+    for r in &s.receivers {
+        let session = within(10, "receiver session", transport::open(opts, Role::Connector))
+            .await
+            .expect("receiver session");
+        let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
+        cfg.rate_hz = Some(rate_hz);
+        cfg.wait_for_subscriber = Duration::from_secs(10);
+        out.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+    }
+    out
+}
