@@ -233,7 +233,7 @@ pub fn disc_probability(r: f64, sd_major: f64, sd_minor: f64) -> f64 {
 /// `sd_minor`, m (bisection on [`disc_probability`]).
 pub fn circular_error_m(sd_major: f64, sd_minor: f64, p: f64) -> f64 {
     let (sd_major, sd_minor) = (sd_major.max(sd_minor), sd_minor.min(sd_major).max(0.0));
-    if !(sd_major > 0.0) || !sd_major.is_finite() {
+    if !sd_major.is_finite() || sd_major <= 0.0 {
         return 0.0;
     }
     // the circle of radius r holds at least what it holds of a circular
