@@ -3,7 +3,7 @@
 //! physical phase model (docs/MODEL.md, docs/SIGNALS.md).
 //!
 //! Around tick t_k the recording holds x(t_n) = c exp(j 2 pi f (t_n - t_k))
-//! + w_n: a CW emitter seen through the envelope of
+//! plus w_n: a CW emitter seen through the envelope of
 //! [`crate::model::propagation`]'s physical reading, whose frequency f is
 //! the tuning offset f_e - f_r plus the Doppler (and any oscillator offset)
 //! and whose complex amplitude c is the envelope AT t_k, the value the
@@ -84,7 +84,7 @@ pub fn fit(t_rel_s: &[f64], x: &[Complex64], offset_hz: f64, search_hz: f64) -> 
     if n < 8 {
         return Err(ToneError::TooFew(n));
     }
-    if !(search_hz.is_finite() && search_hz >= 0.0) || !offset_hz.is_finite() {
+    if !(search_hz.is_finite() && search_hz >= 0.0 && offset_hz.is_finite()) {
         return Err(ToneError::BadRange(search_hz));
     }
     let t = &t_rel_s[..n];

@@ -5,6 +5,8 @@
 //! Imports `eval`, `filter` and `model`.
 
 pub mod daemon;
+pub mod foxglove;
+pub mod geo;
 pub mod iq;
 pub mod keys;
 pub mod position;

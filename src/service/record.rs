@@ -71,6 +71,9 @@ pub struct RecordReport {
     /// Nothing was recorded, and the file that was at the output path was
     /// left as it was (not replaced by an empty recording).
     pub kept_existing: bool,
+    /// `foxglove.LocationFix` messages written besides the payloads
+    /// (`None`: no geodetic origin, no such channel; docs/RECORDING.md).
+    pub location_fixes: Option<u64>,
 }
 
 /// How recording or replaying failed.
@@ -209,6 +212,7 @@ impl Recorder {
         report.messages = self.writer.messages();
         // a write failed: what was recorded stays in the `.partial` file
         // (the mcap writer closes it on drop), and `cfg.out` is untouched
+        report.location_fixes = self.writer.location_fixes();
         result?;
         if report.messages == 0 && self.cfg.out.exists() {
             // stopped before anything came: an existing file is worth more

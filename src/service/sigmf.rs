@@ -6,8 +6,8 @@
 //! `annotations`) and `NAME.sigmf-data` (the samples, interleaved I/Q).
 //! The core keys this module reads and writes:
 //!
-//! - global: `core:datatype` (required: `c` + `f32|f64|i32|i16|u32|u16|i8|u8`
-//!   + `_le|_be`, no suffix for 8-bit types), `core:version` (required),
+//! - global: `core:datatype` (required: `c` followed by `f32|f64|i32|i16|u32|u16|i8|u8`
+//!   and `_le|_be`, no suffix for 8-bit types), `core:version` (required),
 //!   `core:sample_rate`, `core:num_channels`, `core:trailing_bytes`, and
 //!   the descriptive strings; every other key is kept as it is;
 //! - captures: `core:sample_start` (required), `core:frequency`,

@@ -94,7 +94,7 @@ pub fn write(s: &Scenario, seed: u64, dir: &Path, cfg: &SigmfTwinConfig) -> Resu
     })?;
     let fs = cfg.sample_rate_hz;
     let t = cfg.integration_s;
-    if !(fs.is_finite() && fs > 0.0) || !(t.is_finite() && t > 0.0 && t < s.dt_s) {
+    if !(fs.is_finite() && fs > 0.0 && t.is_finite() && t > 0.0 && t < s.dt_s) {
         return Err(setup(format!(
             "the sample rate must be > 0 and the integration time within (0, dt_s = {}), got {fs} S/s and {t} s",
             s.dt_s

@@ -106,7 +106,8 @@ pub fn scenario_notes(s: &Scenario, path: Option<&Path>) -> Vec<String> {
 /// daemon, which is expected here (emloc says so itself, once).
 pub const QUIET_ZENOH: &str = "zenoh::net::runtime::orchestrator=error";
 
-/// Bad input given on the command line (a flag's value), as one line.
+/// A flag's value or an input file that cannot be used, as one line:
+/// exit status 2, like a bad scenario ([`exit_code`]).
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct BadInput(pub String);
@@ -117,12 +118,13 @@ pub fn usage_error(message: String) -> anyhow::Error {
 }
 
 /// The exit status for a failed run: 2 when the input is bad (the scenario
-/// or a flag that overrides it, a file given as a recording that is not
-/// MCAP, a SigMF recording, a track, a flag's value), as for `emloc`; 1 for
-/// anything else (no peer, a transport or stream failure).
+/// or a flag that overrides it, a [`BadInput`], a file given as a recording
+/// that is not MCAP, a SigMF recording, a track, a `--cot` target or a
+/// `--tiles` source that cannot be used), as for `emloc`; 1 for anything
+/// else (no peer, a transport or stream failure).
 pub fn exit_code(e: &anyhow::Error) -> i32 {
     use crate::service::receiver::ReceiverError;
-    let bad_input = e.chain().any(|c| {
+    let bad = |c: &(dyn std::error::Error + 'static)| {
         c.is::<ScenarioError>()
             || c.is::<BadInput>()
             || matches!(c.downcast_ref(), Some(RecordingError::NotMcap { .. }))
@@ -138,8 +140,12 @@ pub fn exit_code(e: &anyhow::Error) -> i32 {
                         | ReceiverError::NoRecorder { .. }
                 )
             })
-    });
-    if bad_input {
+            || c.downcast_ref::<crate::tools::tak::TakError>()
+                .is_some_and(|t| t.is_bad_input())
+            || c.downcast_ref::<crate::tools::web::WebError>()
+                .is_some_and(|w| w.is_bad_input())
+    };
+    if e.chain().any(bad) {
         2
     } else {
         1
