@@ -793,8 +793,8 @@ struct DemoArgs {
     /// (default: a new directory under the system's temp dir), then run each
     /// emloc-rx on its recording (--sigmf) instead of its simulator. Without
     /// --config the scenario is config/scenarios/iq.toml (built in).
-    #[arg(long, value_name = "DIR", num_args = 0..=1, default_missing_value = "")]
-    sigmf: Option<PathBuf>,
+    #[arg(long, value_name = "DIR", num_args = 0..=1)]
+    sigmf: Option<Option<PathBuf>>,
 }
 
 fn watch_cmd(a: WatchArgs) -> Result<()> {
@@ -834,9 +834,9 @@ fn watch_cmd(a: WatchArgs) -> Result<()> {
 
 fn demo_cmd(a: DemoArgs) -> Result<()> {
     emloc::tools::cli::init_tracing("warn");
-    let sigmf = a.sigmf.as_ref().map(|d| match d.as_os_str().is_empty() {
-        true => std::env::temp_dir().join(format!("emloc-demo-sigmf-{}", std::process::id())),
-        false => d.clone(),
+    let sigmf = a.sigmf.as_ref().map(|d| match d {
+        None => std::env::temp_dir().join(format!("emloc-demo-sigmf-{}", std::process::id())),
+        Some(d) => d.clone(),
     });
     let (scenario, scenario_file) = match (&sigmf, &a.config) {
         (Some(dir), None) => {

@@ -186,6 +186,35 @@ fn covers() -> Vec<(&'static str, &'static str, Cover)> {
             Flags("a synopsis: its first line is not a command, its second needs a run going (tests/export.rs)"),
         ),
         (
+            "docs/SIGNALS.md",
+            "target/release/emloc twin --config config/scenarios/iq.toml --sigmf rec/",
+            Run {
+                secs: 600,
+                done: |s| s.script_ended() && s.exited("emloc-rx", 4),
+                check: |s| {
+                    s.assert_clean();
+                    for i in 1..=4 {
+                        assert!(
+                            s.dir.join(format!("rec/drone{i}.sigmf-meta")).is_file(),
+                            "the twin wrote no rec/drone{i}.sigmf-meta"
+                        );
+                    }
+                    let out = s.stdout();
+                    assert!(out.contains("final error"), "the demo's summary:\n{out}");
+                },
+            },
+        ),
+        (
+            "docs/TAK.md",
+            "emloc-filterd --config scenario.toml &",
+            Flags("scenario.toml is the reader's (one with an origin), and TAK endpoints on other hosts; tests/tak.rs runs emloc tak against a daemon"),
+        ),
+        (
+            "docs/TAK.md",
+            "pip install takproto",
+            Flags("a listener that runs until stopped, and the reader's scenario.toml; tests/tak.rs parses emloc tak's events with takproto"),
+        ),
+        (
             "docs/WEB.md",
             "target/release/emloc-filterd &",
             Run {
@@ -216,7 +245,7 @@ fn covers() -> Vec<(&'static str, &'static str, Cover)> {
             "target/release/emloc-filterd --listen tcp/127.0.0.1:",
             Run {
                 secs: 60,
-                done: |s| s.exited("emloc-rx", 4) && s.stdout_lines_with("\"seq\"") >= 1,
+                done: Sandbox::script_ended,
                 check: |s| {
                     s.assert_clean();
                     let out = s.stdout();
@@ -736,4 +765,9 @@ fn the_web_docs_block_runs_as_written() {
 #[test]
 fn the_wire_docs_block_runs_as_written() {
     run_blocks_of("docs/WIRE.md");
+}
+
+#[test]
+fn the_signals_docs_block_runs_as_written() {
+    run_blocks_of("docs/SIGNALS.md");
 }
