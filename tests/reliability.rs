@@ -138,11 +138,15 @@ fn bad_inputs(s: &Scenario) -> Vec<(&'static str, &'static str, Vec<u8>, &'stati
         enc(&m)
     };
     let good = enc(&step1);
-    let mut version2 = good.clone();
-    version2[0] = 2;
-    // a NaN and an infinity that no encoder would write, patched into the bytes
+    // a version after this build's
+    let mut future = good.clone();
+    future[0] = u8::try_from(emloc::service::wire::SAMPLE_VERSION + 1).unwrap();
+    // a NaN and an infinity that no encoder would write, patched into the
+    // bytes: value.re is the 16 bytes of `value` before the two absent
+    // options (one byte each) that end a version-2 sample
+    assert!(step1.noise_sigma.is_none() && step1.position_sigma_m.is_none());
     let mut nan = good.clone();
-    let at = nan.len() - 16;
+    let at = nan.len() - 2 - 16;
     nan[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
     let mut inf = good.clone();
     inf[45..53].copy_from_slice(&f64::INFINITY.to_le_bytes());
@@ -156,7 +160,7 @@ fn bad_inputs(s: &Scenario) -> Vec<(&'static str, &'static str, Vec<u8>, &'stati
             "decode",
         ),
         ("drone1", "text/plain", good.clone(), "encoding"),
-        ("drone1", BINCODE_ENCODING, version2, "version"),
+        ("drone1", BINCODE_ENCODING, future, "version"),
         (
             "drone1",
             BINCODE_ENCODING,

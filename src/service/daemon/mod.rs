@@ -1133,9 +1133,10 @@ mod tests {
         let bytes = wire::encode(&good, Format::Bincode).unwrap();
         a.offer_payload(&key, "text/plain", &bytes, now);
         a.offer_payload(&key, wire::BINCODE_ENCODING, &bytes[..10], now);
-        let mut v2 = bytes.clone();
-        v2[0] = 2;
-        a.offer_payload(&key, wire::BINCODE_ENCODING, &v2, now);
+        // a version after this build's (2 is today's sample version)
+        let mut future = bytes.clone();
+        future[0] = u8::try_from(wire::SAMPLE_VERSION + 1).unwrap();
+        a.offer_payload(&key, wire::BINCODE_ENCODING, &future, now);
         let other = Topics::new("paper").unwrap().sample("drone2").unwrap();
         a.offer_payload(&other, wire::BINCODE_ENCODING, &bytes, now);
         let mut m = good.clone();
