@@ -118,13 +118,13 @@ fn type_errors_name_the_field_once_in_plain_words() {
         (
             "[noise]",
             "[noise]\nbogus = 1",
-            "t.toml:42: noise.bogus: unknown key; [noise] takes relative_sigma, phase_offset, \
+            "t.toml:43: noise.bogus: unknown key; [noise] takes relative_sigma, phase_offset, \
              frequency_offset_hz, receiver_position_sigma_m, receiver_position_correlation_s",
         ),
         (
             "amplitude = 200.0   # |s|, \"200 W\"",
             "",
-            "t.toml:7: emitter.amplitude: missing: this key is required",
+            "t.toml:8: emitter.amplitude: missing: this key is required",
         ),
         ("name = \"paper\"", "name = 5", "t.toml:3: name: must be a string in quotes, got 5"),
         ("[noise]", "[noise\n", "t.toml:42: TOML syntax: invalid table header: expected `.`, `]`"),
@@ -315,7 +315,7 @@ fn keys_the_filter_in_force_would_ignore_are_errors() {
         ),
         (
             "method = \"paper\"\nlikelihood_unused = 1",
-            "t.toml:46: filter.likelihood_unused: unknown key; [filter] takes particles, likelihood, resampling, \
+            "t.toml:47: filter.likelihood_unused: unknown key; [filter] takes particles, likelihood, resampling, \
              process_noise_m, prior_min_m, prior_max_m, method, motion, process_noise_mps2, \
              prior_velocity_min_mps, prior_velocity_max_mps, ess_threshold, mcmc_moves, mcmc_mixed_correlation, \
              mcmc_delayed_acceptance, estimate_amplitude, \

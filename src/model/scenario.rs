@@ -648,7 +648,13 @@ impl Scenario {
             let inner = e.into_inner();
             let line = inner
                 .span()
-                .map(|s| text[..s.start.min(text.len())].lines().count().max(1))
+                .map(|s| {
+                    text.as_bytes()[..s.start.min(text.len())]
+                        .iter()
+                        .filter(|b| **b == b'\n')
+                        .count()
+                        + 1
+                })
                 .unwrap_or(0);
             parse_error(origin, line, path, inner.message())
         })?;
