@@ -15,6 +15,7 @@
 //! | | [`model::measurement`] | the measurement model and its log-likelihoods | Eq. 7-8 |
 //! | | [`model::motion`] | still, random walk, constant velocity | Eq. 6 |
 //! | | [`model::simulate`] | simulated receivers: noise, phase and frequency offsets, position errors; the seeds | Eq. 5, Sect. 5.1 |
+//! | | [`model::impairments`] | the errors of real radios: gain, shadowing, two-ray ground reflection, oscillator noise and drift, GNSS noise, interference, bursts | |
 //! | filter | [`filter`] | particles (struct of arrays), prediction, resampling, methods, estimate | Sect. 4.3, Algorithm 1 |
 //! | | [`filter::kernel`] | vector reductions, and the vectorised Eq. 8 pass (runtime SIMD dispatch) | Eq. 8 |
 //! | | [`filter::phase`] | the phase stages' likelihood (differences, nuisances marginalised) | |

@@ -1108,10 +1108,22 @@ fn the_scenario_parsers_limits_hold_at_their_bounds() {
     // the noise's nuisances and the phase gap: (table, key, highest
     // allowed); the correlation time with a position error to correlate
     let with_sigma = with_value_in(&limits_base(), "noise", "receiver_position_sigma_m", "1.0");
+    let with_shadowing = with_value_in(&limits_base(), "noise", "shadowing_db", "1.0");
+    let with_strength = with_value_in(&limits_base(), "noise", "interference_strength", "2.0");
+    let with_rate = with_value_in(&limits_base(), "noise", "interference_rate", "0.1");
     for (base, table, key, hi) in [
         (limits_base(), "noise", "frequency_offset_hz", 1e9),
         (limits_base(), "noise", "receiver_position_sigma_m", 1e6),
         (with_sigma, "noise", "receiver_position_correlation_s", 1e9),
+        (limits_base(), "noise", "receiver_position_white_m", 1e6),
+        (limits_base(), "noise", "gain_error_db", 20.0),
+        (limits_base(), "noise", "shadowing_db", 20.0),
+        (with_shadowing, "noise", "shadowing_correlation_s", 1e9),
+        (limits_base(), "noise", "phase_noise_rad_per_sqrt_s", 1e3),
+        (limits_base(), "noise", "frequency_random_walk_hz_per_sqrt_s", 1e6),
+        (limits_base(), "noise", "frequency_drift_hz_per_s", 1e6),
+        (with_strength, "noise", "interference_rate", 1.0),
+        (with_rate, "noise", "interference_strength", 1e6),
         (limits_base(), "filter", "phase_max_gap_ticks", 1e6),
     ] {
         let field: &'static str = Box::leak(format!("{table}.{key}").into_boxed_str());

@@ -174,3 +174,26 @@ async fn phase_stages_stream_the_twin_estimates_exactly() {
     let last = &run.estimates.last().unwrap().0;
     assert_eq!(last.stage, Some(emloc::filter::Stage::SecondDifference));
 }
+
+/// The errors of real radios streamed: each receiver task draws its gain
+/// error, shadowing, ground reflection, oscillator noise and GNSS noise
+/// from its own streams (the run seed and its id), so the daemon sees the
+/// twin's data and publishes the twin's estimates exactly.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn receivers_with_the_errors_of_real_radios_stream_the_twin_estimates() {
+    let text = emloc::model::scenario::PAPER_TOML
+        .replace("method = \"paper\"", "")
+        .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"")
+        .replace("steps = 100", "steps = 30")
+        .replace(
+            "relative_sigma = 0.05",
+            "relative_sigma = 0.05\nphase_offset = \"random\"\ngain_error_db = 0.5\nshadowing_db = 0.5\n\
+             shadowing_correlation_s = 10.0\nphase_noise_rad_per_sqrt_s = 0.01\n\
+             frequency_random_walk_hz_per_sqrt_s = 0.002\nfrequency_drift_hz_per_s = 0.001\n\
+             receiver_position_white_m = 0.05\n[noise.ground]\nemitter_height_m = 5.0\nreflection_coefficient = -0.1\n",
+        );
+    let s = Scenario::from_toml_str(&text, "realistic paper").unwrap();
+    assert!(s.noise.has_nuisances() && s.phase_stages());
+    let run = run_pipeline(&s, 5, Format::Bincode, 100.0).await;
+    check_against_twin(&s, 5, &run);
+}

@@ -119,7 +119,10 @@ fn type_errors_name_the_field_once_in_plain_words() {
             "[noise]",
             "[noise]\nbogus = 1",
             "t.toml:43: noise.bogus: unknown key; [noise] takes relative_sigma, phase_offset, \
-             frequency_offset_hz, receiver_position_sigma_m, receiver_position_correlation_s",
+             frequency_offset_hz, receiver_position_sigma_m, receiver_position_correlation_s, \
+             receiver_position_white_m, gain_error_db, shadowing_db, shadowing_correlation_s, \
+             phase_noise_rad_per_sqrt_s, frequency_random_walk_hz_per_sqrt_s, frequency_drift_hz_per_s, \
+             interference_rate, interference_strength, ground, bursts",
         ),
         (
             "amplitude = 200.0   # |s|, \"200 W\"",
@@ -378,6 +381,192 @@ fn a_leftover_random_walk_step_is_a_note_and_the_shipped_files_are_clean() {
         let s = Scenario::from_file(f).unwrap_or_else(|e| panic!("{e}"));
         assert!(s.unused_keys().iter().all(|u| !u.error), "{f}");
     }
+    let mut realistic = 0;
+    for entry in std::fs::read_dir("config/scenarios/realistic").expect("config/scenarios/realistic") {
+        let f = entry.unwrap().path();
+        let s = Scenario::from_file(&f).unwrap_or_else(|e| panic!("{e}"));
+        assert!(s.unused_keys().is_empty(), "{}", f.display());
+        assert!(s.noise.has_nuisances(), "{}", f.display());
+        realistic += 1;
+    }
+    assert!(realistic >= 4, "{realistic} realistic scenarios");
+}
+
+/// The errors of real radios (`[noise]`, `[noise.ground]`,
+/// `[noise.bursts]`): limits, one reflection given one way, receivers above
+/// the ground, bursts that can be drawn, and keys that would do nothing.
+#[test]
+fn the_errors_of_real_radios_are_checked() {
+    let noise = |extra: &str| err("[noise]", &format!("[noise]\n{extra}"));
+    let cases = [
+        (
+            noise("gain_error_db = -1.0"),
+            "t.toml: noise.gain_error_db: must be a finite number from 0 to 20, got -1",
+        ),
+        (
+            noise("shadowing_db = nan"),
+            "t.toml: noise.shadowing_db: must be a finite number from 0 to 20, got nan",
+        ),
+        (
+            noise("phase_noise_rad_per_sqrt_s = -0.1"),
+            "t.toml: noise.phase_noise_rad_per_sqrt_s: must be a finite number from 0 to 1000, got -0.1",
+        ),
+        (
+            noise("frequency_random_walk_hz_per_sqrt_s = inf"),
+            "t.toml: noise.frequency_random_walk_hz_per_sqrt_s: must be a finite number from 0 to 1e6, got inf",
+        ),
+        (
+            noise("frequency_drift_hz_per_s = -1e-3"),
+            "t.toml: noise.frequency_drift_hz_per_s: must be a finite number from 0 to 1e6, got -0.001",
+        ),
+        (
+            noise("receiver_position_white_m = -2.0"),
+            "t.toml: noise.receiver_position_white_m: must be a finite number from 0 to 1e6, got -2",
+        ),
+        (
+            noise("interference_rate = 1.5\ninterference_strength = 2.0"),
+            "t.toml: noise.interference_rate: must be a finite number from 0 to 1, got 1.5",
+        ),
+        (
+            noise("shadowing_correlation_s = 10.0"),
+            "t.toml: noise.shadowing_correlation_s: not used: it is the time constant of the shadowing, and \
+             shadowing_db is 0",
+        ),
+        (
+            noise("interference_strength = 2.0"),
+            "t.toml: noise.interference_strength: not used: it is the strength of interference hits, and \
+             interference_rate is 0",
+        ),
+        (
+            noise("interference_rate = 0.02"),
+            "t.toml: noise.interference_rate: not used: a hit adds interference_strength x the amplitude, and \
+             interference_strength is 0",
+        ),
+        (
+            err_with("[noise.ground]\nemitter_height_m = 0.0\nreflection_coefficient = -0.3"),
+            "t.toml: noise.ground.emitter_height_m: must be a finite number above 0 and at most 1e6 (m), got 0",
+        ),
+        (
+            err_with("[noise.ground]\nemitter_height_m = 5.0"),
+            "t.toml: noise.ground: needs reflection_coefficient (a fixed Gamma) or permittivity with polarisation \
+             (the Fresnel coefficient)",
+        ),
+        (
+            err_with("[noise.ground]\nemitter_height_m = 5.0\nreflection_coefficient = -0.3\npermittivity = 15.0"),
+            "t.toml: noise.ground.permittivity: give either reflection_coefficient (a fixed Gamma) or permittivity \
+             (the Fresnel coefficient), not both",
+        ),
+        (
+            err_with("[noise.ground]\nemitter_height_m = 5.0\nreflection_coefficient = -1.5"),
+            "t.toml: noise.ground.reflection_coefficient: must be a finite number from -1 to 1, got -1.5",
+        ),
+        (
+            err_with(
+                "[noise.ground]\nemitter_height_m = 5.0\nreflection_coefficient = -0.3\npolarisation = \"vertical\"",
+            ),
+            "t.toml: noise.ground.polarisation: not used: it is for the Fresnel coefficient of a permittivity, and \
+             reflection_coefficient is given",
+        ),
+        (
+            err_with(
+                "[noise.ground]\nemitter_height_m = 5.0\nreflection_coefficient = -0.3\nconductivity_s_per_m = 0.01",
+            ),
+            "t.toml: noise.ground.conductivity_s_per_m: not used: it is for the Fresnel coefficient of a \
+             permittivity, and reflection_coefficient is given",
+        ),
+        (
+            err_with("[noise.ground]\nemitter_height_m = 5.0\npermittivity = 15.0"),
+            "t.toml: noise.ground.polarisation: is needed with permittivity: \"horizontal\" or \"vertical\"",
+        ),
+        (
+            err_with("[noise.ground]\nemitter_height_m = 5.0\npermittivity = 0.5\npolarisation = \"vertical\""),
+            "t.toml: noise.ground.permittivity: must be a finite number from 1 to 1e6, got 0.5",
+        ),
+        (
+            err_with(
+                "[noise.ground]\nemitter_height_m = 5.0\npermittivity = 15.0\nconductivity_s_per_m = -1.0\n\
+                 polarisation = \"vertical\"",
+            ),
+            "t.toml: noise.ground.conductivity_s_per_m: must be a finite number from 0 to 1e9, got -1",
+        ),
+        (
+            err_with("[noise.bursts]\nduty_cycle = 0.0\nburst_ticks = [5, 20]"),
+            "t.toml: noise.bursts.duty_cycle: must be a number above 0 and at most 1, got 0",
+        ),
+        (
+            err_with("[noise.bursts]\nduty_cycle = 1.5\nburst_ticks = [5, 20]"),
+            "t.toml: noise.bursts.duty_cycle: must be a number above 0 and at most 1, got 1.5",
+        ),
+        (
+            err_with("[noise.bursts]\nduty_cycle = 0.3\nburst_ticks = [20, 5]"),
+            "t.toml: noise.bursts.burst_ticks: must be [min, max] with 1 <= min <= max <= 1000000, got [20, 5]",
+        ),
+        (
+            err_with("[noise.bursts]\nduty_cycle = 0.3\nburst_ticks = [0, 5]"),
+            "t.toml: noise.bursts.burst_ticks: must be [min, max] with 1 <= min <= max <= 1000000, got [0, 5]",
+        ),
+    ];
+    for (e, want) in cases {
+        assert_eq!(e, want);
+        assert_plain(&e);
+    }
+    // parse errors carry the line: the tables start on line 53, after the
+    // file's 52
+    let parse = [
+        (
+            "[noise.ground]\nemitter_height_m = 5.0\npermittivity = 15.0\npolarisation = \"circular\"",
+            "t.toml:56: noise.ground.polarisation: must be \"horizontal\" or \"vertical\", got \"circular\"",
+        ),
+        (
+            "[noise.ground]\nemitter_height_m = 5.0\nreflection = -0.3",
+            "t.toml:55: noise.ground.reflection: unknown key; [noise.ground] takes emitter_height_m, \
+             reflection_coefficient, permittivity, conductivity_s_per_m, polarisation",
+        ),
+        (
+            "[noise.bursts]\nduty_cycle = 0.3\nburst_ticks = [5, 20]\nbursts = 3",
+            "t.toml:56: noise.bursts.bursts: unknown key; [noise.bursts] takes duty_cycle, burst_ticks",
+        ),
+        (
+            "[noise.bursts]\nduty_cycle = 0.3\nburst_ticks = [5]",
+            "t.toml:55: noise.bursts.burst_ticks: must be an array of 2 whole numbers, got 1",
+        ),
+        (
+            "[noise.bursts]\nduty_cycle = 0.3\nburst_ticks = [5.5, 20]",
+            "t.toml:55: noise.bursts.burst_ticks[0]: must be a whole number from 0 to 4294967295, got 5.5",
+        ),
+        (
+            "[noise.bursts]\nburst_ticks = [5, 20]",
+            "t.toml:53: noise.bursts.duty_cycle: missing: this key is required",
+        ),
+    ];
+    for (extra, want) in parse {
+        let e = err_with(extra);
+        assert_eq!(e, want, "for {extra:?}");
+        assert_plain(&e);
+    }
+    // every receiver above the ground plane, at the first and last step
+    let below = PAPER_TOML.replacen(
+        "position_m = [-120341.0, 110974.0, 12000.0]",
+        "position_m = [-120341.0, 110974.0, -10.0]",
+        1,
+    );
+    let e = Scenario::from_toml_str(
+        &format!("{below}\n[noise.ground]\nemitter_height_m = 5.0\nreflection_coefficient = -0.3\n"),
+        "t.toml",
+    )
+    .unwrap_err()
+    .to_string();
+    assert_eq!(
+        e,
+        "t.toml: receivers[0].position_m: its track is at z = -10 m at step 1, not above the ground plane of \
+         [noise.ground] (z = -5 m, emitter_height_m below the emitter)"
+    );
+    assert_plain(&e);
+    let ok = Scenario::from_toml_str(
+        &format!("{below}\n[noise.ground]\nemitter_height_m = 20.0\nreflection_coefficient = -0.3\n"),
+        "t.toml",
+    );
+    assert!(ok.is_ok(), "{ok:?}");
 }
 
 /// Receivers against `[daemon]`'s limits and the daemon's constants.

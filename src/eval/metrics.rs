@@ -31,6 +31,10 @@ pub struct RunResult {
     /// proposals and acceptances, samples folded), when it ran here.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub counters: Option<crate::filter::FilterCounters>,
+    /// Whether the emitter transmitted at each estimate's step (truth of
+    /// `[noise.bursts]`; absent without bursts).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transmitting: Option<Vec<bool>>,
     #[serde(skip)]
     pub errors: Vec<[f64; 2]>,
     #[serde(skip)]
@@ -45,6 +49,19 @@ pub fn rmse(e: impl Iterator<Item = f64>) -> f64 {
     } else {
         (s / n as f64).sqrt()
     }
+}
+
+/// Whether the emitter transmitted at each estimate's step (step k at
+/// t = k dt), with `[noise.bursts]`.
+fn transmitting(s: &Scenario, seed: u64, estimates: &[Estimate]) -> Option<Vec<bool>> {
+    let b = s.noise.bursts.as_ref()?;
+    let mut schedule = crate::model::impairments::BurstSchedule::new(b, seed);
+    Some(
+        estimates
+            .iter()
+            .map(|e| schedule.transmitting((e.t_s / s.dt_s).round() as u32))
+            .collect(),
+    )
 }
 
 /// Score a sequence of estimates against the truth of scenario `s`.
@@ -85,6 +102,7 @@ pub fn score(s: &Scenario, seed: u64, estimates: Vec<Estimate>) -> RunResult {
             .count() as u32,
         baselines: None,
         counters: None,
+        transmitting: transmitting(s, seed, &estimates),
         errors,
         estimates,
     }

@@ -114,13 +114,149 @@ pub struct NoiseSpec {
     /// with correlation exp(-dt / T) between samples; 0 is white noise.
     #[serde(default)]
     pub receiver_position_correlation_s: f64,
+    /// Standard deviation of white noise on the reported position, per
+    /// axis and sample, on top of the correlated error above, m (0: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub receiver_position_white_m: f64,
+    /// Standard deviation of a constant LNA gain error per receiver,
+    /// N(0, S^2) dB drawn per run: the amplitude is x 10^(e / 20) (0: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub gain_error_db: f64,
+    /// Standard deviation of log-normal shadowing per receiver, dB: a
+    /// stationary AR(1) (Ornstein-Uhlenbeck) process s in dB, the amplitude
+    /// x 10^(s / 20) (0: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub shadowing_db: f64,
+    /// Time constant of the shadowing, s: correlation exp(-dt / T) between
+    /// samples; 0 is white.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub shadowing_correlation_s: f64,
+    /// Oscillator phase noise per receiver: a Wiener phase whose
+    /// increments between samples are N(0, q^2 dt) rad (0: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub phase_noise_rad_per_sqrt_s: f64,
+    /// The receiver's frequency error performs Brownian motion of this
+    /// intensity, Hz/sqrt(s), on top of `frequency_offset_hz`; the phase is
+    /// its integral (0: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub frequency_random_walk_hz_per_sqrt_s: f64,
+    /// Standard deviation of a constant frequency drift rate per receiver
+    /// (oscillator ageing and temperature), N(0, S^2) Hz/s drawn per run:
+    /// the phase gains a t^2 / 2 turns (0: none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub frequency_drift_hz_per_s: f64,
+    /// Probability per sample that interference hits it (Bernoulli).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub interference_rate: f64,
+    /// A hit sample gets an added complex value of this amplitude, relative
+    /// to the true received amplitude, with a uniform random phase.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub interference_strength: f64,
+    /// Flat-ground two-ray reflection; none when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground: Option<GroundSpec>,
+    /// An emitter that transmits in bursts; always on when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bursts: Option<BurstSpec>,
+}
+
+/// `skip_serializing_if` for the error keys: a scenario that does not set
+/// them writes the TOML of earlier versions (its checkpoint hash too).
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl NoiseSpec {
-    /// Whether any receiver nuisance (offsets, position error) is simulated.
+    /// Whether any error beyond the thermal noise is simulated: a receiver
+    /// nuisance (phase and frequency offsets, frequency random walk and
+    /// drift, phase noise, gain error, position error), the channel's
+    /// (shadowing, ground reflection, interference) or the emitter's
+    /// (bursts). Without one the data are Eq. 5 plus `relative_sigma`.
     pub fn has_nuisances(&self) -> bool {
-        self.phase_offset != PhaseOffset::None || self.frequency_offset_hz > 0.0 || self.receiver_position_sigma_m > 0.0
+        self.phase_offset != PhaseOffset::None
+            || self.receiver_position_sigma_m > 0.0
+            || self.receiver_position_white_m > 0.0
+            || self.gain_error_db > 0.0
+            || self.shadowing_db > 0.0
+            || self.phase_noise_rad_per_sqrt_s > 0.0
+            || self.has_frequency_error()
+            || self.interference_rate > 0.0
+            || self.ground.is_some()
+            || self.bursts.is_some()
     }
+
+    /// Whether the receivers' frequency is off: a constant offset, a
+    /// random walk or a drift.
+    pub fn has_frequency_error(&self) -> bool {
+        self.frequency_offset_hz > 0.0
+            || self.frequency_random_walk_hz_per_sqrt_s > 0.0
+            || self.frequency_drift_hz_per_s > 0.0
+    }
+
+    /// A bound of the factor by which the errors can raise a sample's
+    /// modulus above the true amplitude (thermal noise aside): 6 sigma of
+    /// gain error and shadowing, a ground reflection adding at most |Gamma|
+    /// <= 1 (the fixed one, or 1 for a Fresnel coefficient), interference
+    /// its strength. 1 when none is on.
+    pub fn largest_signal_factor(&self) -> f64 {
+        let db = 6.0 * (self.gain_error_db + self.shadowing_db);
+        let mut factor = if db > 0.0 { gain_linear(db) } else { 1.0 };
+        if let Some(g) = &self.ground {
+            factor *= 1.0 + g.reflection_coefficient.map_or(1.0, f64::abs);
+        }
+        if self.interference_rate > 0.0 {
+            factor += self.interference_strength;
+        }
+        factor
+    }
+}
+
+/// `[noise.ground]`: a flat ground plane under the emitter that reflects
+/// its signal (two-ray model, docs/SCENARIO.md). The reflection is a real
+/// `reflection_coefficient`, or the Fresnel coefficient of a ground of
+/// `permittivity` and `conductivity_s_per_m` for `polarisation`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GroundSpec {
+    /// Height of the emitter's antenna above the ground plane, m: the
+    /// plane is at z = emitter z - height.
+    pub emitter_height_m: f64,
+    /// A fixed real reflection coefficient Gamma, in [-1, 1].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reflection_coefficient: Option<f64>,
+    /// Relative permittivity eps_r of the ground (ITU-R P.527).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub permittivity: Option<f64>,
+    /// Conductivity of the ground, S/m (default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub conductivity_s_per_m: Option<f64>,
+    /// Polarisation of the wave, for the Fresnel coefficient.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub polarisation: Option<Polarisation>,
+}
+
+/// The polarisation of the emitter's wave relative to the ground plane.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Polarisation {
+    /// Electric field parallel to the ground (perpendicular to the plane
+    /// of incidence).
+    Horizontal,
+    /// Electric field in the plane of incidence.
+    Vertical,
+}
+
+/// `[noise.bursts]`: the emitter transmits in bursts and is silent between
+/// them; the receivers then record noise only.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BurstSpec {
+    /// Long-run fraction of ticks the emitter transmits, in (0, 1].
+    pub duty_cycle: f64,
+    /// [min, max]: each burst lasts a whole number of ticks drawn uniformly
+    /// in this range.
+    #[serde(deserialize_with = "counts2")]
+    pub burst_ticks: [u32; 2],
 }
 
 /// The constant phase offset of each receiver in simulated data.
@@ -139,8 +275,10 @@ pub enum PhaseOffset {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PhaseNuisance {
-    /// `offset_and_frequency` when `noise.frequency_offset_hz > 0`,
-    /// `offset` otherwise.
+    /// `offset_and_frequency` when the receivers' frequency is off in the
+    /// simulation (`noise.frequency_offset_hz`,
+    /// `frequency_random_walk_hz_per_sqrt_s` or `frequency_drift_hz_per_s`
+    /// above 0), `offset` otherwise.
     #[default]
     Auto,
     /// An unknown constant phase per receiver: the stages go on to the
@@ -597,6 +735,12 @@ pub const MAX_LNA_GAIN_DB: f64 = 400.0;
 /// process noise) in a scenario.
 pub const MAX_COMPONENT: f64 = 1e9;
 
+/// Largest standard deviation of the gain error and the shadowing, dB.
+pub const MAX_ERROR_DB: f64 = 20.0;
+
+/// Longest burst of `[noise.bursts]`, ticks.
+pub const MAX_BURST_TICKS: u32 = 1_000_000;
+
 /// A scenario file that cannot be used. `Display` is one line.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
@@ -696,7 +840,7 @@ impl Scenario {
     /// receiver (`filter.phase_nuisance`).
     pub fn phase_marginalises_frequency(&self) -> bool {
         match self.filter.phase_nuisance {
-            PhaseNuisance::Auto => self.noise.frequency_offset_hz > 0.0,
+            PhaseNuisance::Auto => self.noise.has_frequency_error(),
             PhaseNuisance::Offset => false,
             PhaseNuisance::OffsetAndFrequency => true,
         }
@@ -862,8 +1006,39 @@ impl Scenario {
                 n.receiver_position_correlation_s,
                 1e9,
             ),
+            ("noise.receiver_position_white_m", n.receiver_position_white_m, 1e6),
+            ("noise.gain_error_db", n.gain_error_db, MAX_ERROR_DB),
+            ("noise.shadowing_db", n.shadowing_db, MAX_ERROR_DB),
+            ("noise.shadowing_correlation_s", n.shadowing_correlation_s, 1e9),
+            ("noise.phase_noise_rad_per_sqrt_s", n.phase_noise_rad_per_sqrt_s, 1e3),
+            (
+                "noise.frequency_random_walk_hz_per_sqrt_s",
+                n.frequency_random_walk_hz_per_sqrt_s,
+                1e6,
+            ),
+            ("noise.frequency_drift_hz_per_s", n.frequency_drift_hz_per_s, 1e6),
+            ("noise.interference_rate", n.interference_rate, 1.0),
+            ("noise.interference_strength", n.interference_strength, 1e6),
         ] {
             range(v, 0.0, max).map_err(|m| bad(name, m))?;
+        }
+        if let Some(g) = &n.ground {
+            self.validate_ground(g).map_err(|(field, m)| bad(&field, m))?;
+        }
+        if let Some(b) = &n.bursts {
+            if !(b.duty_cycle > 0.0 && b.duty_cycle <= 1.0) {
+                return Err(bad(
+                    "noise.bursts.duty_cycle",
+                    format!("must be a number above 0 and at most 1, got {}", num(b.duty_cycle)),
+                ));
+            }
+            let [lo, hi] = b.burst_ticks;
+            if !(1 <= lo && lo <= hi && hi <= MAX_BURST_TICKS) {
+                return Err(bad(
+                    "noise.bursts.burst_ticks",
+                    format!("must be [min, max] with 1 <= min <= max <= {MAX_BURST_TICKS}, got [{lo}, {hi}]"),
+                ));
+            }
         }
         let fl = &self.filter;
         if !(2..=50_000_000).contains(&fl.particles) {
@@ -1045,6 +1220,80 @@ impl Scenario {
         self.check_daemon_limits().map_err(|(field, m)| bad(&field, m))
     }
 
+    /// `[noise.ground]`: the height, one reflection given one way, and every
+    /// receiver above the ground plane over steps 1..=`steps` (the tracks
+    /// are straight, so their ends bound them). Returns (field, message).
+    fn validate_ground(&self, g: &GroundSpec) -> Result<(), (String, String)> {
+        let h = g.emitter_height_m;
+        if !(h.is_finite() && h > 0.0 && h <= 1e6) {
+            return Err((
+                "noise.ground.emitter_height_m".to_string(),
+                format!("must be a finite number above 0 and at most 1e6 (m), got {}", num(h)),
+            ));
+        }
+        match (g.reflection_coefficient, g.permittivity) {
+            (Some(_), Some(_)) => {
+                return Err((
+"noise.ground.permittivity".to_string(),
+                    "give either reflection_coefficient (a fixed Gamma) or permittivity (the Fresnel coefficient), not both"
+                        .into(),
+                ))
+            }
+            (None, None) => {
+                return Err((
+"noise.ground".to_string(),
+                    "needs reflection_coefficient (a fixed Gamma) or permittivity with polarisation (the Fresnel coefficient)"
+                        .into(),
+                ))
+            }
+            (Some(gamma), None) => {
+                range(gamma, -1.0, 1.0).map_err(|m| (
+"noise.ground.reflection_coefficient".to_string(), m))?;
+                let unused = "not used: it is for the Fresnel coefficient of a permittivity, and reflection_coefficient is given";
+                if g.conductivity_s_per_m.is_some() {
+                    return Err((
+"noise.ground.conductivity_s_per_m".to_string(), unused.into()));
+                }
+                if g.polarisation.is_some() {
+                    return Err((
+"noise.ground.polarisation".to_string(), unused.into()));
+                }
+            }
+            (None, Some(eps)) => {
+                range(eps, 1.0, 1e6).map_err(|m| (
+"noise.ground.permittivity".to_string(), m))?;
+                range(g.conductivity_s_per_m.unwrap_or(0.0), 0.0, 1e9)
+                    .map_err(|m| (
+"noise.ground.conductivity_s_per_m".to_string(), m))?;
+                if g.polarisation.is_none() {
+                    return Err((
+"noise.ground.polarisation".to_string(),
+                        "is needed with permittivity: \"horizontal\" or \"vertical\"".into(),
+                    ));
+                }
+            }
+        }
+        for (i, r) in self.receivers.iter().enumerate() {
+            for k in [1, self.steps] {
+                let t = f64::from(k) * self.dt_s;
+                let ground_z = self.emitter.position_m[2] + self.emitter.velocity_mps[2] * t - h;
+                let z = r.position_m[2] + r.velocity_mps[2] * t;
+                if !(z > ground_z) {
+                    return Err((
+                        format!("receivers[{i}].position_m"),
+                        format!(
+                            "its track is at z = {} m at step {k}, not above the ground plane of [noise.ground] \
+                             (z = {} m, emitter_height_m below the emitter)",
+                            num(z),
+                            num(ground_z)
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The daemon's per-sample checks (`check_values` in the daemon) applied
     /// to the scenario's own receivers over steps 1..=`steps`: positions
     /// (with 6 sigma of simulated position error), speeds, and the largest
@@ -1063,14 +1312,16 @@ impl Scenario {
                 ),
             ));
         }
-        let margin = 6.0 * self.noise.receiver_position_sigma_m;
+        let margin = 6.0 * (self.noise.receiver_position_sigma_m + self.noise.receiver_position_white_m);
         let emitter = &self.emitter;
         for (i, r) in self.receivers.iter().enumerate() {
             for k in [1, self.steps] {
                 let t = f64::from(k) * self.dt_s;
                 let p: Vec<f64> = (0..3).map(|a| r.position_m[a] + r.velocity_mps[a] * t).collect();
                 if let Some(a) = (0..3).find(|&a| !at_most(p[a].abs() + margin, d.max_position_m)) {
-                    let error = if margin > 0.0 {
+                    let error = if self.noise.receiver_position_white_m > 0.0 {
+                        " (with 6 (noise.receiver_position_sigma_m + receiver_position_white_m) of position error)"
+                    } else if margin > 0.0 {
                         " (with 6 noise.receiver_position_sigma_m of position error)"
                     } else {
                         ""
@@ -1105,15 +1356,20 @@ impl Scenario {
                     format!("its track meets the emitter's at step {k}: the sample there is infinite"),
                 ));
             }
-            let modulus =
-                gain_linear(r.lna_gain_db) * emitter.amplitude / distance * (1.0 + 6.0 * self.noise.relative_sigma);
+            let modulus = gain_linear(r.lna_gain_db) * emitter.amplitude / distance
+                * (self.noise.largest_signal_factor() + 6.0 * self.noise.relative_sigma);
             if !at_most(modulus, d.max_abs_value) {
                 return Err((
                     "daemon.max_abs_value".into(),
                     format!(
                         "({}) is below the modulus of receivers[{i}]'s samples: about {modulus:.2e} at step {k}, \
-                         {distance:.0} m from the emitter (gain x emitter.amplitude / distance, plus 6 sigma of noise); {}",
+                         {distance:.0} m from the emitter (gain x emitter.amplitude / distance{}, plus 6 sigma of noise); {}",
                         num(d.max_abs_value),
+                        if self.noise.largest_signal_factor() > 1.0 {
+                            " x the largest factor of the [noise] errors"
+                        } else {
+                            ""
+                        },
                         reject("them")
                     ),
                 ));
@@ -1263,6 +1519,27 @@ impl Scenario {
                 true,
                 "not used: it is the time constant of the receiver position error, and receiver_position_sigma_m is 0"
                     .into(),
+            );
+        }
+        if n.shadowing_correlation_s != 0.0 && n.shadowing_db == 0.0 {
+            add(
+                "noise.shadowing_correlation_s",
+                true,
+                "not used: it is the time constant of the shadowing, and shadowing_db is 0".into(),
+            );
+        }
+        if n.interference_strength != 0.0 && n.interference_rate == 0.0 {
+            add(
+                "noise.interference_strength",
+                true,
+                "not used: it is the strength of interference hits, and interference_rate is 0".into(),
+            );
+        }
+        if n.interference_rate != 0.0 && n.interference_strength == 0.0 {
+            add(
+                "noise.interference_rate",
+                true,
+                "not used: a hit adds interference_strength x the amplitude, and interference_strength is 0".into(),
             );
         }
         if motion == MotionKind::Static && self.daemon.reorder_window_s != default_reorder_window() {
@@ -1510,30 +1787,47 @@ fn plain_type_message(m: &str) -> String {
 
 /// An array of exactly N numbers: serde's fixed arrays would take the
 /// first N of a longer TOML array and drop the rest without a word.
-struct Numbers<const N: usize>;
+struct Numbers<T, const N: usize>(std::marker::PhantomData<T>);
 
-impl<'de, const N: usize> serde::de::Visitor<'de> for Numbers<N> {
-    type Value = [f64; N];
+/// What the elements of a [`Numbers`] array are called in messages.
+trait Element: Copy + for<'de> Deserialize<'de> {
+    const NOUN: &'static str;
+}
+
+impl Element for f64 {
+    const NOUN: &'static str = "numbers";
+}
+
+impl Element for u32 {
+    const NOUN: &'static str = "whole numbers";
+}
+
+impl<'de, T: Element, const N: usize> serde::de::Visitor<'de> for Numbers<T, N> {
+    type Value = [T; N];
 
     fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "an array of {N} numbers")
+        write!(f, "an array of {N} {}", T::NOUN)
     }
 
-    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<[f64; N], A::Error> {
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<[T; N], A::Error> {
         let mut v = Vec::with_capacity(N);
-        while let Some(x) = seq.next_element::<f64>()? {
+        while let Some(x) = seq.next_element::<T>()? {
             v.push(x);
         }
-        <[f64; N]>::try_from(v.as_slice()).map_err(|_| serde::de::Error::invalid_length(v.len(), &self))
+        <[T; N]>::try_from(v.as_slice()).map_err(|_| serde::de::Error::invalid_length(v.len(), &self))
     }
 }
 
 fn vec3<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
-    d.deserialize_seq(Numbers::<3>)
+    d.deserialize_seq(Numbers::<f64, 3>(std::marker::PhantomData))
 }
 
 fn vec2<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
-    d.deserialize_seq(Numbers::<2>)
+    d.deserialize_seq(Numbers::<f64, 2>(std::marker::PhantomData))
+}
+
+fn counts2<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[u32; 2], D::Error> {
+    d.deserialize_seq(Numbers::<u32, 2>(std::marker::PhantomData))
 }
 
 #[cfg(test)]
