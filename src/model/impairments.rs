@@ -794,9 +794,9 @@ mod tests {
 
     /// The two-ray geometry and the reflected wave worked by hand: emitter
     /// at (0, 0, 5) 5 m above the ground (z = 0), receiver at (1000, 0,
-    /// 100): d_dir = sqrt(1000^2 + 95^2) = 1004.50236 m, d_ref = sqrt(1000^2
-    /// + 105^2) = 1005.49739 m, sin psi = 105 / d_ref; at 100 MHz the path
-    /// difference 0.99502 m is 0.33190 turns.
+    /// 100): d_dir = sqrt(1000^2 + 95^2) = 1004.50236 m, d_ref =
+    /// sqrt(1000^2 + 105^2) = 1005.49739 m, sin psi = 105 / d_ref; at
+    /// 100 MHz the path difference 0.99502 m is 0.33190 turns.
     #[test]
     fn two_ray_by_hand() {
         let ground = Ground {
@@ -952,7 +952,8 @@ mod tests {
     #[test]
     fn each_error_draws_from_its_own_stream() {
         let full = trace(&all_on());
-        let offs: [(usize, fn(&mut NoiseSpec)); 9] = [
+        type TurnOff = (usize, fn(&mut NoiseSpec));
+        let offs: [TurnOff; 9] = [
             (0, |n| n.gain_error_db = 0.0),
             (1, |n| n.frequency_drift_hz_per_s = 0.0),
             (2, |n| n.shadowing_db = 0.0),

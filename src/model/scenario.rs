@@ -1278,7 +1278,7 @@ impl Scenario {
                 let t = f64::from(k) * self.dt_s;
                 let ground_z = self.emitter.position_m[2] + self.emitter.velocity_mps[2] * t - h;
                 let z = r.position_m[2] + r.velocity_mps[2] * t;
-                if !(z > ground_z) {
+                if z <= ground_z {
                     return Err((
                         format!("receivers[{i}].position_m"),
                         format!(

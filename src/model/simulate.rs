@@ -254,148 +254,40 @@ mod tests {
         s
     }
 
+    /// (receiver, step, bits of re, im, reported x, reported z).
+    type Golden = (usize, u32, u64, u64, u64, u64);
+
     /// Samples of receivers 0 and 3 in run 7 (value re, im, reported x, z
     /// as IEEE bits), as the simulator of cfb654d wrote them before the
     /// errors of real radios existed: first the paper scenario, then with
     /// the phase and frequency offsets and the correlated position error.
     /// With those errors off the data must stay these bit for bit.
-    const GOLDEN: [[(usize, u32, u64, u64, u64, u64); 8]; 2] = [
+    #[rustfmt::skip]
+    const GOLDEN: [[Golden; 8]; 2] = [
         [
-            (
-                0,
-                1,
-                0x4104d4329bd6bdfc,
-                0x40f281bb808194d0,
-                0xc0fd5d0000000000,
-                0x40c7700000000000,
-            ),
-            (
-                0,
-                2,
-                0xc104ca6fa3d90e49,
-                0xc0ecc9740c24fac8,
-                0xc0fd58b000000000,
-                0x40c7700000000000,
-            ),
-            (
-                0,
-                17,
-                0x40fca96f72552d39,
-                0x4100d70e33864b89,
-                0xc0fd180000000000,
-                0x40c7700000000000,
-            ),
-            (
-                0,
-                40,
-                0x4105598e628de1cf,
-                0x40f2eab2b5168e1b,
-                0xc0fcb4d000000000,
-                0x40c7700000000000,
-            ),
-            (
-                3,
-                1,
-                0xc114f1b12e386bcc,
-                0x40e3b96907258496,
-                0x40e8704000000000,
-                0x40c7700000000000,
-            ),
-            (
-                3,
-                2,
-                0x41030105456ce065,
-                0xc1132d67b3662de4,
-                0x40e8768000000000,
-                0x40c7700000000000,
-            ),
-            (
-                3,
-                17,
-                0x41026681852ac018,
-                0xc11078d05c5a9751,
-                0x40e8d44000000000,
-                0x40c7700000000000,
-            ),
-            (
-                3,
-                40,
-                0xc1032df8c5f02998,
-                0x41102d492c654d45,
-                0x40e9640000000000,
-                0x40c7700000000000,
-            ),
+            (0, 1, 0x4104d4329bd6bdfc, 0x40f281bb808194d0, 0xc0fd5d0000000000, 0x40c7700000000000),
+            (0, 2, 0xc104ca6fa3d90e49, 0xc0ecc9740c24fac8, 0xc0fd58b000000000, 0x40c7700000000000),
+            (0, 17, 0x40fca96f72552d39, 0x4100d70e33864b89, 0xc0fd180000000000, 0x40c7700000000000),
+            (0, 40, 0x4105598e628de1cf, 0x40f2eab2b5168e1b, 0xc0fcb4d000000000, 0x40c7700000000000),
+            (3, 1, 0xc114f1b12e386bcc, 0x40e3b96907258496, 0x40e8704000000000, 0x40c7700000000000),
+            (3, 2, 0x41030105456ce065, 0xc1132d67b3662de4, 0x40e8768000000000, 0x40c7700000000000),
+            (3, 17, 0x41026681852ac018, 0xc11078d05c5a9751, 0x40e8d44000000000, 0x40c7700000000000),
+            (3, 40, 0xc1032df8c5f02998, 0x41102d492c654d45, 0x40e9640000000000, 0x40c7700000000000),
         ],
         [
-            (
-                0,
-                1,
-                0xc101072b26cf8371,
-                0x40f2fae5aa3e247e,
-                0xc0fd5d208f99958f,
-                0x40c76f2cb63b36bf,
-            ),
-            (
-                0,
-                2,
-                0xc0f358f7b3659240,
-                0x41040d92238a8f53,
-                0xc0fd58cacfbdad60,
-                0x40c76f10392679c9,
-            ),
-            (
-                0,
-                17,
-                0xc1001a639dd61836,
-                0x40fab07749a4612e,
-                0xc0fd17fc1aad75fb,
-                0x40c76ea181bb091b,
-            ),
-            (
-                0,
-                40,
-                0x40c78fe7de38d960,
-                0x41067de3edecd044,
-                0xc0fcb4d432426427,
-                0x40c76fe9fff55b0d,
-            ),
-            (
-                3,
-                1,
-                0x40f8c2af5f139ef3,
-                0xc11286b431b70ac2,
-                0x40e86fffba4d69ef,
-                0x40c76f57a2047080,
-            ),
-            (
-                3,
-                2,
-                0x41110faa80daa613,
-                0xc10809e3b3344549,
-                0x40e87639ba4a01a5,
-                0x40c76f9aa8d9b798,
-            ),
-            (
-                3,
-                17,
-                0x4111902a8f847f79,
-                0x410445aacecc52ed,
-                0x40e8d3be766dff80,
-                0x40c76f20b61c399a,
-            ),
-            (
-                3,
-                40,
-                0xc0f14c67e8ae55ca,
-                0xc1130b71c378b6b6,
-                0x40e963c3064d356d,
-                0x40c76f5d61c13e27,
-            ),
+            (0, 1, 0xc101072b26cf8371, 0x40f2fae5aa3e247e, 0xc0fd5d208f99958f, 0x40c76f2cb63b36bf),
+            (0, 2, 0xc0f358f7b3659240, 0x41040d92238a8f53, 0xc0fd58cacfbdad60, 0x40c76f10392679c9),
+            (0, 17, 0xc1001a639dd61836, 0x40fab07749a4612e, 0xc0fd17fc1aad75fb, 0x40c76ea181bb091b),
+            (0, 40, 0x40c78fe7de38d960, 0x41067de3edecd044, 0xc0fcb4d432426427, 0x40c76fe9fff55b0d),
+            (3, 1, 0x40f8c2af5f139ef3, 0xc11286b431b70ac2, 0x40e86fffba4d69ef, 0x40c76f57a2047080),
+            (3, 2, 0x41110faa80daa613, 0xc10809e3b3344549, 0x40e87639ba4a01a5, 0x40c76f9aa8d9b798),
+            (3, 17, 0x4111902a8f847f79, 0x410445aacecc52ed, 0x40e8d3be766dff80, 0x40c76f20b61c399a),
+            (3, 40, 0xc0f14c67e8ae55ca, 0xc1130b71c378b6b6, 0x40e963c3064d356d, 0x40c76f5d61c13e27),
         ],
     ];
 
     /// The samples of `GOLDEN`'s receivers and steps for scenario `s`.
-    fn golden_samples(s: &Scenario) -> Vec<(usize, u32, u64, u64, u64, u64)> {
+    fn golden_samples(s: &Scenario) -> Vec<Golden> {
         let mut out = Vec::new();
         for i in [0usize, 3] {
             let mut rx = SimulatedReceiver::new(s, i, 7);
@@ -450,6 +342,19 @@ mod tests {
         assert!(!Scenario::paper().to_toml_string().contains("gain_error_db"));
     }
 
+    /// The root mean square of zero-mean draws is `sd` within 4 standard
+    /// errors (sd / sqrt(2 n)); returns their mean square.
+    fn assert_zero_mean_sd(draws: &[f64], sd: f64) -> f64 {
+        let n = draws.len() as f64;
+        let var = draws.iter().map(|e| e * e).sum::<f64>() / n;
+        assert!(
+            (var.sqrt() - sd).abs() < 4.0 * sd / (2.0 * n).sqrt(),
+            "sd {} vs {sd}",
+            var.sqrt()
+        );
+        var
+    }
+
     fn noise_free(mut s: Scenario) -> Scenario {
         s.noise.relative_sigma = 1e-9;
         s
@@ -480,13 +385,7 @@ mod tests {
                 }
             }
         }
-        let n = errors.len() as f64;
-        let var = errors.iter().map(|e| e * e).sum::<f64>() / n;
-        assert!(
-            (var.sqrt() - 1.5).abs() < 4.0 * 1.5 / (2.0 * n).sqrt(),
-            "sd {}",
-            var.sqrt()
-        );
+        assert_zero_mean_sd(&errors, 1.5);
     }
 
     /// With a ground, each sample is the direct one times 1 + the reflected
@@ -582,13 +481,8 @@ mod tests {
                 d.extend((0..3).map(|j| y.rx.position_m[j] - x.rx.position_m[j]));
             }
         }
+        let var = assert_zero_mean_sd(&d, 0.5);
         let n = d.len() as f64;
-        let var = d.iter().map(|e| e * e).sum::<f64>() / n;
-        assert!(
-            (var.sqrt() - 0.5).abs() < 4.0 * 0.5 / (2.0 * n).sqrt(),
-            "sd {}",
-            var.sqrt()
-        );
         let lag = d.windows(4).map(|w| w[0] * w[3]).sum::<f64>() / (n - 3.0) / var;
         assert!(lag.abs() < 4.0 / n.sqrt(), "lag-1 correlation {lag}");
     }
