@@ -7,6 +7,10 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use emloc::eval::twin;
+use emloc::tools::cli::usage_error;
+
+/// `config/scenarios/iq.toml`: the scenario of `emloc demo --sigmf`.
+const IQ_TOML: &str = include_str!("../config/scenarios/iq.toml");
 use emloc::model::scenario::{LikelihoodKind, MethodKind, MotionKind, Scenario, ScenarioError};
 
 #[derive(Parser)]
@@ -72,10 +76,11 @@ enum Command {
     /// Subscribes to emloc/v1/<scenario>/** (every scenario by default) and
     /// stores each payload exactly as it arrived, one channel per topic, log
     /// time = arrival time (ns since the Unix epoch). With --config the
-    /// scenario file is stored too. Ctrl-C (or --estimates N, --duration-s T)
-    /// finishes the file; a recorder that is killed leaves a file that reads
-    /// up to its last whole record. The mcap CLI and Foxglove open it
-    /// (docs/RECORDING.md).
+    /// scenario file is stored too. It writes FILE.partial; Ctrl-C, SIGTERM,
+    /// --estimates N or --duration-s T finish it and rename it to FILE, so a
+    /// recorder that fails never truncates an existing FILE, and one that is
+    /// killed leaves a FILE.partial that reads up to its last whole record.
+    /// The mcap CLI and Foxglove open it (docs/RECORDING.md).
     Record(emloc::tools::record::RecordArgs),
     /// Publish the samples of a recording to a daemon again.
     ///
@@ -85,13 +90,15 @@ enum Command {
     /// the recorded estimates byte for byte. Ends with the daemon's counters.
     Replay(emloc::tools::record::ReplayArgs),
     /// Export estimates (points, 2-sigma ellipses) and receiver tracks as
-    /// GeoJSON, KML or CSV.
+    /// GeoJSON, KML, CSV or GPX.
     ///
     /// From a recording, or --live from a running daemon (written after
-    /// --count N estimates, --timeout-s, or Ctrl-C). GeoJSON and KML need the
-    /// scenario's geodetic origin (from the recording's scenario or --config),
-    /// or --local for planar metres. CSV: one row per estimate with the full
-    /// covariance (header in docs/RECORDING.md).
+    /// --count N estimates, --timeout-s, or Ctrl-C). GeoJSON, KML and GPX
+    /// need the scenario's geodetic origin (from the recording's scenario or
+    /// --config); GeoJSON and KML take --local for planar metres instead.
+    /// CSV: one row per estimate with the full covariance (header in
+    /// docs/RECORDING.md). GPX (for handheld GNSS units): each receiver's
+    /// track, the estimates as a track, and waypoints (--waypoints).
     Export(emloc::tools::export::ExportArgs),
     /// Serve a live map page of the streaming service (docs/WEB.md).
     ///
@@ -106,6 +113,18 @@ enum Command {
     /// at once; pages reconnect by themselves, and a restarted daemon is
     /// picked up again. Ctrl-C stops.
     Web(emloc::tools::web::WebArgs),
+    /// Send live estimates to TAK as Cursor-on-Target events (docs/TAK.md).
+    ///
+    /// Subscribes to the estimates of the scenarios of --config (each needs
+    /// a geodetic origin) and sends one CoT XML event per estimate to --cot
+    /// udp://HOST:PORT (a datagram each; multicast works) or tcp://HOST:PORT
+    /// (a TAK Server's CoT input; reconnects with backoff, a bounded queue
+    /// in between). One marker per scenario (uid PREFIX-<scenario>), at the
+    /// estimate's latitude and longitude, with ce / le from its covariance
+    /// and the 2-sigma error ellipse. A bad --cot, a scenario without an
+    /// origin or a TCP server that cannot be reached at start: one line,
+    /// exit 2. Ctrl-C stops.
+    Tak(emloc::tools::tak::TakArgs),
     /// Run a zenoh router, for a deployment over several hosts (docs/DEPLOY.md).
     ///
     /// The zenoh router of the zenoh crate, in this binary: no separate
@@ -283,6 +302,27 @@ struct TwinArgs {
     /// dt_s = 1), or the last step of a shorter run.
     #[arg(long, value_name = "K", requires = "plot")]
     plot_step: Option<u64>,
+    /// Also write run 0's receivers as SigMF IQ recordings into DIR
+    /// (DIR/<receiver>.sigmf-meta and .sigmf-data): the physical phase model
+    /// with the scenario's nuisances, one capture per tick (docs/SIGNALS.md),
+    /// for emloc-rx --sigmf. Only with --runs 1.
+    #[arg(long, value_name = "DIR")]
+    sigmf: Option<PathBuf>,
+    /// The recordings' sample rate, S/s.
+    #[arg(long, value_name = "HZ", default_value_t = 48_000.0, requires = "sigmf")]
+    sigmf_rate: f64,
+    /// The recordings' core:datatype: cf32_le, ci16_le, ci8, cu8, ...
+    #[arg(long, value_name = "TYPE", default_value = "cf32_le", requires = "sigmf")]
+    sigmf_datatype: String,
+    /// The IQ window about each tick, s (the receiver integrates the same).
+    #[arg(long, value_name = "SECS", default_value_t = 0.02, requires = "sigmf")]
+    integration_s: f64,
+    /// Data units per model unit.
+    #[arg(long, value_name = "X", default_value_t = 1.0, requires = "sigmf")]
+    iq_scale: f64,
+    /// UTC of the scenario's t = 0 (RFC 3339).
+    #[arg(long, value_name = "TIME", default_value = emloc::service::sigmf_twin::DEFAULT_EPOCH, requires = "sigmf")]
+    epoch: String,
 }
 
 /// The scenario file, or the built-in paper scenario, with a note on
@@ -430,11 +470,50 @@ fn twin_cmd(a: TwinArgs) -> Result<()> {
         "--record writes one run: use it with --runs 1 (got --runs {})",
         a.runs
     );
+    anyhow::ensure!(
+        a.sigmf.is_none() || a.runs == 1,
+        "--sigmf writes one run: use it with --runs 1 (got --runs {})",
+        a.runs
+    );
+    let sigmf_cfg = match &a.sigmf {
+        Some(_) => Some(emloc::service::sigmf_twin::SigmfTwinConfig {
+            sample_rate_hz: a.sigmf_rate,
+            datatype: emloc::service::sigmf::DataType::parse(&a.sigmf_datatype)
+                .map_err(|why| usage_error(format!("--sigmf-datatype {:?}: {why}", a.sigmf_datatype)))?,
+            integration_s: a.integration_s,
+            iq_scale: a.iq_scale,
+            epoch: emloc::service::track::Epoch::parse(&a.epoch)
+                .ok_or_else(|| usage_error(format!("--epoch {:?} is not an RFC 3339 time", a.epoch)))?,
+        }),
+        None => None,
+    };
     let report = twin::run_twin_with(&s, a.runs, !a.no_baselines, &|_| bar.inc(1));
     bar.finish_and_clear();
+    if let (Some(dir), Some(cfg)) = (&a.sigmf, &sigmf_cfg) {
+        let w = emloc::service::sigmf_twin::write(&s, s.seed, dir, cfg)
+            .map_err(|e| usage_error(e.to_string()))
+            .with_context(|| format!("writing SigMF recordings into {}", dir.display()))?;
+        eprintln!(
+            "wrote {} SigMF recordings ({} samples each, {}) into {}{}",
+            w.meta_files.len(),
+            w.samples_per_receiver,
+            cfg.datatype.name(),
+            dir.display(),
+            if w.clipped > 0 {
+                format!("; {} values clipped: lower --iq-scale", w.clipped)
+            } else {
+                String::new()
+            }
+        );
+    }
     if let Some(path) = &a.record {
         let rec = emloc::service::recording::record_twin(&s, s.seed, emloc::service::wire::Format::Json, path)?;
-        eprintln!("recorded run 0 ({} messages) to {}", rec.messages, path.display());
+        eprintln!(
+            "recorded run 0 ({} messages; {}) to {}",
+            rec.messages,
+            emloc::tools::record::location_fix_note(rec.location_fixes),
+            path.display()
+        );
     }
     if a.json {
         println!("{}", serde_json::to_string(&report).context("serialising the report")?);
@@ -710,6 +789,12 @@ struct DemoArgs {
     /// Seconds the page stays up after the run, with --web.
     #[arg(long, value_name = "SECS", default_value_t = 300.0, requires = "web")]
     web_linger_s: f64,
+    /// The real IQ path: write every receiver's SigMF recording into DIR
+    /// (default: a new directory under the system's temp dir), then run each
+    /// emloc-rx on its recording (--sigmf) instead of its simulator. Without
+    /// --config the scenario is config/scenarios/iq.toml (built in).
+    #[arg(long, value_name = "DIR", num_args = 0..=1)]
+    sigmf: Option<Option<PathBuf>>,
 }
 
 fn watch_cmd(a: WatchArgs) -> Result<()> {
@@ -749,7 +834,21 @@ fn watch_cmd(a: WatchArgs) -> Result<()> {
 
 fn demo_cmd(a: DemoArgs) -> Result<()> {
     emloc::tools::cli::init_tracing("warn");
-    let scenario = load_scenario(a.config.as_ref())?;
+    let sigmf = a.sigmf.as_ref().map(|d| match d {
+        None => std::env::temp_dir().join(format!("emloc-demo-sigmf-{}", std::process::id())),
+        Some(d) => d.clone(),
+    });
+    let (scenario, scenario_file) = match (&sigmf, &a.config) {
+        (Some(dir), None) => {
+            // the built-in IQ scenario, written where the children read it
+            let s = Scenario::from_toml_str(IQ_TOML, "the built-in iq scenario")?;
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let file = dir.join("iq.toml");
+            std::fs::write(&file, IQ_TOML).with_context(|| format!("writing {}", file.display()))?;
+            (s, Some(file))
+        }
+        _ => (load_scenario(a.config.as_ref())?, a.config.clone()),
+    };
     anyhow::ensure!(a.steps != Some(0), "--steps must be at least 1");
     anyhow::ensure!(
         a.rate.is_finite() && a.rate > 0.0,
@@ -760,7 +859,8 @@ fn demo_cmd(a: DemoArgs) -> Result<()> {
     let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
     let cfg = emloc::tools::demo::DemoConfig {
         bin_dir,
-        scenario_file: a.config,
+        scenario_file,
+        sigmf,
         steps: a.steps.unwrap_or(scenario.steps),
         seed: a.seed.unwrap_or(scenario.seed),
         scenario,
@@ -841,6 +941,10 @@ fn main() {
             emloc::tools::export::command(&a)
         }
         Command::Web(a) => web_cmd(a),
+        Command::Tak(a) => {
+            emloc::tools::cli::init_tracing("warn");
+            emloc::tools::tak::command(&a)
+        }
         Command::Router(a) => {
             emloc::tools::cli::init_tracing("info,zenoh=warn");
             emloc::tools::router::command(&a)
@@ -853,7 +957,7 @@ fn main() {
         }
     };
     if let Err(e) = result {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", emloc::tools::cli::error_line(&e));
         // 2 for a bad scenario (or flag overriding it), 1 for the rest
         std::process::exit(emloc::tools::cli::exit_code(&e));
     }

@@ -233,13 +233,100 @@ fn the_csv_has_the_documented_header_and_the_full_covariance() {
         assert!(!row[col("lat_deg")].is_empty());
         assert_eq!(&row[col("receivers")], "drone1;drone2;drone3;drone4");
     }
-    // without an origin: no latitude, and GeoJSON is refused
+    // without an origin: no latitude, and GeoJSON in local metres, saying so
     let none = export::render(&data, ExportFormat::Csv, None, false).unwrap();
     let mut r = csv::Reader::from_reader(none.as_bytes());
     let first = r.records().next().unwrap().unwrap();
     assert_eq!(&first[col("lat_deg")], "");
-    let e = export::render(&data, ExportFormat::Geojson, None, false).unwrap_err();
-    assert!(e.to_string().contains("origin_lat_deg"), "{e}");
+    let local = export::render(&data, ExportFormat::Geojson, None, false).unwrap();
+    let fc = geojson::FeatureCollection::try_from(local.parse::<geojson::GeoJson>().unwrap()).unwrap();
+    assert!(fc.foreign_members.unwrap().contains_key("emloc_coordinates"));
+    let first = fc.features[0].geometry.as_ref().unwrap();
+    let geojson::GeometryValue::Point { coordinates } = &first.value else {
+        panic!("{first:?}")
+    };
+    let want = [estimates[0].mean_m[0], estimates[0].mean_m[1]].map(|v| (v * 1e3).round() / 1e3);
+    assert_eq!(coordinates.as_slice()[..2], want);
+}
+
+/// A GPX point as a geodetic position.
+fn gpx_geodetic(w: &gpx::Waypoint) -> Geodetic {
+    let p = w.point();
+    Geodetic {
+        lon_deg: p.x(),
+        lat_deg: p.y(),
+        alt_m: w.elevation.expect("an ele"),
+    }
+}
+
+#[test]
+fn the_gpx_parses_and_holds_the_tracks_and_the_estimates() {
+    let s = scenario(40);
+    let frame = s.geodetic_frame().unwrap();
+    let (_dir, path, estimates) = recorded(&s, 1);
+    let rec = recording::read(&path).unwrap();
+    let data = ExportData::from_recording(&rec);
+    let text = export::render(&data, ExportFormat::Gpx, s.geodetic_frame(), false).unwrap();
+    let doc = gpx::read(text.as_bytes()).expect("the GPX parses");
+    assert_eq!(doc.version, gpx::GpxVersion::Gpx11);
+    // the default: the last estimate as the one waypoint (the truth is still: a waypoint too)
+    let names: Vec<&str> = doc.waypoints.iter().filter_map(|w| w.name.as_deref()).collect();
+    assert_eq!(names, ["paper estimate 40", "truth"], "{names:?}");
+    let near = |w: &gpx::Waypoint, enu: [f64; 3], what: &str| {
+        let back = frame.to_enu(gpx_geodetic(w));
+        for a in 0..3 {
+            assert!((back[a] - enu[a]).abs() < 2e-3, "{what}: {back:?} vs {enu:?}");
+        }
+    };
+    near(&doc.waypoints[0], estimates[39].mean_m, "last estimate");
+    near(&doc.waypoints[1], s.emitter.position_m, "truth");
+    // a track per receiver, at the positions of its samples, then the estimates'
+    let tracks: Vec<(&str, usize)> = doc
+        .tracks
+        .iter()
+        .map(|t| (t.name.as_deref().unwrap_or(""), t.segments[0].points.len()))
+        .collect();
+    let mut want: Vec<(String, usize)> = s.receivers.iter().map(|r| (format!("receiver {}", r.id), 40)).collect();
+    want.sort();
+    want.push(("paper estimates".into(), 40));
+    assert_eq!(tracks, want.iter().map(|(n, k)| (n.as_str(), *k)).collect::<Vec<_>>());
+    for t in &doc.tracks[..4] {
+        let id = t.name.as_deref().unwrap().strip_prefix("receiver ").unwrap();
+        let samples = &data.tracks[id];
+        for (p, (seq, pos)) in t.segments[0].points.iter().zip(samples) {
+            assert_eq!(p.name.as_deref(), Some(format!("{id} step {seq}").as_str()));
+            near(p, *pos, id);
+        }
+    }
+    for (p, e) in doc.tracks[4].segments[0].points.iter().zip(&estimates) {
+        assert_eq!(p.name.as_deref(), Some(format!("estimate {}", e.seq).as_str()));
+        near(p, e.mean_m, "estimate track");
+    }
+    // every estimate as a waypoint, or none
+    let all = export::render_with(
+        &data,
+        ExportFormat::Gpx,
+        s.geodetic_frame(),
+        false,
+        export::Waypoints::All,
+    )
+    .unwrap();
+    assert_eq!(gpx::read(all.as_bytes()).unwrap().waypoints.len(), 41);
+    let none = export::render_with(
+        &data,
+        ExportFormat::Gpx,
+        s.geodetic_frame(),
+        false,
+        export::Waypoints::None,
+    )
+    .unwrap();
+    assert_eq!(gpx::read(none.as_bytes()).unwrap().waypoints.len(), 1);
+    // no origin, or --local: refused, as bad input
+    for (frame, local) in [(None, false), (s.geodetic_frame(), true)] {
+        let e = export::render(&data, ExportFormat::Gpx, frame, local).unwrap_err();
+        assert!(e.is::<emloc::tools::cli::BadInput>(), "{e}");
+        assert_eq!(emloc::tools::cli::exit_code(&e), 2);
+    }
 }
 
 #[test]
@@ -265,7 +352,12 @@ fn the_command_line_records_a_twin_and_exports_it() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--runs 1"));
-    for (format, file) in [("geojson", "x.geojson"), ("kml", "x.kml"), ("csv", "x.csv")] {
+    for (format, file) in [
+        ("geojson", "x.geojson"),
+        ("kml", "x.kml"),
+        ("csv", "x.csv"),
+        ("gpx", "x.gpx"),
+    ] {
         let target = dir.path().join(file);
         let out = std::process::Command::new(emloc)
             .args(["export", "--format", format, "--out"])
@@ -290,10 +382,15 @@ fn the_command_line_records_a_twin_and_exports_it() {
             "kml" => {
                 text.parse::<kml::Kml>().unwrap();
             }
+            "gpx" => {
+                let g = gpx::read(text.as_bytes()).unwrap();
+                assert_eq!((g.waypoints.len(), g.tracks.len()), (2, 5));
+            }
             _ => assert_eq!(text.lines().count(), 16),
         }
     }
-    // a recording without an origin: a clear error, and --local works
+    // a recording of the paper (no origin), exported as the README says:
+    // local metres, with one note saying so; --local asks for the same
     let plain = dir.path().join("plain.mcap");
     let p = Scenario::from_toml_str(
         &emloc::model::scenario::PAPER_TOML.replace("steps = 100", "steps = 5"),
@@ -301,28 +398,53 @@ fn the_command_line_records_a_twin_and_exports_it() {
     )
     .unwrap();
     recording::record_twin(&p, 1, Format::Json, &plain).unwrap();
+    let target = dir.path().join("run.geojson");
     let out = std::process::Command::new(emloc)
         .arg("export")
         .arg(&plain)
+        .args(["--format", "geojson", "--out"])
+        .arg(&target)
         .output()
         .unwrap();
-    assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--local") && err.lines().count() == 1, "{err}");
+    assert!(out.status.success(), "{err}");
+    assert_eq!(
+        err.lines().filter(|l| l.contains("no geodetic origin")).count(),
+        1,
+        "{err}"
+    );
+    let local: geojson::GeoJson = std::fs::read_to_string(&target).unwrap().parse().unwrap();
+    let fc = geojson::FeatureCollection::try_from(local).unwrap();
+    assert_eq!(fc.features.len(), 5 * 2 + 4 + 1);
+    let out = std::process::Command::new(emloc)
+        .args(["export", "--format", "gpx"])
+        .arg(&plain)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("GPX") && err.lines().count() == 1, "{err}");
     let out = std::process::Command::new(emloc)
         .args(["export", "--local"])
         .arg(&plain)
         .output()
         .unwrap();
     assert!(out.status.success());
-    let _: geojson::GeoJson = String::from_utf8(out.stdout).unwrap().parse().unwrap();
-    // not an MCAP file
-    let out = std::process::Command::new(emloc)
-        .arg("export")
-        .arg(&config)
-        .output()
-        .unwrap();
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not an MCAP file"));
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("no geodetic origin"));
+    let again: geojson::GeoJson = String::from_utf8(out.stdout).unwrap().parse().unwrap();
+    assert_eq!(geojson::FeatureCollection::try_from(again).unwrap(), fc);
+    // not an MCAP file: a TOML file, and one shorter than the magic; for
+    // export and replay alike, one line and exit 2
+    let short = dir.path().join("x.mcap");
+    std::fs::write(&short, "hello\n").unwrap();
+    for file in [&config, &short] {
+        for cmd in ["export", "replay"] {
+            let out = std::process::Command::new(emloc).arg(cmd).arg(file).output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{cmd} {}: {err}", file.display());
+            assert!(err.contains("is not an MCAP file") && err.lines().count() == 1, "{err}");
+        }
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -342,9 +464,15 @@ async fn a_live_export_collects_the_daemons_estimates_and_tracks() {
         scenario: s.name.clone(),
         count: Some(20),
         timeout: Some(Duration::from_secs(60)),
+        wait_for_peer: Duration::from_secs(10),
+        endpoints: opts.connect[0].clone(),
     };
     let t = token.clone();
-    let live = tokio::spawn(async move { export::live(viewer, &cfg, &t).await });
+    let live = tokio::spawn(async move {
+        let mut status = Vec::new();
+        let data = export::live(viewer, &cfg, &t, &mut status).await;
+        (data, String::from_utf8(status).unwrap())
+    });
     let mut receivers = Vec::new();
     for r in &s.receivers {
         let session = within(10, "receiver", transport::open(&opts, Role::Connector))
@@ -361,7 +489,9 @@ async fn a_live_export_collects_the_daemons_estimates_and_tracks() {
         cfg.wait_for_subscriber = Duration::from_secs(10);
         receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
     }
-    let data = within(60, "live export", live).await.unwrap().unwrap();
+    let (data, status) = within(60, "live export", live).await.unwrap();
+    let data = data.unwrap();
+    assert!(status.contains(&format!("daemon of {} answered", s.name)), "{status}");
     token.cancel();
     for r in receivers {
         let _ = within(20, "receiver ends", r).await;

@@ -59,6 +59,36 @@ fn assert_plain(e: &str) {
     }
 }
 
+/// Every key of the paper file, misspelt where it stands, is reported on
+/// its own line (the span of an unknown key starts its line: counting the
+/// lines before it once gave the line above).
+#[test]
+fn an_unknown_key_names_its_own_line() {
+    let lines: Vec<&str> = PAPER_TOML.lines().collect();
+    let mut checked = 0;
+    for (i, line) in lines.iter().enumerate() {
+        let Some((key, _)) = line.split_once(" = ") else {
+            continue;
+        };
+        if key.is_empty() || !key.bytes().all(|b| b.is_ascii_lowercase() || b == b'_') {
+            continue;
+        }
+        let mut text: Vec<String> = lines.iter().map(|l| l.to_string()).collect();
+        text[i] = line.replacen(key, &format!("{key}x"), 1);
+        let e = Scenario::from_toml_str(&text.join("\n"), "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown key"), "{key}: {e}");
+        assert!(
+            e.starts_with(&format!("t.toml:{}: ", i + 1)),
+            "{key} on line {}: {e}",
+            i + 1
+        );
+        checked += 1;
+    }
+    assert!(checked >= 20, "only {checked} keys in the paper file");
+}
+
 #[test]
 fn type_errors_name_the_field_once_in_plain_words() {
     let cases = [
@@ -125,6 +155,7 @@ fn type_errors_name_the_field_once_in_plain_words() {
              interference_rate, interference_strength, ground, bursts",
         ),
         (
+            // a missing key is reported on the header of its table
             "amplitude = 200.0   # |s|, \"200 W\"",
             "",
             "t.toml:8: emitter.amplitude: missing: this key is required",

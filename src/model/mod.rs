@@ -11,3 +11,4 @@ pub mod motion;
 pub mod propagation;
 pub mod scenario;
 pub mod simulate;
+pub mod tone;

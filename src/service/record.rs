@@ -16,7 +16,7 @@
 //! on data (not on its wall-clock timeout) and it keeps up (no overflow,
 //! no merged ticks: its health says so, and the replayer prints it).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::{Duration, SystemTime};
 
@@ -24,9 +24,11 @@ use tokio_util::sync::CancellationToken;
 use tracing::{info, warn};
 
 use crate::service::keys::{self, Topic, Topics};
-use crate::service::recording::{self, LogClock, Recording, RecordingError, RecordingInfo, RecordingWriter};
+use crate::service::recording::{
+    self, LogClock, Recording, RecordingError, RecordingInfo, RecordingWriter, SampleLedger,
+};
 use crate::service::transport::{self, Publisher, Session, Subscriber, TransportError};
-use crate::service::wire::{self, Format, HealthMsg, SampleMsg, TruthMsg, WireError};
+use crate::service::wire::{self, EstimateMsg, Format, HealthMsg, SampleMsg, TruthMsg, WireError};
 
 /// What to record and when to stop.
 #[derive(Debug, Clone)]
@@ -51,6 +53,10 @@ pub struct RecordConfig {
     pub endpoints: String,
 }
 
+/// How long a recorder stopping on `--estimates N` waits for the samples
+/// the last estimates used (they may arrive after them).
+pub const SAMPLES_AFTER_LAST_ESTIMATE: Duration = Duration::from_secs(1);
+
 /// What was recorded.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RecordReport {
@@ -62,6 +68,12 @@ pub struct RecordReport {
     pub clouds: u64,
     /// Payloads on keys outside emloc's key space, or clouds not asked for.
     pub ignored: u64,
+    /// Nothing was recorded, and the file that was at the output path was
+    /// left as it was (not replaced by an empty recording).
+    pub kept_existing: bool,
+    /// `foxglove.LocationFix` messages written besides the payloads
+    /// (`None`: no geodetic origin, no such channel; docs/RECORDING.md).
+    pub location_fixes: Option<u64>,
 }
 
 /// How recording or replaying failed.
@@ -94,11 +106,13 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Open the file, subscribe, and wait for a peer.
+    /// Open the file (`cfg.out` + `.partial`), subscribe, and wait for a
+    /// peer.
     ///
     /// # Errors
     /// [`RecordError::NoPeer`] when no peer comes within
-    /// `cfg.wait_for_peer`; the file's and the transport's errors.
+    /// `cfg.wait_for_peer`; the file's and the transport's errors. On an
+    /// error the `.partial` file is removed and `cfg.out` is untouched.
     pub async fn start(session: &Session, cfg: RecordConfig, token: &CancellationToken) -> Result<Self, RecordError> {
         let key = match &cfg.scenario {
             Some(s) => format!(
@@ -115,11 +129,19 @@ impl Recorder {
             scenario: cfg.scenario.clone(),
             seed: cfg.seed,
         };
+        // the file first, so that a bad path fails before the wait; it is
+        // the `.partial` beside `cfg.out`, which stays as it is until
+        // `run` finishes
         let writer = RecordingWriter::create(&cfg.out, &info, cfg.scenario_toml.as_deref())?;
-        let sub = transport::subscribe(session, key.clone()).await?;
+        let sub = match transport::subscribe(session, key.clone()).await {
+            Ok(sub) => sub,
+            Err(e) => {
+                writer.abandon()?;
+                return Err(e.into());
+            }
+        };
         if !transport::wait_for_peer(session, cfg.wait_for_peer, token).await && !token.is_cancelled() {
-            // leave a valid, empty recording behind
-            writer.finish()?;
+            writer.abandon()?;
             return Err(RecordError::NoPeer {
                 endpoints: cfg.endpoints.clone(),
                 seconds: cfg.wait_for_peer.as_secs_f64(),
@@ -130,8 +152,10 @@ impl Recorder {
     }
 
     /// Record until `token` is cancelled, the session closes, or a stop
-    /// condition of the configuration; then finish the file (so Ctrl-C
-    /// leaves a complete file).
+    /// condition of the configuration; then finish the file and rename it
+    /// to its path (so Ctrl-C leaves a complete file there). A recorder
+    /// that stopped before any message came leaves an existing file at the
+    /// path as it was ([`RecordReport::kept_existing`]).
     ///
     /// # Errors
     /// The file's errors (the recording so far stays readable).
@@ -139,14 +163,24 @@ impl Recorder {
         let mut report = RecordReport::default();
         let deadline = self.cfg.duration.map(|d| tokio::time::Instant::now() + d);
         let mut flush = tokio::time::interval(recording::FLUSH_EVERY);
+        let mut ledger = SampleLedger::default();
+        // after the last estimate asked for: until the samples it used are in
+        let mut closing: Option<tokio::time::Instant> = None;
         let result = loop {
             if self.cfg.estimates.is_some_and(|n| report.estimates >= n) {
-                break Ok(());
+                // an estimate can overtake its tick's last samples (they come
+                // over the receivers' own links): wait for them, briefly
+                let complete = ledger.gaps().iter().all(|g| g.missing.is_empty());
+                if complete || closing.is_some_and(|d| tokio::time::Instant::now() >= d) {
+                    break Ok(());
+                }
+                closing.get_or_insert(tokio::time::Instant::now() + SAMPLES_AFTER_LAST_ESTIMATE);
             }
             tokio::select! {
                 biased;
                 _ = token.cancelled() => break Ok(()),
                 _ = sleep_until(deadline) => break Ok(()),
+                _ = sleep_until(closing) => {}
                 _ = flush.tick() => {
                     if let Err(e) = self.writer.flush() {
                         break Err(e);
@@ -157,6 +191,7 @@ impl Recorder {
                     let arrival = unix_ns(SystemTime::now());
                     let counter = match keys::parse(&r.key) {
                         Some(Topic::Sample { .. }) => &mut report.samples,
+                        Some(Topic::Estimate { .. }) if closing.is_some() => continue,
                         Some(Topic::Estimate { .. }) => &mut report.estimates,
                         Some(Topic::Truth { .. }) => &mut report.truth,
                         Some(Topic::Health { .. }) => &mut report.health,
@@ -167,6 +202,7 @@ impl Recorder {
                         }
                     };
                     *counter += 1;
+                    ledger.add(&r.key, &r.encoding, &r.payload);
                     if let Err(e) = self.writer.write(&r.key, &r.encoding, &r.payload, arrival, stamp.unwrap_or(arrival)) {
                         break Err(e);
                     }
@@ -174,9 +210,18 @@ impl Recorder {
             }
         };
         report.messages = self.writer.messages();
-        let finished = self.writer.finish();
+        // a write failed: what was recorded stays in the `.partial` file
+        // (the mcap writer closes it on drop), and `cfg.out` is untouched
+        report.location_fixes = self.writer.location_fixes();
         result?;
-        finished?;
+        if report.messages == 0 && self.cfg.out.exists() {
+            // stopped before anything came: an existing file is worth more
+            // than an empty recording
+            self.writer.abandon()?;
+            report.kept_existing = true;
+            return Ok(report);
+        }
+        self.writer.finish()?;
         Ok(report)
     }
 }
@@ -227,6 +272,13 @@ pub struct ReplayConfig {
     /// How long to wait after the last put before asking the daemon for
     /// its health (so that it has taken the last samples).
     pub settle: Duration,
+    /// Collect the daemon's estimates and compare them with the recorded
+    /// ones ([`ReplayReport::comparison`]; not under another scenario
+    /// name, whose estimates cannot be the recorded bytes).
+    pub compare: bool,
+    /// With `compare`: how long to go on waiting for the daemon's
+    /// estimates after the last put once none comes.
+    pub compare_quiet: Duration,
 }
 
 impl Default for ReplayConfig {
@@ -237,7 +289,32 @@ impl Default for ReplayConfig {
             truth: true,
             wait_for_subscriber: Duration::from_secs(10),
             settle: Duration::from_millis(500),
+            compare: true,
+            compare_quiet: Duration::from_secs(3),
         }
+    }
+}
+
+/// The replayed daemon's estimates against the recorded ones, matched by
+/// scenario and seq.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Comparison {
+    /// Estimates in the recording.
+    pub recorded: u64,
+    /// Of those, how many the daemon published again.
+    pub came: u64,
+    /// Of those, how many are identical: the same bytes (in another
+    /// encoding than recorded: the same message).
+    pub identical: u64,
+    /// The first recorded estimate (scenario, seq) that differs or did not
+    /// come.
+    pub first_difference: Option<(String, u64)>,
+}
+
+impl Comparison {
+    /// Every recorded estimate came again, identical.
+    pub fn reproduced(&self) -> bool {
+        self.identical == self.recorded
     }
 }
 
@@ -253,6 +330,53 @@ pub struct ReplayReport {
     /// The health of the daemon of each scenario replayed to, asked for
     /// after the last put (a daemon that answers).
     pub daemon_health: Vec<HealthMsg>,
+    /// The daemon's estimates against the recorded ones, with
+    /// `cfg.compare` (none when the recording holds no estimate).
+    pub comparison: Option<Comparison>,
+}
+
+type Collected = std::sync::Arc<std::sync::Mutex<HashMap<(String, u64), crate::service::transport::Received>>>;
+
+/// Collect the estimates published on `sub` (the first of each scenario
+/// and seq) into `into` until `stop`.
+async fn collect_estimates(sub: Subscriber, into: Collected, stop: CancellationToken) {
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => return,
+            r = sub.recv() => {
+                let Some(r) = r else { return };
+                if let Ok(e) = r.decode::<EstimateMsg>() {
+                    into.lock().unwrap_or_else(|p| p.into_inner()).entry((e.scenario, e.seq)).or_insert(r);
+                }
+            }
+        }
+    }
+}
+
+/// Match the collected estimates with the recorded ones.
+fn compare(recorded: &BTreeMap<(String, u64), &recording::RecordedMessage>, got: &Collected) -> Comparison {
+    let got = got.lock().unwrap_or_else(|p| p.into_inner());
+    let mut c = Comparison {
+        recorded: recorded.len() as u64,
+        ..Comparison::default()
+    };
+    for (key, m) in recorded {
+        let same = got.get(key).map(|r| {
+            c.came += 1;
+            if r.encoding == m.encoding {
+                r.payload == m.payload
+            } else {
+                let mine = m.format().and_then(|f| wire::decode::<EstimateMsg>(&m.payload, f).ok());
+                mine.is_some() && mine == r.decode::<EstimateMsg>().ok()
+            }
+        });
+        if same == Some(true) {
+            c.identical += 1;
+        } else if c.first_difference.is_none() {
+            c.first_difference = Some(key.clone());
+        }
+    }
+    c
 }
 
 /// The key and payload to publish for a recorded message, renamed to
@@ -284,7 +408,9 @@ fn renamed(m: &recording::RecordedMessage, scenario: Option<&str>) -> Result<Opt
 
 /// Publish the samples (and, with `cfg.truth`, the truth) of `rec` on
 /// `session`, in recorded order, with their recorded encodings. Waits for
-/// a subscriber on the first key first; after the last put, asks each
+/// a subscriber on the first key first; after the last put, with
+/// `cfg.compare`, collects the daemon's estimates and compares them with
+/// the recorded ones ([`ReplayReport::comparison`]), then asks each
 /// replayed scenario's daemon for its health.
 ///
 /// # Errors
@@ -301,6 +427,24 @@ pub async fn replay(
         return Err(RecordError::BadSpeed(cfg.speed));
     }
     let mut report = ReplayReport::default();
+    // the recorded estimates, and a collector of the daemon's, subscribed
+    // before the first put
+    let mut recorded: BTreeMap<(String, u64), &recording::RecordedMessage> = BTreeMap::new();
+    if cfg.compare && cfg.scenario.is_none() {
+        for m in rec.estimates() {
+            if let Some(e) = m.format().and_then(|f| wire::decode::<EstimateMsg>(&m.payload, f).ok()) {
+                recorded.entry((e.scenario, e.seq)).or_insert(m);
+            }
+        }
+    }
+    let collected: Collected = Default::default();
+    let stop = token.child_token();
+    let collector = if recorded.is_empty() {
+        None
+    } else {
+        let sub = transport::subscribe(session, keys::all_estimates()).await?;
+        Some(tokio::spawn(collect_estimates(sub, collected.clone(), stop.clone())))
+    };
     let mut publishers: HashMap<String, Publisher> = HashMap::new();
     let mut scenarios: Vec<String> = Vec::new();
     let mut first: Option<(u64, tokio::time::Instant)> = None;
@@ -367,6 +511,31 @@ pub async fn replay(
             _ = token.cancelled() => {}
             _ = tokio::time::sleep(cfg.settle) => {}
         }
+    }
+    if let Some(task) = collector {
+        // until every recorded estimate came again, or none came for a while
+        let mut seen = 0;
+        let mut quiet_until = tokio::time::Instant::now() + cfg.compare_quiet;
+        while !report.cancelled && tokio::time::Instant::now() < quiet_until {
+            let (n, complete) = {
+                let got = collected.lock().unwrap_or_else(|p| p.into_inner());
+                (got.len(), recorded.keys().all(|k| got.contains_key(k)))
+            };
+            if complete {
+                break;
+            }
+            if n > seen {
+                seen = n;
+                quiet_until = tokio::time::Instant::now() + cfg.compare_quiet;
+            }
+            tokio::select! {
+                _ = token.cancelled() => break,
+                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+            }
+        }
+        stop.cancel();
+        let _ = task.await;
+        report.comparison = Some(compare(&recorded, &collected));
     }
     for scenario in &scenarios {
         let key = Topics::new(scenario).map_err(TransportError::from)?.health();

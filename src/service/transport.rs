@@ -736,6 +736,11 @@ impl Subscriber {
         self.inner.recv_async().await.ok().map(Received::from)
     }
 
+    /// A payload already queued, without waiting; `None` when there is none.
+    pub fn try_recv(&self) -> Option<Received> {
+        self.inner.try_recv().ok().flatten().map(Received::from)
+    }
+
     /// The next payload with the publisher's zenoh timestamp, ns since the
     /// Unix epoch, when it carries one (sessions with timestamping on, and
     /// what routers forward); `None` once the session is closed.

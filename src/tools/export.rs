@@ -8,13 +8,25 @@
 //! - KML: the same, as Placemarks in three Folders.
 //! - CSV: one row per estimate with all nine covariance entries
 //!   ([`CSV_HEADER`]).
+//! - GPX 1.1, for handheld GNSS units: each receiver's track and the
+//!   estimates of each scenario as `trk`s, the truth as a `trk` (or a
+//!   `wpt` when it stands still), and the last estimate of each scenario
+//!   (or every estimate, or none: [`Waypoints`]) as a `wpt` to navigate
+//!   to. `ele` is the height above the WGS 84 ellipsoid (GPX does not say
+//!   which datum; a unit that reads it as above sea level is off by the
+//!   local geoid height, tens of metres). No `time`: a recording's steps
+//!   have no wall-clock time in every case; step and error are in `desc`.
 //!
 //! Longitude and latitude need the scenario's geodetic origin
 //! (`origin_lat_deg`, `origin_lon_deg`), from the recording's scenario or
-//! `--config`. Without one GeoJSON and KML are refused, unless `--local`
-//! asks for the local frame: coordinates are then east and north metres
-//! (not RFC 7946; for plotting tools that take planar coordinates). CSV
-//! always has the local metres, and latitude and longitude when known.
+//! `--config`. Without one (the paper has none: its frame is local, and
+//! no shipped scenario invents a place for it) GeoJSON and KML are written
+//! in the local frame, east and north metres, with a note on stderr and an
+//! `emloc_coordinates` member saying so (not RFC 7946; for plotting tools
+//! that take planar coordinates); `--local` asks for that frame even with
+//! an origin. GPX, which has latitude and longitude only, is refused
+//! without an origin (one line, exit status 2). CSV always has the local
+//! metres, and latitude and longitude when known.
 //!
 //! The 2-sigma ellipse is that of the horizontal (east, north) 2x2 block of
 //! the covariance: semi-axes twice the square roots of its eigenvalues. For
@@ -34,6 +46,7 @@ use crate::model::scenario::Scenario;
 use crate::service::keys::{self, Topic, Topics};
 use crate::service::recording::{self, Recording};
 use crate::service::transport::{self, Role};
+use crate::service::watch;
 use crate::service::wire::{self, EstimateMsg, Format, SampleMsg, TruthMsg};
 
 /// Probability inside the 2-sigma ellipse of a 2-D Gaussian: 1 - e^-2.
@@ -80,6 +93,20 @@ pub enum ExportFormat {
     Kml,
     /// CSV, one row per estimate, full covariance.
     Csv,
+    /// GPX 1.1: tracks and waypoints, for handheld GNSS units.
+    Gpx,
+}
+
+/// Which estimates a GPX export also writes as waypoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Waypoints {
+    /// The last estimate of each scenario.
+    #[default]
+    Last,
+    /// Every estimate.
+    All,
+    /// None (the estimates' track only).
+    None,
 }
 
 /// What an export shows: the estimates, the receivers' reported tracks and
@@ -456,6 +483,163 @@ pub fn kml(data: &ExportData, frame: &Frame) -> Result<String> {
     String::from_utf8(out).context("the KML writer wrote invalid UTF-8")
 }
 
+/// GPX's namespace (version 1.1).
+pub const GPX_NAMESPACE: &str = "http://www.topografix.com/GPX/1/1";
+
+/// A `wpt` or `trkpt` element: position, then `name` and `desc` when given.
+fn gpx_point(
+    w: &mut quick_xml::Writer<Vec<u8>>,
+    tag: &str,
+    frame: &Frame,
+    enu_m: [f64; 3],
+    name: Option<&str>,
+    desc: Option<&str>,
+) -> std::io::Result<()> {
+    use quick_xml::events::BytesText;
+    let [lon, lat, ele] = written(frame, enu_m);
+    w.create_element(tag)
+        .with_attributes([("lat", lat.to_string().as_str()), ("lon", lon.to_string().as_str())])
+        .write_inner_content(|w| {
+            w.create_element("ele")
+                .write_text_content(BytesText::new(&ele.to_string()))?;
+            if let Some(n) = name {
+                w.create_element("name").write_text_content(BytesText::new(n))?;
+            }
+            if let Some(d) = desc {
+                w.create_element("desc").write_text_content(BytesText::new(d))?;
+            }
+            Ok(())
+        })?;
+    Ok(())
+}
+
+/// A `trk` of one segment.
+fn gpx_track(
+    w: &mut quick_xml::Writer<Vec<u8>>,
+    frame: &Frame,
+    name: &str,
+    kind: &str,
+    points: &[(String, [f64; 3])],
+) -> std::io::Result<()> {
+    use quick_xml::events::BytesText;
+    w.create_element("trk").write_inner_content(|w| {
+        w.create_element("name").write_text_content(BytesText::new(name))?;
+        w.create_element("type").write_text_content(BytesText::new(kind))?;
+        w.create_element("trkseg").write_inner_content(|w| {
+            for (n, p) in points {
+                gpx_point(w, "trkpt", frame, *p, Some(n), None)?;
+            }
+            Ok(())
+        })?;
+        Ok(())
+    })?;
+    Ok(())
+}
+
+fn estimate_desc(e: &EstimateMsg) -> String {
+    let el = ellipse_2sigma(&e.cov_m2);
+    format!(
+        "emloc estimate of {}: step {}, t {} s, status {}; 2-sigma ellipse ({:.1} %) {:.1} m by {:.1} m, \
+         major axis {:.1} deg from east; height sd {:.1} m; {} receivers",
+        e.scenario,
+        e.seq,
+        e.t_s,
+        e.status,
+        100.0 * ELLIPSE_CONFIDENCE,
+        el.semi_major_m,
+        el.semi_minor_m,
+        el.orientation_deg,
+        e.cov_m2[2][2].max(0.0).sqrt(),
+        e.receivers.len()
+    )
+}
+
+/// The GPX 1.1 document of `data` (see the module docs), in the geodetic
+/// frame `frame`.
+///
+/// # Errors
+/// The XML writer's error (none expected).
+pub fn gpx(data: &ExportData, frame: &LocalFrame, waypoints: Waypoints) -> Result<String> {
+    use quick_xml::events::{BytesDecl, BytesText, Event};
+    let frame = Frame::Geodetic(*frame);
+    let mut by_scenario: BTreeMap<&str, Vec<&EstimateMsg>> = BTreeMap::new();
+    for e in &data.estimates {
+        by_scenario.entry(&e.scenario).or_default().push(e);
+    }
+    for list in by_scenario.values_mut() {
+        list.sort_by_key(|e| e.seq);
+        list.dedup_by_key(|e| e.seq);
+    }
+    let truth = by_seq(&data.truth);
+    let still = truth.first().is_some_and(|f| truth.iter().all(|p| p.1 == f.1));
+    let name = by_scenario.keys().copied().collect::<Vec<_>>().join(", ");
+    let mut w = quick_xml::Writer::new_with_indent(Vec::new(), b' ', 1);
+    let creator = format!("emloc {}", env!("CARGO_PKG_VERSION"));
+    let written: std::io::Result<()> = (|| {
+        w.write_event(Event::Decl(BytesDecl::new("1.0", Some("UTF-8"), None)))?;
+        w.create_element("gpx")
+            .with_attributes([
+                ("version", "1.1"),
+                ("creator", creator.as_str()),
+                ("xmlns", GPX_NAMESPACE),
+            ])
+            .write_inner_content(|w| {
+                w.create_element("metadata").write_inner_content(|w| {
+                    let title = if name.is_empty() {
+                        "emloc".to_string()
+                    } else {
+                        format!("emloc {name}")
+                    };
+                    w.create_element("name").write_text_content(BytesText::new(&title))?;
+                    w.create_element("desc").write_text_content(BytesText::new(
+                        "emloc: estimated emitter positions and the receivers' tracks; \
+                         ele is the height above the WGS 84 ellipsoid",
+                    ))?;
+                    Ok(())
+                })?;
+                for (scenario, list) in &by_scenario {
+                    let chosen: &[&EstimateMsg] = match waypoints {
+                        Waypoints::All => list,
+                        Waypoints::Last => &list[list.len().saturating_sub(1)..],
+                        Waypoints::None => &[],
+                    };
+                    for e in chosen {
+                        let n = format!("{scenario} estimate {}", e.seq);
+                        gpx_point(w, "wpt", &frame, e.mean_m, Some(&n), Some(&estimate_desc(e)))?;
+                    }
+                }
+                if let (true, Some(t)) = (still, truth.first()) {
+                    gpx_point(w, "wpt", &frame, t.1, Some("truth"), Some("the simulated emitter"))?;
+                }
+                for (id, points) in &data.tracks {
+                    let pts: Vec<(String, [f64; 3])> = by_seq(points)
+                        .iter()
+                        .map(|p| (format!("{id} step {}", p.0), p.1))
+                        .collect();
+                    if !pts.is_empty() {
+                        gpx_track(w, &frame, &format!("receiver {id}"), "receiver", &pts)?;
+                    }
+                }
+                for (scenario, list) in &by_scenario {
+                    let pts: Vec<(String, [f64; 3])> =
+                        list.iter().map(|e| (format!("estimate {}", e.seq), e.mean_m)).collect();
+                    gpx_track(w, &frame, &format!("{scenario} estimates"), "estimate", &pts)?;
+                }
+                if !still && !truth.is_empty() {
+                    let pts: Vec<(String, [f64; 3])> =
+                        truth.iter().map(|p| (format!("truth step {}", p.0), p.1)).collect();
+                    gpx_track(w, &frame, "truth", "truth", &pts)?;
+                }
+                Ok(())
+            })?;
+        Ok(())
+    })();
+    written.context("writing GPX")?;
+    let mut out = w.into_inner();
+    out.push(b'\n');
+    String::from_utf8(out).context("the GPX writer wrote invalid UTF-8")
+}
+
 /// The CSV of `data`: [`CSV_HEADER`], one row per estimate; latitude,
 /// longitude and height empty without a geodetic frame.
 ///
@@ -498,28 +682,56 @@ pub fn csv(data: &ExportData, frame: Option<&LocalFrame>) -> Result<String> {
     String::from_utf8(bytes).context("the CSV writer wrote invalid UTF-8")
 }
 
+/// The frame GeoJSON and KML are written in: the geodetic one when there
+/// is an origin and `local` is not asked for, else the local metres.
+pub fn frame_for(frame: Option<LocalFrame>, local: bool) -> Frame {
+    match (frame, local) {
+        (Some(f), false) => Frame::Geodetic(f),
+        _ => Frame::Local,
+    }
+}
+
+/// What `emloc export` says on stderr when GeoJSON or KML come out in
+/// local metres because the scenario has no origin.
+pub const NO_ORIGIN_NOTE: &str = "note: the scenario has no geodetic origin (origin_lat_deg, origin_lon_deg): \
+     coordinates are local east/north/up metres, not WGS 84 (not RFC 7946; the file says so in \
+     \"emloc_coordinates\"); give --config FILE with an origin for longitude and latitude";
+
 /// Write `data` in `format`. `frame`: the geodetic frame, if any; `local`
-/// allows GeoJSON and KML in the local frame without one.
+/// writes the local frame even with one ([`frame_for`]). GPX writes the
+/// last estimate of each scenario as a waypoint ([`render_with`] chooses).
 ///
 /// # Errors
-/// GeoJSON or KML without a geodetic frame and without `local`: a
-/// one-line error saying how to give one.
+/// GPX without a geodetic frame or with `local`: a one-line
+/// [`BadInput`](crate::tools::cli::BadInput) saying how to give one; the
+/// KML and CSV writers' errors (none expected).
 pub fn render(data: &ExportData, format: ExportFormat, frame: Option<LocalFrame>, local: bool) -> Result<String> {
-    let planar = || -> Result<Frame> {
-        match (frame, local) {
-            (_, true) => Ok(Frame::Local),
-            (Some(f), false) => Ok(Frame::Geodetic(f)),
-            (None, false) => bail!(
-                "no geodetic origin to give longitude and latitude: the scenario has no \
-                 origin_lat_deg / origin_lon_deg (give --config FILE with them, or --local \
-                 for east/north metres, which is not RFC 7946)"
-            ),
-        }
-    };
+    render_with(data, format, frame, local, Waypoints::default())
+}
+
+/// [`render`], with the GPX waypoints chosen.
+///
+/// # Errors
+/// As [`render`].
+pub fn render_with(
+    data: &ExportData,
+    format: ExportFormat,
+    frame: Option<LocalFrame>,
+    local: bool,
+    waypoints: Waypoints,
+) -> Result<String> {
+    use crate::tools::cli::BadInput;
+    let no_origin = "no geodetic origin to give longitude and latitude: the scenario has no \
+                     origin_lat_deg / origin_lon_deg (give --config FILE with them";
     match format {
-        ExportFormat::Geojson => Ok(geojson(data, &planar()?)),
-        ExportFormat::Kml => kml(data, &planar()?),
+        ExportFormat::Geojson => Ok(geojson(data, &frame_for(frame, local))),
+        ExportFormat::Kml => kml(data, &frame_for(frame, local)),
         ExportFormat::Csv => csv(data, if local { None } else { frame.as_ref() }),
+        ExportFormat::Gpx => match (frame, local) {
+            (_, true) => Err(BadInput("--local: GPX holds latitude and longitude only".into()).into()),
+            (None, false) => Err(BadInput(format!("GPX: {no_origin})")).into()),
+            (Some(f), false) => gpx(data, &f, waypoints),
+        },
     }
 }
 
@@ -533,6 +745,9 @@ pub struct ExportArgs {
     /// Output format.
     #[arg(long, value_enum, default_value_t = ExportFormat::Geojson)]
     pub format: ExportFormat,
+    /// With --format gpx: which estimates are also waypoints.
+    #[arg(long, value_enum, default_value_t = Waypoints::Last)]
+    pub waypoints: Waypoints,
     /// Where to write; default: standard output.
     #[arg(long, short, value_name = "FILE")]
     pub out: Option<PathBuf>,
@@ -540,8 +755,9 @@ pub struct ExportArgs {
     /// scenario's name); overrides the scenario stored in the recording.
     #[arg(long, short, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Write GeoJSON / KML coordinates as local east/north/up metres when
-    /// the scenario has no geodetic origin (not RFC 7946); CSV leaves
+    /// Write GeoJSON / KML coordinates as local east/north/up metres even
+    /// when the scenario has a geodetic origin (not RFC 7946; without an
+    /// origin that is what they get anyway, with a note); CSV leaves
     /// latitude and longitude empty.
     #[arg(long)]
     pub local: bool,
@@ -558,6 +774,10 @@ pub struct ExportArgs {
     /// With --live: stop after T seconds.
     #[arg(long, value_name = "T")]
     pub timeout_s: Option<f64>,
+    /// With --live: seconds to wait for a zenoh peer (the daemon, or a
+    /// router) before failing with an error that names the endpoints tried.
+    #[arg(long, value_name = "SECS", default_value_t = 10.0)]
+    pub wait_s: f64,
     #[command(flatten)]
     pub zenoh: crate::tools::cli::ZenohArgs,
 }
@@ -568,22 +788,57 @@ pub struct LiveConfig {
     pub scenario: String,
     pub count: Option<u64>,
     pub timeout: Option<Duration>,
+    /// Fail when no zenoh peer is connected after this long.
+    pub wait_for_peer: Duration,
+    /// Where the session connects, for messages.
+    pub endpoints: String,
 }
 
 /// Collect the estimates, samples and truth of a scenario from `session`
 /// until `cfg.count` estimates, `cfg.timeout` or cancellation (what was
-/// collected is returned in every case), then close `session`.
+/// collected is returned in every case), then close `session`. Says on
+/// `status` whether it reached a peer and a daemon first, as `emloc watch`
+/// does.
 ///
 /// # Errors
-/// Transport errors (a bad scenario name, a closed session).
-pub async fn live(session: transport::Session, cfg: &LiveConfig, token: &CancellationToken) -> Result<ExportData> {
+/// [`crate::service::watch::NoPeer`] when no peer comes within
+/// `cfg.wait_for_peer`; transport errors (a bad scenario name, a closed
+/// session).
+pub async fn live(
+    session: transport::Session,
+    cfg: &LiveConfig,
+    token: &CancellationToken,
+    status: &mut (dyn Write + Send),
+) -> Result<ExportData> {
     let result = async {
         let topics = Topics::new(&cfg.scenario)?;
         let estimates = transport::subscribe(&session, topics.estimate()).await?;
         let samples = transport::subscribe(&session, topics.all_samples()).await?;
         let truth = transport::subscribe(&session, topics.truth()).await?;
+        let what = format!("exporting {}", topics.estimate());
+        let wait = cfg.timeout.map_or(cfg.wait_for_peer, |t| t.min(cfg.wait_for_peer));
+        let reached = watch::reach(&session, wait, &topics.health(), &cfg.endpoints, &what, token).await?;
+        if let Some(r) = reached {
+            let until = match (cfg.count, cfg.timeout) {
+                (Some(n), Some(t)) => format!("{n} estimates or {} s", t.as_secs_f64()),
+                (Some(n), None) => format!("{n} estimates"),
+                (None, Some(t)) => format!("{} s", t.as_secs_f64()),
+                (None, None) => "Ctrl-C".to_string(),
+            };
+            writeln!(
+                status,
+                "connected to {}; {}; collecting {} until {until}",
+                cfg.endpoints,
+                r.describe(&topics.health()),
+                topics.estimate()
+            )?;
+        }
         let deadline = cfg.timeout.map(|t| tokio::time::Instant::now() + t);
         let mut data = ExportData::default();
+        // samples and truth before estimates: a tick's samples come before
+        // its estimate, so when everything is queued at once (a run that
+        // went by while the peer was being reached) the last estimate
+        // counted must not leave its samples unread
         loop {
             if cfg.count.is_some_and(|n| data.estimates.len() as u64 >= n) {
                 break;
@@ -592,9 +847,15 @@ pub async fn live(session: transport::Session, cfg: &LiveConfig, token: &Cancell
                 biased;
                 _ = token.cancelled() => break,
                 _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => break,
-                r = estimates.recv() => { let Some(r) = r else { break }; data.add(&r.key, &r.encoding, &r.payload) }
                 r = samples.recv() => { let Some(r) = r else { break }; data.add(&r.key, &r.encoding, &r.payload) }
                 r = truth.recv() => { let Some(r) = r else { break }; data.add(&r.key, &r.encoding, &r.payload) }
+                r = estimates.recv() => { let Some(r) = r else { break }; data.add(&r.key, &r.encoding, &r.payload) }
+            }
+        }
+        // what had already come when the run stopped is part of it
+        for sub in [&samples, &truth] {
+            while let Some(r) = sub.try_recv() {
+                data.add(&r.key, &r.encoding, &r.payload);
             }
         }
         Ok::<_, anyhow::Error>(data)
@@ -636,7 +897,15 @@ pub fn command(a: &ExportArgs) -> Result<()> {
             scenario: name,
             count: a.count,
             timeout,
+            wait_for_peer: Duration::try_from_secs_f64(a.wait_s)
+                .context("--wait-s must be a number of seconds >= 0")?,
+            endpoints: a.zenoh.connect_description(),
         };
+        let frame = config.as_ref().and_then(Scenario::geodetic_frame);
+        if frame.is_none() && !a.local && matches!(a.format, ExportFormat::Geojson | ExportFormat::Kml) {
+            // said now, not after the run
+            eprintln!("{NO_ORIGIN_NOTE}");
+        }
         let data = crate::tools::cli::runtime()
             .context("starting the runtime")?
             .block_on(async {
@@ -648,7 +917,7 @@ pub fn command(a: &ExportArgs) -> Result<()> {
                         a.zenoh.connect_description()
                     )
                 })?;
-                live(session, &cfg, &token).await
+                live(session, &cfg, &token, &mut std::io::stderr()).await
             })?;
         (data, config)
     } else {
@@ -667,7 +936,10 @@ pub fn command(a: &ExportArgs) -> Result<()> {
         eprintln!("warning: {} payloads did not decode and are left out", data.undecodable);
     }
     let frame = scenario.as_ref().and_then(Scenario::geodetic_frame);
-    let text = render(&data, a.format, frame, a.local)?;
+    if !a.live && frame.is_none() && !a.local && matches!(a.format, ExportFormat::Geojson | ExportFormat::Kml) {
+        eprintln!("{NO_ORIGIN_NOTE}");
+    }
+    let text = render_with(&data, a.format, frame, a.local, a.waypoints)?;
     write_out(a.out.as_deref(), &text)?;
     eprintln!(
         "exported {} estimates and {} receiver tracks{}",
@@ -721,10 +993,10 @@ mod tests {
     }
 
     #[test]
-    fn geojson_without_an_origin_is_refused_with_a_way_out() {
-        let e = render(&ExportData::default(), ExportFormat::Geojson, None, false).unwrap_err();
-        assert!(e.to_string().contains("--local"), "{e}");
-        assert!(render(&ExportData::default(), ExportFormat::Kml, None, true).is_ok());
+    fn geojson_without_an_origin_is_in_local_metres_and_says_so() {
+        let text = render(&ExportData::default(), ExportFormat::Geojson, None, false).unwrap();
+        assert!(text.contains("emloc_coordinates"), "{text}");
+        assert!(render(&ExportData::default(), ExportFormat::Kml, None, false).is_ok());
         assert!(render(&ExportData::default(), ExportFormat::Csv, None, false).is_ok());
     }
 }
