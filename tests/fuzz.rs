@@ -6,7 +6,9 @@
 //!
 //! Bounded for CI (a few seconds in all); `PROPTEST_CASES=N` runs N cases
 //! per target instead, e.g. `PROPTEST_CASES=100000 cargo test --release
-//! --test fuzz` for a longer campaign.
+//! --test fuzz` for a longer campaign. The cases are drawn from a fixed
+//! seed, so every run tries the same ones; `PROPTEST_RNG_SEED=N` draws
+//! another set.
 
 use std::time::{Duration, Instant};
 
@@ -69,10 +71,17 @@ fn cases(default: u32) -> ProptestConfig {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(default);
+    let default = ProptestConfig::default();
     ProptestConfig {
         cases: n,
         failure_persistence: None,
-        ..ProptestConfig::default()
+        // the same cases on every run, as every emloc run is reproducible
+        // from its seed; PROPTEST_RNG_SEED=N draws another set
+        rng_seed: match std::env::var_os("PROPTEST_RNG_SEED") {
+            Some(_) => default.rng_seed,
+            None => proptest::test_runner::RngSeed::Fixed(0x656d_6c6f_63),
+        },
+        ..default
     }
 }
 

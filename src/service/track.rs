@@ -201,6 +201,16 @@ fn epoch_needed(epoch: Option<Epoch>) -> Result<Epoch, String> {
 /// # Errors
 /// One phrase: bad XML, a point without a time or with bad coordinates.
 pub fn parse_gpx(text: &str, frame: &LocalFrame, epoch: Option<Epoch>) -> Result<Vec<TrackPoint>, String> {
+    gpx_points(text, frame, epoch).map_err(|e| one_line(&e))
+}
+
+/// `e` on one line: the XML and CSV parsers quote the input they stopped
+/// at, which may hold line breaks.
+fn one_line(e: &str) -> String {
+    e.replace('\r', "\\r").replace('\n', "\\n")
+}
+
+fn gpx_points(text: &str, frame: &LocalFrame, epoch: Option<Epoch>) -> Result<Vec<TrackPoint>, String> {
     use quick_xml::events::Event;
     let mut reader = quick_xml::Reader::from_str(text);
     let mut out = Vec::new();
@@ -294,6 +304,10 @@ pub fn parse_gpx(text: &str, frame: &LocalFrame, epoch: Option<Epoch>) -> Result
 /// # Errors
 /// One phrase naming the line and column.
 pub fn parse_csv(text: &str, frame: &LocalFrame, epoch: Option<Epoch>) -> Result<Vec<TrackPoint>, String> {
+    csv_points(text, frame, epoch).map_err(|e| one_line(&e))
+}
+
+fn csv_points(text: &str, frame: &LocalFrame, epoch: Option<Epoch>) -> Result<Vec<TrackPoint>, String> {
     let mut rd = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .from_reader(text.as_bytes());
@@ -395,6 +409,18 @@ mod tests {
         }
         assert!(tr.state_at(20.0).is_none());
         assert!((tr.max_speed_mps() - (69f64.hypot(72.4))).abs() < 1e-9);
+    }
+
+    /// quick-xml quotes the text where it stopped, line breaks and all
+    /// (what tests/fuzz.rs found); the error stays one line.
+    #[test]
+    fn a_broken_gpx_gets_a_one_line_error() {
+        let gpx = "<gpx><trk><trkseg><trkpt lat=\"45\" lon=\"7\"><time>2026-01-01T00:00:00Z</time></tr\n</trkseg></trk></gpx>";
+        let epoch = Epoch::parse("2026-01-01T00:00:00Z");
+        let e = parse_gpx(gpx, &frame(), epoch).unwrap_err();
+        assert!(e.starts_with("not GPX") && !e.contains('\n'), "{e}");
+        let e = parse_csv("t_s,x_m\n\"0\n,1", &frame(), epoch).unwrap_err();
+        assert!(!e.contains('\n'), "{e}");
     }
 
     #[test]
