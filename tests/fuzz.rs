@@ -79,7 +79,7 @@ fn cases(default: u32) -> ProptestConfig {
         // from its seed; PROPTEST_RNG_SEED=N draws another set
         rng_seed: match std::env::var_os("PROPTEST_RNG_SEED") {
             Some(_) => default.rng_seed,
-            None => proptest::test_runner::RngSeed::Fixed(0x656d_6c6f_63),
+            None => proptest::test_runner::RngSeed::Fixed(0x0065_6d6c_6f63),
         },
         ..default
     }
