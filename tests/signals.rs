@@ -145,25 +145,6 @@ use std::time::Duration;
 use common::{free_endpoint, lines, spawn, Children};
 use emloc::service::wire::EstimateMsg;
 
-/// Whether python3 imports the modules; without them the test says so and
-/// passes, except in CI (`CI` set), where it fails.
-fn python_has(modules: &str) -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", &format!("import {modules}")])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI must install {modules} (.ci/python-requirements.txt)"
-        );
-        eprintln!("skipped: python3 cannot import {modules} (pip install -r .ci/python-requirements.txt)");
-    }
-    ok
-}
-
 fn emloc(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_emloc"))
         .args(args)
@@ -177,7 +158,7 @@ fn emloc(args: &[&str]) -> std::process::Output {
 /// cf32 and in ci16.
 #[test]
 fn the_projects_sigmf_passes_the_sigmf_validator() {
-    if !python_has("sigmf") {
+    if !common::python_imports("sigmf", "sigmf") {
         return;
     }
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenarios/iq.toml");
@@ -435,7 +416,7 @@ fn streamed(s_file: &str, dir: &Path, seed: u64, steps: u32) -> Vec<EstimateMsg>
 ///   same truth and receivers (the same 8 seeds).
 #[test]
 fn independent_recordings_are_localised_like_the_twins_samples() {
-    if !python_has("sigmf, numpy") {
+    if !common::python_imports("sigmf, numpy", "sigmf numpy") {
         return;
     }
     let s = iq_scenario();
@@ -889,7 +870,7 @@ fn samples_with_position(
 #[ignore = "the in-process subscriber is not matched by emloc-rx's publisher within 30 s here; by hand, emloc-rx \
             --position with a daemon publishes (docs/SIGNALS.md); left for the lead"]
 fn mavlink_positions_reach_the_samples() {
-    if !python_has("pymavlink") {
+    if !common::python_imports("pymavlink", "pymavlink") {
         return;
     }
     let port = emloc::service::transport::free_loopback_port().unwrap();
@@ -1014,7 +995,7 @@ fn gpsd_positions_reach_the_samples() {
 /// plus 5 cm for the ties at a few centimetres.
 #[test]
 fn a_wideband_recording_localises_two_emitters() {
-    if !python_has("sigmf, numpy") {
+    if !common::python_imports("sigmf, numpy", "sigmf numpy") {
         return;
     }
     let a = iq_scenario();

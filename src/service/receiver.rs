@@ -306,6 +306,17 @@ pub async fn run(
     result
 }
 
+/// The scenario's topics, and the publisher of this receiver's samples.
+async fn sample_publisher(
+    session: &Session,
+    cfg: &ReceiverConfig,
+) -> Result<(Topics, transport::Publisher), ReceiverError> {
+    let topics = Topics::new(&cfg.scenario.name).map_err(TransportError::from)?;
+    let key = topics.sample(&cfg.receiver).map_err(TransportError::from)?;
+    let samples = transport::publisher(session, key, cfg.format).await?;
+    Ok((topics, samples))
+}
+
 async fn publish(
     session: &Session,
     cfg: &ReceiverConfig,
@@ -323,13 +334,7 @@ async fn publish(
         (None, Some(last)) => s.steps.min(last),
         (None, None) => s.steps,
     };
-    let topics = Topics::new(&s.name).map_err(TransportError::from)?;
-    let samples = transport::publisher(
-        session,
-        topics.sample(&cfg.receiver).map_err(TransportError::from)?,
-        cfg.format,
-    )
-    .await?;
+    let (topics, samples) = sample_publisher(session, cfg).await?;
     let publish_truth = match cfg.truth {
         // a recording's truth is not the scenario's to tell
         TruthPolicy::Auto => index == 0 && cfg.source == SampleSource::Simulated,
@@ -455,13 +460,7 @@ async fn publish_live(
             rtl.sample_rate_hz
         )));
     }
-    let topics = Topics::new(&s.name).map_err(TransportError::from)?;
-    let samples = transport::publisher(
-        session,
-        topics.sample(&cfg.receiver).map_err(TransportError::from)?,
-        cfg.format,
-    )
-    .await?;
+    let (_, samples) = sample_publisher(session, cfg).await?;
     let steps = cfg.steps.unwrap_or(s.steps);
     let first = cfg.first_step.unwrap_or(1).max(1);
     let mut windows = TickWindows::new(
