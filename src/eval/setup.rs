@@ -50,6 +50,12 @@ pub fn filter_config(s: &Scenario) -> FilterConfig {
                     .estimate_amplitude
                     .then(|| [f.amplitude_prior[0].ln(), f.amplitude_prior[1].ln()]),
             },
+            consistency: (f.consistency_window > 0 || f.silence_test).then_some(
+                crate::filter::consistency::ConsistencyConfig {
+                    window: f.consistency_window,
+                    silence: f.silence_test,
+                },
+            ),
             phase: s.phase_stages().then(|| {
                 let mut ladder = vec![crate::filter::Stage::Amplitude, crate::filter::Stage::SecondDifference];
                 if !s.phase_marginalises_frequency() {

@@ -27,6 +27,7 @@
 //!   move is bounded by a window of raw samples plus a second-order Taylor
 //!   summary of older ones ([`history`]).
 
+pub mod consistency;
 pub mod history;
 pub mod kernel;
 pub mod motion;
@@ -149,6 +150,9 @@ pub struct FilterConfig {
     /// The phase stages (`resample_move` on complex data), or `None`.
     #[serde(default)]
     pub phase: Option<PhaseConfig>,
+    /// The filter's check of itself (silence, dispersion), or `None`.
+    #[serde(default)]
+    pub consistency: Option<consistency::ConsistencyConfig>,
 }
 
 /// How a tick ended.
@@ -165,6 +169,13 @@ pub enum FilterStatus {
     Degenerate,
     /// No data this tick (motion only).
     NoData,
+    /// Every sample of the tick held the receivers' noise alone: the
+    /// emitter is silent, nothing was assimilated and the cloud stands.
+    EmitterSilent,
+    /// The data do not fit the model: the residuals' dispersion, overall
+    /// or of one receiver, is above [`consistency::INCONSISTENT`]; the
+    /// covariance is inflated by it.
+    Inconsistent,
 }
 
 /// The filter's output for one tick (Sect. 4.3: mean and covariance).
@@ -196,6 +207,9 @@ pub struct Estimate {
     /// Whether this tick fell back to a coarser stage (a phase slip).
     #[serde(default)]
     pub stage_fell_back: bool,
+    /// The filter's check of itself this tick (`None`: not configured).
+    #[serde(default)]
+    pub consistency: Option<consistency::Consistency>,
 }
 
 /// Counters kept in the state (they survive a checkpoint).
@@ -272,6 +286,9 @@ pub struct FilterState<P, R = Xoshiro256PlusPlus> {
     /// `pending` and its samples in the history's pending tick.
     #[serde(default)]
     pub moves_deferred: bool,
+    /// The self-check's windows ([`consistency::Monitor`]).
+    #[serde(default)]
+    pub monitor: consistency::Monitor<P>,
 }
 
 /// A particle filter over motion `M`, measurement `L` and RNG `R`.
@@ -690,6 +707,7 @@ where
             phase_breaks: Vec::new(),
             phase_hold_until: 0,
             moves_deferred: false,
+            monitor: consistency::Monitor::default(),
         };
         Self::from_state(config, motion, model, state)
     }
@@ -832,6 +850,56 @@ where
     /// Close the open tick: weight, resample by the method's policy, and
     /// estimate (Algorithm 1, lines 10-17).
     pub fn end_tick(&mut self) -> Estimate {
+        let silent = std::mem::take(&mut self.state.monitor.open_silent);
+        let mut e = self.close_tick();
+        let Some(cc) = self.config.consistency else {
+            return e;
+        };
+        if e.status == FilterStatus::NoData && silent > 0 {
+            e.status = FilterStatus::EmitterSilent;
+        }
+        let mut check = consistency::Consistency {
+            inflation: 1.0,
+            silent_samples: silent,
+            receivers: Vec::new(),
+        };
+        if cc.window > 0 && e.samples > 0 && e.status != FilterStatus::Degenerate {
+            let log_amp = e.amplitude.map(|[m, _]| m.ln());
+            let phase = match (e.stage.and_then(Stage::degree), &self.config.phase) {
+                (Some(d), Some(pc)) => Some((d, pc.sigma_turns)),
+                _ => None,
+            };
+            let (at, log_amp) = if phase.is_some() {
+                (e.mean_m, log_amp)
+            } else {
+                self.best_fit(e.mean_m, log_amp)
+            };
+            let judgement = self.state.monitor.check(&self.model, cc.lags(), at, log_amp, phase);
+            let (cov, inflation) = judgement.inflate(&e.cov_m2);
+            // a receiver whose own residuals do not fit says so even where
+            // the others' information dilutes its share of the inflation:
+            // the model the estimate rests on is wrong for it
+            let misfit = judgement.receivers.iter().any(|r| {
+                r.amplitude > consistency::INCONSISTENT || r.phase.is_some_and(|p| p > consistency::INCONSISTENT)
+            });
+            check.receivers = judgement.receivers;
+            if inflation > 1.0 {
+                check.inflation = inflation;
+                e.cov_m2 = cov;
+            }
+            if (misfit || inflation > consistency::INCONSISTENT)
+                && matches!(e.status, FilterStatus::Ok | FilterStatus::Collapsed)
+            {
+                e.status = FilterStatus::Inconsistent;
+            }
+        }
+        self.state.monitor.close_tick();
+        e.consistency = Some(check);
+        e
+    }
+
+    /// [`Filter::end_tick`] before the self-check.
+    fn close_tick(&mut self) -> Estimate {
         self.settle();
         let samples = self.state.pending_samples;
         self.state.pending_samples = 0;
@@ -1903,6 +1971,7 @@ where
                 .as_ref()
                 .map(|c| c.ladder[self.state.stage.min(c.ladder.len() - 1)]),
             stage_fell_back: self.fell_back,
+            consistency: None,
         }
     }
 
@@ -1919,7 +1988,41 @@ where
     /// with the same arithmetic in the same order, so the same result.
     fn assimilate_chunks(&mut self, obs: &[L::Obs], predict: Option<(f64, Vec<Xoshiro256PlusPlus>)>) {
         self.settle();
-        let prepared: Vec<L::Prepared> = obs.iter().map(|o| self.model.prepare(o)).collect();
+        let mut prepared: Vec<L::Prepared> = obs.iter().map(|o| self.model.prepare(o)).collect();
+        if let Some(cc) = self.config.consistency {
+            if cc.silence {
+                let mut kept = Vec::with_capacity(prepared.len());
+                for s in prepared {
+                    let chain = self.model.phase_chain(&s);
+                    let held = match (self.silent(&s), chain) {
+                        // a steady modulus is a signal, however weak: an
+                        // emitter that moved away, not one that paused
+                        (Some(m), Some(c)) => !self.state.monitor.note_held(c, m),
+                        (Some(_), None) => true,
+                        (None, c) => {
+                            if let Some(c) = c {
+                                self.state.monitor.note_signal(c);
+                            }
+                            false
+                        }
+                    };
+                    if held {
+                        self.state.monitor.open_silent += 1;
+                        if let Some(c) = chain {
+                            self.state.monitor.touch(c);
+                        }
+                    } else {
+                        kept.push(s);
+                    }
+                }
+                prepared = kept;
+            }
+            for s in &prepared {
+                if let Some(chain) = self.model.phase_chain(s) {
+                    self.state.monitor.push(chain, *s, cc.window);
+                }
+            }
+        }
         let n = self.state.particles.len();
         let motion_now = self.motion_now();
         let particles = &mut self.state.particles;
@@ -1977,6 +2080,57 @@ where
                 self.state.history.push_pending(s);
             }
         }
+    }
+
+    /// Where the self-check judges the amplitude's residuals: of the mean
+    /// and [`consistency::FIT_CANDIDATES`] evenly strided particles, the
+    /// point whose amplitude misfit over the windows is least. On the
+    /// modulus alone the posterior is wide and bent, and its mean may sit
+    /// where no emitter explains the data although the cloud holds points
+    /// that do: the question is whether any plausible position fits.
+    fn best_fit(
+        &self,
+        mean: crate::model::propagation::Vec3,
+        log_amp: Option<f64>,
+    ) -> (crate::model::propagation::Vec3, Option<f64>) {
+        let monitor = &self.state.monitor;
+        let mut best = (mean, log_amp);
+        let mut least = monitor.amplitude_misfit(&self.model, mean, log_amp);
+        let p = &self.state.particles;
+        let n = p.len();
+        let stride = n.div_ceil(consistency::FIT_CANDIDATES).max(1);
+        for i in (0..n).step_by(stride) {
+            let pos = [p.pos[0][i], p.pos[1][i], p.pos[2][i]];
+            let la = p.log_amp.as_ref().map(|l| l[i]);
+            let m = monitor.amplitude_misfit(&self.model, pos, la);
+            if m < least {
+                least = m;
+                best = (pos, la);
+            }
+        }
+        best
+    }
+
+    /// Whether sample `s` holds the receiver's noise alone under the cloud's
+    /// predictive ([`consistency::silence_test`], on at most
+    /// [`consistency::SILENCE_PARTICLES`] evenly strided particles): its
+    /// modulus when it does.
+    fn silent(&self, s: &L::Prepared) -> Option<f64> {
+        let p = &self.state.particles;
+        let n = p.len();
+        let stride = n.div_ceil(consistency::SILENCE_PARTICLES).max(1);
+        let mut parts = Vec::with_capacity(n / stride + 1);
+        let mut logw = Vec::with_capacity(n / stride + 1);
+        for i in (0..n).step_by(stride) {
+            let pos = [p.pos[0][i], p.pos[1][i], p.pos[2][i]];
+            let la = p.log_amp.as_ref().map(|l| l[i]);
+            if let Some(a) = self.model.amplitude_parts(s, pos, la) {
+                parts.push(a);
+                logw.push(p.logw[i] + self.state.pending.get(i).copied().unwrap_or(0.0));
+            }
+        }
+        let m = parts.first()?.modulus_raw;
+        consistency::silence_test(&parts, &logw).then_some(m)
     }
 
     /// One whole tick: advance, assimilate every sample, end the tick.

@@ -170,6 +170,33 @@ pub struct EmitterModel {
     pub propagation: Propagation,
 }
 
+/// A sample's modulus next to what the model predicts at one particle:
+/// what the filter's self-check ([`crate::filter::consistency`]) reads.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AmplitudeParts {
+    /// |d| as received.
+    pub modulus_raw: f64,
+    /// The modulus the amplitude likelihood compares (|d| over the noise's
+    /// mean bias).
+    pub modulus: f64,
+    /// The predicted amplitude a = k |s| / d.
+    pub predicted: f64,
+    /// The noise floor under it, sigma per part (r a): what the receiver
+    /// records when the emitter is silent.
+    pub floor_sigma: f64,
+    /// The amplitude likelihood's relative sigma.
+    pub rel_sd: f64,
+    /// d ln a / d position, 1/m.
+    pub grad_ln_amplitude: Vec3,
+}
+
+impl AmplitudeParts {
+    /// The standardised amplitude residual.
+    pub fn residual(&self) -> f64 {
+        (self.modulus - self.predicted) / (self.rel_sd * self.predicted)
+    }
+}
+
 /// A measurement model evaluates log p(d | particle) for every particle.
 ///
 /// The filter is generic over it; the per-particle loop is inside, so
@@ -210,6 +237,16 @@ pub trait MeasurementModel: Sync {
     /// position, unwrapped, turns (for the phase stages' lock test).
     fn phase_geometry_turns(&self, _s: &Self::Prepared, _pos: Vec3) -> f64 {
         0.0
+    }
+    /// The sample's modulus and the model's prediction at one particle
+    /// (`None`: the model has no amplitude).
+    fn amplitude_parts(&self, _s: &Self::Prepared, _pos: Vec3, _log_amp: Option<f64>) -> Option<AmplitudeParts> {
+        None
+    }
+    /// d (phase geometry turns) / d position at `pos`, turns per metre
+    /// (`None`: no phase).
+    fn phase_gradient_turns(&self, _s: &Self::Prepared, _pos: Vec3) -> Option<Vec3> {
+        None
     }
     /// The closed form of this sample's log-likelihood for a known emitter
     /// strength, when the model has one: the filter evaluates it with its
@@ -408,6 +445,29 @@ impl MeasurementModel for EmitterModel {
 
     fn receiver_position(&self, s: &PreparedSample) -> Option<Vec3> {
         Some(s.p)
+    }
+
+    fn amplitude_parts(&self, s: &PreparedSample, pos: Vec3, log_amp: Option<f64>) -> Option<AmplitudeParts> {
+        let rel = [pos[0] - s.p[0], pos[1] - s.p[1], pos[2] - s.p[2]];
+        let d2 = crate::model::propagation::dot(rel, rel);
+        let (a, _) = self.predict(s, pos, log_amp);
+        (d2 > 0.0 && a.is_finite()).then(|| AmplitudeParts {
+            modulus_raw: s.re.hypot(s.im),
+            modulus: s.modulus,
+            predicted: a,
+            floor_sigma: self.relative_sigma * a,
+            rel_sd: self.amplitude_moments.rel_sd,
+            grad_ln_amplitude: [-rel[0] / d2, -rel[1] / d2, -rel[2] / d2],
+        })
+    }
+
+    fn phase_gradient_turns(&self, s: &PreparedSample, pos: Vec3) -> Option<Vec3> {
+        let rel = [pos[0] - s.p[0], pos[1] - s.p[1], pos[2] - s.p[2]];
+        let d = crate::model::propagation::dot(rel, rel).sqrt();
+        (d > 0.0).then(|| {
+            let k = -s.f_over_c / d;
+            [k * rel[0], k * rel[1], k * rel[2]]
+        })
     }
 
     #[inline]

@@ -468,6 +468,19 @@ pub struct FilterSpec {
     /// two of its samples are further apart than this many `dt_s`.
     #[serde(default = "default_phase_max_gap_ticks")]
     pub phase_max_gap_ticks: f64,
+    /// The filter's check of itself: samples per receiver whose residuals
+    /// it judges after each tick (the covariance is inflated by their
+    /// dispersion, and the tick says `inconsistent` above 4); 0: off.
+    #[serde(default = "default_consistency_window")]
+    pub consistency_window: usize,
+    /// Hold out samples that hold the receivers' noise alone (an emitter
+    /// that pauses): the tick says `emitter_silent`.
+    #[serde(default = "default_true")]
+    pub silence_test: bool,
+}
+
+fn default_consistency_window() -> usize {
+    128
 }
 
 fn default_phase_window() -> usize {
@@ -1141,6 +1154,15 @@ impl Scenario {
             return Err(bad(
                 "filter.history_window",
                 format!("must be a whole number from 8 to 1000000, got {}", fl.history_window),
+            ));
+        }
+        if fl.consistency_window != 0 && !(16..=100_000).contains(&fl.consistency_window) {
+            return Err(bad(
+                "filter.consistency_window",
+                format!(
+                    "must be 0 (off) or a whole number from 16 to 100000, got {}",
+                    fl.consistency_window
+                ),
             ));
         }
         if fl.phase_window > 1_000_000 {

@@ -1498,9 +1498,11 @@ mod tests {
         // the three bad ticks before it dragged the cloud off: it says so
         // (degraded, or lost while it re-converges), never a silent ok
         assert!(out[30..].iter().all(|e| e.status != EstimateStatus::Ok));
+        // (or inconsistent while its misfitting samples are in the check's
+        // window)
         assert!(out[left_out..].iter().all(|e| matches!(
             e.status,
-            EstimateStatus::Degraded | EstimateStatus::Lost | EstimateStatus::Collapsed
+            EstimateStatus::Degraded | EstimateStatus::Lost | EstimateStatus::Collapsed | EstimateStatus::Inconsistent
         )));
         assert_eq!(out.last().unwrap().status, EstimateStatus::Degraded);
         let c = a.counters();
@@ -1573,7 +1575,14 @@ mod tests {
         assert!(out.iter().all(|e| e.mean_m.iter().all(|v| v.is_finite())));
         // it found the new position
         let last = out.last().unwrap();
-        assert_eq!(last.status, EstimateStatus::Ok);
+        // ok, or inconsistent: a static SIR cloud re-drawn from the prior
+        // holds few distinct points after its resamplings, and none of
+        // them may fit the data to the noise (its self-check says so)
+        assert!(
+            matches!(last.status, EstimateStatus::Ok | EstimateStatus::Inconsistent),
+            "{:?}",
+            last.status
+        );
         let err = ((last.mean_m[0] - 60_000.0).powi(2) + (last.mean_m[1] - 180_000.0).powi(2)).sqrt();
         assert!(err < 10_000.0, "error {err} m at {:?}", last.mean_m);
         assert_eq!(a.monitor().divergences, 1);

@@ -1,0 +1,608 @@
+//! The filter's check of itself: whether its data still fit its model
+//! (issue 21).
+//!
+//! Two tests, both in the filter so the twin and the daemon share them:
+//!
+//! - **Silence** ([`silence_test`]): before a sample is assimilated, the
+//!   evidence that it holds the receiver's noise alone (complex Gaussian
+//!   at the floor the model puts under the signal, sigma = r a per part) is
+//!   weighed against the evidence that it holds the signal, under the
+//!   cloud's predictive. A silent sample is not assimilated: an emitter
+//!   that pauses is not a weak emitter far away. The signal's density has
+//!   room for fading (the model's relative sigma widened by
+//!   [`FADING_REL_SD`]), so a shadowed sample is not taken for silence.
+//! - **Dispersion** ([`Monitor::check`]): after a tick, the residuals of
+//!   each receiver's last `window` samples at the posterior mean, the
+//!   amplitude's standardised by the model's sigma and, when a phase stage
+//!   is in force, the phase's about the stage's own per-receiver polynomial
+//!   (the nuisance it marginalises). Their long-run variance (Bartlett
+//!   kernel, so slowly varying misfit such as shadowing or a GNSS bias
+//!   counts with its correlation) is about 1 when the data fit the model.
+//!   The covariance the filter reports is multiplied by the largest
+//!   dispersion over the directions the data inform, weighting each
+//!   receiver's amplitude and phase by the information they carry there
+//!   (a scalar quasi-likelihood sandwich); above [`INCONSISTENT`] the tick
+//!   says `inconsistent`.
+//!
+//! The state ([`Monitor`]) is the window itself, serialisable with the
+//! filter's.
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::model::measurement::{AmplitudeParts, MeasurementModel};
+use crate::model::propagation::Vec3;
+
+/// Above this dispersion (the covariance's inflation) a tick says
+/// `inconsistent`: consistent data give about 1, with a spread of about
+/// sqrt(4 lags / (3 window)) (0.4 at the defaults).
+pub const INCONSISTENT: f64 = 4.0;
+
+/// The relative amplitude sd the silence test allows a transmitting
+/// emitter beyond the model's noise: about 3 dB of fading.
+pub const FADING_REL_SD: f64 = 0.35;
+
+/// The silence test's false-alarm level: a sample is silent only when a
+/// signal as strong as the predictive's would have been this unlikely to
+/// look as weak (and noise alone is the likelier reading).
+pub const SILENCE_ALPHA: f64 = 1e-3;
+
+/// At most this many particles (evenly strided) feed the silence test.
+pub const SILENCE_PARTICLES: usize = 512;
+
+/// Fewest samples of a receiver before its residuals are judged.
+pub const MIN_SAMPLES: usize = 4;
+
+/// A receiver's held-out samples are a signal after all once this many
+/// consecutive ratios of their moduli stay within [`STEADY_LOG_RATIO`]:
+/// noise alone is Rayleigh, whose consecutive draws differ by a log-ratio
+/// of sd 0.9 (such a run has a chance of about 1e-3), while a signal's
+/// modulus moves by its relative noise.
+pub const STEADY_RUN: u32 = 4;
+
+/// |ln(m_k / m_(k-1))| of a steady modulus.
+pub const STEADY_LOG_RATIO: f64 = 0.2;
+
+/// Particles besides the mean where the amplitude's fit is sought
+/// (`Filter::best_fit`).
+pub const FIT_CANDIDATES: usize = 64;
+
+/// A receiver's window is dropped after this many ticks without a sample
+/// (it left or was excluded; a sample held out as silent counts as one):
+/// its old residuals no longer speak for the data the cloud follows.
+pub const STALE_TICKS: u64 = 8;
+
+/// How the filter checks itself.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ConsistencyConfig {
+    /// Samples per receiver the dispersion looks back over; 0: no
+    /// dispersion check (and no inflation).
+    pub window: usize,
+    /// Whether silent samples are held out.
+    pub silence: bool,
+}
+
+impl ConsistencyConfig {
+    /// Autocovariance lags of the long-run variance.
+    pub fn lags(&self) -> usize {
+        (self.window / 8).clamp(1, 32)
+    }
+}
+
+/// One receiver's window of samples.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChainWindow<P> {
+    pub chain: u64,
+    pub samples: VecDeque<P>,
+    /// The [`Monitor::ticks`] count when its last sample came.
+    #[serde(default)]
+    pub last_tick: u64,
+}
+
+/// The check's state: each receiver's last samples, and the open tick's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Monitor<P> {
+    pub chains: Vec<ChainWindow<P>>,
+    /// Samples of the open tick held out as silent.
+    pub open_silent: u32,
+    /// Ticks closed so far.
+    #[serde(default)]
+    pub ticks: u64,
+    /// Per receiver, the run of samples held out as silent.
+    #[serde(default)]
+    pub held: Vec<HeldRun>,
+}
+
+/// A receiver's consecutive samples held out as silent.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HeldRun {
+    pub chain: u64,
+    /// The last one's modulus.
+    pub modulus: f64,
+    /// How many consecutive ratios were steady.
+    pub steady: u32,
+}
+
+impl<P> Default for Monitor<P> {
+    fn default() -> Self {
+        Self {
+            chains: Vec::new(),
+            open_silent: 0,
+            ticks: 0,
+            held: Vec::new(),
+        }
+    }
+}
+
+/// One receiver's fit to the model at the estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReceiverConsistency {
+    /// The receiver's phase chain (a stable hash of its id).
+    pub chain: u64,
+    /// Samples judged.
+    pub samples: u32,
+    /// Long-run variance of the standardised amplitude residuals (1: fits).
+    pub amplitude: f64,
+    /// The same for the phase about the stage's nuisance, when a phase
+    /// stage is in force.
+    pub phase: Option<f64>,
+}
+
+/// What the check found after a tick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Consistency {
+    /// The factor the reported covariance was multiplied by (at least 1).
+    pub inflation: f64,
+    /// Samples of this tick held out as silent.
+    pub silent_samples: u32,
+    pub receivers: Vec<ReceiverConsistency>,
+}
+
+impl<P: Copy> Monitor<P> {
+    /// Keep an assimilated sample in its receiver's window.
+    pub fn push(&mut self, chain: u64, s: P, window: usize) {
+        if window == 0 {
+            return;
+        }
+        let i = match self.chains.binary_search_by_key(&chain, |c| c.chain) {
+            Ok(i) => i,
+            Err(i) => {
+                self.chains.insert(
+                    i,
+                    ChainWindow {
+                        chain,
+                        samples: VecDeque::with_capacity(window),
+                        last_tick: self.ticks,
+                    },
+                );
+                i
+            }
+        };
+        self.chains[i].last_tick = self.ticks;
+        let w = &mut self.chains[i].samples;
+        if w.len() == window {
+            w.pop_front();
+        }
+        w.push_back(s);
+    }
+
+    /// A sample of receiver `chain` with modulus `m` was found silent:
+    /// whether its run of silent samples has been steady for
+    /// [`STEADY_RUN`] ratios (then it is a signal, to be assimilated).
+    pub fn note_held(&mut self, chain: u64, m: f64) -> bool {
+        match self.held.iter_mut().find(|h| h.chain == chain) {
+            Some(h) => {
+                let r = (m / h.modulus).ln().abs();
+                h.steady = if r <= STEADY_LOG_RATIO { h.steady + 1 } else { 0 };
+                h.modulus = m;
+                h.steady >= STEADY_RUN
+            }
+            None => {
+                self.held.push(HeldRun {
+                    chain,
+                    modulus: m,
+                    steady: 0,
+                });
+                false
+            }
+        }
+    }
+
+    /// A sample of receiver `chain` held the signal: its silent run ends.
+    pub fn note_signal(&mut self, chain: u64) {
+        self.held.retain(|h| h.chain != chain);
+    }
+
+    /// A receiver sent a sample the silence test held out: its window is
+    /// not stale (a paused emitter keeps the evidence of its misfit).
+    pub fn touch(&mut self, chain: u64) {
+        if let Ok(i) = self.chains.binary_search_by_key(&chain, |c| c.chain) {
+            self.chains[i].last_tick = self.ticks;
+        }
+    }
+
+    /// Close a tick: drop the windows of receivers silent for more than
+    /// [`STALE_TICKS`].
+    pub fn close_tick(&mut self) {
+        self.ticks += 1;
+        let now = self.ticks;
+        self.chains.retain(|c| now - c.last_tick <= STALE_TICKS);
+    }
+
+    /// The sum of squared standardised amplitude residuals over every
+    /// window at `pos` (infinite where the model has no amplitude there).
+    pub fn amplitude_misfit<L: MeasurementModel<Prepared = P>>(
+        &self,
+        model: &L,
+        pos: Vec3,
+        log_amp: Option<f64>,
+    ) -> f64 {
+        let mut sum = 0.0;
+        for s in self.chains.iter().flat_map(|c| c.samples.iter()) {
+            match model.amplitude_parts(s, pos, log_amp) {
+                Some(a) => sum += a.residual().powi(2),
+                None => return f64::INFINITY,
+            }
+        }
+        if sum.is_finite() {
+            sum
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// The dispersion of every window at position `pos` (log-amplitude
+    /// `log_amp` when it is a state), with the phase judged about a
+    /// polynomial of `phase_degree` per receiver (a phase stage in force)
+    /// whose sample sigma is `sigma_turns`.
+    pub fn check<L: MeasurementModel<Prepared = P>>(
+        &self,
+        model: &L,
+        lags: usize,
+        pos: Vec3,
+        log_amp: Option<f64>,
+        phase: Option<(usize, f64)>,
+    ) -> Judgement {
+        let mut info = Matrix3::<f64>::zeros();
+        let mut weighted = Matrix3::<f64>::zeros();
+        let mut out = Vec::with_capacity(self.chains.len());
+        for c in &self.chains {
+            let n = c.samples.len();
+            if n < MIN_SAMPLES {
+                continue;
+            }
+            let mut z = Vec::with_capacity(n);
+            let mut ja = Matrix3::zeros();
+            for s in &c.samples {
+                let Some(a) = model.amplitude_parts(s, pos, log_amp) else {
+                    continue;
+                };
+                z.push(a.residual());
+                let g = Vector3::from(a.grad_ln_amplitude) / a.rel_sd;
+                ja += g * g.transpose();
+            }
+            if z.len() < MIN_SAMPLES {
+                continue;
+            }
+            let phi_a = long_run_variance(&z, 0, lags);
+            info += ja;
+            weighted += ja * phi_a;
+            let phi_p = phase.and_then(|(degree, sigma)| {
+                let (phi, jp) = phase_dispersion(model, c.samples.iter(), pos, degree, sigma, lags)?;
+                info += jp;
+                weighted += jp * phi;
+                Some(phi)
+            });
+            out.push(ReceiverConsistency {
+                chain: c.chain,
+                samples: n as u32,
+                amplitude: phi_a,
+                phase: phi_p,
+            });
+        }
+        Judgement {
+            info,
+            weighted,
+            receivers: out,
+        }
+    }
+}
+
+/// The dispersions of a tick's windows, and the information they weigh.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Judgement {
+    /// The windows' information J about the position (1/m^2).
+    pub info: Matrix3<f64>,
+    /// The same with each receiver's amplitude and phase weighted by their
+    /// dispersion: K = sum phi_s J_s.
+    pub weighted: Matrix3<f64>,
+    pub receivers: Vec<ReceiverConsistency>,
+}
+
+impl Judgement {
+    /// The covariance `cov` inflated along each of its principal axes u
+    /// by the dispersion the data show there, max(1, u' K u / u' J u)
+    /// (1 where the windows carry no information, below 1e-9 of J's
+    /// largest along any axis), and the largest factor applied.
+    pub fn inflate(&self, cov: &[[f64; 3]; 3]) -> ([[f64; 3]; 3], f64) {
+        let p = Matrix3::from_fn(|i, j| cov[i][j]);
+        let eig = ((p + p.transpose()) * 0.5).symmetric_eigen();
+        let top_info = self.info.symmetric_eigen().eigenvalues.max();
+        let mut out = Matrix3::zeros();
+        let mut largest: f64 = 1.0;
+        for (i, &var) in eig.eigenvalues.iter().enumerate() {
+            let u = eig.eigenvectors.column(i).into_owned();
+            let j = (u.transpose() * self.info * u)[(0, 0)];
+            let k = (u.transpose() * self.weighted * u)[(0, 0)];
+            let f = if top_info > 0.0 && j > 1e-9 * top_info && k.is_finite() {
+                (k / j).max(1.0)
+            } else {
+                1.0
+            };
+            if var > 0.0 {
+                largest = largest.max(f);
+            }
+            out += u * u.transpose() * (var.max(0.0) * f);
+        }
+        let mut c = [[0.0; 3]; 3];
+        for (i, row) in c.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = 0.5 * (out[(i, j)] + out[(j, i)]);
+            }
+        }
+        (c, largest)
+    }
+}
+
+/// Long-run variance of standardised residuals `z` about zero (their bias
+/// counts as misfit), `dof` of them spent on a fit: Bartlett weights over
+/// `lags` autocovariances (Newey & West 1987), never below a tenth of the
+/// plain variance.
+pub fn long_run_variance(z: &[f64], dof: usize, lags: usize) -> f64 {
+    let n = z.len();
+    if n <= dof {
+        return 1.0;
+    }
+    let lags = lags.min(n / 4);
+    let scale = 1.0 / (n - dof) as f64;
+    let g0: f64 = z.iter().map(|v| v * v).sum::<f64>() * scale;
+    let mut lrv = g0;
+    for l in 1..=lags.min(n - 1) {
+        let g: f64 = z[l..].iter().zip(z).map(|(a, b)| a * b).sum::<f64>() * scale;
+        lrv += 2.0 * (1.0 - l as f64 / (lags + 1) as f64) * g;
+    }
+    lrv.max(0.1 * g0)
+}
+
+/// The phase's dispersion and information over one receiver's window: the
+/// residual turns at `pos`, unwrapped in time, less their least-squares
+/// polynomial of `degree` in time, over `sigma` turns; the information of
+/// the phase's gradient after the same projection. `None` when the window
+/// is too short or has no phase.
+fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
+    model: &L,
+    samples: impl Iterator<Item = &'a P>,
+    pos: Vec3,
+    degree: usize,
+    sigma: f64,
+    lags: usize,
+) -> Option<(f64, Matrix3<f64>)> {
+    let mut t = Vec::new();
+    let mut r = Vec::new();
+    let mut g: Vec<[f64; 3]> = Vec::new();
+    let mut prev: Option<f64> = None;
+    for s in samples {
+        let grad = model.phase_gradient_turns(s, pos)?;
+        let mut x = model.phase_residual_turns(s, pos);
+        if let Some(p) = prev {
+            x += (p - x).round();
+        }
+        prev = Some(x);
+        t.push(model.sample_time(s));
+        r.push(x);
+        g.push(grad);
+    }
+    let n = t.len();
+    let k = degree + 1;
+    if n < MIN_SAMPLES.max(k + 2) {
+        return None;
+    }
+    let t0 = t.iter().sum::<f64>() / n as f64;
+    let span = t.iter().map(|v| (v - t0).abs()).fold(0.0, f64::max).max(1e-12);
+    let basis = |ti: f64| -> Vec<f64> { (0..k).map(|p| ((ti - t0) / span).powi(p as i32)).collect() };
+    let x = nalgebra::DMatrix::from_fn(n, k, |i, j| basis(t[i])[j]);
+    let qr = x.clone().qr();
+    let q = qr.q();
+    let project = |v: &nalgebra::DVector<f64>| v - &q * (q.transpose() * v);
+    let e = project(&nalgebra::DVector::from_vec(r));
+    let z: Vec<f64> = e.iter().map(|v| v / sigma).collect();
+    let phi = long_run_variance(&z, k, lags);
+    let mut j = Matrix3::zeros();
+    let cols: Vec<nalgebra::DVector<f64>> = (0..3)
+        .map(|a| project(&nalgebra::DVector::from_iterator(n, g.iter().map(|v| v[a] / sigma))))
+        .collect();
+    for a in 0..3 {
+        for b in 0..3 {
+            j[(a, b)] = cols[a].dot(&cols[b]);
+        }
+    }
+    Some((phi, j))
+}
+
+/// Whether a sample holds the receiver's noise alone, under the cloud's
+/// predictive: `parts` are the sample's [`AmplitudeParts`] at some of the
+/// particles, `logw` their log-weights. Silent when noise alone is the
+/// likelier reading *and* a signal as strong as the predictive's would
+/// look this weak with probability above [`SILENCE_ALPHA`] only by noise
+/// (its floor's chi-square survival).
+pub fn silence_test(parts: &[AmplitudeParts], logw: &[f64]) -> bool {
+    let max = logw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if parts.is_empty() || !max.is_finite() {
+        return false;
+    }
+    let (mut noise, mut signal, mut survival, mut total) = (0.0, 0.0, 0.0, 0.0);
+    let mut ln = Vec::with_capacity(parts.len() * 2);
+    for (a, &lw) in parts.iter().zip(logw) {
+        let m = a.modulus_raw;
+        let s0 = a.floor_sigma;
+        if !(m.is_finite() && s0 > 0.0 && a.predicted > 0.0) {
+            continue;
+        }
+        // noise alone: Rayleigh(|y|; sigma0)
+        let t = m * m / (s0 * s0);
+        let l0 = (m / (s0 * s0)).ln() - 0.5 * t;
+        // the signal, with room for fading
+        let sd = (a.rel_sd * a.rel_sd + FADING_REL_SD * FADING_REL_SD).sqrt() * a.predicted;
+        let zq = (a.modulus - a.predicted) / sd;
+        let l1 = -0.5 * zq * zq - sd.ln() - 0.5 * (std::f64::consts::TAU).ln();
+        ln.push((lw - max, l0, l1));
+        let w = (lw - max).exp();
+        survival += w * (-0.5 * t).exp();
+        total += w;
+    }
+    if ln.is_empty() || total <= 0.0 {
+        return false;
+    }
+    let top0 = ln.iter().map(|x| x.0 + x.1).fold(f64::NEG_INFINITY, f64::max);
+    let top1 = ln.iter().map(|x| x.0 + x.2).fold(f64::NEG_INFINITY, f64::max);
+    for &(w, l0, l1) in &ln {
+        noise += (w + l0 - top0).exp();
+        signal += (w + l1 - top1).exp();
+    }
+    let log_ratio = (top0 + noise.ln()) - (top1 + signal.ln());
+    log_ratio > 0.0 && survival / total > SILENCE_ALPHA
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    fn normals(n: usize, seed: u64) -> Vec<f64> {
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+        (0..n).map(|_| StandardNormal.sample(&mut rng)).collect()
+    }
+
+    /// White standard normals have a long-run variance near 1; an AR(1)
+    /// with coefficient rho near (1 + rho) / (1 - rho) (less the
+    /// Bartlett kernel's bias); a bias of b adds about b^2 (times the lags'
+    /// weight, as a constant is fully correlated).
+    #[test]
+    fn long_run_variance_sees_correlation_and_bias() {
+        let lags = 32;
+        let mut white = Vec::new();
+        for seed in 0..200 {
+            white.push(long_run_variance(&normals(256, seed), 0, lags));
+        }
+        let mean = white.iter().sum::<f64>() / white.len() as f64;
+        assert!((mean - 1.0).abs() < 0.15, "white: {mean}");
+        let rho: f64 = 0.8;
+        let mut ar = Vec::new();
+        for seed in 0..200 {
+            let e = normals(256, seed);
+            let mut x = 0.0;
+            let z: Vec<f64> = e
+                .iter()
+                .map(|v| {
+                    x = rho * x + (1.0 - rho * rho).sqrt() * v;
+                    x
+                })
+                .collect();
+            ar.push(long_run_variance(&z, 0, lags));
+        }
+        let mean = ar.iter().sum::<f64>() / ar.len() as f64;
+        let want = (1.0 + rho) / (1.0 - rho);
+        assert!(mean > 0.6 * want && mean < 1.1 * want, "ar(1): {mean} vs {want}");
+        let biased: Vec<f64> = normals(256, 7).iter().map(|v| v + 2.0).collect();
+        assert!(long_run_variance(&biased, 0, lags) > 20.0);
+    }
+
+    /// One source with dispersion 9 carries all the information along x,
+    /// another with 1 along y: x's variance grows 9-fold, y's not, z (no
+    /// information) not; along a diagonal axis the shares mix.
+    #[test]
+    fn inflation_follows_the_information_axis_by_axis() {
+        let jx = Matrix3::from_diagonal(&Vector3::new(4.0, 0.0, 0.0));
+        let jy = Matrix3::from_diagonal(&Vector3::new(0.0, 1.0, 0.0));
+        let j = Judgement {
+            info: jx + jy,
+            weighted: jx * 9.0 + jy,
+            receivers: Vec::new(),
+        };
+        let (c, top) = j.inflate(&[[2.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 5.0]]);
+        assert!((c[0][0] - 18.0).abs() < 1e-9 && (c[1][1] - 3.0).abs() < 1e-9 && (c[2][2] - 5.0).abs() < 1e-9);
+        assert!((top - 9.0).abs() < 1e-9, "{top}");
+        // principal axes along (1, 1)/sqrt 2 and (1, -1)/sqrt 2 with equal information per axis of J
+        let j = Judgement {
+            info: Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.0)),
+            weighted: Matrix3::from_diagonal(&Vector3::new(9.0, 1.0, 0.0)),
+            receivers: Vec::new(),
+        };
+        let (c, top) = j.inflate(&[[2.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 0.0]]);
+        // each diagonal axis sees (9 + 1) / 2 = 5: the covariance 5-fold
+        assert!((top - 5.0).abs() < 1e-9, "{top}");
+        assert!((c[0][0] - 10.0).abs() < 1e-9 && (c[0][1] - 5.0).abs() < 1e-9, "{c:?}");
+        let none = Judgement {
+            info: Matrix3::zeros(),
+            weighted: Matrix3::zeros(),
+            receivers: Vec::new(),
+        };
+        assert_eq!(
+            none.inflate(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).1,
+            1.0
+        );
+    }
+
+    /// A receiver that stops sending loses its window after
+    /// [`STALE_TICKS`] ticks; one that keeps sending keeps its last
+    /// `window` samples.
+    #[test]
+    fn windows_are_bounded_and_stale_ones_dropped() {
+        let mut m = Monitor::<u32>::default();
+        for t in 0..40u32 {
+            m.push(1, t, 16);
+            if t < 4 {
+                m.push(2, t, 16);
+            }
+            m.close_tick();
+            let has_two = m.chains.iter().any(|c| c.chain == 2);
+            assert_eq!(has_two, u64::from(t) < 3 + STALE_TICKS, "tick {t}");
+        }
+        assert_eq!(m.chains.len(), 1);
+        assert_eq!(
+            m.chains[0].samples.iter().copied().collect::<Vec<_>>(),
+            (24..40).collect::<Vec<_>>()
+        );
+    }
+
+    fn parts(modulus: f64, predicted: f64, r: f64) -> AmplitudeParts {
+        AmplitudeParts {
+            modulus_raw: modulus,
+            modulus,
+            predicted,
+            floor_sigma: r * predicted,
+            rel_sd: r,
+            grad_ln_amplitude: [0.0; 3],
+        }
+    }
+
+    /// At 5 % noise: the signal, and a 6 dB fade of it, are not silence;
+    /// the noise floor's own draws are, at a cloud that predicts the signal.
+    #[test]
+    fn silence_is_noise_at_the_predicted_floor_and_a_fade_is_not() {
+        let r = 0.05;
+        let w = [0.0; 1];
+        assert!(!silence_test(&[parts(1.0, 1.0, r)], &w));
+        assert!(!silence_test(&[parts(0.5, 1.0, r)], &w));
+        assert!(!silence_test(&[parts(0.25, 1.0, r)], &w));
+        // |noise| / sigma0 is Rayleigh: 1.25 on average
+        assert!(silence_test(&[parts(1.25 * r, 1.0, r)], &w));
+        assert!(silence_test(&[parts(2.5 * r, 1.0, r)], &w));
+        // at 20 % noise a 3 dB fade is still a signal
+        assert!(!silence_test(&[parts(0.7, 1.0, 0.2)], &w));
+        assert!(silence_test(&[parts(0.25, 1.0, 0.2)], &w));
+    }
+}
