@@ -84,6 +84,8 @@ fn decode_estimate_by_hand(b: &[u8]) -> EstimateMsg {
         EstimateStatus::Collapsed,
         EstimateStatus::Degenerate,
         EstimateStatus::NoData,
+        EstimateStatus::EmitterSilent,
+        EstimateStatus::Inconsistent,
     ][r.u32() as usize];
     let resampled = match r.u8() {
         0 => false,

@@ -32,7 +32,7 @@ import time
 import zenoh
 
 BINCODE = "application/octet-stream;emloc-v1-bincode"
-STATUS = ["ok", "degraded", "lost", "collapsed", "degenerate", "no_data"]
+STATUS = ["ok", "degraded", "lost", "collapsed", "degenerate", "no_data", "emitter_silent", "inconsistent"]
 STAGES = ["amplitude", "phase_second_difference", "phase_first_difference"]
 
 

@@ -413,6 +413,12 @@ pub enum EstimateStatus {
     Degenerate,
     /// 5: no data this tick; the estimate is the motion model's prediction.
     NoData,
+    /// 6: the tick's samples held the receivers' noise alone (the emitter
+    /// paused): none was assimilated and the cloud stands.
+    EmitterSilent,
+    /// 7: the data do not fit the filter's model (their dispersion about
+    /// it is above 4); the covariance is inflated by that dispersion.
+    Inconsistent,
 }
 
 impl EstimateStatus {
@@ -423,6 +429,8 @@ impl EstimateStatus {
             FilterStatus::Degenerate => EstimateStatus::Degenerate,
             FilterStatus::Collapsed => EstimateStatus::Collapsed,
             FilterStatus::NoData => EstimateStatus::NoData,
+            FilterStatus::EmitterSilent => EstimateStatus::EmitterSilent,
+            FilterStatus::Inconsistent => EstimateStatus::Inconsistent,
             FilterStatus::Ok if all_receivers => EstimateStatus::Ok,
             FilterStatus::Ok => EstimateStatus::Degraded,
         }
@@ -436,6 +444,8 @@ impl EstimateStatus {
             EstimateStatus::Collapsed => FilterStatus::Collapsed,
             EstimateStatus::Degenerate => FilterStatus::Degenerate,
             EstimateStatus::NoData => FilterStatus::NoData,
+            EstimateStatus::EmitterSilent => FilterStatus::EmitterSilent,
+            EstimateStatus::Inconsistent => FilterStatus::Inconsistent,
         }
     }
 
@@ -447,6 +457,8 @@ impl EstimateStatus {
             EstimateStatus::Collapsed => "collapsed",
             EstimateStatus::Degenerate => "degenerate",
             EstimateStatus::NoData => "no_data",
+            EstimateStatus::EmitterSilent => "emitter_silent",
+            EstimateStatus::Inconsistent => "inconsistent",
         }
     }
 }
@@ -561,6 +573,7 @@ impl EstimateMsg {
             resampled: self.resampled,
             stage: self.stage,
             stage_fell_back: self.stage_fell_back,
+            consistency: None,
         }
     }
 }
