@@ -58,12 +58,13 @@ pub const MIN_SAMPLES: usize = 4;
 /// A receiver's held-out samples are a signal after all once this many
 /// consecutive ratios of their moduli stay within [`STEADY_LOG_RATIO`]:
 /// noise alone is Rayleigh, whose consecutive draws differ by a log-ratio
-/// of sd 0.9 (such a run has a chance of about 1e-3), while a signal's
+/// of sd 0.9 (within 0.15 with a chance of 0.15, six in a row about
+/// 1e-5), while a signal's
 /// modulus moves by its relative noise.
-pub const STEADY_RUN: u32 = 4;
+pub const STEADY_RUN: u32 = 6;
 
 /// |ln(m_k / m_(k-1))| of a steady modulus.
-pub const STEADY_LOG_RATIO: f64 = 0.2;
+pub const STEADY_LOG_RATIO: f64 = 0.15;
 
 /// Particles besides the mean where the amplitude's fit is sought
 /// (`Filter::best_fit`).
@@ -223,6 +224,15 @@ impl<P: Copy> Monitor<P> {
         }
     }
 
+    /// A phase slip at `t_s` in receiver `chain`: its window keeps only
+    /// the samples `keep` says are at or after it (a new unknown offset
+    /// starts there).
+    pub fn cut(&mut self, chain: u64, keep: impl Fn(&P) -> bool) {
+        if let Ok(i) = self.chains.binary_search_by_key(&chain, |c| c.chain) {
+            self.chains[i].samples.retain(|s| keep(s));
+        }
+    }
+
     /// Close a tick: drop the windows of receivers silent for more than
     /// [`STALE_TICKS`].
     pub fn close_tick(&mut self) {
@@ -263,7 +273,7 @@ impl<P: Copy> Monitor<P> {
         lags: usize,
         pos: Vec3,
         log_amp: Option<f64>,
-        phase: Option<(usize, f64)>,
+        phase: Option<PhaseJudged>,
     ) -> Judgement {
         let mut info = Matrix3::<f64>::zeros();
         let mut weighted = Matrix3::<f64>::zeros();
@@ -289,8 +299,8 @@ impl<P: Copy> Monitor<P> {
             let phi_a = long_run_variance(&z, 0, lags);
             info += ja;
             weighted += ja * phi_a;
-            let phi_p = phase.and_then(|(degree, sigma)| {
-                let (phi, jp) = phase_dispersion(model, c.samples.iter(), pos, degree, sigma, lags)?;
+            let phi_p = phase.and_then(|ph| {
+                let (phi, jp) = phase_dispersion(model, c.samples.iter(), pos, ph, lags)?;
                 info += jp;
                 weighted += jp * phi;
                 Some(phi)
@@ -308,6 +318,17 @@ impl<P: Copy> Monitor<P> {
             receivers: out,
         }
     }
+}
+
+/// How the phase is judged: about a polynomial of `degree` in time per
+/// segment of a chain (a gap above `max_gap_s` starts a new one, as it
+/// starts a new unknown offset in the phase stages), in units of the
+/// sample's phase sigma `sigma_turns`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhaseJudged {
+    pub degree: usize,
+    pub sigma_turns: f64,
+    pub max_gap_s: f64,
 }
 
 /// The dispersions of a tick's windows, and the information they weigh.
@@ -385,10 +406,10 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
     model: &L,
     samples: impl Iterator<Item = &'a P>,
     pos: Vec3,
-    degree: usize,
-    sigma: f64,
+    ph: PhaseJudged,
     lags: usize,
 ) -> Option<(f64, Matrix3<f64>)> {
+    let (degree, sigma) = (ph.degree, ph.sigma_turns);
     let mut t = Vec::new();
     let mut r = Vec::new();
     let mut g: Vec<[f64; 3]> = Vec::new();
@@ -406,19 +427,43 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
     }
     let n = t.len();
     let k = degree + 1;
-    if n < MIN_SAMPLES.max(k + 2) {
+    // segments: a gap starts a new unknown offset; each segment's own
+    // polynomial is projected out (a segment of at most k samples whole)
+    let mut segments: Vec<(usize, usize)> = Vec::new();
+    let mut start = 0;
+    for i in 1..=n {
+        if i == n || t[i] - t[i - 1] > ph.max_gap_s {
+            segments.push((start, i));
+            start = i;
+        }
+    }
+    let free: usize = segments.iter().map(|&(a, b)| (b - a).min(k)).sum();
+    if n < MIN_SAMPLES.max(free + 2) {
         return None;
     }
-    let t0 = t.iter().sum::<f64>() / n as f64;
-    let span = t.iter().map(|v| (v - t0).abs()).fold(0.0, f64::max).max(1e-12);
-    let basis = |ti: f64| -> Vec<f64> { (0..k).map(|p| ((ti - t0) / span).powi(p as i32)).collect() };
-    let x = nalgebra::DMatrix::from_fn(n, k, |i, j| basis(t[i])[j]);
-    let qr = x.clone().qr();
-    let q = qr.q();
+    let mut x = nalgebra::DMatrix::<f64>::zeros(n, k * segments.len());
+    for (g, &(a, b)) in segments.iter().enumerate() {
+        let t0 = t[a..b].iter().sum::<f64>() / (b - a) as f64;
+        let span = t[a..b].iter().map(|v| (v - t0).abs()).fold(0.0, f64::max).max(1e-12);
+        for i in a..b {
+            for p in 0..k.min(b - a) {
+                x[(i, g * k + p)] = ((t[i] - t0) / span).powi(p as i32);
+            }
+        }
+    }
+    // an orthonormal basis of the columns in use (a short segment's unused
+    // columns are zero): the thin SVD's left vectors of nonzero weight
+    let svd = x.svd(true, false);
+    let u = svd.u.expect("asked for u");
+    let top = svd.singular_values.max();
+    let keep: Vec<usize> = (0..svd.singular_values.len())
+        .filter(|&i| svd.singular_values[i] > 1e-9 * top)
+        .collect();
+    let q = u.select_columns(&keep);
     let project = |v: &nalgebra::DVector<f64>| v - &q * (q.transpose() * v);
     let e = project(&nalgebra::DVector::from_vec(r));
     let z: Vec<f64> = e.iter().map(|v| v / sigma).collect();
-    let phi = long_run_variance(&z, k, lags);
+    let phi = long_run_variance(&z, free, lags);
     let mut j = Matrix3::zeros();
     let cols: Vec<nalgebra::DVector<f64>> = (0..3)
         .map(|a| project(&nalgebra::DVector::from_iterator(n, g.iter().map(|v| v[a] / sigma))))

@@ -174,7 +174,8 @@ pub enum FilterStatus {
     EmitterSilent,
     /// The data do not fit the model: the residuals' dispersion, overall
     /// or of one receiver, is above [`consistency::INCONSISTENT`]; the
-    /// covariance is inflated by it.
+    /// covariance is inflated by it. (A collapsed tick stays `Collapsed`,
+    /// its covariance inflated just the same.)
     Inconsistent,
 }
 
@@ -866,7 +867,11 @@ where
         if cc.window > 0 && e.samples > 0 && e.status != FilterStatus::Degenerate {
             let log_amp = e.amplitude.map(|[m, _]| m.ln());
             let phase = match (e.stage.and_then(Stage::degree), &self.config.phase) {
-                (Some(d), Some(pc)) => Some((d, pc.sigma_turns)),
+                (Some(degree), Some(pc)) => Some(consistency::PhaseJudged {
+                    degree,
+                    sigma_turns: pc.sigma_turns,
+                    max_gap_s: pc.max_gap_s,
+                }),
                 _ => None,
             };
             let (at, log_amp) = if phase.is_some() {
@@ -887,9 +892,7 @@ where
                 check.inflation = inflation;
                 e.cov_m2 = cov;
             }
-            if (misfit || inflation > consistency::INCONSISTENT)
-                && matches!(e.status, FilterStatus::Ok | FilterStatus::Collapsed)
-            {
+            if (misfit || inflation > consistency::INCONSISTENT) && e.status == FilterStatus::Ok {
                 e.status = FilterStatus::Inconsistent;
             }
         }
@@ -1275,6 +1278,10 @@ where
         }
         self.state.counters.phase_slips += new_breaks.len() as u64;
         let chains_changed = !new_breaks.is_empty();
+        for b in &new_breaks {
+            let model = &self.model;
+            self.state.monitor.cut(b.chain, |s| model.sample_time(s) >= b.t_s);
+        }
         self.state.phase_breaks.extend(new_breaks);
         self.prune_breaks();
         self.state.stage = new;
