@@ -2103,12 +2103,7 @@ where
         let monitor = &self.state.monitor;
         let mut best = (mean, log_amp);
         let mut least = monitor.amplitude_misfit(&self.model, mean, log_amp);
-        let p = &self.state.particles;
-        let n = p.len();
-        let stride = n.div_ceil(consistency::FIT_CANDIDATES).max(1);
-        for i in (0..n).step_by(stride) {
-            let pos = [p.pos[0][i], p.pos[1][i], p.pos[2][i]];
-            let la = p.log_amp.as_ref().map(|l| l[i]);
+        for (_, pos, la) in self.strided_particles(consistency::FIT_CANDIDATES) {
             let m = monitor.amplitude_misfit(&self.model, pos, la);
             if m < least {
                 least = m;
@@ -2118,19 +2113,28 @@ where
         best
     }
 
+    /// At most `at_most` evenly strided particles: index, position and
+    /// log-amplitude (what the self-check reads of the cloud).
+    fn strided_particles(
+        &self,
+        at_most: usize,
+    ) -> impl Iterator<Item = (usize, crate::model::propagation::Vec3, Option<f64>)> + '_ {
+        let p = &self.state.particles;
+        let stride = p.len().div_ceil(at_most).max(1);
+        (0..p.len())
+            .step_by(stride)
+            .map(move |i| (i, p.position(i), p.log_amp.as_ref().map(|l| l[i])))
+    }
+
     /// Whether sample `s` holds the receiver's noise alone under the cloud's
     /// predictive ([`consistency::silence_test`], on at most
     /// [`consistency::SILENCE_PARTICLES`] evenly strided particles): its
     /// modulus when it does.
     fn silent(&self, s: &L::Prepared) -> Option<f64> {
         let p = &self.state.particles;
-        let n = p.len();
-        let stride = n.div_ceil(consistency::SILENCE_PARTICLES).max(1);
-        let mut parts = Vec::with_capacity(n / stride + 1);
-        let mut logw = Vec::with_capacity(n / stride + 1);
-        for i in (0..n).step_by(stride) {
-            let pos = [p.pos[0][i], p.pos[1][i], p.pos[2][i]];
-            let la = p.log_amp.as_ref().map(|l| l[i]);
+        let mut parts = Vec::with_capacity(consistency::SILENCE_PARTICLES);
+        let mut logw = Vec::with_capacity(consistency::SILENCE_PARTICLES);
+        for (i, pos, la) in self.strided_particles(consistency::SILENCE_PARTICLES) {
             if let Some(a) = self.model.amplitude_parts(s, pos, la) {
                 parts.push(a);
                 logw.push(p.logw[i] + self.state.pending.get(i).copied().unwrap_or(0.0));

@@ -89,6 +89,11 @@ impl Particles {
         3 + if self.vel.is_some() { 3 } else { 0 } + usize::from(self.log_amp.is_some())
     }
 
+    /// The position of particle i, m.
+    pub fn position(&self, i: usize) -> [f64; 3] {
+        [self.pos[0][i], self.pos[1][i], self.pos[2][i]]
+    }
+
     /// The state of particle i as a vector in column order.
     pub fn state(&self, i: usize) -> Vec<f64> {
         self.columns().iter().map(|c| c[i]).collect()

@@ -283,7 +283,7 @@ impl Assimilator {
             return None;
         }
         let idx = (0..n).step_by(stride);
-        let positions_m: Vec<[f64; 3]> = idx.clone().map(|i| [p.pos[0][i], p.pos[1][i], p.pos[2][i]]).collect();
+        let positions_m: Vec<[f64; 3]> = idx.clone().map(|i| p.position(i)).collect();
         let mut weights: Vec<f64> = idx.map(|i| (p.logw[i] - max).exp()).collect();
         let sum: f64 = weights.iter().sum();
         if !(sum.is_finite() && sum > 0.0) {
