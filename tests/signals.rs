@@ -837,7 +837,7 @@ fn samples_with_position(
             "--rate",
             "5",
             "--steps",
-            "6",
+            "10",
             "--position",
             position,
             "--connect",
@@ -867,8 +867,6 @@ fn samples_with_position(
 /// v_acc) at 20 Hz from a still drone; every sample carries that position
 /// through the scenario's frame and the accuracy sent.
 #[test]
-#[ignore = "the in-process subscriber is not matched by emloc-rx's publisher within 30 s here; by hand, emloc-rx \
-            --position with a daemon publishes (docs/SIGNALS.md); left for the lead"]
 fn mavlink_positions_reach_the_samples() {
     if !common::python_imports("pymavlink", "pymavlink") {
         return;
@@ -912,9 +910,9 @@ fn mavlink_positions_reach_the_samples() {
 
 /// gpsd from Debian's gpsfake replaying an NMEA log (GGA, RMC and GST
 /// with its error ellipse): every sample carries the logged position and
-/// the accuracy gpsd derived (epx, epy from GST's sigmas, epv).
+/// the accuracy gpsd derived (epx, epy, epv when it sends them; gpsd 3.22
+/// sends GST's sigmas in a GST report of their own).
 #[test]
-#[ignore = "as mavlink_positions_reach_the_samples: the in-process subscriber is not matched within 30 s"]
 fn gpsd_positions_reach_the_samples() {
     let have = Command::new("gpsfake")
         .arg("-h")

@@ -19,7 +19,9 @@
 //! `alt` (MSL); gpsd's `altHAE`, else `alt`. Accuracy: GPS_RAW_INT's
 //! `h_acc` / `v_acc` (mm) when set, else `eph` / `epv` read as centimetres
 //! (their older definition; unknown at 65535); gpsd's sqrt((epx^2 +
-//! epy^2) / 2) and `epv`.
+//! epy^2) / 2) and `epv`, else, when a TPV report leaves them out (gpsd
+//! 3.22 from a receiver with GST sentences but no GSA), the last GST
+//! report's latitude, longitude and altitude sigmas the same way.
 
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -225,6 +227,33 @@ pub fn parse_mavlink(bytes: &[u8]) -> Vec<Fix> {
     out
 }
 
+/// What one gpsd JSON line reports, of what a receiver needs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GpsdReport {
+    /// A TPV report with a position.
+    Fix(Fix),
+    /// A GST report: the 1-sigma errors of latitude, longitude and
+    /// altitude, m (gpsd 3.22 sends them here and leaves TPV's epx, epy
+    /// and epv out when the receiver gives GST but no GSA).
+    Sigmas([f64; 3]),
+}
+
+/// The report of one gpsd JSON line: a TPV fix or a GST's sigmas.
+pub fn parse_gpsd_report(line: &str) -> Option<GpsdReport> {
+    let v: serde_json::Value = serde_json::from_str(line).ok()?;
+    let num = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
+    match v.get("class")?.as_str()? {
+        "TPV" => parse_gpsd_line(line).map(GpsdReport::Fix),
+        "GST" => {
+            let s = [num("lat")?, num("lon")?, num("alt")?];
+            s.iter()
+                .all(|x| x.is_finite() && *x > 0.0)
+                .then_some(GpsdReport::Sigmas(s))
+        }
+        _ => None,
+    }
+}
+
 /// The fix of one gpsd JSON line, if it is a TPV report with a position.
 pub fn parse_gpsd_line(line: &str) -> Option<Fix> {
     let v: serde_json::Value = serde_json::from_str(line).ok()?;
@@ -375,14 +404,22 @@ async fn gpsd_session(addr: &str, feed: &Feed, token: &CancellationToken) -> Str
     info!(address = %addr, "watching gpsd");
     let mut lines = tokio::io::BufReader::new(stream).lines();
     let mut junk = 0u64;
+    let mut gst: Option<[f64; 3]> = None;
     loop {
         let line = tokio::select! {
             _ = token.cancelled() => return "cancelled".into(),
             l = lines.next_line() => l,
         };
         match line {
-            Ok(Some(l)) => match parse_gpsd_line(&l) {
-                Some(f) => feed.push(f),
+            Ok(Some(l)) => match parse_gpsd_report(&l) {
+                Some(GpsdReport::Sigmas(s)) => gst = Some(s),
+                Some(GpsdReport::Fix(mut f)) => {
+                    // a TPV without epx / epy / epv takes the last GST's
+                    if f.sigma_m.is_none() {
+                        f.sigma_m = gst.map(|[la, lo, al]| [((la * la + lo * lo) / 2.0).sqrt(), al]);
+                    }
+                    feed.push(f);
+                }
                 None if serde_json::from_str::<serde_json::Value>(&l).is_err() => {
                     junk += 1;
                     if junk.is_power_of_two() {
@@ -455,6 +492,11 @@ mod tests {
         assert_eq!((f.lat_deg, f.lon_deg, f.alt_m), (45.5, 7.25, 310.5));
         assert_eq!(f.sigma_m, Some([(12.5f64).sqrt(), 6.5]));
         assert!(parse_gpsd_line(r#"{"class":"SKY"}"#).is_none());
+        // gpsd 3.22's GST report, as gpsfake gives it from $GPGST
+        let gst = r#"{"class":"GST","device":"/dev/pts/1","time":"2026-03-01T12:00:02.000Z","rms":1.200,"major":2.000,"minor":1.500,"orient":0.000,"lat":1.500,"lon":2.000,"alt":3.500}"#;
+        assert_eq!(parse_gpsd_report(gst), Some(GpsdReport::Sigmas([1.5, 2.0, 3.5])));
+        assert!(parse_gpsd_report(r#"{"class":"GST","lat":1.5,"lon":-2.0,"alt":3.5}"#).is_none());
+        assert!(parse_gpsd_report(r#"{"class":"GST","lat":1.5}"#).is_none());
         assert!(parse_gpsd_line("$GPGGA,junk").is_none());
         assert!(parse_gpsd_line(r#"{"class":"TPV","lat":95,"lon":0}"#).is_none());
         assert!("mavlink:udpin:127.0.0.1:14550".parse::<PositionSource>().is_ok());
