@@ -691,6 +691,12 @@ pub enum HealthStatus {
     /// `daemon.stale_after_s` and the filter is sound: a run that ended
     /// (appended after `overloaded`, as docs/WIRE.md's rules ask).
     Idle,
+    /// The last estimate said `inconsistent`: the data do not fit the
+    /// filter's model (see `consistency`; appended after `idle`).
+    Inconsistent,
+    /// The last estimate said `emitter_silent`: the receivers hear their
+    /// noise alone and the cloud stands (appended after `inconsistent`).
+    EmitterSilent,
 }
 
 impl HealthStatus {
@@ -701,6 +707,8 @@ impl HealthStatus {
             HealthStatus::Lost => "lost",
             HealthStatus::Overloaded => "overloaded",
             HealthStatus::Idle => "idle",
+            HealthStatus::Inconsistent => "inconsistent",
+            HealthStatus::EmitterSilent => "emitter_silent",
         }
     }
 }
@@ -760,6 +768,37 @@ pub struct ReceiverHealth {
     pub excluded_for_s: Option<f64>,
     /// Its last scored sample against its tick's median, nats (positive: worse).
     pub last_deficit_nats: Option<f64>,
+    /// The filter's check of its last window of samples (absent before the
+    /// first judged tick and from older daemons).
+    #[serde(default)]
+    pub consistency: Option<ReceiverConsistencyHealth>,
+}
+
+/// One receiver's dispersions in [`ReceiverHealth`]: the long-run
+/// variance of its standardised residuals over the filter's window
+/// (`filter.consistency_window`), 1 when the data fit the model; above 4
+/// the estimate says `inconsistent`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReceiverConsistencyHealth {
+    /// Samples judged.
+    pub samples: u32,
+    /// Of the log-amplitude.
+    pub amplitude: f64,
+    /// Of the phase about the stage's nuisance, when a phase stage is in force.
+    pub phase: Option<f64>,
+}
+
+/// The filter's check of itself after the last tick, in [`HealthMsg`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConsistencyHealth {
+    /// The last estimate's status.
+    pub last_status: EstimateStatus,
+    /// The factor the last estimate's covariance was multiplied by (1: none).
+    pub inflation: f64,
+    /// Samples of the last tick held out as the receivers' noise alone.
+    pub silent_samples: u32,
 }
 
 /// The divergence monitor in [`HealthMsg`].
@@ -836,6 +875,10 @@ pub struct HealthMsg {
     /// may serve many, docs/OPERATIONS.md); absent from older daemons'.
     #[serde(default)]
     pub served_by: Option<String>,
+    /// The filter's check of itself after the last tick (absent before the
+    /// first tick and from older daemons).
+    #[serde(default)]
+    pub consistency: Option<ConsistencyHealth>,
 }
 
 /// Failover in [`HealthMsg`].
@@ -1053,6 +1096,13 @@ impl Message for HealthMsg {
             finite("receivers.last_seen_s_ago", r.last_seen_s_ago.as_slice())?;
             finite("receivers.excluded_for_s", r.excluded_for_s.as_slice())?;
             finite("receivers.last_deficit_nats", r.last_deficit_nats.as_slice())?;
+            if let Some(c) = &r.consistency {
+                finite("receivers.consistency.amplitude", &[c.amplitude])?;
+                finite("receivers.consistency.phase", c.phase.as_slice())?;
+            }
+        }
+        if let Some(c) = &self.consistency {
+            finite("consistency.inflation", &[c.inflation])?;
         }
         let d = &self.divergence;
         finite("divergence.expectation_per_sample", d.expectation_per_sample.as_slice())?;

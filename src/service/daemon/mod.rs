@@ -197,6 +197,9 @@ pub struct Assimilator {
     counters: Counters,
     samples_total: u64,
     last_ess: Option<f64>,
+    /// The last estimate's status and the filter's check of itself then,
+    /// for health (not checkpointed: the next tick sets them again).
+    last_check: Option<(EstimateStatus, crate::filter::consistency::Consistency)>,
     /// Rejections logged, per reason.
     warned: Warner<Reject>,
     scratch: ScoreScratch,
@@ -248,6 +251,7 @@ impl Assimilator {
             counters: Counters::default(),
             samples_total: 0,
             last_ess: None,
+            last_check: None,
             warned: Warner::new(),
             scratch: ScoreScratch::default(),
             catch_up: false,
@@ -727,6 +731,7 @@ impl Assimilator {
             status = EstimateStatus::Lost;
         }
         self.last_ess = Some(estimate.ess);
+        self.last_check = estimate.consistency.clone().map(|c| (status, c));
         let key = format!("{reason:?}").to_lowercase();
         *self.counters.ticks.entry(key).or_insert(0) += 1;
         let msg = EstimateMsg::from_estimate(
@@ -758,6 +763,17 @@ impl Assimilator {
     /// The health at `now` (uptime, estimates and checkpoints are the
     /// caller's: zero and empty here).
     pub fn health(&self, now: Instant) -> HealthMsg {
+        let judged = |id: &str| {
+            let chain = crate::model::propagation::stable_hash(id);
+            let (_, c) = self.last_check.as_ref()?;
+            let r = c.receivers.iter().find(|r| r.chain == chain)?;
+            let finite = r.amplitude.is_finite() && r.phase.is_none_or(f64::is_finite);
+            finite.then_some(wire::ReceiverConsistencyHealth {
+                samples: r.samples,
+                amplitude: r.amplitude,
+                phase: r.phase,
+            })
+        };
         let receivers: Vec<ReceiverHealth> = self
             .receivers
             .records()
@@ -777,8 +793,10 @@ impl Assimilator {
                     .filter(|u| *u > now)
                     .map(|u| u.saturating_duration_since(now).as_secs_f64()),
                 last_deficit_nats: r.last_deficit_nats,
+                consistency: judged(id),
             })
             .collect();
+        let last_status = self.last_check.as_ref().map(|(s, _)| *s);
         let expected: Vec<&ReceiverHealth> = receivers.iter().filter(|r| r.expected).collect();
         let live = expected.iter().filter(|r| r.state.awaited()).count();
         let status = if self.monitor.recovering {
@@ -789,6 +807,12 @@ impl Assimilator {
             HealthStatus::Idle
         } else if live == 0 {
             HealthStatus::Lost
+        } else if last_status == Some(EstimateStatus::Inconsistent) {
+            // the receivers deliver, but what they deliver does not fit
+            // the model the estimate rests on
+            HealthStatus::Inconsistent
+        } else if last_status == Some(EstimateStatus::EmitterSilent) {
+            HealthStatus::EmitterSilent
         } else if expected.iter().all(|r| r.state == ReceiverState::Active) {
             HealthStatus::Ok
         } else {
@@ -838,6 +862,11 @@ impl Assimilator {
                 ..Default::default()
             },
             served_by: None,
+            consistency: self.last_check.as_ref().map(|(status, c)| wire::ConsistencyHealth {
+                last_status: *status,
+                inflation: c.inflation.min(f64::MAX),
+                silent_samples: c.silent_samples,
+            }),
         }
     }
 
@@ -1352,6 +1381,95 @@ mod tests {
         let b = Assimilator::restore(&s, shed, now).expect("a shed cloud restores");
         assert_eq!(b.particles(), (n / 8, n));
         assert!(Assimilator::restore(&s, snap, now).is_ok());
+    }
+
+    /// Data that leave the model (every receiver's amplitude swung by
+    /// +-3 dB over 20 s, its own phase of the swing: shadowing the filter
+    /// does not model): the estimates say `inconsistent`, and health says
+    /// so while the last one does, with each active receiver's dispersion
+    /// (one the daemon leaves out for its residuals has none); on the
+    /// model's own data neither does.
+    #[test]
+    fn health_carries_the_filters_check_of_itself() {
+        let s = scenario(false);
+        let clean = twin::simulate(&s, 4);
+        let now = Instant::now();
+        let run = |data: &[Vec<Observation>]| {
+            let mut a = Assimilator::new(&s, 4);
+            let mut seen = Vec::new();
+            for tick in data {
+                for obs in tick {
+                    for e in a.offer(obs.clone(), now) {
+                        seen.push((e.status, a.health(now)));
+                    }
+                }
+            }
+            seen
+        };
+        let swung: Vec<Vec<Observation>> = clean
+            .iter()
+            .map(|tick| {
+                tick.iter()
+                    .enumerate()
+                    .map(|(i, o)| {
+                        let mut o = o.clone();
+                        let phase = std::f64::consts::TAU * (o.t_s / 20.0 + i as f64 / 4.0);
+                        o.value *= 10f64.powf(3.0 * phase.sin() / 20.0);
+                        o
+                    })
+                    .collect()
+            })
+            .collect();
+        let seen = run(&swung);
+        assert_eq!(seen.len(), clean.len());
+        let flagged: Vec<&HealthMsg> = seen
+            .iter()
+            .filter(|(st, _)| *st == EstimateStatus::Inconsistent)
+            .map(|(_, h)| h)
+            .collect();
+        assert!(
+            flagged.len() >= seen.len() / 2,
+            "{} of {} ticks inconsistent",
+            flagged.len(),
+            seen.len()
+        );
+        for h in &flagged {
+            assert_eq!(h.status, HealthStatus::Inconsistent);
+            let c = h.consistency.expect("the check in health");
+            assert_eq!(c.last_status, EstimateStatus::Inconsistent);
+            assert!(c.inflation >= 1.0);
+            let worst = h
+                .receivers
+                .iter()
+                .filter_map(|r| r.consistency.map(|c| c.amplitude))
+                .fold(0.0, f64::max);
+            assert!(
+                worst > crate::filter::consistency::INCONSISTENT
+                    || c.inflation > crate::filter::consistency::INCONSISTENT,
+                "{h:?}"
+            );
+        }
+        let (_, last) = seen.last().unwrap();
+        assert!(
+            last.receivers
+                .iter()
+                .filter(|r| r.state == ReceiverState::Active)
+                .all(|r| r.consistency.is_some_and(|c| c.samples > 4)),
+            "{:?}",
+            last.receivers
+        );
+        // the model's own data: judged, and found to fit
+        let fits = run(&clean);
+        let bad = fits
+            .iter()
+            .filter(|(st, _)| *st == EstimateStatus::Inconsistent)
+            .count();
+        // the false alarms of the threshold: about 1 % of ticks
+        assert!(bad <= 5, "{bad} of {} clean ticks inconsistent", fits.len());
+        let (st, h) = fits.last().unwrap();
+        assert_eq!(*st, EstimateStatus::Ok);
+        assert_eq!(h.status, HealthStatus::Ok);
+        assert!(h.consistency.is_some_and(|c| c.last_status == EstimateStatus::Ok));
     }
 
     #[test]
