@@ -55,6 +55,18 @@ pub const SILENCE_PARTICLES: usize = 512;
 /// Fewest samples of a receiver before its residuals are judged.
 pub const MIN_SAMPLES: usize = 4;
 
+/// Degrees of freedom the windows too short to judge alone (below
+/// [`MIN_SAMPLES`]) must leave, pooled, after the fit's, for their
+/// amplitude to be judged together (the first ticks of a run): the
+/// chance that the model's own data read above [`INCONSISTENT`] is then
+/// below 0.4 % (chi2_4 / 4 > 4).
+pub const POOLED_DOF: usize = 4;
+
+/// Fewest judged receivers for the receivers' disagreement to count in
+/// the inflation ([`Judgement::inflate`]): with two, one score is minus
+/// the other and the sandwich is one squared number.
+pub const MIN_CLUSTERS: usize = 3;
+
 /// A receiver's held-out samples are a signal after all once this many
 /// consecutive ratios of their moduli stay within [`STEADY_LOG_RATIO`]:
 /// noise alone is Rayleigh, whose consecutive draws differ by a log-ratio
@@ -114,6 +126,10 @@ pub struct Monitor<P> {
     /// Per receiver, the run of samples held out as silent.
     #[serde(default)]
     pub held: Vec<HeldRun>,
+    /// The receivers whose windows took a sample in the open tick, one
+    /// entry a sample (so that a tick found silent can take them back).
+    #[serde(default)]
+    pub open_pushed: Vec<u64>,
 }
 
 /// A receiver's consecutive samples held out as silent.
@@ -133,6 +149,7 @@ impl<P> Default for Monitor<P> {
             open_silent: 0,
             ticks: 0,
             held: Vec::new(),
+            open_pushed: Vec::new(),
         }
     }
 }
@@ -187,6 +204,20 @@ impl<P: Copy> Monitor<P> {
             w.pop_front();
         }
         w.push_back(s);
+        self.open_pushed.push(chain);
+    }
+
+    /// The open tick was silent after all: take its samples back out of
+    /// the windows (a full window does not get back the oldest sample it
+    /// let go) and count them as held out.
+    pub fn take_back_open(&mut self) {
+        for chain in std::mem::take(&mut self.open_pushed) {
+            if let Ok(i) = self.chains.binary_search_by_key(&chain, |c| c.chain) {
+                self.chains[i].samples.pop_back();
+            }
+            self.open_silent += 1;
+        }
+        self.chains.retain(|c| !c.samples.is_empty());
     }
 
     /// A sample of receiver `chain` with modulus `m` was found silent:
@@ -236,6 +267,7 @@ impl<P: Copy> Monitor<P> {
     /// Close a tick: drop the windows of receivers silent for more than
     /// [`STALE_TICKS`].
     pub fn close_tick(&mut self) {
+        self.open_pushed.clear();
         self.ticks += 1;
         let now = self.ticks;
         self.chains.retain(|c| now - c.last_tick <= STALE_TICKS);
@@ -278,13 +310,25 @@ impl<P: Copy> Monitor<P> {
         let mut info = Matrix3::<f64>::zeros();
         let mut weighted = Matrix3::<f64>::zeros();
         let mut out = Vec::with_capacity(self.chains.len());
+        let mut scores = Vec::with_capacity(self.chains.len());
+        // the windows too short to judge alone, judged together
+        let (mut short_sq, mut short_n, mut short_j) = (0.0, 0usize, Matrix3::<f64>::zeros());
         for c in &self.chains {
             let n = c.samples.len();
             if n < MIN_SAMPLES {
+                for s in &c.samples {
+                    if let Some(a) = model.amplitude_parts(s, pos, log_amp) {
+                        let g = Vector3::from(a.grad_ln_amplitude) / a.rel_sd;
+                        short_sq += a.residual().powi(2);
+                        short_n += 1;
+                        short_j += g * g.transpose();
+                    }
+                }
                 continue;
             }
             let mut z = Vec::with_capacity(n);
             let mut ja = Matrix3::zeros();
+            let mut score = Vector3::zeros();
             for s in &c.samples {
                 let Some(a) = model.amplitude_parts(s, pos, log_amp) else {
                     continue;
@@ -292,6 +336,7 @@ impl<P: Copy> Monitor<P> {
                 z.push(a.residual());
                 let g = Vector3::from(a.grad_ln_amplitude) / a.rel_sd;
                 ja += g * g.transpose();
+                score += g * a.residual();
             }
             if z.len() < MIN_SAMPLES {
                 continue;
@@ -300,11 +345,15 @@ impl<P: Copy> Monitor<P> {
             info += ja;
             weighted += ja * phi_a;
             let phi_p = phase.and_then(|ph| {
-                let (phi, jp) = phase_dispersion(model, c.samples.iter(), pos, ph, lags)?;
+                let (phi, jp, gp) = phase_dispersion(model, c.samples.iter(), pos, ph, lags)?;
                 info += jp;
                 weighted += jp * phi;
+                score += gp;
                 Some(phi)
             });
+            if score.iter().all(|v| v.is_finite()) {
+                scores.push(score);
+            }
             out.push(ReceiverConsistency {
                 chain: c.chain,
                 samples: n as u32,
@@ -312,9 +361,19 @@ impl<P: Copy> Monitor<P> {
                 phase: phi_p,
             });
         }
+        // their plain variance about the fit, less the position's (and the
+        // strength's) degrees of freedom, once POOLED_DOF are left: the
+        // first ticks, before any window is long enough, are judged too
+        let spent = 3 + usize::from(log_amp.is_some());
+        if short_n >= spent + POOLED_DOF && short_sq.is_finite() {
+            let phi = short_sq / (short_n - spent) as f64;
+            info += short_j;
+            weighted += short_j * phi;
+        }
         Judgement {
             info,
             weighted,
+            scores,
             receivers: out,
         }
     }
@@ -339,29 +398,65 @@ pub struct Judgement {
     /// The same with each receiver's amplitude and phase weighted by their
     /// dispersion: K = sum phi_s J_s.
     pub weighted: Matrix3<f64>,
+    /// Each judged receiver's score g_s: the gradient of its window's
+    /// log-likelihood at the judged position (1/m).
+    pub scores: Vec<Vector3<f64>>,
     pub receivers: Vec<ReceiverConsistency>,
 }
 
 impl Judgement {
     /// The covariance `cov` inflated along each of its principal axes u
-    /// by the dispersion the data show there, max(1, u' K u / u' J u)
-    /// (1 where the windows carry no information, below 1e-9 of J's
-    /// largest along any axis), and the largest factor applied.
+    /// by the dispersion the data show there, and the largest factor
+    /// applied. The factor is the larger of two readings, never below 1:
+    ///
+    /// - each receiver's own dispersion, u' K u / u' J u (noise that is
+    ///   correlated in time or larger than modelled);
+    /// - the receivers' disagreement: the receiver-clustered sandwich
+    ///   J^+ G J^+ over J^+ along u, G = sum g_s g_s' (Liang & Zeger
+    ///   1986), times S / (S - 1) for S receivers (the scores sum to about
+    ///   zero at the fit, which takes one receiver's worth), with at
+    ///   least [`MIN_CLUSTERS`] receivers. A bias that bends each
+    ///   receiver's data its own way (a ground reflection, shadowing) is
+    ///   absorbed by the position and leaves every receiver's residuals
+    ///   white; it shows as receivers that pull apart.
+    ///
+    /// 1 where the windows carry no information (below 1e-9 of J's largest
+    /// along any axis).
     pub fn inflate(&self, cov: &[[f64; 3]; 3]) -> ([[f64; 3]; 3], f64) {
         let p = Matrix3::from_fn(|i, j| cov[i][j]);
         let eig = ((p + p.transpose()) * 0.5).symmetric_eigen();
-        let top_info = self.info.symmetric_eigen().eigenvalues.max();
+        let info_eig = self.info.symmetric_eigen();
+        let top_info = info_eig.eigenvalues.max();
+        // J's pseudo-inverse over the directions it informs
+        let mut j_plus = Matrix3::zeros();
+        for (i, &l) in info_eig.eigenvalues.iter().enumerate() {
+            if top_info > 0.0 && l > 1e-9 * top_info {
+                let v = info_eig.eigenvectors.column(i).into_owned();
+                j_plus += v * v.transpose() / l;
+            }
+        }
+        let clusters = self.scores.len();
         let mut out = Matrix3::zeros();
         let mut largest: f64 = 1.0;
         for (i, &var) in eig.eigenvalues.iter().enumerate() {
             let u = eig.eigenvectors.column(i).into_owned();
             let j = (u.transpose() * self.info * u)[(0, 0)];
             let k = (u.transpose() * self.weighted * u)[(0, 0)];
-            let f = if top_info > 0.0 && j > 1e-9 * top_info && k.is_finite() {
+            let informed = top_info > 0.0 && j > 1e-9 * top_info;
+            let mut f = if informed && k.is_finite() {
                 (k / j).max(1.0)
             } else {
                 1.0
             };
+            if informed && clusters >= MIN_CLUSTERS {
+                let c = j_plus * u;
+                let model = u.dot(&c);
+                let meat: f64 = self.scores.iter().map(|g| g.dot(&c).powi(2)).sum();
+                let sandwich = meat * clusters as f64 / (clusters - 1) as f64;
+                if model > 0.0 && sandwich.is_finite() {
+                    f = f.max(sandwich / model);
+                }
+            }
             if var > 0.0 {
                 largest = largest.max(f);
             }
@@ -408,7 +503,7 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
     pos: Vec3,
     ph: PhaseJudged,
     lags: usize,
-) -> Option<(f64, Matrix3<f64>)> {
+) -> Option<(f64, Matrix3<f64>, Vector3<f64>)> {
     let (degree, sigma) = (ph.degree, ph.sigma_turns);
     let mut t = Vec::new();
     let mut r = Vec::new();
@@ -473,7 +568,9 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
             j[(a, b)] = cols[a].dot(&cols[b]);
         }
     }
-    Some((phi, j))
+    let zv = nalgebra::DVector::from_vec(z);
+    let score = Vector3::from_fn(|a, _| cols[a].dot(&zv));
+    Some((phi, j, score))
 }
 
 /// Whether a sample holds the receiver's noise alone, under the cloud's
@@ -575,6 +672,7 @@ mod tests {
         let j = Judgement {
             info: jx + jy,
             weighted: jx * 9.0 + jy,
+            scores: Vec::new(),
             receivers: Vec::new(),
         };
         let (c, top) = j.inflate(&[[2.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 5.0]]);
@@ -584,6 +682,7 @@ mod tests {
         let j = Judgement {
             info: Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.0)),
             weighted: Matrix3::from_diagonal(&Vector3::new(9.0, 1.0, 0.0)),
+            scores: Vec::new(),
             receivers: Vec::new(),
         };
         let (c, top) = j.inflate(&[[2.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 0.0]]);
@@ -593,12 +692,75 @@ mod tests {
         let none = Judgement {
             info: Matrix3::zeros(),
             weighted: Matrix3::zeros(),
+            scores: Vec::new(),
             receivers: Vec::new(),
         };
         assert_eq!(
             none.inflate(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]).1,
             1.0
         );
+    }
+
+    /// Receivers that pull apart: two of three scores opposite along x, a
+    /// sandwich a^2 times the model's there; along y and z nothing. Fewer
+    /// than [`MIN_CLUSTERS`] receivers: not read.
+    #[test]
+    fn receivers_that_disagree_inflate_along_their_disagreement() {
+        let a = 3.0;
+        let j = Judgement {
+            info: Matrix3::identity() * 3.0,
+            weighted: Matrix3::identity() * 3.0,
+            scores: vec![Vector3::new(a, 0.0, 0.0), Vector3::new(-a, 0.0, 0.0), Vector3::zeros()],
+            receivers: Vec::new(),
+        };
+        let (c, top) = j.inflate(&[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]]);
+        assert!((top - a * a).abs() < 1e-9, "{top}");
+        assert!((c[0][0] - a * a).abs() < 1e-9 && (c[1][1] - 2.0).abs() < 1e-9 && (c[2][2] - 3.0).abs() < 1e-9);
+        let two = Judgement {
+            scores: j.scores[..2].to_vec(),
+            ..j.clone()
+        };
+        assert_eq!(two.inflate(&[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]]).1, 1.0);
+    }
+
+    /// Scores as the model makes them (g_s ~ N(0, J_s), then taken at the
+    /// joint fit: g_s - J_s J^-1 sum g), four receivers of equal
+    /// information: the sandwich reads about 1 on average along any axis
+    /// (the S / (S - 1) correction: chi2_3 / 3 exactly for equal
+    /// information), and above [`INCONSISTENT`] about 0.7 % of the time.
+    #[test]
+    fn the_receivers_sandwich_reads_one_on_the_models_scores() {
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+        let js = Matrix3::from_diagonal(&Vector3::new(4.0, 1.0, 0.25));
+        let jall = js * 4.0;
+        let jinv = jall.try_inverse().unwrap();
+        let (mut sum, mut above, runs) = (0.0, 0, 4000);
+        for _ in 0..runs {
+            let raw: Vec<Vector3<f64>> = (0..4)
+                .map(|_| {
+                    let n = Vector3::from_fn(|_, _| StandardNormal.sample(&mut rng));
+                    Vector3::new(2.0 * n[0], n[1], 0.5 * n[2])
+                })
+                .collect();
+            let total: Vector3<f64> = raw.iter().sum();
+            let scores = raw.iter().map(|g| g - js * (jinv * total)).collect();
+            let j = Judgement {
+                info: jall,
+                weighted: jall,
+                scores,
+                receivers: Vec::new(),
+            };
+            // one axis: x alone
+            let (c, _) = j.inflate(&[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]]);
+            // max(1, ratio): compare the ratio's mean through the inflated
+            // variance, which is at least the model's
+            sum += c[0][0];
+            above += usize::from(c[0][0] > INCONSISTENT);
+        }
+        let mean = sum / runs as f64;
+        // the ratio is chi2_3 / 3 here: E max(1, chi2_3 / 3) = 1.308
+        assert!((mean - 1.308).abs() < 0.06, "mean of max(1, ratio): {mean}");
+        assert!(above < runs / 50, "{above} of {runs} above {INCONSISTENT}");
     }
 
     /// A receiver that stops sending loses its window after

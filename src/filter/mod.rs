@@ -231,6 +231,10 @@ pub struct FilterCounters {
     #[serde(default)]
     pub mcmc_exact_evaluations: u64,
     pub degenerate_ticks: u64,
+    /// Ticks whose samples were taken back because most of them held the
+    /// receivers' noise alone (the emitter was silent).
+    #[serde(default)]
+    pub silent_ticks: u64,
     pub folded_samples: u64,
     /// Phase stages: ticks in force per stage of the ladder.
     #[serde(default)]
@@ -851,8 +855,8 @@ where
     /// Close the open tick: weight, resample by the method's policy, and
     /// estimate (Algorithm 1, lines 10-17).
     pub fn end_tick(&mut self) -> Estimate {
-        let silent = std::mem::take(&mut self.state.monitor.open_silent);
         let mut e = self.close_tick();
+        let silent = std::mem::take(&mut self.state.monitor.open_silent);
         let Some(cc) = self.config.consistency else {
             return e;
         };
@@ -911,6 +915,20 @@ where
         if samples == 0 {
             let ess = resample::ess_of_log_weights(&self.state.particles.logw);
             return self.estimate(ess, samples, FilterStatus::NoData, 0.0, false);
+        }
+        // The emitter transmits to every receiver or to none: when most of
+        // the tick's samples held the receivers' noise alone, so did the
+        // others (noise that passed for a far, weak emitter), and the tick
+        // is silent: nothing of it is assimilated.
+        let held = self.state.monitor.open_silent;
+        if held > samples && self.config.consistency.is_some_and(|c| c.silence) {
+            self.state.pending.iter_mut().for_each(|l| *l = 0.0);
+            self.state.pending_max = f64::NEG_INFINITY;
+            self.state.history.drop_pending();
+            self.state.monitor.take_back_open();
+            self.state.counters.silent_ticks += 1;
+            let ess = resample::ess_of_log_weights(&self.state.particles.logw);
+            return self.estimate(ess, 0, FilterStatus::NoData, 0.0, false);
         }
         // Degenerate data: no particle has a finite likelihood.
         let any_finite = self.state.pending_max > f64::NEG_INFINITY;
