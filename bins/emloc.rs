@@ -720,6 +720,28 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
             report.machine.cpu, report.machine.cores, report.machine.simd
         );
         println!("1 and 2 threads give identical estimates: {}", report.threads_identical);
+        for p in &report.phase {
+            println!(
+                "phase stages: {} particles, {}: {:.2} ms/step against {:.2} modulus only ({:.1}x), final stage {}",
+                p.particles,
+                p.nuisances,
+                p.step_ms,
+                p.modulus_step_ms,
+                p.step_ms / p.modulus_step_ms,
+                p.final_stage
+            );
+        }
+        for c in &report.check {
+            println!(
+                "self-check: {} particles, {}: {:.3} ms/step checked, {:.3} unchecked ({:.2}x, {} runs each)",
+                c.particles,
+                c.data,
+                c.step_ms,
+                c.unchecked_step_ms,
+                c.step_ms / c.unchecked_step_ms,
+                c.runs
+            );
+        }
     }
     if let Some(path) = a.write_doc {
         std::fs::write(&path, emloc::tools::bench::markdown(&report))

@@ -72,6 +72,69 @@ pub struct BenchReport {
     /// The phase stages' cost (default method on complex data).
     #[serde(default)]
     pub phase: Vec<PhaseRow>,
+    /// The self-check's cost (silence test and dispersion windows).
+    #[serde(default)]
+    pub check: Vec<CheckRow>,
+}
+
+/// The default method's whole 100-step run on the paper scenario with the
+/// filter's check of itself (`silence_test`, `consistency_window`: the
+/// defaults) and without it, runs alternating, one thread: what the check
+/// costs a step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckRow {
+    pub particles: usize,
+    /// `amplitude`, or `phase stages` (complex data, unknown phase offsets).
+    pub data: String,
+    pub threads: usize,
+    /// Mean step with the check, ms (median over runs).
+    pub step_ms: f64,
+    /// The same without it, ms.
+    pub unchecked_step_ms: f64,
+    pub runs: usize,
+}
+
+/// Time one [`CheckRow`] for about `budget_s` (at least 3 runs of each).
+pub fn measure_check(n: usize, phase: bool, budget_s: f64) -> CheckRow {
+    let mut s = if phase {
+        let text = crate::model::scenario::PAPER_TOML
+            .replace("method = \"paper\"", "")
+            .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"");
+        let mut s = Scenario::from_toml_str(&text, "bench, check").expect("the paper scenario parses");
+        s.noise.phase_offset = crate::model::scenario::PhaseOffset::Random;
+        s
+    } else {
+        method_scenario("default", n, LikelihoodKind::Amplitude)
+    };
+    s.filter.particles = n;
+    let mut unchecked = s.clone();
+    unchecked.filter.consistency_window = 0;
+    unchecked.filter.silence_test = false;
+    let data = twin::simulate(&s, s.seed);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("thread pool");
+    let (mut with, mut without) = (Vec::new(), Vec::new());
+    let start = Instant::now();
+    pool.install(|| {
+        while with.len() < 3 || (start.elapsed().as_secs_f64() < 2.0 * budget_s && with.len() < 500) {
+            for (s, out) in [(&s, &mut with), (&unchecked, &mut without)] {
+                let t = Instant::now();
+                std::hint::black_box(twin::run_on_data(s, s.seed, &data));
+                out.push(t.elapsed().as_secs_f64() * 1e3 / f64::from(s.steps));
+            }
+        }
+    });
+    let median = crate::service::daemon::health::median;
+    CheckRow {
+        particles: n,
+        data: if phase { "phase stages" } else { "amplitude" }.into(),
+        threads: 1,
+        step_ms: median(&with),
+        unchecked_step_ms: median(&without),
+        runs: with.len(),
+    }
 }
 
 /// The default method's whole 100-step run on the paper scenario with
@@ -407,6 +470,13 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
             phase.push(measure_phase(n, df));
         }
     }
+    let mut check = Vec::new();
+    for &n in opts.sizes.iter().filter(|n| **n <= 10_000) {
+        check.push(measure_check(n, false, opts.budget_s));
+        if opts.phase && n <= 1_000 {
+            check.push(measure_check(n, true, opts.budget_s));
+        }
+    }
     let (latency, memory) = match &opts.processes {
         Some(suite) => crate::tools::loadtest::bench_figures(suite),
         None => (serde_json::Value::Null, serde_json::Value::Null),
@@ -418,6 +488,7 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
         latency,
         memory,
         phase,
+        check,
     }
 }
 
@@ -492,6 +563,20 @@ pub fn markdown(r: &BenchReport) -> String {
                 p.final_error_m[1],
                 p.bound_m[0],
                 p.bound_m[1]
+            ));
+        }
+    }
+    if !r.check.is_empty() {
+        s.push_str("\n## The filter's check of itself\n\nThe default method on the paper scenario, a whole 100-step run, one thread, with the check (the silence test of each sample over up to 512 particles of the cloud, the dispersion windows of 128 samples per receiver judged at the best of 64 particles) and without it (`silence_test = false`, `consistency_window = 0`); runs alternating, medians, same run of the benchmark. The check costs about the same per tick at every particle count (its walks read at most 512 and 65 particles), so it weighs most where the step is cheapest; most of it is the best-fit search, 65 candidates over every sample of the windows (comparing them on a strided subset made the amplitude's fit, and so the check, too poor: false alarms on the model's own data).\n\n| particles | data | step, checked (ms) | step, unchecked (ms) | ratio | runs |\n|---:|---|---:|---:|---:|---:|\n");
+        for c in &r.check {
+            s.push_str(&format!(
+                "| {} | {} | {:.3} | {:.3} | {:.2}x | {} |\n",
+                c.particles,
+                c.data,
+                c.step_ms,
+                c.unchecked_step_ms,
+                c.step_ms / c.unchecked_step_ms,
+                c.runs
             ));
         }
     }
