@@ -945,14 +945,33 @@ fn gpsd_positions_reach_the_samples() {
     }
     std::fs::write(&log, text).unwrap();
     let port = emloc::service::transport::free_loopback_port().unwrap().to_string();
+    // gpsfake starts a gpsd that outlives a killed gpsfake (and would hold
+    // the test's output open): both run in a process group of their own,
+    // killed whole when the test ends, whether it passes or not
+    struct Group(std::cell::Cell<i32>);
+    impl Drop for Group {
+        fn drop(&mut self) {
+            let pgid = self.0.get();
+            if pgid > 0 {
+                unsafe { libc::kill(-pgid, libc::SIGKILL) };
+            }
+        }
+    }
+    let group = Group(std::cell::Cell::new(0));
     let got = samples_with_position(&format!("gpsd:127.0.0.1:{port}"), || {
-        Command::new("gpsfake")
+        use std::os::unix::process::CommandExt;
+        let child = Command::new("gpsfake")
             .args(["-q", "-c", "0.1", "-P", &port, "-n", log.to_str().unwrap()])
+            .process_group(0)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
+            .stderr(Stdio::null())
             .spawn()
-            .unwrap()
+            .unwrap();
+        group.0.set(child.id() as i32);
+        child
     });
+    drop(group);
     let s = iq_scenario();
     // 45 deg 00.7407 min N, 7 deg 03.9259 min E, 11950 m MSL + 48 m geoid
     let want = s.geodetic_frame().unwrap().to_enu(emloc::model::geodetic::Geodetic {
