@@ -922,9 +922,7 @@ where
         // is silent: nothing of it is assimilated.
         let held = self.state.monitor.open_silent;
         if held > samples && self.config.consistency.is_some_and(|c| c.silence) {
-            self.state.pending.iter_mut().for_each(|l| *l = 0.0);
-            self.state.pending_max = f64::NEG_INFINITY;
-            self.state.history.drop_pending();
+            self.discard_pending();
             self.state.monitor.take_back_open();
             self.state.counters.silent_ticks += 1;
             let ess = resample::ess_of_log_weights(&self.state.particles.logw);
@@ -933,9 +931,7 @@ where
         // Degenerate data: no particle has a finite likelihood.
         let any_finite = self.state.pending_max > f64::NEG_INFINITY;
         if !any_finite {
-            self.state.pending.iter_mut().for_each(|l| *l = 0.0);
-            self.state.pending_max = f64::NEG_INFINITY;
-            self.state.history.drop_pending();
+            self.discard_pending();
             self.state.counters.degenerate_ticks += 1;
             let ess = resample::ess_of_log_weights(&self.state.particles.logw);
             return self.estimate(ess, samples, FilterStatus::Degenerate, f64::NEG_INFINITY, false);

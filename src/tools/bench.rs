@@ -97,12 +97,7 @@ pub struct CheckRow {
 /// Time one [`CheckRow`] for about `budget_s` (at least 3 runs of each).
 pub fn measure_check(n: usize, phase: bool, budget_s: f64) -> CheckRow {
     let mut s = if phase {
-        let text = crate::model::scenario::PAPER_TOML
-            .replace("method = \"paper\"", "")
-            .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"");
-        let mut s = Scenario::from_toml_str(&text, "bench, check").expect("the paper scenario parses");
-        s.noise.phase_offset = crate::model::scenario::PhaseOffset::Random;
-        s
+        phase_scenario("bench, check")
     } else {
         method_scenario("default", n, LikelihoodKind::Amplitude)
     };
@@ -111,30 +106,56 @@ pub fn measure_check(n: usize, phase: bool, budget_s: f64) -> CheckRow {
     unchecked.filter.consistency_window = 0;
     unchecked.filter.silence_test = false;
     let data = twin::simulate(&s, s.seed);
+    let (step_ms, unchecked_step_ms, runs) = alternating_steps_ms([&s, &unchecked], &data, 1, budget_s);
+    CheckRow {
+        particles: n,
+        data: if phase { "phase stages" } else { "amplitude" }.into(),
+        threads: 1,
+        step_ms,
+        unchecked_step_ms,
+        runs,
+    }
+}
+
+/// The paper scenario with complex data, unknown phase offsets and the
+/// default method (no `method` line): what the phase stages run on.
+fn phase_scenario(name: &str) -> Scenario {
+    let text = crate::model::scenario::PAPER_TOML
+        .replace("method = \"paper\"", "")
+        .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"");
+    let mut s = Scenario::from_toml_str(&text, name).expect("the paper scenario parses");
+    s.noise.phase_offset = crate::model::scenario::PhaseOffset::Random;
+    s
+}
+
+/// The mean step of whole twin runs of `runs[0]` and `runs[1]` on the same
+/// `data` (simulated beforehand, not timed) on `threads` threads, runs
+/// alternating so that whatever else the machine does falls on both
+/// alike, repeated for about `budget_s` each (at least 3, at most 500):
+/// the two medians, ms per step, and how many runs each.
+fn alternating_steps_ms(
+    runs: [&Scenario; 2],
+    data: &[Vec<Observation>],
+    threads: usize,
+    budget_s: f64,
+) -> (f64, f64, usize) {
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
+        .num_threads(threads)
         .build()
         .expect("thread pool");
-    let (mut with, mut without) = (Vec::new(), Vec::new());
+    let (mut a, mut b) = (Vec::new(), Vec::new());
     let start = Instant::now();
     pool.install(|| {
-        while with.len() < 3 || (start.elapsed().as_secs_f64() < 2.0 * budget_s && with.len() < 500) {
-            for (s, out) in [(&s, &mut with), (&unchecked, &mut without)] {
+        while a.len() < 3 || (start.elapsed().as_secs_f64() < 2.0 * budget_s && a.len() < 500) {
+            for (s, out) in [(runs[0], &mut a), (runs[1], &mut b)] {
                 let t = Instant::now();
-                std::hint::black_box(twin::run_on_data(s, s.seed, &data));
+                std::hint::black_box(twin::run_on_data(s, s.seed, data));
                 out.push(t.elapsed().as_secs_f64() * 1e3 / f64::from(s.steps));
             }
         }
     });
     let median = crate::service::daemon::health::median;
-    CheckRow {
-        particles: n,
-        data: if phase { "phase stages" } else { "amplitude" }.into(),
-        threads: 1,
-        step_ms: median(&with),
-        unchecked_step_ms: median(&without),
-        runs: with.len(),
-    }
+    (median(&a), median(&b), a.len())
 }
 
 /// The default method's whole 100-step run on the paper scenario with
@@ -158,12 +179,8 @@ pub struct PhaseRow {
 
 /// Time one [`PhaseRow`].
 pub fn measure_phase(n: usize, frequency_offset_hz: f64) -> PhaseRow {
-    let text = crate::model::scenario::PAPER_TOML
-        .replace("method = \"paper\"", "")
-        .replace("likelihood = \"amplitude\"", "likelihood = \"complex\"");
-    let mut s = Scenario::from_toml_str(&text, "bench, phase").expect("the paper scenario parses");
+    let mut s = phase_scenario("bench, phase");
     s.filter.particles = n;
-    s.noise.phase_offset = crate::model::scenario::PhaseOffset::Random;
     s.noise.frequency_offset_hz = frequency_offset_hz;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
@@ -267,23 +284,8 @@ pub fn run_steps_ms(n: usize, threads: usize, budget_s: f64) -> (f64, f64) {
     let paper = method_scenario("paper", n, LikelihoodKind::Amplitude);
     let default = method_scenario("default", n, LikelihoodKind::Amplitude);
     let data = twin::simulate(&paper, paper.seed);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .expect("thread pool");
-    let (mut p, mut d) = (Vec::new(), Vec::new());
-    let start = Instant::now();
-    pool.install(|| {
-        while p.len() < 3 || (start.elapsed().as_secs_f64() < 2.0 * budget_s && p.len() < 500) {
-            for (s, out) in [(&paper, &mut p), (&default, &mut d)] {
-                let t = Instant::now();
-                std::hint::black_box(twin::run_on_data(s, s.seed, &data));
-                out.push(t.elapsed().as_secs_f64() * 1e3 / f64::from(s.steps));
-            }
-        }
-    });
-    let median = crate::service::daemon::health::median;
-    (median(&p), median(&d))
+    let (p, d, _) = alternating_steps_ms([&paper, &default], &data, threads, budget_s);
+    (p, d)
 }
 
 fn data(s: &Scenario, steps: u32) -> Vec<Vec<Observation>> {
