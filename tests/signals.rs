@@ -515,6 +515,7 @@ fn rtl_tcp_emulator(
                     return;
                 }
                 let mut reader = stream.try_clone().unwrap();
+                let (seen, before) = (cmds.clone(), cmds.lock().unwrap().len());
                 std::thread::spawn(move || {
                     let mut c = [0u8; 5];
                     while reader.read_exact(&mut c).is_ok() {
@@ -536,7 +537,16 @@ fn rtl_tcp_emulator(
                     }
                     Serve::Stall => std::thread::sleep(Duration::from_secs(30)),
                     Serve::Close => {
+                        // as a server that goes mid-stream: after the
+                        // client's commands (at most 2 s), a little IQ
+                        let t0 = std::time::Instant::now();
+                        while seen.lock().unwrap().len() < before + 4 && t0.elapsed() < Duration::from_secs(2) {
+                            std::thread::sleep(Duration::from_millis(5));
+                        }
                         let _ = stream.write_all(&iq[..iq.len().min(4096)]);
+                        // the command reader holds a clone of the socket:
+                        // dropping this handle alone would not close it
+                        let _ = stream.shutdown(std::net::Shutdown::Both);
                     }
                     Serve::Garbage => {}
                 }
@@ -579,8 +589,6 @@ fn cu8_flight(s: &Scenario, index: usize, seed: u64, fs: f64, seconds: f64, t_in
 /// the same bytes; then servers that stall, close or answer garbage each
 /// give one clear line and a reconnect, never a panic.
 #[test]
-#[ignore = "fails here: the commands are checked and the stream is read, but the daemon leaves drone1 out for bad \
-            residuals (a wall-clock judgement, so the live and recorded runs then differ from tick 6); left for the lead"]
 fn rtl_tcp_streams_localise_like_their_recordings() {
     use emloc::service::rtl_tcp::Command as C;
     let mut s = iq_scenario();
@@ -621,6 +629,7 @@ fn rtl_tcp_streams_localise_like_their_recordings() {
         std::fs::write(dir.path().join(format!("{}.csv", r.id)), csv).unwrap();
         servers.push(rtl_tcp_emulator(Serve::Stream, std::sync::Arc::new(bytes)));
     }
+    let iq_scale = scale.to_string();
     let run = |live: bool| -> Vec<EstimateMsg> {
         let count = steps.to_string();
         let mut p = Pipeline::start(&["--config", &s_file], &["--config", &s_file, "--count", &count]);
@@ -636,6 +645,9 @@ fn rtl_tcp_streams_localise_like_their_recordings() {
                 &track,
                 "--rate",
                 "50",
+                // the bytes are the model's envelope times `scale`
+                "--iq-scale",
+                &iq_scale,
             ];
             if live {
                 // a buffer of the whole stream: no overrun, whatever the load
@@ -721,7 +733,7 @@ fn rtl_tcp_streams_localise_like_their_recordings() {
         assert_eq!(
             lines.len(),
             2,
-            "one line per connection (2: the first and the reconnect): {text}"
+            "{says:?}: one line per connection (2: the first and the reconnect): {text}"
         );
         assert!(text.contains("reconnecting"), "{text}");
         assert_eq!(
