@@ -130,6 +130,41 @@ pub struct Monitor<P> {
     /// entry a sample (so that a tick found silent can take them back).
     #[serde(default)]
     pub open_pushed: Vec<u64>,
+    /// What the last judged tick added to the cloud's covariance (the
+    /// inflated less the cloud's, positive semi-definite), and its factor:
+    /// a tick with nothing to judge (no sample, all silent, degenerate)
+    /// leaves the cloud as it stands, and the misfit found stands too.
+    #[serde(default)]
+    pub carry: Carry,
+}
+
+/// The inflation a tick without data carries over from the last check.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Carry {
+    pub cov_m2: [[f64; 3]; 3],
+    pub inflation: f64,
+}
+
+impl Carry {
+    /// What `inflated` added to `cov`, and its factor.
+    pub fn between(cov: &[[f64; 3]; 3], inflated: &[[f64; 3]; 3], inflation: f64) -> Self {
+        let mut c = [[0.0; 3]; 3];
+        for (i, row) in c.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = inflated[i][j] - cov[i][j];
+            }
+        }
+        Self { cov_m2: c, inflation }
+    }
+
+    /// `cov` with the carried addition.
+    pub fn apply(&self, cov: &mut [[f64; 3]; 3]) {
+        for (row, add) in cov.iter_mut().zip(&self.cov_m2) {
+            for (v, a) in row.iter_mut().zip(add) {
+                *v += a;
+            }
+        }
+    }
 }
 
 /// A receiver's consecutive samples held out as silent.
@@ -150,6 +185,7 @@ impl<P> Default for Monitor<P> {
             ticks: 0,
             held: Vec::new(),
             open_pushed: Vec::new(),
+            carry: Carry::default(),
         }
     }
 }
@@ -313,6 +349,8 @@ impl<P: Copy> Monitor<P> {
         let mut scores = Vec::with_capacity(self.chains.len());
         // the windows too short to judge alone, judged together
         let (mut short_sq, mut short_n, mut short_j) = (0.0, 0usize, Matrix3::<f64>::zeros());
+        // and, until they can be, with the fading they may carry
+        let mut short_allowance = Matrix3::<f64>::zeros();
         for c in &self.chains {
             let n = c.samples.len();
             if n < MIN_SAMPLES {
@@ -322,6 +360,7 @@ impl<P: Copy> Monitor<P> {
                         short_sq += a.residual().powi(2);
                         short_n += 1;
                         short_j += g * g.transpose();
+                        short_allowance += g * g.transpose() * (1.0 + (FADING_REL_SD / a.rel_sd).powi(2));
                     }
                 }
                 continue;
@@ -365,14 +404,22 @@ impl<P: Copy> Monitor<P> {
         // strength's) degrees of freedom, once POOLED_DOF are left: the
         // first ticks, before any window is long enough, are judged too
         let spent = 3 + usize::from(log_amp.is_some());
+        let (mut unchecked_info, mut allowance) = (Matrix3::zeros(), Matrix3::zeros());
         if short_n >= spent + POOLED_DOF && short_sq.is_finite() {
             let phi = short_sq / (short_n - spent) as f64;
             info += short_j;
             weighted += short_j * phi;
+        } else if short_n > 0 {
+            // too few to judge (the first tick of a run): what they say is
+            // trusted only as far as the fading the silence test allows
+            unchecked_info = short_j;
+            allowance = short_allowance;
         }
         Judgement {
             info,
             weighted,
+            unchecked_info,
+            allowance,
             scores,
             receivers: out,
         }
@@ -398,6 +445,14 @@ pub struct Judgement {
     /// The same with each receiver's amplitude and phase weighted by their
     /// dispersion: K = sum phi_s J_s.
     pub weighted: Matrix3<f64>,
+    /// The information J_u of the samples too few to be judged yet
+    /// (below [`MIN_SAMPLES`] per receiver and [`POOLED_DOF`] pooled).
+    pub unchecked_info: Matrix3<f64>,
+    /// J_u weighted by the fading those samples may carry unseen,
+    /// sum (1 + (F / r)^2) J_s with F = [`FADING_REL_SD`]: the covariance
+    /// allows for it (added to K and J), the status does not (it is no
+    /// evidence of misfit).
+    pub allowance: Matrix3<f64>,
     /// Each judged receiver's score g_s: the gradient of its window's
     /// log-likelihood at the judged position (1/m).
     pub scores: Vec<Vector3<f64>>,
@@ -421,8 +476,34 @@ impl Judgement {
     ///   white; it shows as receivers that pull apart.
     ///
     /// 1 where the windows carry no information (below 1e-9 of J's largest
-    /// along any axis).
+    /// along any axis). Samples not yet judged count with their
+    /// [`Judgement::allowance`].
     pub fn inflate(&self, cov: &[[f64; 3]; 3]) -> ([[f64; 3]; 3], f64) {
+        self.inflate_by(cov, true)
+    }
+
+    /// The largest factor [`Judgement::inflate`] finds in the judged
+    /// samples alone: the data's misfit, which the status reads.
+    pub fn misfit(&self, cov: &[[f64; 3]; 3]) -> f64 {
+        self.inflate_by(cov, false).1
+    }
+
+    /// The largest dispersion of one receiver's own residuals (amplitude
+    /// or phase), 0 when none was judged.
+    pub fn worst_receiver(&self) -> f64 {
+        self.receivers
+            .iter()
+            .map(|r| r.amplitude.max(r.phase.unwrap_or(0.0)))
+            .fold(0.0, f64::max)
+    }
+
+    fn inflate_by(&self, cov: &[[f64; 3]; 3], allowance: bool) -> ([[f64; 3]; 3], f64) {
+        let (info, weighted) = if allowance {
+            (self.info + self.unchecked_info, self.weighted + self.allowance)
+        } else {
+            (self.info, self.weighted)
+        };
+        let top_total = info.symmetric_eigen().eigenvalues.max();
         let p = Matrix3::from_fn(|i, j| cov[i][j]);
         let eig = ((p + p.transpose()) * 0.5).symmetric_eigen();
         let info_eig = self.info.symmetric_eigen();
@@ -440,15 +521,16 @@ impl Judgement {
         let mut largest: f64 = 1.0;
         for (i, &var) in eig.eigenvalues.iter().enumerate() {
             let u = eig.eigenvectors.column(i).into_owned();
-            let j = (u.transpose() * self.info * u)[(0, 0)];
-            let k = (u.transpose() * self.weighted * u)[(0, 0)];
-            let informed = top_info > 0.0 && j > 1e-9 * top_info;
+            let j = (u.transpose() * info * u)[(0, 0)];
+            let k = (u.transpose() * weighted * u)[(0, 0)];
+            let informed = top_total > 0.0 && j > 1e-9 * top_total;
             let mut f = if informed && k.is_finite() {
                 (k / j).max(1.0)
             } else {
                 1.0
             };
-            if informed && clusters >= MIN_CLUSTERS {
+            let judged = top_info > 0.0 && (u.transpose() * self.info * u)[(0, 0)] > 1e-9 * top_info;
+            if judged && clusters >= MIN_CLUSTERS {
                 let c = j_plus * u;
                 let model = u.dot(&c);
                 let meat: f64 = self.scores.iter().map(|g| g.dot(&c).powi(2)).sum();
@@ -672,6 +754,8 @@ mod tests {
         let j = Judgement {
             info: jx + jy,
             weighted: jx * 9.0 + jy,
+            unchecked_info: Matrix3::zeros(),
+            allowance: Matrix3::zeros(),
             scores: Vec::new(),
             receivers: Vec::new(),
         };
@@ -682,6 +766,8 @@ mod tests {
         let j = Judgement {
             info: Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.0)),
             weighted: Matrix3::from_diagonal(&Vector3::new(9.0, 1.0, 0.0)),
+            unchecked_info: Matrix3::zeros(),
+            allowance: Matrix3::zeros(),
             scores: Vec::new(),
             receivers: Vec::new(),
         };
@@ -692,6 +778,8 @@ mod tests {
         let none = Judgement {
             info: Matrix3::zeros(),
             weighted: Matrix3::zeros(),
+            unchecked_info: Matrix3::zeros(),
+            allowance: Matrix3::zeros(),
             scores: Vec::new(),
             receivers: Vec::new(),
         };
@@ -710,6 +798,8 @@ mod tests {
         let j = Judgement {
             info: Matrix3::identity() * 3.0,
             weighted: Matrix3::identity() * 3.0,
+            unchecked_info: Matrix3::zeros(),
+            allowance: Matrix3::zeros(),
             scores: vec![Vector3::new(a, 0.0, 0.0), Vector3::new(-a, 0.0, 0.0), Vector3::zeros()],
             receivers: Vec::new(),
         };
@@ -747,6 +837,8 @@ mod tests {
             let j = Judgement {
                 info: jall,
                 weighted: jall,
+                unchecked_info: Matrix3::zeros(),
+                allowance: Matrix3::zeros(),
                 scores,
                 receivers: Vec::new(),
             };

@@ -888,17 +888,24 @@ where
             // a receiver whose own residuals do not fit says so even where
             // the others' information dilutes its share of the inflation:
             // the model the estimate rests on is wrong for it
-            let misfit = judgement.receivers.iter().any(|r| {
-                r.amplitude > consistency::INCONSISTENT || r.phase.is_some_and(|p| p > consistency::INCONSISTENT)
-            });
+            let misfit = judgement.worst_receiver() > consistency::INCONSISTENT;
+            // the status reads the misfit the data show, not the allowance
+            // made for the samples too few to be judged
+            let misfit_inflation = judgement.misfit(&e.cov_m2);
             check.receivers = judgement.receivers;
+            self.state.monitor.carry = consistency::Carry::default();
             if inflation > 1.0 {
                 check.inflation = inflation;
+                self.state.monitor.carry = consistency::Carry::between(&e.cov_m2, &cov, inflation);
                 e.cov_m2 = cov;
             }
-            if (misfit || inflation > consistency::INCONSISTENT) && e.status == FilterStatus::Ok {
+            if (misfit || misfit_inflation > consistency::INCONSISTENT) && e.status == FilterStatus::Ok {
                 e.status = FilterStatus::Inconsistent;
             }
+        } else if self.state.monitor.carry.inflation > 1.0 {
+            // nothing to judge: the cloud stands, and so does its misfit
+            self.state.monitor.carry.apply(&mut e.cov_m2);
+            check.inflation = self.state.monitor.carry.inflation;
         }
         self.state.monitor.close_tick();
         e.consistency = Some(check);
@@ -2732,5 +2739,91 @@ mod tests {
         }
         let z = &f.particles().pos[2];
         assert!(z.iter().all(|v| *v == z[0]));
+    }
+}
+
+#[cfg(test)]
+mod self_check {
+    use super::FilterStatus;
+    use crate::model::scenario::Scenario;
+
+    fn scenario(file: &str) -> Scenario {
+        let path = format!("{}/config/scenarios/{file}", env!("CARGO_MANIFEST_DIR"));
+        Scenario::from_file(std::path::Path::new(&path)).expect(file)
+    }
+
+    /// The first tick's estimate over (x, y): status, inflation and the
+    /// truth's squared Mahalanobis distance under the reported covariance.
+    fn first(s: &Scenario, seed: u64) -> (FilterStatus, f64, f64) {
+        let data = crate::eval::twin::simulate(s, seed);
+        let mut f = crate::eval::setup::build_filter(s, seed);
+        let e = f.step(s.dt_s, &data[0]);
+        let (ex, ey) = (
+            e.mean_m[0] - s.emitter.position_m[0],
+            e.mean_m[1] - s.emitter.position_m[1],
+        );
+        let [[a, b, _], [_, c, _], _] = e.cov_m2;
+        let q = (c * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / (a * c - b * b);
+        (e.status, e.consistency.map_or(1.0, |c| c.inflation), q)
+    }
+
+    /// The first tick has too few samples to be judged (4, and the fit
+    /// spends 3): its covariance allows for the fading the silence test
+    /// allows (3 dB), so that 3 dB of shadowing, which no residual can see
+    /// yet, puts the truth within 5 reported sigma instead of 10-30; the
+    /// allowance is not misfit (clean data say `ok`).
+    #[test]
+    fn the_first_tick_allows_for_the_fading_it_cannot_check() {
+        let shadowed = scenario("realistic/paper_phase_shadowing.toml");
+        let clean = scenario("paper_phase.toml");
+        for seed in 1..=6 {
+            let (status, inflation, q) = first(&shadowed, seed);
+            assert!(q < 25.0, "seed {seed}: truth {:.1} reported sigma away", q.sqrt());
+            assert!(inflation > 10.0, "seed {seed}: inflation {inflation}");
+            assert_ne!(status, FilterStatus::Inconsistent, "seed {seed}: nothing judged yet");
+            let (status, inflation, _) = first(&clean, seed);
+            assert_eq!(status, FilterStatus::Ok, "seed {seed}: clean");
+            assert!(inflation > 10.0, "seed {seed}: clean inflation {inflation}");
+        }
+    }
+
+    /// A tick with nothing to judge (the emitter paused) leaves the cloud
+    /// as it stands, and the misfit the last check found stands with it:
+    /// its covariance keeps the inflation instead of shrinking back to the
+    /// cloud's.
+    #[test]
+    fn a_silent_tick_keeps_the_last_checks_inflation() {
+        let s = scenario("realistic/paper_phase_shadowing.toml");
+        let data = crate::eval::twin::simulate(&s, 4);
+        let mut f = crate::eval::setup::build_filter(&s, 4);
+        let mut last = None;
+        for (k, tick) in data.iter().enumerate().take(40) {
+            let t = s.dt_s * (k + 1) as f64;
+            // shadowed (3 dB), then from tick 30 the receivers' noise alone
+            let obs: Vec<_> = tick
+                .iter()
+                .map(|o| {
+                    let mut o = o.clone();
+                    if k >= 30 {
+                        o.value *= 1e-3;
+                    }
+                    o
+                })
+                .collect();
+            let e = f.step(t, &obs);
+            let inflation = e.consistency.as_ref().map_or(1.0, |c| c.inflation);
+            if k < 30 {
+                last = Some((e.cov_m2, inflation));
+                continue;
+            }
+            let (cov, was) = last.expect("judged ticks");
+            assert_eq!(e.status, FilterStatus::EmitterSilent, "tick {k}");
+            assert!(was > 2.0, "the fading was seen: inflation {was}");
+            assert_eq!(inflation, was, "tick {k}");
+            for a in 0..2 {
+                let ratio = e.cov_m2[a][a] / cov[a][a];
+                assert!((0.5..2.0).contains(&ratio), "tick {k} axis {a}: {ratio}");
+            }
+        }
     }
 }
