@@ -647,9 +647,27 @@ fn report_cmd(a: ReportArgs) -> Result<()> {
         ));
     }
     emloc::eval::report::write_plots(&dir, &data)?;
+    if let Ok(old) = std::fs::read_to_string(&a.out) {
+        keep_hand_written(&old, &mut md);
+    }
     std::fs::write(&a.out, &md).with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!("wrote {}", a.out.display());
     Ok(())
+}
+
+/// The line from which the report's file is written by hand (the realistic
+/// errors study, from scripts/realistic_study.py): kept as it is when the
+/// report regenerates the rest.
+const HAND_WRITTEN: &str = "<!-- emloc report keeps what follows as it is -->";
+
+/// Append to the regenerated `md` what `old` holds from [`HAND_WRITTEN`] on.
+fn keep_hand_written(old: &str, md: &mut String) {
+    if let Some(i) = old.find(HAND_WRITTEN) {
+        if !md.ends_with("\n\n") {
+            md.push('\n');
+        }
+        md.push_str(&old[i..]);
+    }
 }
 
 fn bench_cmd(a: BenchArgs) -> Result<()> {
@@ -982,5 +1000,30 @@ fn main() {
         eprintln!("error: {}", emloc::tools::cli::error_line(&e));
         // 2 for a bad scenario (or flag overriding it), 1 for the rest
         std::process::exit(emloc::tools::cli::exit_code(&e));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{keep_hand_written, HAND_WRITTEN};
+
+    /// Regenerating the report keeps the hand-written tail, once, and a
+    /// file without the marker is replaced whole.
+    #[test]
+    fn the_report_keeps_the_hand_written_tail() {
+        let old = format!("# old\n\nstale figures\n\n{HAND_WRITTEN}\n\n## Errors of real radios\n\nby hand\n");
+        let mut md = String::from("# new\n\nfresh figures\n");
+        keep_hand_written(&old, &mut md);
+        assert_eq!(
+            md,
+            format!("# new\n\nfresh figures\n\n{HAND_WRITTEN}\n\n## Errors of real radios\n\nby hand\n")
+        );
+        let again = md.clone();
+        let mut md2 = String::from("# new\n\nfresh figures\n");
+        keep_hand_written(&again, &mut md2);
+        assert_eq!(md2, md, "kept once, not twice");
+        let mut plain = String::from("# new\n");
+        keep_hand_written("# old, no marker\n", &mut plain);
+        assert_eq!(plain, "# new\n");
     }
 }
