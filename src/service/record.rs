@@ -406,6 +406,16 @@ fn renamed(m: &recording::RecordedMessage, scenario: Option<&str>) -> Result<Opt
     }
 }
 
+/// Ticks a comparing replay at full speed runs ahead of the estimates that
+/// came back: the daemon publishes its estimates with
+/// [`transport::Congestion::Drop`], and a burst of a whole recording's
+/// ticks could overfill a busy link and lose one.
+pub const COMPARE_TICKS_AHEAD: u64 = 4;
+
+/// How long a comparing replay waits for the estimates to catch up before
+/// it stops pacing (a daemon that leaves a tick out must not slow the rest).
+pub const COMPARE_PACE_WAIT: Duration = Duration::from_secs(2);
+
 /// Publish the samples (and, with `cfg.truth`, the truth) of `rec` on
 /// `session`, in recorded order, with their recorded encodings. Waits for
 /// a subscriber on the first key first; after the last put, with
@@ -448,6 +458,11 @@ pub async fn replay(
     let mut publishers: HashMap<String, Publisher> = HashMap::new();
     let mut scenarios: Vec<String> = Vec::new();
     let mut first: Option<(u64, tokio::time::Instant)> = None;
+    // at full speed, a comparing replay keeps within COMPARE_TICKS_AHEAD
+    // ticks of the estimates that came back
+    let mut recorded_seqs: Vec<u64> = recorded.keys().map(|(_, seq)| *seq).collect();
+    recorded_seqs.sort_unstable();
+    let mut pace = cfg.speed == 0.0 && !recorded_seqs.is_empty();
     for (index, m) in rec.messages.iter().enumerate() {
         let is_truth = matches!(m.topic(), Some(Topic::Truth { .. }));
         if !(matches!(m.topic(), Some(Topic::Sample { .. })) || (cfg.truth && is_truth)) {
@@ -497,6 +512,26 @@ pub async fn replay(
             }
         } else {
             first.get_or_insert((m.log_time_ns, tokio::time::Instant::now()));
+            if pace && !is_truth {
+                let seq = m
+                    .format()
+                    .and_then(|f| wire::decode::<wire::SampleMsg>(&m.payload, f).ok())
+                    .map(|s| s.seq);
+                if let Some(seq) = seq {
+                    let due = recorded_seqs.partition_point(|&q| q + COMPARE_TICKS_AHEAD < seq);
+                    let deadline = tokio::time::Instant::now() + COMPARE_PACE_WAIT;
+                    while collected.lock().unwrap_or_else(|p| p.into_inner()).len() < due {
+                        if tokio::time::Instant::now() >= deadline {
+                            pace = false;
+                            break;
+                        }
+                        tokio::select! {
+                            _ = token.cancelled() => break,
+                            _ = tokio::time::sleep(Duration::from_millis(1)) => {}
+                        }
+                    }
+                }
+            }
         }
         publishers[&key].put_raw(payload, &m.encoding).await?;
         if is_truth {
