@@ -46,11 +46,12 @@ fn heavy(name: &str, particles: usize, steps: u32, edit: impl Fn(&mut Scenario))
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded() {
-    // 240 samples/s: about three times what the filter takes at 1e6
-    // particles on two cores (at 20 Hz it keeps up between its moves, and
-    // health would say overloaded only now and then)
+    // 480 samples/s at 1e6 particles on two cores: at 240 (60 Hz) an AMD
+    // EPYC kept up between its moves in two of three full runs, and health
+    // never said overloaded (at 20 Hz it keeps up, overloaded only now and
+    // then)
     let s = heavy("overload", 1_000_000, 1200, |s| s.daemon.max_lag_s = 1.0);
-    let rate_hz = 60.0;
+    let rate_hz = 120.0;
     let endpoint = free_endpoint();
     let opts = ZenohOptions::loopback(&endpoint);
     let token = CancellationToken::new();
