@@ -47,9 +47,10 @@ fn heavy(name: &str, particles: usize, steps: u32, edit: impl Fn(&mut Scenario))
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded() {
     // 480 samples/s at 1e6 particles on two cores: at 240 (60 Hz) an AMD
-    // EPYC kept up between its moves in two of three full runs, and health
-    // never said overloaded (at 20 Hz it keeps up, overloaded only now and
-    // then)
+    // EPYC kept up between its moves in two of three full runs (at 20 Hz it
+    // keeps up, overloaded only now and then). The lag sampled every 200 ms
+    // can stay under max_lag_s while the filter merges ticks: health says
+    // overloaded through the merging, not only at the lag's peaks
     let s = heavy("overload", 1_000_000, 1200, |s| s.daemon.max_lag_s = 1.0);
     let rate_hz = 120.0;
     let endpoint = free_endpoint();
@@ -88,7 +89,7 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
     let started = Instant::now();
     let mut latencies = Vec::new();
     let mut lags = Vec::new(); // (seconds since start, lag_s)
-    let mut overloaded = false;
+    let mut overloaded = 0;
     let mut last_tick = 0;
     let mut got = Vec::<EstimateMsg>::new();
     // probe every 200 ms until the daemon has closed the last tick
@@ -101,7 +102,7 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
         let h = h.expect("a health reply within 5 s");
         latencies.push(took);
         lags.push((started.elapsed().as_secs_f64(), h.overload.lag_s));
-        overloaded |= h.status == HealthStatus::Overloaded;
+        overloaded += usize::from(h.status == HealthStatus::Overloaded);
         last_tick = h.last_tick.unwrap_or(0);
         while let Ok(Some(r)) = tokio::time::timeout(Duration::from_millis(1), estimates.recv()).await {
             got.push(r.decode().unwrap());
@@ -131,7 +132,7 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
         .map(|l| l.1);
     let max_lag_late = late_half.fold(0.0, f64::max);
     eprintln!(
-        "health replies: {n}, p50 {p50:?}, p95 {p95:?}, worst {worst:?}; max lag {max_lag:.2} s (second half {max_lag_late:.2} s), caught up {:.1} s after publishing; \
+        "health replies: {n} ({overloaded} overloaded), p50 {p50:?}, p95 {p95:?}, worst {worst:?}; max lag {max_lag:.2} s (second half {max_lag_late:.2} s), caught up {:.1} s after publishing; \
          merged ticks {}, particle cuts {}, estimates {} for {} ticks",
         lags.last().unwrap().0 - publishing.as_secs_f64(),
         report.overload.merged_ticks,
@@ -145,7 +146,7 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
             .map(|l| format!("{:.1}:{:.2}", l.0, l.1))
             .collect::<Vec<_>>()
     );
-    assert!(overloaded, "health never said overloaded: {lags:?}");
+    assert!(overloaded > 0, "health never said overloaded: {lags:?}");
     assert!(p95 < Duration::from_millis(100), "health replies: p95 {p95:?}");
     assert!(worst < Duration::from_secs(1), "health replies: worst {worst:?}");
     // the policy acted: particles cut (an update alone took too long), and

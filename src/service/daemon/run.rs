@@ -25,7 +25,8 @@
 //! - Overload: the lag is the age of the oldest sample not yet assimilated
 //!   (with a shared pool that includes waiting for a worker). Past
 //!   `daemon.max_lag_s` health says `overloaded` and the filter merges
-//!   ticks ([`Assimilator::set_catch_up`]) until its queue is empty.
+//!   ticks ([`Assimilator::set_catch_up`]) until its queue is empty;
+//!   health goes on saying so for `max_lag_s` after.
 //! - A weighted subsample of the cloud goes with an estimate at most every
 //!   `daemon.cloud_every_s` (`daemon.cloud_particles`; a queue of one: when
 //!   its publisher is behind, clouds are skipped, never waited for).
@@ -161,6 +162,9 @@ struct Latest {
     /// How long the last sample taken had waited, and when it was taken.
     waited: Duration,
     taken_at: Instant,
+    /// When the filter was last behind and merging ticks (the overload
+    /// policy's first lever); `None` if never.
+    merging_at: Option<Instant>,
 }
 
 /// What the zenoh side and the filter share.
@@ -203,8 +207,11 @@ impl Shared {
 
     /// Leave the filter's latest health (if given) and the wait of
     /// the sample it just took (if any), under one lock.
-    fn record(&self, health: Option<HealthMsg>, taken: Option<(Duration, Instant)>) {
+    fn record(&self, health: Option<HealthMsg>, taken: Option<(Duration, Instant)>, merging: bool) {
         let mut latest = self.latest.lock().unwrap_or_else(|p| p.into_inner());
+        if merging {
+            latest.merging_at = Some(Instant::now());
+        }
         if let Some(h) = health {
             latest.health = Some(h);
         }
@@ -223,6 +230,12 @@ impl Shared {
             .clone()
             .expect("served only after the filter's first health");
         let lag = self.lag(&latest, now);
+        // merging ticks, or done with it within max_lag_s: a lag sampled
+        // between two merged updates can be under max_lag_s, and the
+        // filter keeps up then only by merging
+        let merging = latest
+            .merging_at
+            .is_some_and(|t| now.saturating_duration_since(t) <= self.max_lag);
         drop(latest);
         h.uptime_s = now.saturating_duration_since(self.started).as_secs_f64();
         h.served_by.clone_from(&self.served_by);
@@ -234,11 +247,12 @@ impl Shared {
         h.overload.queue_capacity = self.capacity as u64;
         h.overload.overflowed = self.overflowed.load(Ordering::Acquire);
         h.overload.publish_failures = self.publish_failures.load(Ordering::Acquire);
-        // overloaded while the lag is past max_lag_s, and while the overload
-        // policy keeps the filter below its configured particles (it is then
-        // keeping up only by running degraded)
+        // overloaded while the lag is past max_lag_s, while the overload
+        // policy merges ticks (and max_lag_s after), and while it keeps the
+        // filter below its configured particles (it is then keeping up only
+        // by running degraded)
         let cut = h.particles < h.overload.particles_configured;
-        if (lag > self.max_lag || cut) && h.status != HealthStatus::Lost {
+        if (lag > self.max_lag || merging || cut) && h.status != HealthStatus::Lost {
             h.status = HealthStatus::Overloaded;
         }
         h
@@ -361,6 +375,7 @@ pub(crate) async fn start(
             health: None,
             waited: Duration::ZERO,
             taken_at: started,
+            merging_at: None,
         }),
         last_estimate: Mutex::new(None),
         served_by,
@@ -538,7 +553,7 @@ async fn intake(
                 if shared.queued.fetch_add(1, Ordering::AcqRel) == 0 && !shared.busy.load(Ordering::Acquire) {
                     // the oldest sample not assimilated is this one: the
                     // lag counts from now, also while it waits for a worker
-                    shared.record(None, Some((Duration::ZERO, arrived)));
+                    shared.record(None, Some((Duration::ZERO, arrived)), false);
                 }
                 if queue.send(Input { received, arrived }).is_err() {
                     shared.queued.fetch_sub(1, Ordering::AcqRel);
@@ -719,7 +734,11 @@ impl FilterTask {
         let mut checkpoints = Checkpoints::new(cfg, shared.started);
         let a = checkpoints.start(cfg, shared.started);
         let now = Instant::now();
-        shared.record(Some(health_of(&a, &checkpoints, cfg.failover.as_ref(), now)), None);
+        shared.record(
+            Some(health_of(&a, &checkpoints, cfg.failover.as_ref(), now)),
+            None,
+            false,
+        );
         self.state = Some(Box::new(FilterState {
             a,
             checkpoints,
@@ -825,7 +844,7 @@ impl FilterTask {
             st.next_snapshot = now + SNAPSHOT_EVERY;
             health_of(&st.a, &st.checkpoints, self.cfg.failover.as_ref(), now)
         });
-        shared.record(health, taken);
+        shared.record(health, taken, st.lagging);
     }
 
     /// The queue is closed and empty: flush, write the last checkpoint,
@@ -842,6 +861,7 @@ impl FilterTask {
         self.shared.record(
             Some(health_of(&st.a, &st.checkpoints, self.cfg.failover.as_ref(), now)),
             None,
+            false,
         );
         if let Some(exit) = self.exit.take() {
             let _ = exit.send(Ok(FilterExit {
