@@ -28,6 +28,7 @@
 //!   summary of older ones ([`history`]).
 
 pub mod consistency;
+mod error;
 pub mod history;
 pub mod kernel;
 pub mod motion;
@@ -42,6 +43,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::model::measurement::MeasurementModel;
+pub use error::FilterError;
 use history::History;
 use motion::MotionModel;
 pub use particles::Particles;
@@ -294,6 +296,82 @@ pub struct FilterState<P, R = Xoshiro256PlusPlus> {
     /// The self-check's windows ([`consistency::Monitor`]).
     #[serde(default)]
     pub monitor: consistency::Monitor<P>,
+}
+
+impl<P, R> FilterState<P, R> {
+    /// This state fits a filter of `config` whose motion model has a
+    /// velocity iff `has_velocity`.
+    fn check(&self, config: &FilterConfig, has_velocity: bool) -> Result<(), FilterError> {
+        let n = config.particles;
+        let p = &self.particles;
+        let len = |field: &'static str, v: &[f64], want: usize| {
+            if v.len() == want {
+                Ok(())
+            } else {
+                Err(FilterError::Length {
+                    field,
+                    got: v.len(),
+                    want,
+                })
+            }
+        };
+        let finite = |field: &'static str, v: &[f64]| {
+            if v.iter().all(|x| x.is_finite()) {
+                Ok(())
+            } else {
+                Err(FilterError::NonFinite(field))
+            }
+        };
+        for (c, field) in ["particles.x", "particles.y", "particles.z"].into_iter().enumerate() {
+            len(field, &p.pos[c], n)?;
+            finite(field, &p.pos[c])?;
+        }
+        match (&p.vel, has_velocity) {
+            (Some(v), true) => {
+                for c in v {
+                    len("particles.velocity", c, n)?;
+                    finite("particles.velocity", c)?;
+                }
+            }
+            (None, false) => {}
+            (Some(_), false) => {
+                return Err(FilterError::Columns(
+                    "particles carry a velocity; the scenario's motion does not",
+                ));
+            }
+            (None, true) => {
+                return Err(FilterError::Columns(
+                    "particles carry no velocity; the scenario's motion does",
+                ))
+            }
+        }
+        match (&p.log_amp, config.prior.log_amp.is_some()) {
+            (Some(la), true) => {
+                len("particles.log_amp", la, n)?;
+                finite("particles.log_amp", la)?;
+            }
+            (None, false) => {}
+            _ => {
+                return Err(FilterError::Columns(
+                    "amplitude state differs from the scenario's filter.estimate_amplitude",
+                ));
+            }
+        }
+        len("particles.logw", &p.logw, n)?;
+        if p.logw.iter().any(|w| w.is_nan()) || !p.logw.iter().any(|w| w.is_finite()) {
+            return Err(FilterError::Weights);
+        }
+        len("pending", &self.pending, n)?;
+        let past = if config.method == Method::ResampleMove { n } else { 0 };
+        len("ll_past", &self.ll_past, past)?;
+        if !(self.t_s.is_finite() && self.t_s >= 0.0) {
+            return Err(FilterError::Time(self.t_s));
+        }
+        if !(self.mcmc_scale.is_finite() && self.mcmc_scale > 0.0) {
+            return Err(FilterError::McmcScale(self.mcmc_scale));
+        }
+        Ok(())
+    }
 }
 
 /// A particle filter over motion `M`, measurement `L` and RNG `R`.
@@ -714,11 +792,29 @@ where
             moves_deferred: false,
             monitor: consistency::Monitor::default(),
         };
-        Self::from_state(config, motion, model, state)
+        Self::assemble(config, motion, model, state)
     }
 
-    /// Rebuild a filter around a saved state.
-    pub fn from_state(config: FilterConfig, motion: M, model: L, state: FilterState<L::Prepared, R>) -> Self {
+    /// Rebuild a filter around a saved state (a checkpoint's).
+    ///
+    /// # Errors
+    /// [`FilterError`] when the state does not fit `config` and `motion`:
+    /// a column of the wrong length or with a number that is not finite,
+    /// a velocity or amplitude column the model has not (or lacks), no
+    /// finite weight, a negative time or a random-walk scale that is not
+    /// positive.
+    pub fn from_state(
+        config: FilterConfig,
+        motion: M,
+        model: L,
+        state: FilterState<L::Prepared, R>,
+    ) -> Result<Self, FilterError> {
+        state.check(&config, motion.has_velocity())?;
+        Ok(Self::assemble(config, motion, model, state))
+    }
+
+    /// A filter around a state known to fit.
+    fn assemble(config: FilterConfig, motion: M, model: L, state: FilterState<L::Prepared, R>) -> Self {
         Self {
             config,
             motion,
@@ -2526,6 +2622,65 @@ mod tests {
         crate::eval::setup::build_filter(&s, 1).uniform_columns()
     }
 
+    /// A state handed in from outside is refused with its reason when it
+    /// does not fit the filter, and taken back whole when it does.
+    #[test]
+    fn from_state_refuses_a_state_that_does_not_fit() {
+        use super::{Filter, FilterError};
+        for method in [MethodKind::Paper, MethodKind::ResampleMove] {
+            let mut s = Scenario::paper();
+            s.filter.method = Some(method);
+            s.filter.particles = 50;
+            let data = crate::eval::twin::simulate(&s, 4);
+            let mut f = crate::eval::setup::build_filter(&s, 4);
+            for (k, obs) in data[..3].iter().enumerate() {
+                f.step(s.dt_s * (k + 1) as f64, obs);
+            }
+            type State = super::FilterState<crate::model::measurement::PreparedSample>;
+            let rebuild = |edit: &dyn Fn(&mut State)| {
+                let mut st = f.state().clone();
+                edit(&mut st);
+                Filter::from_state(f.config().clone(), *f.motion(), *f.model(), st).map(|g| g.state().clone())
+            };
+            assert_eq!(rebuild(&|_| {}).as_ref(), Ok(f.state()));
+            let cases: Vec<(&dyn Fn(&mut State), FilterError)> = vec![
+                (
+                    &|st| {
+                        st.particles.pos[1].pop();
+                    },
+                    FilterError::Length {
+                        field: "particles.y",
+                        got: 49,
+                        want: 50,
+                    },
+                ),
+                (
+                    &|st| st.particles.pos[2][7] = f64::NAN,
+                    FilterError::NonFinite("particles.z"),
+                ),
+                (&|st| st.particles.logw.fill(f64::NEG_INFINITY), FilterError::Weights),
+                (&|st| st.particles.logw[3] = f64::NAN, FilterError::Weights),
+                (
+                    &|st| st.pending.push(0.0),
+                    FilterError::Length {
+                        field: "pending",
+                        got: 51,
+                        want: 50,
+                    },
+                ),
+                (&|st| st.t_s = -1.0, FilterError::Time(-1.0)),
+                (&|st| st.mcmc_scale = 0.0, FilterError::McmcScale(0.0)),
+                (
+                    &|st| st.particles.vel = Some([vec![0.0; 50], vec![0.0; 50], vec![0.0; 50]]),
+                    FilterError::Columns("particles carry a velocity; the scenario's motion does not"),
+                ),
+            ];
+            for (edit, want) in cases {
+                assert_eq!(rebuild(edit), Err(want.clone()), "{method:?}: {want}");
+            }
+        }
+    }
+
     #[test]
     fn resize_carries_every_per_particle_column_and_keeps_the_cloud() {
         for method in [MethodKind::Paper, MethodKind::ResampleMove] {
@@ -2653,7 +2808,7 @@ mod tests {
         let target = super::Target::amplitude();
         type Twin = super::Filter<crate::model::motion::Motion, crate::model::measurement::EmitterModel>;
         let copy = |f: &Twin| -> Twin {
-            super::Filter::from_state(f.config().clone(), *f.motion(), *f.model(), f.state().clone())
+            super::Filter::from_state(f.config().clone(), *f.motion(), *f.model(), f.state().clone()).unwrap()
         };
         let mut exact = copy(&f);
         exact.mcmc_sweeps(1.0, &target, None);

@@ -80,7 +80,7 @@ pub enum CheckpointError {
     #[error("corrupt body: {0}")]
     Body(String),
     #[error("does not fit the scenario's filter: {0}")]
-    Inconsistent(String),
+    Inconsistent(#[from] crate::filter::FilterError),
 }
 
 /// FNV-1a, 64 bits.

@@ -91,7 +91,7 @@ pub use ticks::{CloseReason, OpenTickSnapshot, MAX_BUFFERED_SAMPLES};
 
 use crate::eval::setup::EmitterFilter;
 use crate::filter::motion::MotionModel;
-use crate::filter::{Estimate, Filter, FilterConfig, FilterState};
+use crate::filter::{Estimate, Filter, FilterState};
 use crate::model::measurement::{MeasurementModel, Observation, PreparedSample};
 use crate::model::motion::Motion;
 use crate::model::scenario::Scenario;
@@ -909,9 +909,8 @@ impl Assimilator {
             config.particles = held;
         }
         let motion = Motion::from_scenario(scenario);
-        check_state(&config, &motion, &snap.filter).map_err(CheckpointError::Inconsistent)?;
         let model = crate::model::measurement::EmitterModel::from_scenario(scenario);
-        let filter = Filter::from_state(config, motion, model, snap.filter);
+        let filter = Filter::from_state(config, motion, model, snap.filter)?;
         let mut a = Self::with_filter(scenario, filter);
         let ticks = TicksSnapshot {
             open: snap.open,
@@ -941,71 +940,6 @@ fn log_sum_exp(v: &[f64], buf: &mut Vec<f64>) -> f64 {
     }
     buf.resize(v.len(), 0.0);
     max + crate::filter::kernel::exp_shifted(v, buf, max).ln()
-}
-
-/// A restored filter state fits the scenario's filter.
-fn check_state(
-    config: &FilterConfig,
-    motion: &Motion,
-    st: &FilterState<PreparedSample, Xoshiro256PlusPlus>,
-) -> Result<(), String> {
-    let n = config.particles;
-    let p = &st.particles;
-    let len = |name: &str, v: &[f64], want: usize| -> Result<(), String> {
-        if v.len() == want {
-            Ok(())
-        } else {
-            Err(format!("{name} has {} values, the scenario's filter {want}", v.len()))
-        }
-    };
-    let finite = |name: &str, v: &[f64]| -> Result<(), String> {
-        if v.iter().all(|x| x.is_finite()) {
-            Ok(())
-        } else {
-            Err(format!("{name} holds a number that is not finite"))
-        }
-    };
-    for (c, name) in ["particles.x", "particles.y", "particles.z"].iter().enumerate() {
-        len(name, &p.pos[c], n)?;
-        finite(name, &p.pos[c])?;
-    }
-    match (&p.vel, motion.has_velocity()) {
-        (Some(v), true) => {
-            for c in v {
-                len("particles.velocity", c, n)?;
-                finite("particles.velocity", c)?;
-            }
-        }
-        (None, false) => {}
-        (Some(_), false) => return Err("particles carry a velocity; the scenario's motion does not".into()),
-        (None, true) => return Err("particles carry no velocity; the scenario's motion does".into()),
-    }
-    match (&p.log_amp, config.prior.log_amp.is_some()) {
-        (Some(la), true) => {
-            len("particles.log_amp", la, n)?;
-            finite("particles.log_amp", la)?;
-        }
-        (None, false) => {}
-        _ => return Err("amplitude state differs from the scenario's filter.estimate_amplitude".into()),
-    }
-    len("particles.logw", &p.logw, n)?;
-    if p.logw.iter().any(|w| w.is_nan()) || !p.logw.iter().any(|w| w.is_finite()) {
-        return Err("particles.logw holds NaN or no finite weight".into());
-    }
-    len("pending", &st.pending, n)?;
-    let past = if config.method == crate::filter::Method::ResampleMove {
-        n
-    } else {
-        0
-    };
-    len("ll_past", &st.ll_past, past)?;
-    if !(st.t_s.is_finite() && st.t_s >= 0.0) {
-        return Err(format!("time {} is not a filter time", st.t_s));
-    }
-    if !(st.mcmc_scale.is_finite() && st.mcmc_scale > 0.0) {
-        return Err(format!("mcmc_scale {} is not positive", st.mcmc_scale));
-    }
-    Ok(())
 }
 
 /// The [`Assimilator`]'s whole state: the body of a checkpoint file.
