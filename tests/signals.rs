@@ -335,6 +335,10 @@ impl Pipeline {
             .expect("emloc watch starts within 30 s")
             .contains("watching")
         {}
+        // Keep draining the watcher's stderr: a dropped receiver would end
+        // the reading thread, close the pipe, and the watcher's next log
+        // line would kill it by SIGPIPE (it restores the default action).
+        std::thread::spawn(move || err.iter().for_each(|line| eprintln!("emloc watch: {line}")));
         Self {
             endpoint,
             children,
