@@ -9,14 +9,32 @@ use emloc::tools::bench::{bench_scenario, scalar_pass, threads_identical};
 
 /// Log-weights of the vectorised pass agree with the per-particle libm
 /// reference to 1e-9 relative, over a cloud spread across the prior box and
-/// one concentrated near the truth, for both likelihoods.
+/// one concentrated near the truth, for both likelihoods, with the
+/// scenario's noise level and with samples that carry their measured noise
+/// (each receiver its own, 2 to 20 % of the amplitude).
 #[test]
 fn fast_pass_matches_scalar_reference() {
-    for kind in [LikelihoodKind::Complex, LikelihoodKind::Amplitude] {
+    for (kind, measured) in [
+        (LikelihoodKind::Complex, false),
+        (LikelihoodKind::Amplitude, false),
+        (LikelihoodKind::Complex, true),
+        (LikelihoodKind::Amplitude, true),
+    ] {
         let s = bench_scenario(20_000, kind);
         let mut rxs: Vec<SimulatedReceiver> = (0..4).map(|i| SimulatedReceiver::new(&s, i, 5)).collect();
         let ticks: Vec<Vec<_>> = (1..=30)
-            .map(|k| rxs.iter_mut().map(|r| r.sample(k)).collect())
+            .map(|k| {
+                rxs.iter_mut()
+                    .enumerate()
+                    .map(|(i, r)| {
+                        let mut o = r.sample(k);
+                        if measured {
+                            o.noise_sigma = Some([0.02, 0.05, 0.1, 0.2][i] * o.value.norm());
+                        }
+                        o
+                    })
+                    .collect()
+            })
             .collect();
         let mut f = build_filter(&s, 5);
         for (k, tick) in ticks.iter().enumerate() {
@@ -32,7 +50,10 @@ fn fast_pass_matches_scalar_reference() {
                 for (a, b) in fast.iter().zip(&reference) {
                     worst = worst.max((a - b).abs() / b.abs().max(1.0));
                 }
-                assert!(worst < 1e-9, "{kind:?} tick {k}: worst relative difference {worst}");
+                assert!(
+                    worst < 1e-9,
+                    "{kind:?} (measured noise {measured}) tick {k}: worst relative difference {worst}"
+                );
                 f.end_tick();
             } else {
                 f.step((k + 1) as f64, tick);

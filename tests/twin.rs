@@ -240,3 +240,91 @@ fn cli_rejects_bad_scenarios_in_one_line() {
     assert_eq!(out.status.code(), Some(2));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// One receiver noisier than the scenario says (25 % of the amplitude per
+/// part where the others have the scenario's 5 %), on the modulus with
+/// resample-move, 12 seeds. Each sample carries the noise its receiver
+/// measured (`noise_sigma`, as an IQ receiver sends it): the filter weighs
+/// that receiver for what it is, so its covariance stays consistent, its
+/// error is smaller and its status ok. Without it, the same data are
+/// weighed as if all four had 5 %.
+#[test]
+fn a_samples_measured_noise_sets_its_weight() {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let s = paper_with(None, 1000);
+    let extra = 0.25f64;
+    let (mut told, mut untold) = (Vec::new(), Vec::new());
+    for seed in 0..12u64 {
+        let mut data = twin::simulate(&s, seed);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1000 + seed);
+        for tick in &mut data {
+            for (i, o) in tick.iter_mut().enumerate() {
+                let a = o.value.norm();
+                if i == 2 {
+                    let (nr, ni): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
+                    o.value += num_complex::Complex64::new(nr, ni) * (extra * a);
+                }
+            }
+        }
+        let measured: Vec<Vec<_>> = data
+            .iter()
+            .map(|tick| {
+                tick.iter()
+                    .enumerate()
+                    .map(|(i, o)| {
+                        let r = if i == 2 {
+                            (extra * extra + 0.05 * 0.05).sqrt()
+                        } else {
+                            0.05
+                        };
+                        let mut o = o.clone();
+                        o.noise_sigma = Some(r * o.value.norm());
+                        o
+                    })
+                    .collect()
+            })
+            .collect();
+        for (d, out) in [(&measured, &mut told), (&data, &mut untold)] {
+            let r = twin::run_on_data(&s, seed, d);
+            let n = r.estimates.len();
+            let nees: f64 = (n - 50..n)
+                .map(|k| {
+                    let (e, c) = (r.errors[k], r.estimates[k].cov_m2);
+                    let p = nalgebra::Matrix2::new(c[0][0], c[0][1], c[1][0], c[1][1]);
+                    let e = nalgebra::Vector2::new(e[0], e[1]);
+                    p.try_inverse().map_or(f64::INFINITY, |pi| (e.transpose() * pi * e)[0])
+                })
+                .sum::<f64>()
+                / 50.0;
+            let err = r.errors[n - 1][0].hypot(r.errors[n - 1][1]);
+            let ok = r.estimates.iter().filter(|e| e.status == FilterStatus::Ok).count();
+            out.push((nees, err, ok));
+        }
+    }
+    let median = |v: &[(f64, f64, usize)], f: fn(&(f64, f64, usize)) -> f64| {
+        let mut x: Vec<f64> = v.iter().map(f).collect();
+        x.sort_by(f64::total_cmp);
+        (x[5] + x[6]) / 2.0
+    };
+    let (nees_told, nees_untold) = (median(&told, |r| r.0), median(&untold, |r| r.0));
+    let (err_told, err_untold) = (median(&told, |r| r.1), median(&untold, |r| r.1));
+    let ok_told: usize = told.iter().map(|r| r.2).sum();
+    let ok_untold: usize = untold.iter().map(|r| r.2).sum();
+    eprintln!(
+        "told: NEES {nees_told:.2}, final error {err_told:.1} m, ok {ok_told}; \
+         untold: NEES {nees_untold:.2}, final error {err_untold:.1} m, ok {ok_untold}"
+    );
+    // measured on an AMD EPYC: told NEES 0.94, 1.0 km, 1188 of 1200 ok;
+    // untold NEES 5.1, 4.3 km, 17 ok (the self-check sees the misfit)
+    assert!(nees_told > 0.5 && nees_told < 4.0, "NEES {nees_told}");
+    assert!(
+        err_told < 0.6 * err_untold,
+        "final error {err_told} m, {err_untold} m untold"
+    );
+    assert!(
+        ok_told > told.len() * 100 * 8 / 10,
+        "ok {ok_told} of {}",
+        told.len() * 100
+    );
+}

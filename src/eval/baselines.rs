@@ -565,6 +565,7 @@ mod tests {
                             t_s: t,
                             rx,
                             value: r.complex(),
+                            noise_sigma: None,
                         }
                     })
                     .collect()

@@ -205,6 +205,7 @@ fn truth_samples(s: &Scenario) -> Vec<Vec<(PreparedSample, Vec3)>> {
                         t_s: t,
                         rx,
                         value: r.complex(),
+                        noise_sigma: None,
                     };
                     (model.prepare(&obs), truth.emitter.position_at(t))
                 })
@@ -973,6 +974,7 @@ mod tests {
                     t_s: t,
                     rx,
                     value,
+                    noise_sigma: None,
                 });
             }
         }
@@ -1066,6 +1068,7 @@ mod tests {
                     t_s: t,
                     rx,
                     value: r.complex(),
+                    noise_sigma: None,
                 };
                 let p = model.prepare(&o);
                 let gr = gradients(&p, g0);

@@ -541,6 +541,7 @@ mod tests {
             t_s: t,
             rx,
             value: r.complex(),
+            noise_sigma: None,
         }
     }
 

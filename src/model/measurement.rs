@@ -37,6 +37,12 @@ pub struct Observation {
     pub t_s: f64,
     pub rx: ReceiverState,
     pub value: Complex64,
+    /// The standard deviation of `value`'s noise per part as the receiver
+    /// measured it (an IQ tone fit's residual), if it did; `None`: the
+    /// scenario's `relative_sigma` of the amplitude. Sets the sample's own
+    /// relative sigma ([`sample_relative_sigma`]).
+    #[serde(default)]
+    pub noise_sigma: Option<f64>,
 }
 
 /// Per-sample constants of Eq. 7, computed once and shared by every
@@ -63,6 +69,22 @@ pub struct PreparedSample {
     pub phase_turns: f64,
     /// The receiver's phase chain: a stable hash of its id.
     pub chain: u64,
+    /// This sample's relative noise sigma per part (r of Eq. 8): the
+    /// scenario's `relative_sigma`, or the one its measured noise gives.
+    pub sigma: f64,
+    /// The relative sd of its modulus for the `amplitude` likelihood (r'
+    /// of [`AmplitudeMoments`] for `sigma`).
+    pub rel_sd: f64,
+}
+
+/// The relative sigma of a sample whose noise was measured: sigma / A per
+/// part, with the amplitude A estimated from the sample's power less the
+/// noise's (|value|^2 - 2 sigma^2, at least sigma^2: a sample near the
+/// noise floor gets r = 1), within [1e-6, 1].
+pub fn sample_relative_sigma(value: Complex64, noise_sigma: f64) -> f64 {
+    let n2 = noise_sigma * noise_sigma;
+    let a = (value.norm_sqr() - 2.0 * n2).max(n2).sqrt();
+    (noise_sigma / a).clamp(1e-6, 1.0)
 }
 
 /// Moments of the Rician modulus |d| / a of a sample whose complex
@@ -164,6 +186,8 @@ pub struct EmitterModel {
     pub relative_sigma: f64,
     /// The moments of the `amplitude` likelihood ([`AmplitudeMoments`]).
     pub amplitude_moments: AmplitudeMoments,
+    /// Which moments: for samples that carry their own noise.
+    pub amplitude_model: AmplitudeModel,
     /// |s|, used when the amplitude is not a state.
     pub amplitude: f64,
     pub frequency_hz: f64,
@@ -307,6 +331,7 @@ impl EmitterModel {
             kind: s.likelihood_used(),
             relative_sigma: s.noise.relative_sigma,
             amplitude_moments: AmplitudeMoments::of(s.noise.relative_sigma, s.filter.amplitude_model),
+            amplitude_model: s.filter.amplitude_model,
             amplitude: s.emitter.amplitude,
             frequency_hz: s.emitter.frequency_hz,
             propagation: Propagation::from_scenario(s),
@@ -341,6 +366,14 @@ impl MeasurementModel for EmitterModel {
 
     fn prepare(&self, obs: &Observation) -> PreparedSample {
         let f = self.frequency_hz;
+        // the scenario's constants unless the receiver measured its noise
+        let (sigma, moments) = match obs.noise_sigma.filter(|n| *n > 0.0 && n.is_finite()) {
+            None => (self.relative_sigma, self.amplitude_moments),
+            Some(n) => {
+                let r = sample_relative_sigma(obs.value, n);
+                (r, AmplitudeMoments::of(r, self.amplitude_model))
+            }
+        };
         PreparedSample {
             t_s: obs.t_s,
             p: obs.rx.position_m,
@@ -355,7 +388,9 @@ impl MeasurementModel for EmitterModel {
             phase_turns: obs.value.im.atan2(obs.value.re) / std::f64::consts::TAU,
             chain: crate::model::propagation::stable_hash(&obs.receiver),
             // the likelihood's q = |d| / mu (module docs)
-            modulus: obs.value.norm() / self.amplitude_moments.mean,
+            modulus: obs.value.norm() / moments.mean,
+            sigma,
+            rel_sd: moments.rel_sd,
         }
     }
 
@@ -371,7 +406,7 @@ impl MeasurementModel for EmitterModel {
             self.amplitude.ln()
         };
         let u = s.gain.ln() + ln_amp - 0.5 * d2.ln();
-        let (l, l1, l2) = amplitude_ll_in_u(s.modulus, u, self.amplitude_moments.rel_sd);
+        let (l, l1, l2) = amplitude_ll_in_u(s.modulus, u, s.rel_sd);
         // du/dx = -(G - P) / d^2; du/dln|s| = 1
         let mut du = [
             -rel[0] / d2,
@@ -405,12 +440,12 @@ impl MeasurementModel for EmitterModel {
             LikelihoodKind::Amplitude => KernelForm::Amplitude {
                 s,
                 scale,
-                rel_sd: self.amplitude_moments.rel_sd,
+                rel_sd: s.rel_sd,
             },
             LikelihoodKind::Complex => KernelForm::Complex {
                 s,
                 scale,
-                sigma: self.relative_sigma,
+                sigma: s.sigma,
             },
         })
     }
@@ -455,8 +490,8 @@ impl MeasurementModel for EmitterModel {
             modulus_raw: s.re.hypot(s.im),
             modulus: s.modulus,
             predicted: a,
-            floor_sigma: self.relative_sigma * a,
-            rel_sd: self.amplitude_moments.rel_sd,
+            floor_sigma: s.sigma * a,
+            rel_sd: s.rel_sd,
             grad_ln_amplitude: [-rel[0] / d2, -rel[1] / d2, -rel[2] / d2],
         })
     }
@@ -475,12 +510,12 @@ impl MeasurementModel for EmitterModel {
         let (a, turns) = self.predict(s, pos, log_amp);
         match self.kind {
             LikelihoodKind::Amplitude => {
-                let sigma = self.amplitude_moments.rel_sd * a;
+                let sigma = s.rel_sd * a;
                 let z = (s.modulus - a) / sigma;
                 -0.5 * z * z - sigma.ln() - 0.5 * LN_2PI
             }
             LikelihoodKind::Complex => {
-                let sigma = self.relative_sigma * a;
+                let sigma = s.sigma * a;
                 let (sin, cos) = (std::f64::consts::TAU * turns).sin_cos();
                 let er = s.re - a * cos;
                 let ei = s.im - a * sin;
@@ -551,6 +586,7 @@ mod tests {
                 t_s: t,
                 rx,
                 value: r.complex(),
+                noise_sigma: None,
             },
             truth,
         )
@@ -575,6 +611,7 @@ mod tests {
                 t_s: 7.0,
                 rx,
                 value: r.complex(),
+                noise_sigma: None,
             };
             let p = m.prepare(&obs);
             let (a, turns) = m.predict(&p, truth.emitter.position_m, None);
@@ -612,6 +649,78 @@ mod tests {
         ];
         let drop = m.log_likelihood_one(&p, g, None) - m.log_likelihood_one(&p, shifted, None);
         assert!((drop - 400.0).abs() < 10.0, "drop {drop}");
+    }
+
+    /// A sample without `noise_sigma` is prepared with the scenario's
+    /// constants bit for bit; one with it is weighed exactly as a scenario
+    /// whose `relative_sigma` is the sample's own r would weigh it, for both
+    /// likelihoods and both amplitude models, and more sharply the less
+    /// noise it measured.
+    #[test]
+    fn a_measured_noise_is_the_samples_own_sigma() {
+        let s = Scenario::paper();
+        let base = EmitterModel::from_scenario(&s);
+        let (obs, truth) = paper_obs(&base, 1, 3.0);
+        let g = truth.emitter.position_m;
+        let p = base.prepare(&obs);
+        assert_eq!(p.sigma.to_bits(), s.noise.relative_sigma.to_bits());
+        assert_eq!(p.rel_sd.to_bits(), base.amplitude_moments.rel_sd.to_bits());
+        assert_eq!(
+            p.modulus.to_bits(),
+            (obs.value.norm() / base.amplitude_moments.mean).to_bits()
+        );
+        let a = obs.value.norm();
+        // r = sigma / sqrt(|d|^2 - 2 sigma^2), within [1e-6, 1]
+        approx::assert_relative_eq!(
+            sample_relative_sigma(obs.value, 0.2 * a),
+            0.2 / (1.0f64 - 0.08).sqrt(),
+            max_relative = 1e-12
+        );
+        assert_eq!(sample_relative_sigma(obs.value, a), 1.0);
+        assert_eq!(sample_relative_sigma(obs.value, 10.0 * a), 1.0);
+        assert_eq!(sample_relative_sigma(obs.value, 1e-9 * a), 1e-6);
+        let points = [
+            g,
+            [g[0] + 300.0, g[1] - 200.0, g[2]],
+            [g[0] - 4000.0, g[1], g[2] + 50.0],
+        ];
+        for amplitude_model in [AmplitudeModel::Rice, AmplitudeModel::Gaussian] {
+            for kind in [LikelihoodKind::Amplitude, LikelihoodKind::Complex] {
+                let mut sharpness = Vec::new();
+                for noise in [0.01, 0.05, 0.2] {
+                    let mut m = base;
+                    m.kind = kind;
+                    m.amplitude_model = amplitude_model;
+                    m.amplitude_moments = AmplitudeMoments::of(s.noise.relative_sigma, amplitude_model);
+                    let mut o = obs.clone();
+                    o.noise_sigma = Some(noise * a);
+                    let measured = m.prepare(&o);
+                    let r = sample_relative_sigma(o.value, noise * a);
+                    assert_eq!(measured.sigma, r);
+                    let mut same = m;
+                    same.relative_sigma = r;
+                    same.amplitude_moments = AmplitudeMoments::of(r, amplitude_model);
+                    let told = same.prepare(&obs);
+                    for x in points {
+                        let (l1, l2) = (
+                            m.log_likelihood_one(&measured, x, None),
+                            same.log_likelihood_one(&told, x, None),
+                        );
+                        assert!(
+                            (l1 - l2).abs() <= 1e-12 * l2.abs().max(1.0),
+                            "{kind:?} {noise}: {l1} vs {l2}"
+                        );
+                    }
+                    let off = [g[0] + 2000.0, g[1], g[2]];
+                    sharpness
+                        .push(m.log_likelihood_one(&measured, g, None) - m.log_likelihood_one(&measured, off, None));
+                }
+                assert!(
+                    sharpness[0] > sharpness[1] && sharpness[1] > sharpness[2],
+                    "{kind:?}: {sharpness:?}"
+                );
+            }
+        }
     }
 
     #[test]
@@ -749,6 +858,7 @@ mod tests {
                 t_s: 1.0,
                 rx,
                 value: Complex64::from_polar(modulus, phase),
+                noise_sigma: None,
             }));
         }
         out

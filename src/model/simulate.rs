@@ -210,6 +210,7 @@ impl SimulatedReceiver {
             t_s: t,
             rx,
             value,
+            noise_sigma: None,
         }
     }
 }

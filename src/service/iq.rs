@@ -389,6 +389,7 @@ pub fn tick_sample(
                 center_frequency_hz,
             },
             value: fit.value / iq_scale,
+            noise_sigma: Some(fit.value_sigma / iq_scale),
         },
         noise_sigma: fit.value_sigma / iq_scale,
         position_sigma_m: state.sigma_m,

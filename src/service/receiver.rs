@@ -95,7 +95,6 @@ impl Samples {
             Self::Simulated(sim) => Ok(Some(SampleMsg::from_observation(scenario, &sim.sample(k)))),
             Self::Iq(src) => Ok(src.sample(k)?.map(|s| {
                 let mut m = SampleMsg::from_observation(scenario, &s.obs);
-                m.noise_sigma = Some(s.noise_sigma);
                 m.position_sigma_m = s.position_sigma_m;
                 m
             })),
@@ -510,7 +509,6 @@ async fn publish_live(
                         iq.iq_scale,
                     );
                     let mut m = SampleMsg::from_observation(&s.name, &x.obs);
-                    m.noise_sigma = Some(x.noise_sigma);
                     m.position_sigma_m = x.position_sigma_m;
                     if let Some(p) = &positions {
                         p.apply(&mut m, std::time::Instant::now());

@@ -326,7 +326,7 @@ impl SampleMsg {
                 re: obs.value.re,
                 im: obs.value.im,
             },
-            noise_sigma: None,
+            noise_sigma: obs.noise_sigma,
             position_sigma_m: None,
         }
     }
@@ -344,6 +344,7 @@ impl SampleMsg {
                 center_frequency_hz: self.center_frequency_hz,
             },
             value: num_complex::Complex64::new(self.value.re, self.value.im),
+            noise_sigma: self.noise_sigma,
         }
     }
 }

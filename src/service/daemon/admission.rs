@@ -156,9 +156,16 @@ impl Admission {
             .iter()
             .chain(&rx.position_m)
             .chain(&rx.velocity_mps)
+            .chain(&obs.noise_sigma)
             .all(|v| v.is_finite());
         if !finite {
             return Err((Reject::NonFinite, format!("seq {}: a number is not finite", obs.seq)));
+        }
+        if let Some(n) = obs.noise_sigma.filter(|n| *n <= 0.0) {
+            return Err((
+                Reject::OutOfRange,
+                format!("seq {}: noise_sigma {n:e} is not above 0", obs.seq),
+            ));
         }
         let l = &self.limits;
         let modulus = obs.value.norm();
@@ -349,6 +356,9 @@ mod tests {
             (edit(&|o| o.rx.center_frequency_hz = 0.0), Reject::OutOfRange),
             (edit(&|o| o.rx.center_frequency_hz = 2e12), Reject::OutOfRange),
             (edit(&|o| o.rx.lna_gain_db = -401.0), Reject::OutOfRange),
+            (edit(&|o| o.noise_sigma = Some(f64::NAN)), Reject::NonFinite),
+            (edit(&|o| o.noise_sigma = Some(0.0)), Reject::OutOfRange),
+            (edit(&|o| o.noise_sigma = Some(-1.0)), Reject::OutOfRange),
             (edit(&|o| o.t_s += 0.5 * s.dt_s), Reject::TimeMismatch),
             (
                 edit(&|o| {

@@ -536,6 +536,7 @@ mod tests {
                 center_frequency_hz: 1e9,
             },
             value: Complex64::new(1.0, 0.0),
+            noise_sigma: None,
         }
     }
 
