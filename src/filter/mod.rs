@@ -2643,7 +2643,8 @@ mod tests {
                 Filter::from_state(f.config().clone(), *f.motion(), *f.model(), st).map(|g| g.state().clone())
             };
             assert_eq!(rebuild(&|_| {}).as_ref(), Ok(f.state()));
-            let cases: Vec<(&dyn Fn(&mut State), FilterError)> = vec![
+            type Edit<'a> = &'a dyn Fn(&mut State);
+            let cases: Vec<(Edit, FilterError)> = vec![
                 (
                     &|st| {
                         st.particles.pos[1].pop();
