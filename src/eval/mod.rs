@@ -5,9 +5,12 @@
 
 pub mod baselines;
 pub mod crlb;
+#[cfg(feature = "tools")]
 pub mod figures;
 pub mod metrics;
+#[cfg(feature = "tools")]
 pub mod plotting;
+#[cfg(feature = "tools")]
 pub mod report;
 pub mod setup;
 pub mod twin;

@@ -11,7 +11,9 @@ pub mod iq;
 pub mod keys;
 pub mod position;
 pub mod receiver;
+#[cfg(feature = "tools")]
 pub mod record;
+#[cfg(feature = "tools")]
 pub mod recording;
 pub mod rtl_tcp;
 pub mod sigmf;

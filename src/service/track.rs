@@ -307,6 +307,13 @@ pub fn parse_csv(text: &str, frame: &LocalFrame, epoch: Option<Epoch>) -> Result
     csv_points(text, frame, epoch).map_err(|e| one_line(&e))
 }
 
+/// CSV tracks need the `csv` crate, which comes with the `tools` feature.
+#[cfg(not(feature = "tools"))]
+fn csv_points(_: &str, _: &LocalFrame, _: Option<Epoch>) -> Result<Vec<TrackPoint>, String> {
+    Err("not GPX, and this emloc was built without the `tools` feature, which reads CSV tracks".into())
+}
+
+#[cfg(feature = "tools")]
 fn csv_points(text: &str, frame: &LocalFrame, epoch: Option<Epoch>) -> Result<Vec<TrackPoint>, String> {
     let mut rd = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)

@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 use tokio_util::sync::CancellationToken;
 
 use crate::model::scenario::{Scenario, ScenarioError};
-use crate::service::recording::RecordingError;
 use crate::service::transport::{Mode, ZenohOptions, DEFAULT_ENDPOINT};
 use crate::service::wire::Format;
 
@@ -127,7 +126,7 @@ pub fn exit_code(e: &anyhow::Error) -> i32 {
     let bad = |c: &(dyn std::error::Error + 'static)| {
         c.is::<ScenarioError>()
             || c.is::<BadInput>()
-            || matches!(c.downcast_ref(), Some(RecordingError::NotMcap { .. }))
+            || tool_bad_input(c)
             || c.is::<crate::service::sigmf::SigmfError>()
             || c.is::<crate::service::track::TrackError>()
             || c.is::<crate::service::iq::IqError>()
@@ -140,16 +139,29 @@ pub fn exit_code(e: &anyhow::Error) -> i32 {
                         | ReceiverError::NoRecorder { .. }
                 )
             })
-            || c.downcast_ref::<crate::tools::tak::TakError>()
-                .is_some_and(|t| t.is_bad_input())
-            || c.downcast_ref::<crate::tools::web::WebError>()
-                .is_some_and(|w| w.is_bad_input())
     };
     if e.chain().any(bad) {
         2
     } else {
         1
     }
+}
+
+/// A recording that is not MCAP, a `--cot` target or a `--tiles` source
+/// that cannot be used.
+#[cfg(feature = "tools")]
+fn tool_bad_input(c: &(dyn std::error::Error + 'static)) -> bool {
+    use crate::service::recording::RecordingError;
+    matches!(c.downcast_ref(), Some(RecordingError::NotMcap { .. }))
+        || c.downcast_ref::<crate::tools::tak::TakError>()
+            .is_some_and(|t| t.is_bad_input())
+        || c.downcast_ref::<crate::tools::web::WebError>()
+            .is_some_and(|w| w.is_bad_input())
+}
+
+#[cfg(not(feature = "tools"))]
+fn tool_bad_input(_: &(dyn std::error::Error + 'static)) -> bool {
+    false
 }
 
 /// An error and its causes on one line, each said once: what the binaries

@@ -2,16 +2,28 @@
 //! loopback demo, the load test, the benchmark, the exports (GeoJSON, KML,
 //! CSV, GPX), the record and replay commands, the TAK bridge, the live
 //! page with its offline tiles, and the zenoh router. Nothing below imports from here.
+//!
+//! All but the flags ([`cli`]), the daemon's command ([`filterd`]), the
+//! router and `declare` are behind the `tools` cargo feature (on by
+//! default), so that a build without it carries none of their crates.
 
+#[cfg(feature = "tools")]
 pub mod bench;
 pub mod cli;
 pub mod declare;
+#[cfg(feature = "tools")]
 pub mod demo;
+#[cfg(feature = "tools")]
 pub mod export;
 pub mod filterd;
+#[cfg(feature = "tools")]
 pub mod loadtest;
+#[cfg(feature = "tools")]
 pub mod mesh;
+#[cfg(feature = "tools")]
 pub mod record;
 pub mod router;
+#[cfg(feature = "tools")]
 pub mod tak;
+#[cfg(feature = "tools")]
 pub mod web;
