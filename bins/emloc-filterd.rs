@@ -51,6 +51,6 @@ fn main() {
         .and_then(|rt| rt.block_on(run(args)));
     if let Err(e) = result {
         eprintln!("emloc-filterd: error: {}", cli::error_line(&e));
-        std::process::exit(cli::exit_code(&e));
+        std::process::exit(emloc::tools::exit::code(&e));
     }
 }

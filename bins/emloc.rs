@@ -934,7 +934,7 @@ fn loadtest_cmd(a: emloc::tools::loadtest::LoadtestArgs) -> Result<()> {
         .context("starting the runtime")?
         .block_on(async {
             let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            let (json, text) = emloc::tools::loadtest::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
+            let (json, text) = emloc::tools::mesh::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
             if a.json {
                 println!("{json}");
             } else {
@@ -999,7 +999,7 @@ fn main() {
     if let Err(e) = result {
         eprintln!("error: {}", emloc::tools::cli::error_line(&e));
         // 2 for a bad scenario (or flag overriding it), 1 for the rest
-        std::process::exit(emloc::tools::cli::exit_code(&e));
+        std::process::exit(emloc::tools::exit::code(&e));
     }
 }
 

@@ -325,7 +325,7 @@ fn the_gpx_parses_and_holds_the_tracks_and_the_estimates() {
     for (frame, local) in [(None, false), (s.geodetic_frame(), true)] {
         let e = export::render(&data, ExportFormat::Gpx, frame, local).unwrap_err();
         assert!(e.is::<emloc::tools::cli::BadInput>(), "{e}");
-        assert_eq!(emloc::tools::cli::exit_code(&e), 2);
+        assert_eq!(emloc::tools::exit::code(&e), 2);
     }
 }
 

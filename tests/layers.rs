@@ -4,8 +4,11 @@
 //! string literals and `#[cfg(test)]` modules left out: a unit test may
 //! build its fixture from a higher layer) and fails on one that points up.
 //! Two more rules: `filter` never names the file schema
-//! (`model::scenario`), and only `service/transport.rs` names zenoh.
+//! (`model::scenario`), and only `service/transport.rs` names zenoh. And
+//! no two modules import each other (a folder's `mod.rs` and the files
+//! inside it may, as parent and child).
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 const LAYERS: [&str; 5] = ["model", "filter", "eval", "service", "tools"];
@@ -71,6 +74,115 @@ fn violations(layer: &str, file: &str, text: &str) -> Vec<String> {
     found
 }
 
+/// The module a file under `src/` is: `service/daemon/mod.rs` is
+/// `service::daemon`, `eval/twin.rs` is `eval::twin`.
+fn module_of(rel: &str) -> String {
+    let path = rel.strip_suffix(".rs").unwrap_or(rel);
+    let path = path.strip_suffix("/mod").unwrap_or(path);
+    path.replace('/', "::")
+}
+
+fn ident_at(s: &str) -> &str {
+    let end = s.find(|c: char| !(c.is_alphanumeric() || c == '_')).unwrap_or(s.len());
+    &s[..end]
+}
+
+/// The paths that start at `s` (just after `crate::`, `super::` or
+/// `self::`), as segments after `base`: `a::b::C` is one, `a::{b, c::D}`
+/// is two.
+fn paths_at(base: &[String], s: &str) -> Vec<Vec<String>> {
+    let mut segs = base.to_vec();
+    let mut rest = s;
+    loop {
+        let id = ident_at(rest);
+        if id.is_empty() {
+            break;
+        }
+        segs.push(id.to_string());
+        rest = &rest[id.len()..];
+        match rest.strip_prefix("::") {
+            Some(r) => rest = r,
+            None => return vec![segs],
+        }
+    }
+    let Some(group) = rest.strip_prefix('{') else {
+        return vec![segs];
+    };
+    let mut out = Vec::new();
+    let (mut depth, mut start) = (0usize, 0usize);
+    for (i, c) in group.char_indices() {
+        match c {
+            '{' => depth += 1,
+            '}' if depth == 0 => {
+                out.extend(paths_at(&segs, group[start..i].trim_start()));
+                break;
+            }
+            '}' => depth -= 1,
+            ',' if depth == 0 => {
+                out.extend(paths_at(&segs, group[start..i].trim_start()));
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+/// The other modules of `modules` that the code of `module` names through
+/// `crate::`, `super::` or `self::` paths (each resolved to the longest
+/// prefix that is a module).
+fn imported_modules(module: &str, code: &str, modules: &BTreeSet<String>) -> BTreeSet<String> {
+    let own: Vec<String> = module.split("::").map(str::to_string).collect();
+    let parent = &own[..own.len() - 1];
+    let mut out = BTreeSet::new();
+    for (word, base) in [("crate::", &[][..]), ("super::", parent), ("self::", &own[..])] {
+        let mut rest = code;
+        while let Some(i) = rest.find(word) {
+            let before = rest[..i].chars().last();
+            rest = &rest[i + word.len()..];
+            if before.is_some_and(|c| c.is_alphanumeric() || c == '_' || c == ':') {
+                continue;
+            }
+            for path in paths_at(base, rest) {
+                let found = (1..=path.len())
+                    .rev()
+                    .map(|k| path[..k].join("::"))
+                    .find(|m| modules.contains(m));
+                if let Some(m) = found {
+                    if m != module {
+                        out.insert(m);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Each pair of modules that import each other where neither is inside the
+/// other, as "a <-> b".
+fn circles(code: &BTreeMap<String, String>) -> Vec<String> {
+    let modules: BTreeSet<String> = code.keys().cloned().collect();
+    let edges: BTreeMap<&String, BTreeSet<String>> = code
+        .iter()
+        .map(|(m, c)| (m, imported_modules(m, c, &modules)))
+        .collect();
+    let inside = |a: &str, b: &str| a.starts_with(&format!("{b}::"));
+    let mut found = Vec::new();
+    for (a, uses) in &edges {
+        for b in uses {
+            if a.as_str() < b.as_str()
+                && !inside(a, b)
+                && !inside(b, a)
+                && edges.get(b).is_some_and(|u| u.contains(a.as_str()))
+            {
+                found.push(format!("{a} <-> {b}"));
+            }
+        }
+    }
+    found
+}
+
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
     for entry in std::fs::read_dir(dir).expect("readable src/") {
         let p = entry.expect("a directory entry").path();
@@ -101,6 +213,48 @@ fn imports_go_down_the_layers_only() {
     }
     assert!(checked >= 30, "only {checked} files found under src/");
     assert!(found.is_empty(), "imports against the layers:\n{}", found.join("\n"));
+}
+
+#[test]
+fn no_two_modules_import_each_other() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let code: BTreeMap<String, String> = files
+        .iter()
+        .filter_map(|p| {
+            let rel = p.strip_prefix(&src).unwrap().to_string_lossy().replace('\\', "/");
+            (rel != "lib.rs").then(|| (module_of(&rel), code_of(&std::fs::read_to_string(p).unwrap())))
+        })
+        .collect();
+    assert!(code.contains_key("service::daemon") && code.contains_key("eval::twin"));
+    let found = circles(&code);
+    assert!(
+        found.is_empty(),
+        "modules that import each other:\n{}",
+        found.join("\n")
+    );
+}
+
+#[test]
+fn the_circle_check_sees_a_circle_and_leaves_parent_and_child() {
+    let code = |pairs: &[(&str, &str)]| -> BTreeMap<String, String> {
+        pairs.iter().map(|(m, c)| (m.to_string(), c.to_string())).collect()
+    };
+    let two = code(&[
+        ("tools::a", "use super::b::run;"),
+        ("tools::b", "use crate::tools::{a::Args, c};"),
+        ("tools::c", ""),
+        ("tools", ""),
+    ]);
+    assert_eq!(circles(&two), vec!["tools::a <-> tools::b".to_string()]);
+    let family = code(&[
+        ("service::daemon", "pub use run::Report; use self::run::x;"),
+        ("service::daemon::run", "use super::Assimilator;"),
+    ]);
+    assert!(circles(&family).is_empty());
+    assert_eq!(module_of("service/daemon/mod.rs"), "service::daemon");
+    assert_eq!(module_of("eval/twin.rs"), "eval::twin");
 }
 
 #[test]

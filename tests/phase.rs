@@ -138,7 +138,7 @@ fn no_nuisances_keep_the_data_and_offsets_change_only_the_phase() {
     // with offsets: the same noise added to the truth turned by each
     // receiver's offset
     let c = twin::simulate(&base, 3);
-    let truth = emloc::model::propagation::Truth::from_scenario(&base);
+    let truth = base.truth();
     for i in 0..base.receivers.len() {
         let offset = SimulatedReceiver::new(&base, i, 3).nuisances().phase_offset_turns;
         assert!((0.0..1.0).contains(&offset));

@@ -9,7 +9,6 @@
 use std::time::Instant;
 
 use emloc::eval::twin;
-use emloc::model::propagation::Truth;
 use emloc::model::scenario::{Scenario, PAPER_TOML};
 use emloc::service::daemon::{Assimilator, Reject};
 
@@ -639,7 +638,7 @@ fn receivers_the_daemon_would_reject_are_errors() {
 fn a_scenario_at_the_daemons_limits_is_taken_whole_by_the_daemon() {
     let mut s = Scenario::paper();
     s.steps = 40;
-    let truth = Truth::from_scenario(&s);
+    let truth = s.truth();
     let (mut pos, mut speed, mut modulus) = (0.0f64, 0.0f64, 0.0f64);
     for i in 0..s.receivers.len() {
         speed = speed.max(emloc::model::propagation::norm(s.receivers[i].velocity_mps));

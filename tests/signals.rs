@@ -11,7 +11,6 @@ use num_complex::Complex64;
 
 use emloc::eval::twin;
 use emloc::model::measurement::Observation;
-use emloc::model::propagation::Truth;
 use emloc::model::scenario::Scenario;
 use emloc::model::simulate::Nuisances;
 use emloc::service::iq::{IqConfig, IqSource};
@@ -39,7 +38,7 @@ fn tick_samples(s: &Scenario, dir: &Path, cfg: &IqConfig) -> Vec<Vec<Observation
 #[test]
 fn project_recordings_read_back_as_the_models_tick_samples() {
     let s = iq_scenario();
-    let truth = Truth::from_scenario(&s);
+    let truth = s.truth();
     for datatype in ["cf32_le", "ci16_le"] {
         let dir = tempfile::tempdir().unwrap();
         let cfg = SigmfTwinConfig {
@@ -623,7 +622,7 @@ fn rtl_tcp_streams_localise_like_their_recordings() {
         w.write(&decoded).unwrap();
         w.finish().unwrap();
         // its track, as CSV on the scenario clock
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let mut csv = String::from("t_s,x_m,y_m,z_m\n");
         for j in 0..=(10 * (steps + 1)) {
             let t = f64::from(j) / 10.0;

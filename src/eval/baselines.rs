@@ -39,46 +39,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::metrics::rmse;
+pub use crate::eval::metrics::{BaselineScore, Baselines, Fix};
 use crate::model::measurement::{EmitterModel, MeasurementModel, Observation, PreparedSample};
-use crate::model::propagation::{gain_linear, Truth, Vec3};
+use crate::model::propagation::{gain_linear, Vec3};
 use crate::model::scenario::{LikelihoodKind, Scenario};
-
-/// One baseline's estimate at one step.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Fix {
-    /// Estimated (x, y), m.
-    pub position_m: [f64; 2],
-    /// The solver had no answer at this step; `position_m` is carried over.
-    pub failed: bool,
-}
-
-/// One baseline's scores on one run (Eq. 9 and more), as the twin reports
-/// a filter's.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct BaselineScore {
-    /// Eq. 9 over all steps, m.
-    pub rmse_x_m: f64,
-    pub rmse_y_m: f64,
-    /// Eq. 9 over the second half of the steps (51-100 of 100), m.
-    pub rmse_x_m_last50: f64,
-    pub rmse_y_m_last50: f64,
-    /// Signed error at the last step, m.
-    pub final_error_x_m: f64,
-    pub final_error_y_m: f64,
-    /// Steps where the solver failed.
-    pub failures: u32,
-    /// The per-step estimates (not serialised).
-    #[serde(skip)]
-    pub fixes: Vec<Fix>,
-}
-
-/// The three baselines on one run's data.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct Baselines {
-    pub rss_ls_snapshot: BaselineScore,
-    pub rss_ls_stacked: BaselineScore,
-    pub ml_grid: BaselineScore,
-}
 
 /// The emitter's z as the baselines take it (module docs).
 pub fn known_z(s: &Scenario) -> f64 {
@@ -116,7 +80,7 @@ pub fn run_all(s: &Scenario, data: &[Vec<Observation>]) -> Baselines {
 /// Score per-step fixes (step k at t = k dt) against the true emitter
 /// position with Eq. 9.
 pub fn score(s: &Scenario, fixes: Vec<Fix>) -> BaselineScore {
-    let truth = Truth::from_scenario(s);
+    let truth = s.truth();
     let errors: Vec<[f64; 2]> = fixes
         .iter()
         .enumerate()
@@ -552,7 +516,7 @@ mod tests {
 
     /// The scenario's samples without noise: `[k-1][i]`.
     fn noise_free(s: &Scenario) -> Vec<Vec<Observation>> {
-        let truth = Truth::from_scenario(s);
+        let truth = s.truth();
         (1..=s.steps)
             .map(|k| {
                 let t = truth.time_of_step(k);

@@ -73,7 +73,7 @@ use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix4, Matrix4xX, Vector2, 
 use serde::{Deserialize, Serialize};
 
 use crate::model::measurement::{EmitterModel, MeasurementModel, Observation, PreparedSample};
-use crate::model::propagation::{dot, sub, Truth, Vec3};
+use crate::model::propagation::{dot, sub, Vec3};
 use crate::model::scenario::{LikelihoodKind, MotionKind, Scenario};
 
 /// The bound on the estimation error: square roots of the diagonal of the
@@ -191,7 +191,7 @@ pub fn gradients(s: &PreparedSample, g: Vec3) -> Gradients {
 /// prepared as the filter prepares them: `[k-1][i]` = (sample, emitter
 /// position at t = k dt).
 fn truth_samples(s: &Scenario) -> Vec<Vec<(PreparedSample, Vec3)>> {
-    let truth = Truth::from_scenario(s);
+    let truth = s.truth();
     let model = EmitterModel::from_scenario(s);
     (1..=s.steps)
         .map(|k| {
@@ -949,7 +949,7 @@ mod tests {
         s.filter.likelihood = LikelihoodKind::Complex;
         s.noise.phase_offset = crate::model::scenario::PhaseOffset::Random;
         s.noise.frequency_offset_hz = 20.0;
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(noise_seed.unwrap_or(0));
         let mut out = Vec::new();
         for k in 1..=steps {
@@ -1054,7 +1054,7 @@ mod tests {
         // degree 0 on data with a phase offset only
         let (mut s0, _) = phase_data(30, None);
         s0.noise.frequency_offset_hz = 0.0;
-        let truth = Truth::from_scenario(&s0);
+        let truth = s0.truth();
         let mut prepared = Vec::new();
         let mut sums = vec![PhaseSums::default(); s0.receivers.len()];
         for k in 1..=30u32 {

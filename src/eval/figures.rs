@@ -33,7 +33,6 @@ use crate::eval::plotting::{
 use crate::eval::setup::EmitterFilter;
 use crate::eval::twin::{self, Observer};
 use crate::filter::{normalise, Estimate};
-use crate::model::propagation::Truth;
 use crate::model::scenario::Scenario;
 
 /// Most particles drawn in a cloud; beyond it a systematic subset plus
@@ -240,7 +239,7 @@ const RX: RGBColor = RGBColor(0, 140, 70);
 const GREY: RGBColor = RGBColor(120, 120, 120);
 
 fn truth_xy(c: &Capture, t_s: f64) -> [f64; 2] {
-    let g = Truth::from_scenario(&c.scenario).emitter.position_at(t_s);
+    let g = c.scenario.truth().emitter.position_at(t_s);
     [g[0], g[1]]
 }
 
@@ -369,7 +368,7 @@ impl Figure for Fig2<'_> {
         ];
         let lh = legend_height(entries.len(), 2);
         let (plot, legend) = rest.split_vertically(rest.dim_in_pixel().1 - lh);
-        let truth = Truth::from_scenario(s);
+        let truth = s.truth();
         let t_end = s.dt_s * f64::from(s.steps);
         let [lo, hi] = [s.filter.prior_min_m, s.filter.prior_max_m];
         let rx_x = truth

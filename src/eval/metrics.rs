@@ -4,8 +4,48 @@
 use serde::{Deserialize, Serialize};
 
 use crate::filter::{Estimate, FilterStatus};
-use crate::model::propagation::Truth;
 use crate::model::scenario::Scenario;
+
+// The classical baselines' scores live here, beside the filter's, so that
+// `eval::baselines` (which computes them) imports this module and not the
+// other way round.
+
+/// One baseline's estimate at one step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Fix {
+    /// Estimated (x, y), m.
+    pub position_m: [f64; 2],
+    /// The solver had no answer at this step; `position_m` is carried over.
+    pub failed: bool,
+}
+
+/// One baseline's scores on one run (Eq. 9 and more), as the twin reports
+/// a filter's.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct BaselineScore {
+    /// Eq. 9 over all steps, m.
+    pub rmse_x_m: f64,
+    pub rmse_y_m: f64,
+    /// Eq. 9 over the second half of the steps (51-100 of 100), m.
+    pub rmse_x_m_last50: f64,
+    pub rmse_y_m_last50: f64,
+    /// Signed error at the last step, m.
+    pub final_error_x_m: f64,
+    pub final_error_y_m: f64,
+    /// Steps where the solver failed.
+    pub failures: u32,
+    /// The per-step estimates (not serialised).
+    #[serde(skip)]
+    pub fixes: Vec<Fix>,
+}
+
+/// The three baselines on one run's data.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Baselines {
+    pub rss_ls_snapshot: BaselineScore,
+    pub rss_ls_stacked: BaselineScore,
+    pub ml_grid: BaselineScore,
+}
 
 /// Scores of one run (Eq. 9 and more).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -26,7 +66,7 @@ pub struct RunResult {
     /// Per-step errors (x, y), m.
     /// The classical baselines on the same data.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub baselines: Option<crate::eval::baselines::Baselines>,
+    pub baselines: Option<Baselines>,
     /// The filter's work over the run (resamplings, tempering stages, MCMC
     /// proposals and acceptances, samples folded), when it ran here.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -66,7 +106,7 @@ fn transmitting(s: &Scenario, seed: u64, estimates: &[Estimate]) -> Option<Vec<b
 
 /// Score a sequence of estimates against the truth of scenario `s`.
 pub fn score(s: &Scenario, seed: u64, estimates: Vec<Estimate>) -> RunResult {
-    let truth = Truth::from_scenario(s);
+    let truth = s.truth();
     let errors: Vec<[f64; 2]> = estimates
         .iter()
         .map(|e| {

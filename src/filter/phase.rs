@@ -529,11 +529,10 @@ pub fn slips_at<L: MeasurementModel>(
 mod tests {
     use super::*;
     use crate::model::measurement::{EmitterModel, Observation};
-    use crate::model::propagation::Truth;
     use crate::model::scenario::Scenario;
 
     fn obs(s: &Scenario, i: usize, t: f64) -> Observation {
-        let truth = Truth::from_scenario(s);
+        let truth = s.truth();
         let (rx, r) = truth.received(i, t);
         Observation {
             receiver: s.receivers[i].id.clone(),

@@ -334,7 +334,7 @@ impl EmitterModel {
             amplitude_model: s.filter.amplitude_model,
             amplitude: s.emitter.amplitude,
             frequency_hz: s.emitter.frequency_hz,
-            propagation: Propagation::from_scenario(s),
+            propagation: s.propagation(),
         }
     }
 
@@ -576,7 +576,7 @@ mod tests {
 
     fn paper_obs(model: &EmitterModel, i: usize, t: f64) -> (Observation, Truth) {
         let s = Scenario::paper();
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let (rx, r) = truth.received(i, t);
         let _ = model;
         (
@@ -603,7 +603,7 @@ mod tests {
             s.model.phase = phase;
             let mut m = EmitterModel::from_scenario(&s);
             m.kind = kind;
-            let truth = Truth::from_scenario(&s);
+            let truth = s.truth();
             let (rx, r) = truth.received(2, 7.0);
             let obs = Observation {
                 receiver: s.receivers[2].id.clone(),

@@ -18,13 +18,45 @@
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 
-use crate::model::scenario::{DopplerReading, PhaseReading, ReceiverSpec, Scenario};
-
 /// Speed of light in vacuum, m/s (the paper gives none).
 pub const SPEED_OF_LIGHT_MPS: f64 = 299_792_458.0;
 
 /// 3-vectors are plain arrays: the hot loops work on struct-of-arrays.
 pub type Vec3 = [f64; 3];
+
+/// Which model of the received phase (docs/MODEL.md, "Two readings of the
+/// phase").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhaseReading {
+    /// Eq. 5 as the paper writes it: 2 pi [(f - f_r) + f t - f d / c + D].
+    #[default]
+    Paper,
+    /// The complex envelope: 2 pi [(f - f_r) t - f d(t) / c].
+    Physical,
+}
+
+impl PhaseReading {
+    pub fn is_paper(&self) -> bool {
+        *self == PhaseReading::Paper
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PhaseReading::Paper => "paper",
+            PhaseReading::Physical => "physical",
+        }
+    }
+}
+
+/// Which reading of the Doppler phase term to use.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DopplerReading {
+    #[default]
+    Eq5,
+    Eq1,
+}
 
 #[inline]
 pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
@@ -97,18 +129,6 @@ pub struct ReceiverTrack {
     pub center_frequency_hz: f64,
 }
 
-impl From<&ReceiverSpec> for ReceiverTrack {
-    fn from(r: &ReceiverSpec) -> Self {
-        Self {
-            id: r.id.clone(),
-            position_m: r.position_m,
-            velocity_mps: r.velocity_mps,
-            lna_gain_db: r.lna_gain_db,
-            center_frequency_hz: r.center_frequency_hz,
-        }
-    }
-}
-
 impl ReceiverTrack {
     /// The receiver's state at time t: what a drone reports from its GPS.
     pub fn state_at(&self, t_s: f64) -> ReceiverState {
@@ -167,14 +187,6 @@ impl Received {
 }
 
 impl Propagation {
-    pub fn from_scenario(s: &Scenario) -> Self {
-        Self {
-            speed_of_light_mps: s.model.speed_of_light_mps,
-            doppler: s.model.doppler,
-            phase: s.model.phase,
-        }
-    }
-
     /// The phase terms that do not depend on the emitter position, in turns:
     /// frac(f - f_r) + frac(f t) in the paper's reading, frac((f - f_r) t)
     /// in the physical one (the envelope's rotation at the tuning offset).
@@ -233,20 +245,6 @@ pub struct Truth {
 }
 
 impl Truth {
-    pub fn from_scenario(s: &Scenario) -> Self {
-        Self {
-            emitter: Emitter {
-                position_m: s.emitter.position_m,
-                velocity_mps: s.emitter.velocity_mps,
-                amplitude: s.emitter.amplitude,
-                frequency_hz: s.emitter.frequency_hz,
-            },
-            receivers: s.receivers.iter().map(ReceiverTrack::from).collect(),
-            propagation: Propagation::from_scenario(s),
-            dt_s: s.dt_s,
-        }
-    }
-
     /// Time of measurement k (k = 1..N): t = k dt.
     pub fn time_of_step(&self, k: u32) -> f64 {
         f64::from(k) * self.dt_s
@@ -276,6 +274,7 @@ pub fn wrap_turns(x: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::scenario::Scenario;
     use approx::assert_relative_eq;
 
     #[test]
@@ -302,7 +301,7 @@ mod tests {
     #[test]
     fn forward_model_by_hand_paper_drone1_t1() {
         let s = Scenario::paper();
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let (rx, r) = truth.received(0, 1.0);
         assert_eq!(rx.position_m, [-120272.0, 111046.4, 12000.0]);
         let gx: f64 = 110311.7;
@@ -339,7 +338,7 @@ mod tests {
     fn physical_phase_is_the_complex_envelope() {
         let mut s = Scenario::paper();
         s.model.phase = PhaseReading::Physical;
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let t = 1.25;
         let (rx, r) = truth.received(0, t);
         let f = s.emitter.frequency_hz;
@@ -348,7 +347,7 @@ mod tests {
         let diff = (r.phase_turns - want).abs();
         assert!(diff.min(1.0 - diff) < 1e-6, "phase {} vs {want}", r.phase_turns);
         // and the paper's reading of the same sample differs by its Doppler term
-        let (_, paper) = Truth::from_scenario(&Scenario::paper()).received(0, t);
+        let (_, paper) = Scenario::paper().truth().received(0, t);
         let vcos = -dot(sub(truth.emitter.position_m, rx.position_m), rx.velocity_mps) / d;
         let gap = wrap_turns(paper.phase_turns - r.phase_turns - f * vcos / SPEED_OF_LIGHT_MPS - frac_product(f, t));
         assert!(gap.abs() < 1e-6, "paper - physical - doppler = {gap}");
@@ -370,7 +369,7 @@ mod tests {
     fn phase_precision_against_double_double() {
         use twofloat::TwoFloat;
         let s = Scenario::paper();
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let c = TwoFloat::from(SPEED_OF_LIGHT_MPS);
         let mut worst: f64 = 0.0;
         let mut naive_worst: f64 = 0.0;

@@ -12,7 +12,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::model::geodetic::{Geodetic, LocalFrame};
-use crate::model::propagation::{gain_linear, norm, SPEED_OF_LIGHT_MPS};
+use crate::model::propagation::{gain_linear, norm, Emitter, Propagation, ReceiverTrack, Truth, SPEED_OF_LIGHT_MPS};
+pub use crate::model::propagation::{DopplerReading, PhaseReading};
 
 /// The built-in paper scenario (Tables 1-2, Sect. 5.1), as shipped in
 /// `config/paper.toml`.
@@ -541,40 +542,6 @@ impl Default for ModelSpec {
             phase: PhaseReading::Paper,
         }
     }
-}
-
-/// Which model of the received phase (docs/MODEL.md, "Two readings of the
-/// phase").
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PhaseReading {
-    /// Eq. 5 as the paper writes it: 2 pi [(f - f_r) + f t - f d / c + D].
-    #[default]
-    Paper,
-    /// The complex envelope: 2 pi [(f - f_r) t - f d(t) / c].
-    Physical,
-}
-
-impl PhaseReading {
-    pub fn is_paper(&self) -> bool {
-        *self == PhaseReading::Paper
-    }
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            PhaseReading::Paper => "paper",
-            PhaseReading::Physical => "physical",
-        }
-    }
-}
-
-/// Which reading of the Doppler phase term to use.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DopplerReading {
-    #[default]
-    Eq5,
-    Eq1,
 }
 
 /// Policy of the streaming daemon (docs/OPERATIONS.md). Times are wall
@@ -1890,6 +1857,47 @@ fn vec2<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
 
 fn counts2<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[u32; 2], D::Error> {
     d.deserialize_seq(Numbers::<u32, 2>(std::marker::PhantomData))
+}
+
+/// The physics of a scenario, as typed parameters: built here, on the
+/// schema's side, so that `propagation` never names the file schema.
+impl Scenario {
+    /// The propagation model of `[model]`.
+    pub fn propagation(&self) -> Propagation {
+        Propagation {
+            speed_of_light_mps: self.model.speed_of_light_mps,
+            doppler: self.model.doppler,
+            phase: self.model.phase,
+        }
+    }
+
+    /// The whole truth of the scenario: emitter, receiver tracks,
+    /// propagation.
+    pub fn truth(&self) -> Truth {
+        Truth {
+            emitter: Emitter {
+                position_m: self.emitter.position_m,
+                velocity_mps: self.emitter.velocity_mps,
+                amplitude: self.emitter.amplitude,
+                frequency_hz: self.emitter.frequency_hz,
+            },
+            receivers: self.receivers.iter().map(ReceiverTrack::from).collect(),
+            propagation: self.propagation(),
+            dt_s: self.dt_s,
+        }
+    }
+}
+
+impl From<&ReceiverSpec> for ReceiverTrack {
+    fn from(r: &ReceiverSpec) -> Self {
+        Self {
+            id: r.id.clone(),
+            position_m: r.position_m,
+            velocity_mps: r.velocity_mps,
+            lna_gain_db: r.lna_gain_db,
+            center_frequency_hz: r.center_frequency_hz,
+        }
+    }
 }
 
 #[cfg(test)]

@@ -116,7 +116,7 @@ pub struct SimulatedReceiver {
 impl SimulatedReceiver {
     /// Receiver `index` of scenario `s` in the run seeded `run_seed`.
     pub fn new(s: &Scenario, index: usize, run_seed: u64) -> Self {
-        let truth = Truth::from_scenario(s);
+        let truth = s.truth();
         let id = &truth.receivers[index].id;
         let rng = Xoshiro256PlusPlus::seed_from_u64(noise_seed(run_seed, id));
         let nuisances = Nuisances::draw(s, run_seed, id);
@@ -238,7 +238,7 @@ impl EnvelopeSimulator {
     /// Receiver `index` of `s` in the run seeded `run_seed`: the same
     /// nuisances as [`SimulatedReceiver::new`]'s, its own noise stream.
     pub fn new(s: &Scenario, index: usize, run_seed: u64) -> Self {
-        let truth = Truth::from_scenario(s);
+        let truth = s.truth();
         let id = truth.receivers[index].id.clone();
         Self {
             index,
@@ -441,7 +441,7 @@ mod tests {
     fn gain_error_scales_the_amplitude_by_a_constant() {
         let mut s = noise_free(Scenario::paper());
         s.noise.gain_error_db = 1.5;
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let mut errors = Vec::new();
         for seed in 0..4000 {
             let mut rx = SimulatedReceiver::new(&s, 1, seed);
@@ -478,7 +478,7 @@ mod tests {
             polarisation: Some(crate::model::scenario::Polarisation::Vertical),
         });
         let ground = crate::model::impairments::Ground::from_spec(s.noise.ground.as_ref().unwrap());
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         for i in 0..4 {
             let (mut a, mut b) = (SimulatedReceiver::new(&base, i, 3), SimulatedReceiver::new(&s, i, 3));
             for k in 1..=100 {
@@ -512,7 +512,7 @@ mod tests {
             burst_ticks: [5, 20],
         });
         let base = Scenario::paper();
-        let truth = Truth::from_scenario(&s);
+        let truth = s.truth();
         let mut schedules = Vec::new();
         for i in 0..4 {
             let (mut a, mut b) = (SimulatedReceiver::new(&base, i, 8), SimulatedReceiver::new(&s, i, 8));

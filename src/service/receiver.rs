@@ -22,7 +22,6 @@ use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, warn};
 
-use crate::model::propagation::Truth;
 use crate::model::scenario::Scenario;
 use crate::model::simulate::SimulatedReceiver;
 use crate::service::iq::{IqConfig, IqError, IqSource};
@@ -345,7 +344,7 @@ async fn publish(
         false => None,
     };
     let positions = Positions::start(cfg, token);
-    let emitter = Truth::from_scenario(s).emitter;
+    let emitter = s.truth().emitter;
     let first = cfg.first_step.unwrap_or(1).max(1);
     if let Samples::Simulated(sim) = &mut source {
         for k in 1..first {

@@ -52,7 +52,6 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 
 use crate::eval::twin;
 use crate::model::geodetic::LocalFrame;
-use crate::model::propagation::Truth;
 use crate::model::scenario::{Scenario, ScenarioError};
 use crate::service::foxglove::{self, LocationFix};
 use crate::service::keys::{self, Topic};
@@ -950,7 +949,7 @@ fn write_twin(
         path: path.display().to_string(),
         message: format!("encoding a message: {e}"),
     };
-    let truth = Truth::from_scenario(s);
+    let truth = s.truth();
     let mut estimates = Vec::with_capacity(run_estimates.len());
     let mut samples_total = 0u64;
     for (obs, est) in data.iter().zip(run_estimates) {

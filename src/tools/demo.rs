@@ -22,7 +22,6 @@ use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
 use crate::eval::twin;
-use crate::model::propagation::Truth;
 use crate::model::scenario::Scenario;
 use crate::service::keys::Topics;
 use crate::service::transport::{self, Role, TransportError, ZenohOptions};
@@ -392,7 +391,7 @@ impl Launch<'_> {
             let rx_bin = self.rx_bin.clone();
             self.children.spawn(format!("emloc-rx {}", r.id), &rx_bin, &args)?;
         }
-        let truth = Truth::from_scenario(s);
+        let truth = s.truth();
         let budget = Duration::from_secs_f64(f64::from(cfg.steps) / cfg.rate_hz + 20.0);
         let deadline = tokio::time::Instant::now() + budget;
         let mut check = tokio::time::interval(Duration::from_millis(250));

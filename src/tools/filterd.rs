@@ -409,7 +409,7 @@ mod tests {
             msg.contains("c.toml") && msg.contains("a.toml") && msg.contains("unique"),
             "{msg}"
         );
-        assert_eq!(cli::exit_code(&e), 2);
+        assert_eq!(crate::tools::exit::code(&e), 2);
         let empty = dir.path().join("empty");
         std::fs::create_dir(&empty).unwrap();
         let e = plan(&parse(&["-c", empty.to_str().unwrap()])).unwrap_err().to_string();

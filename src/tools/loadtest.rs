@@ -1438,30 +1438,8 @@ pub struct LoadtestArgs {
     pub json: bool,
 }
 
-/// `emloc loadtest --mesh`: the mesh configuration `a` asks for.
-fn mesh_config(a: &LoadtestArgs, bin_dir: &Path) -> crate::tools::mesh::MeshConfig {
-    let mut m = crate::tools::mesh::MeshConfig::new(bin_dir.to_path_buf());
-    m.scenarios = a.scenarios;
-    m.receivers = a.receivers.unwrap_or(m.receivers);
-    m.rate_hz = a.rate.unwrap_or(m.rate_hz);
-    m.duration_s = a.duration_s.unwrap_or(m.duration_s);
-    m.particles = a.particles.unwrap_or(m.particles);
-    m.method = a.method.unwrap_or(m.method);
-    m.seed = a.seed;
-    m.standbys = !a.no_standbys;
-    m.window_s = a.window_s;
-    m.keep = a.keep;
-    if a.no_kills {
-        m.kill_router_at_s = None;
-        m.kill_primary_at_s = None;
-    } else {
-        m.kill_router_at_s = Some(a.kill_router_at_s.unwrap_or(m.duration_s / 3.0));
-        m.kill_primary_at_s = Some(a.kill_primary_at_s.unwrap_or(m.duration_s * 2.0 / 3.0));
-    }
-    m
-}
-
-/// `emloc loadtest`: run what `a` asks with the daemon binary in
+/// `emloc loadtest` without `--mesh` ([`crate::tools::mesh::command`] is
+/// the whole command): run what `a` asks with the daemon binary in
 /// `bin_dir`; returns the report as JSON and as text lines.
 ///
 /// # Errors
@@ -1472,11 +1450,6 @@ pub async fn command(
     token: &CancellationToken,
     progress: &dyn Fn(&str),
 ) -> Result<(serde_json::Value, String), LoadError> {
-    if a.mesh {
-        let m = mesh_config(a, bin_dir);
-        let r = crate::tools::mesh::run(&m, token, progress).await?;
-        return Ok((json(&r), crate::tools::mesh::text(&r)));
-    }
     let method = a.method.unwrap_or_default();
     let mut cfg = LoadConfig {
         receivers: a.receivers.unwrap_or(4),

@@ -50,7 +50,7 @@ use serde::{Deserialize, Serialize};
 use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
-use super::loadtest::{self, Latency, LoadConfig, LoadError, Method};
+use super::loadtest::{self, Latency, LoadConfig, LoadError, LoadtestArgs, Method};
 use crate::model::scenario::Scenario;
 use crate::model::simulate::SimulatedReceiver;
 use crate::service::keys::{self, Topics};
@@ -573,6 +573,47 @@ impl Layout {
         procs.0.push(p);
         Ok(())
     }
+}
+
+/// `emloc loadtest --mesh`: the mesh configuration `a` asks for.
+fn mesh_config(a: &LoadtestArgs, bin_dir: &Path) -> MeshConfig {
+    let mut m = MeshConfig::new(bin_dir.to_path_buf());
+    m.scenarios = a.scenarios;
+    m.receivers = a.receivers.unwrap_or(m.receivers);
+    m.rate_hz = a.rate.unwrap_or(m.rate_hz);
+    m.duration_s = a.duration_s.unwrap_or(m.duration_s);
+    m.particles = a.particles.unwrap_or(m.particles);
+    m.method = a.method.unwrap_or(m.method);
+    m.seed = a.seed;
+    m.standbys = !a.no_standbys;
+    m.window_s = a.window_s;
+    m.keep = a.keep;
+    if a.no_kills {
+        m.kill_router_at_s = None;
+        m.kill_primary_at_s = None;
+    } else {
+        m.kill_router_at_s = Some(a.kill_router_at_s.unwrap_or(m.duration_s / 3.0));
+        m.kill_primary_at_s = Some(a.kill_primary_at_s.unwrap_or(m.duration_s * 2.0 / 3.0));
+    }
+    m
+}
+
+/// `emloc loadtest`: the mesh with `--mesh`, else [`loadtest::command`];
+/// returns the report as JSON and as text lines.
+///
+/// # Errors
+/// [`LoadError`].
+pub async fn command(
+    a: &LoadtestArgs,
+    bin_dir: &Path,
+    token: &CancellationToken,
+    progress: &dyn Fn(&str),
+) -> Result<(serde_json::Value, String), LoadError> {
+    if !a.mesh {
+        return loadtest::command(a, bin_dir, token, progress).await;
+    }
+    let r = run(&mesh_config(a, bin_dir), token, progress).await?;
+    Ok((serde_json::to_value(&r).unwrap_or_default(), text(&r)))
 }
 
 /// Run the mesh test; see the module docs. `progress` gets a line every

@@ -3,8 +3,8 @@
 //! CSV, GPX), the record and replay commands, the TAK bridge, the live
 //! page with its offline tiles, and the zenoh router. Nothing below imports from here.
 //!
-//! All but the flags ([`cli`]), the daemon's command ([`filterd`]), the
-//! router and `declare` are behind the `tools` cargo feature (on by
+//! All but the flags ([`cli`]), the exit status ([`exit`]), the daemon's
+//! command ([`filterd`]), the router and `declare` are behind the `tools` cargo feature (on by
 //! default), so that a build without it carries none of their crates.
 
 #[cfg(feature = "tools")]
@@ -13,6 +13,7 @@ pub mod cli;
 pub mod declare;
 #[cfg(feature = "tools")]
 pub mod demo;
+pub mod exit;
 #[cfg(feature = "tools")]
 pub mod export;
 pub mod filterd;

@@ -85,7 +85,8 @@ pub mod warn;
 
 pub use admission::{Admission, Reject, DEDUP_WINDOW, MAX_CENTER_FREQUENCY_HZ, MAX_LNA_GAIN_DB};
 
-pub use run::{run, DaemonConfig, DaemonReport};
+pub use run::{DaemonConfig, DaemonReport};
+pub use scenarios::run;
 pub use scenarios::{run_many, Added, Daemon, DaemonError, DeclareConfig, PoolConfig};
 pub use ticks::{CloseReason, OpenTickSnapshot, MAX_BUFFERED_SAMPLES};
 

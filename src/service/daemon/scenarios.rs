@@ -49,6 +49,45 @@ pub const DEFAULT_SLICE: Duration = Duration::from_millis(5);
 /// scenarios are 2-5 KiB.
 pub const MAX_DECLARE_BYTES: usize = 1 << 20;
 
+/// Run the daemon for one scenario until `token` is cancelled (or the
+/// session closes): restore the checkpoint if there is one, subscribe to
+/// `emloc/v1/<scenario>/rx/*/sample`, feed an [`Assimilator`](super::Assimilator) on a
+/// filter thread of its own, publish its estimates, publish and answer
+/// queries for its health on `emloc/v1/<scenario>/health`, checkpoint
+/// periodically; on the way out assimilate what is queued, close the
+/// remaining ticks, publish them, write a last checkpoint, and close
+/// `session`. Estimates are published whether or not anyone subscribes.
+/// Several scenarios in one daemon: [`super::run_many`] or [`Daemon`].
+///
+/// # Errors
+/// [`TransportError`] when the subscriber, publishers or queryable cannot
+/// be declared, or the filter thread cannot start (the session is closed
+/// in every case). A put that fails and a checkpoint that cannot be read
+/// or written are not errors: they are logged, counted, and the daemon
+/// goes on.
+pub async fn run(
+    session: Session,
+    cfg: DaemonConfig,
+    token: CancellationToken,
+) -> Result<DaemonReport, TransportError> {
+    let pool = PoolConfig {
+        filter_threads: 1,
+        ..PoolConfig::default()
+    };
+    let daemon = Daemon::new(session, pool, 1, token)
+        .await
+        .map_err(|e| e.into_transport())?;
+    if let Err(e) = daemon.add_scenario(cfg).await {
+        daemon.close().await;
+        return Err(e.into_transport());
+    }
+    let mut reports = daemon.wait().await;
+    match reports.pop() {
+        Some((_, report)) => Ok(report),
+        None => Err(TransportError::Config("the scenario did not run".into())),
+    }
+}
+
 /// The filter pool of a daemon.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PoolConfig {
