@@ -14,12 +14,12 @@ use std::process::{Child, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, lines, spawn, within, Children};
+use common::{free_endpoint, lines, next_estimate, spawn, within, Children};
 use emloc::model::scenario::Scenario;
 use emloc::service::daemon::checkpoint;
 use emloc::service::daemon::Snapshot;
 use emloc::service::keys::{FailoverRole, Topics};
-use emloc::service::transport::{self, Mode, Role, Session, Subscriber, ZenohOptions};
+use emloc::service::transport::{self, Mode, Session, Subscriber, ZenohOptions};
 use emloc::service::wire::{EstimateMsg, HealthMsg};
 use tokio_util::sync::CancellationToken;
 
@@ -136,33 +136,7 @@ fn watcher_options(endpoints: &[&str]) -> ZenohOptions {
 }
 
 async fn watcher(endpoints: &[&str], token: &CancellationToken) -> (Session, Subscriber) {
-    let w = within(
-        10,
-        "watcher session",
-        transport::open(&watcher_options(endpoints), Role::Connector),
-    )
-    .await
-    .unwrap();
-    let sub = within(
-        10,
-        "subscribe",
-        transport::subscribe(&w, Topics::new("paper").unwrap().estimate()),
-    )
-    .await
-    .unwrap();
-    let found = within(
-        15,
-        "watcher connects",
-        transport::wait_for_peer(&w, Duration::from_secs(10), token),
-    )
-    .await;
-    assert!(found, "the watcher found no daemon");
-    (w, sub)
-}
-
-async fn next_estimate(sub: &Subscriber, secs: u64) -> EstimateMsg {
-    let r = within(secs, "next estimate", sub.recv()).await.expect("session open");
-    r.decode().expect("an estimate decodes")
+    common::estimate_watcher(&watcher_options(endpoints), "paper", token).await
 }
 
 /// Every health reply (one per serving daemon).

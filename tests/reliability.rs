@@ -81,24 +81,11 @@ async fn start_receivers(
 
 /// A connected watcher session and its estimate subscriber.
 async fn watcher(s: &Scenario, opts: &ZenohOptions, token: &CancellationToken) -> (Session, transport::Subscriber) {
-    let w = session(opts, Role::Connector).await;
-    let topics = Topics::new(&s.name).unwrap();
-    let sub = within(10, "subscribe", transport::subscribe(&w, topics.estimate()))
-        .await
-        .expect("subscribe");
-    let found = within(
-        15,
-        "watcher connects",
-        transport::wait_for_peer(&w, Duration::from_secs(10), token),
-    )
-    .await;
-    assert!(found, "the watcher found no peer");
-    (w, sub)
+    common::estimate_watcher(opts, &s.name, token).await
 }
 
 async fn next_estimate(sub: &transport::Subscriber) -> EstimateMsg {
-    let r = within(20, "next estimate", sub.recv()).await.expect("session open");
-    r.decode().expect("an estimate decodes")
+    common::next_estimate(sub, 20).await
 }
 
 /// The offline twin's estimates of the scenario for the run seed.

@@ -13,13 +13,13 @@ use std::process::{Child, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, lines, spawn, within, Children};
+use common::{free_endpoint, lines, next_estimate, spawn, within, Children};
 use emloc::model::scenario::Scenario;
 use emloc::service::daemon::checkpoint;
 use emloc::service::daemon::health::ReceiverState;
 use emloc::service::daemon::Snapshot;
 use emloc::service::keys::Topics;
-use emloc::service::transport::{self, Role, Session, Subscriber, ZenohOptions};
+use emloc::service::transport::{self, Session, Subscriber, ZenohOptions};
 use emloc::service::wire::{EstimateMsg, EstimateStatus, HealthMsg};
 use tokio_util::sync::CancellationToken;
 
@@ -94,32 +94,9 @@ fn receiver(config: &str, id: &str, endpoint: &str, rate: &str, first_step: u64)
     )
 }
 
-/// An in-process watcher: its session and estimate subscriber.
+/// An in-process watcher of the paper scenario's estimates.
 async fn watcher(endpoint: &str, token: &CancellationToken) -> (Session, Subscriber) {
-    let opts = ZenohOptions::loopback(endpoint);
-    let w = within(10, "watcher session", transport::open(&opts, Role::Connector))
-        .await
-        .unwrap();
-    let sub = within(
-        10,
-        "subscribe",
-        transport::subscribe(&w, Topics::new("paper").unwrap().estimate()),
-    )
-    .await
-    .unwrap();
-    let found = within(
-        15,
-        "watcher connects",
-        transport::wait_for_peer(&w, Duration::from_secs(10), token),
-    )
-    .await;
-    assert!(found, "the watcher found no daemon");
-    (w, sub)
-}
-
-async fn next_estimate(sub: &Subscriber, secs: u64) -> EstimateMsg {
-    let r = within(secs, "next estimate", sub.recv()).await.expect("session open");
-    r.decode().expect("an estimate decodes")
+    common::estimate_watcher(&ZenohOptions::loopback(endpoint), "paper", token).await
 }
 
 /// Read estimates until `n` in a row satisfy `ok`; returns them, and how

@@ -120,6 +120,12 @@ pub async fn estimate_watcher(
     (watcher, sub)
 }
 
+/// The next estimate on `sub`, decoded, within `secs`.
+pub async fn next_estimate(sub: &transport::Subscriber, secs: u64) -> EstimateMsg {
+    let r = within(secs, "next estimate", sub.recv()).await.expect("session open");
+    r.decode().expect("an estimate decodes")
+}
+
 /// Run a daemon and one receiver task per receiver of `s` on loopback,
 /// at `rate_hz`, and collect `s.steps` estimates with a watcher session.
 pub async fn run_pipeline(s: &Scenario, seed: u64, format: Format, rate_hz: f64) -> Pipeline {
