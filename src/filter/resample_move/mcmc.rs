@@ -1,0 +1,428 @@
+//! The Metropolis moves of `resample_move`: random-walk sweeps over the
+//! cloud against the whole history's log-likelihood, and delayed
+//! acceptance, which screens each proposal by the history's Taylor
+//! summary and evaluates the exact history only for those that pass.
+
+use super::*;
+
+impl<M, L, R> Filter<M, L, R>
+where
+    M: MotionModel + Clone,
+    L: MeasurementModel,
+    L::Prepared: Serialize,
+    R: RngCore + Clone,
+{
+    /// Random-walk Metropolis sweeps targeting prior x exp(ll_past + phi
+    /// ll_open_tick), with a proposal from the cloud's covariance.
+    pub(in crate::filter) fn mcmc_moves(&mut self, phi: f64, target: &Target<L::Prepared>) {
+        let screen = self.delayed_acceptance_screen(target);
+        self.mcmc_sweeps(phi, target, screen);
+    }
+
+    /// [`Filter::mcmc_moves`] with the delayed-acceptance screen given
+    /// (`None`: every proposal evaluated exactly).
+    pub(in crate::filter) fn mcmc_sweeps(
+        &mut self,
+        phi: f64,
+        target: &Target<L::Prepared>,
+        screen: Option<history::TaylorSummary>,
+    ) {
+        let sweeps = self.config.mcmc_moves;
+        if sweeps == 0 {
+            return;
+        }
+        let bounds = self.config.prior.bounds();
+        let n = self.state.particles.len();
+        let t_now = self.state.t_s;
+        if self.state.particles.vel.is_some() {
+            // process noise moved the particles off the tracks their cached
+            // log-likelihood was computed on
+            self.refresh_ll_past(target);
+        }
+        let moving = self.state.particles.vel.is_some();
+        let has_log_amp = self.state.particles.log_amp.is_some();
+        let dim = self.state.particles.dim();
+        // the cloud as the resampling left it, to see how far the sweeps
+        // have carried it away from its copies: on a systematic subset of at
+        // most MIXING_PROBE particles (a correlation's estimate, not a copy
+        // of the cloud)
+        let stride = n.div_ceil(MIXING_PROBE).max(1);
+        let probe = |cols: &[&Vec<f64>]| -> Vec<Vec<f64>> {
+            cols.iter()
+                .map(|c| c.iter().step_by(stride).copied().collect())
+                .collect()
+        };
+        let start = probe(&self.state.particles.columns());
+        let stop_at = self.config.mcmc_mixed_correlation;
+        for done in 0..sweeps {
+            let (_, chol, active) = self.cloud_gaussian();
+            let scale = self.state.mcmc_scale;
+            let rngs = chunk_rngs(&mut self.state.rng, n);
+            // Proposals, their log-likelihoods and the accept step chunk by
+            // chunk, each chunk with its own stream (in parallel and
+            // deterministic) and its own slices of the columns.
+            let st = &mut self.state;
+            let (history, model) = (&st.history, &self.model);
+            let mut columns = st.particles.columns_mut();
+            let mut per_chunk: Vec<Vec<&mut [f64]>> = (0..rngs.len()).map(|_| Vec::with_capacity(dim)).collect();
+            for col in columns.iter_mut() {
+                for (c, slice) in col.chunks_mut(CHUNK).enumerate() {
+                    per_chunk[c].push(slice);
+                }
+            }
+            let screen = screen.as_ref();
+            let sweep =
+                |(((mut cols, ll_past), pending), mut rng): SweepChunk<'_>, buf: &mut SweepScratch| -> (u64, u64) {
+                    let len = ll_past.len();
+                    let SweepScratch {
+                        theta,
+                        step,
+                        keep,
+                        z,
+                        log_u,
+                        past,
+                        cur,
+                        ..
+                    } = &mut *buf;
+                    theta.resize_with(cols.len(), Vec::new);
+                    for (t, c) in theta.iter_mut().zip(cols.iter()) {
+                        t.clear();
+                        t.extend_from_slice(c);
+                    }
+                    // the proposals' normals, a column per moving coordinate
+                    // (vectorised draws), and the uniforms of the accept step
+                    // (both written whole by the fills)
+                    z.resize(active.len() * len, 0.0);
+                    crate::filter::kernel::fill_normals(&mut rng, z);
+                    log_u.resize(len, 0.0);
+                    crate::filter::kernel::fill_log_uniforms(&mut rng, log_u);
+                    // theta_k += scale * sum_{s <= r} L[r][s] z_s, a column at a
+                    // time (the sum in the same order as per particle)
+                    step.resize(len, 0.0);
+                    for (r, &k) in active.iter().enumerate() {
+                        step.fill(0.0);
+                        for (s, lrs) in chol[r].iter().take(r + 1).enumerate() {
+                            for (acc, zs) in step.iter_mut().zip(&z[s * len..(s + 1) * len]) {
+                                *acc += lrs * zs;
+                            }
+                        }
+                        for (t, d) in theta[k].iter_mut().zip(step.iter()) {
+                            *t += scale * d;
+                        }
+                    }
+                    // The prior is on the state at t = 0: a moving particle's
+                    // position is checked where its track was then (the target
+                    // follows samples back along the track, exact for q = 0),
+                    // so an emitter that has left the initial box is still
+                    // reachable.
+                    keep.clear();
+                    keep.resize(len, true);
+                    for &k in active.iter() {
+                        let (b_lo, b_hi) = bounds[k];
+                        if moving && k < 3 {
+                            let (p, v) = (&theta[k], &theta[3 + k]);
+                            for ((kp, x), u) in keep.iter_mut().zip(p).zip(v) {
+                                let at0 = x - u * t_now;
+                                *kp &= at0 >= b_lo && at0 <= b_hi;
+                            }
+                        } else {
+                            for (kp, x) in keep.iter_mut().zip(&theta[k]) {
+                                *kp &= *x >= b_lo && *x <= b_hi;
+                            }
+                        }
+                    }
+                    if let Some(screen) = screen {
+                        return delayed_acceptance(
+                            screen,
+                            DelayedChunk {
+                                history,
+                                model,
+                                target,
+                                phi,
+                                dim,
+                                has_log_amp,
+                            },
+                            (&mut cols, ll_past, pending),
+                            buf,
+                            &mut rng,
+                        );
+                    }
+                    past.resize(len, 0.0);
+                    cur.resize(len, 0.0);
+                    {
+                        let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
+                        let la = has_log_amp.then(|| &theta[dim - 1][..]);
+                        let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
+                        target.columns(history, model, pos, la, track, past, cur);
+                    }
+                    // the accept step as selects, column by column (the
+                    // decisions are coin flips: a branch per particle would
+                    // mispredict half the time)
+                    for j in 0..len {
+                        let old = ll_past[j] + phi * nan_to_neg_inf(pending[j]);
+                        let new = past[j] + phi * cur[j];
+                        keep[j] &= new.is_finite() && log_u[j] < new - old;
+                    }
+                    let accepted = keep.iter().filter(|&&a| a).count() as u64;
+                    for (col, t) in cols.iter_mut().zip(theta.iter()) {
+                        select_into(col, t, keep);
+                    }
+                    select_into(ll_past, past, keep);
+                    select_into(pending, cur, keep);
+                    (accepted, len as u64)
+                };
+            let add = |a: (u64, u64), b: (u64, u64)| (a.0 + b.0, a.1 + b.1);
+            let slots = rayon::current_num_threads() + 1;
+            if self.sweep_scratch.len() < slots {
+                self.sweep_scratch.resize_with(slots, Default::default);
+            }
+            let bufs = &self.sweep_scratch;
+            // the running thread's buffers (a fresh set if they are in use,
+            // as by a chunk that waits on this thread for a nested job)
+            let sweep = |chunk: SweepChunk<'_>| -> (u64, u64) {
+                let slot = rayon::current_thread_index().map_or(0, |i| i + 1);
+                match bufs.get(slot).and_then(|b| b.try_lock().ok()) {
+                    Some(mut buf) => sweep(chunk, &mut buf),
+                    None => sweep(chunk, &mut SweepScratch::default()),
+                }
+            };
+            // a sweep costs a pass over every raw sample per particle: worth
+            // the threads long before a tick's pass is (the chunks and their
+            // streams are the same either way)
+            let work = n * (history.raw_len() + history.pending.len() + 1);
+            let (accepted, exact): (u64, u64) = if n >= PAR_MIN || (n > CHUNK && work >= SWEEP_PAR_WORK) {
+                per_chunk
+                    .into_par_iter()
+                    .zip(st.ll_past.par_chunks_mut(CHUNK))
+                    .zip(st.pending.par_chunks_mut(CHUNK))
+                    .zip(rngs)
+                    .map(sweep)
+                    .reduce(|| (0, 0), add)
+            } else {
+                per_chunk
+                    .into_iter()
+                    .zip(st.ll_past.chunks_mut(CHUNK))
+                    .zip(st.pending.chunks_mut(CHUNK))
+                    .zip(rngs)
+                    .map(sweep)
+                    .fold((0, 0), add)
+            };
+            let rate = accepted as f64 / n as f64;
+            self.state.counters.mcmc_proposals += n as u64;
+            self.state.counters.mcmc_accepts += accepted;
+            self.state.counters.mcmc_exact_evaluations += exact;
+            // keep the acceptance rate near 0.2-0.45
+            if rate < 0.15 {
+                self.state.mcmc_scale *= 0.7;
+            } else if rate > 0.45 {
+                self.state.mcmc_scale = (self.state.mcmc_scale * 1.3).min(3.0);
+            }
+            // mixed: on every moving coordinate, the particles' correlation
+            // with where the resampling put them is down to the threshold
+            let now = probe(&self.state.particles.columns());
+            let memory = active
+                .iter()
+                .map(|&k| correlation(&start[k], &now[k]))
+                .fold(0.0f64, f64::max);
+            if done + 1 < sweeps && memory <= stop_at {
+                self.state.counters.mcmc_early_stops += 1;
+                break;
+            }
+        }
+    }
+
+    /// The screen of delayed acceptance for this move, when it applies: a
+    /// still emitter, the amplitude target (no phase parts), at least
+    /// [`SCREEN_MIN_RAW`] raw samples, and a cloud whose rms spread is below
+    /// [`SCREEN_SPREAD`] of every raw sample's range, where the completed
+    /// ticks' log-likelihood is close to its second-order expansion at the
+    /// cloud's mean (which is the screen). Outside those conditions every
+    /// proposal is evaluated exactly, as without the option.
+    pub(in crate::filter) fn delayed_acceptance_screen(
+        &self,
+        target: &Target<L::Prepared>,
+    ) -> Option<history::TaylorSummary> {
+        let h = &self.state.history;
+        let p = &self.state.particles;
+        if !self.config.mcmc_delayed_acceptance
+            || target.from.is_some()
+            || target.to.is_some()
+            || p.vel.is_some()
+            || h.raw_len() < SCREEN_MIN_RAW
+        {
+            return None;
+        }
+        let n = p.len() as f64;
+        let mut theta0 = [0.0; history::SUMMARY_DIM];
+        for (t, c) in theta0.iter_mut().zip(&p.pos) {
+            *t = c.iter().sum::<f64>() / n;
+        }
+        if let Some(la) = &p.log_amp {
+            theta0[3] = la.iter().sum::<f64>() / n;
+        }
+        let var: f64 = (0..3)
+            .map(|k| p.pos[k].iter().map(|v| (v - theta0[k]).powi(2)).sum::<f64>() / n)
+            .sum();
+        let spread = var.max(0.0).sqrt();
+        let centre = [theta0[0], theta0[1], theta0[2]];
+        let concentrated = h.raw.iter().all(|s| {
+            self.model.receiver_position(s).is_some_and(|rp| {
+                spread < SCREEN_SPREAD * crate::model::propagation::norm(crate::model::propagation::sub(centre, rp))
+            })
+        });
+        if !concentrated || !spread.is_finite() {
+            return None;
+        }
+        h.expansion(&self.model, &theta0, p.log_amp.is_some())
+    }
+}
+
+/// One chunk of an MCMC sweep: its slices of the state columns, of the
+/// completed ticks' and of the open tick's log-likelihoods, and its stream.
+pub(in crate::filter) type SweepChunk<'a> = (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus);
+
+/// The buffers of a chunk of an MCMC sweep (see [`Filter::mcmc_sweeps`]
+/// and [`delayed_acceptance`]): sized at each use, reused by the chunks a
+/// thread runs and across sweeps, so that a move allocates nothing once the
+/// first has run and they hold a chunk's worth per thread.
+#[derive(Debug, Default)]
+pub(in crate::filter) struct SweepScratch {
+    /// The proposals, a column per state coordinate.
+    theta: Vec<Vec<f64>>,
+    step: Vec<f64>,
+    keep: Vec<bool>,
+    z: Vec<f64>,
+    log_u: Vec<f64>,
+    past: Vec<f64>,
+    cur: Vec<f64>,
+    cur_new: Vec<f64>,
+    q_new: Vec<f64>,
+    q_old: Vec<f64>,
+    ratio: Vec<f64>,
+    passed: Vec<usize>,
+    gathered: Vec<Vec<f64>>,
+    log_u2: Vec<f64>,
+}
+
+/// What a chunk of a delayed-acceptance sweep reads.
+pub(in crate::filter) struct DelayedChunk<'a, L: MeasurementModel> {
+    history: &'a History<L::Prepared>,
+    model: &'a L,
+    target: &'a Target<L::Prepared>,
+    phi: f64,
+    dim: usize,
+    has_log_amp: bool,
+}
+
+/// One chunk of a Metropolis sweep with delayed acceptance (Christen & Fox
+/// 2005). With the exact log-target t = ll_past + phi ll_open and the screen
+/// s = q + phi ll_open (q: the quadratic expansion of the completed ticks,
+/// `screen`; the open tick exact), a proposal passes the first stage with
+/// probability min(1, exp(s' - s)) and is then accepted with probability
+/// min(1, exp((t' - t) - (s' - s))): the product is a Metropolis-Hastings
+/// kernel with the same invariant target, as the screen is a fixed function
+/// during the sweep. Only the proposals that pass are evaluated on the raw
+/// history (gathered into dense columns). `theta` holds the proposals,
+/// `keep` whether they are inside the prior, `log_u` the first stage's
+/// uniforms; the second stage's are drawn here. Returns (accepted, proposals
+/// evaluated exactly).
+pub(in crate::filter) fn delayed_acceptance<L: MeasurementModel>(
+    screen: &history::TaylorSummary,
+    c: DelayedChunk<'_, L>,
+    (cols, ll_past, pending): (&mut [&mut [f64]], &mut [f64], &mut [f64]),
+    buf: &mut SweepScratch,
+    rng: &mut Xoshiro256PlusPlus,
+) -> (u64, u64)
+where
+    L::Prepared: Copy + Sync,
+{
+    let len = ll_past.len();
+    let SweepScratch {
+        theta,
+        keep,
+        log_u,
+        past,
+        cur,
+        cur_new,
+        q_new,
+        q_old,
+        ratio,
+        passed,
+        gathered,
+        log_u2,
+        ..
+    } = buf;
+    let la_new = c.has_log_amp.then(|| &theta[c.dim - 1][..]);
+    let pos_new = [&theta[0][..], &theta[1][..], &theta[2][..]];
+    // every element written below (the columns' passes add into zeros)
+    let zeroed = |v: &mut Vec<f64>, n: usize| {
+        v.clear();
+        v.resize(n, 0.0);
+    };
+    zeroed(cur_new, len);
+    if c.target.with_pending {
+        c.history.pending_columns(c.model, pos_new, la_new, cur_new);
+    }
+    zeroed(q_new, len);
+    screen.add_columns(pos_new, la_new, q_new);
+    zeroed(q_old, len);
+    {
+        let la_old = c.has_log_amp.then(|| &cols[c.dim - 1][..]);
+        screen.add_columns([&cols[0][..], &cols[1][..], &cols[2][..]], la_old, q_old);
+    }
+    // first stage: the screen's ratio
+    passed.clear();
+    ratio.resize(len, 0.0);
+    for j in 0..len {
+        let d = (q_new[j] + c.phi * cur_new[j]) - (q_old[j] + c.phi * nan_to_neg_inf(pending[j]));
+        ratio[j] = d;
+        if keep[j] && cur_new[j].is_finite() && log_u[j] < d {
+            passed.push(j);
+        }
+    }
+    if passed.is_empty() {
+        return (0, 0);
+    }
+    // second stage: the exact target at the proposals that passed
+    let m = passed.len();
+    gathered.resize_with(theta.len(), Vec::new);
+    for (g, t) in gathered.iter_mut().zip(theta.iter()) {
+        g.clear();
+        g.extend(passed.iter().map(|&j| t[j]));
+    }
+    // (the open tick's terms at the survivors are the screen's: the
+    // amplitude target has no phase parts, so `Target::columns` would add
+    // only the completed ticks to them)
+    debug_assert!(c.target.from.is_none() && c.target.to.is_none());
+    past.resize(m, 0.0);
+    {
+        let pos = [&gathered[0][..], &gathered[1][..], &gathered[2][..]];
+        let la = c.has_log_amp.then(|| &gathered[c.dim - 1][..]);
+        c.history.past_columns(c.model, pos, la, &mut past[..m]);
+    }
+    cur.clear();
+    cur.extend(passed.iter().map(|&j| cur_new[j]));
+    log_u2.resize(m, 0.0);
+    crate::filter::kernel::fill_log_uniforms(rng, &mut log_u2[..m]);
+    let mut accepted = 0;
+    for (i, &j) in passed.iter().enumerate() {
+        let old = ll_past[j] + c.phi * nan_to_neg_inf(pending[j]);
+        let new = past[i] + c.phi * cur[i];
+        // an old point outside the target (old = -inf) passes the screen
+        // with an infinite ratio: any finite proposal is then accepted
+        let correction = if old == f64::NEG_INFINITY {
+            0.0
+        } else {
+            (new - old) - ratio[j]
+        };
+        if new.is_finite() && log_u2[i] < correction {
+            for (col, t) in cols.iter_mut().zip(theta.iter()) {
+                col[j] = t[j];
+            }
+            ll_past[j] = past[i];
+            pending[j] = cur[i];
+            accepted += 1;
+        }
+    }
+    (accepted, m as u64)
+}
