@@ -4,8 +4,9 @@
 //! receivers, assimilates each sample as it arrives and publishes an
 //! estimate per tick on `emloc/v1/<scenario>/estimate`, until SIGINT/SIGTERM.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Parser;
+use tokio_util::sync::CancellationToken;
 
 use emloc::tools::cli;
 use emloc::tools::filterd::{self, FilterdArgs};
@@ -37,18 +38,15 @@ struct Args {
     daemon: FilterdArgs,
 }
 
-async fn run(a: Args) -> Result<()> {
+async fn run(a: Args, token: CancellationToken) -> Result<()> {
     let plan = filterd::plan(&a.daemon)?;
-    let token = cli::shutdown_token().context("installing the signal handlers")?;
     filterd::run(plan, &a.daemon.zenoh, token).await
 }
 
 fn main() {
     let args = Args::parse();
     cli::init_tracing("info,zenoh=warn");
-    let result = cli::runtime()
-        .context("starting the runtime")
-        .and_then(|rt| rt.block_on(run(args)));
+    let result = cli::until_signal(|token| run(args, token));
     if let Err(e) = result {
         eprintln!("emloc-filterd: error: {}", cli::error_line(&e));
         std::process::exit(emloc::tools::exit::code(&e));

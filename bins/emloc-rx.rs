@@ -6,13 +6,14 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Parser;
+use tokio_util::sync::CancellationToken;
 
 use emloc::service::iq::IqConfig;
 use emloc::service::receiver::{self, ReceiverConfig, SampleSource, TruthPolicy};
 use emloc::service::track::Epoch;
-use emloc::service::transport::{self, Role};
+use emloc::service::transport::Role;
 use emloc::tools::cli::{self, EncodingArg, ZenohArgs};
 
 #[derive(Parser)]
@@ -145,7 +146,7 @@ struct Args {
     zenoh: ZenohArgs,
 }
 
-async fn run(a: Args) -> Result<()> {
+async fn run(a: Args, token: CancellationToken) -> Result<()> {
     let scenario = cli::load_scenario(a.config.as_deref())?;
     anyhow::ensure!(
         a.wait_s.is_finite() && a.wait_s >= 0.0,
@@ -222,10 +223,7 @@ async fn run(a: Args) -> Result<()> {
                 receiver::check_source(&c)?;
                 cfgs.push(c);
             }
-            let token = cli::shutdown_token().context("installing the signal handlers")?;
-            let session = transport::open(&(&a.zenoh).into(), Role::Connector)
-                .await
-                .context("opening the zenoh session")?;
+            let session = cli::open_session(&a.zenoh, Role::Connector).await?;
             receiver::run_channels(session, cfgs, token).await?;
             return Ok(());
         }
@@ -276,10 +274,7 @@ async fn run(a: Args) -> Result<()> {
         cfg.position = Some(p.clone());
     }
     receiver::check_source(&cfg)?;
-    let token = cli::shutdown_token().context("installing the signal handlers")?;
-    let session = transport::open(&(&a.zenoh).into(), Role::Connector)
-        .await
-        .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
+    let session = cli::open_session(&a.zenoh, Role::Connector).await?;
     receiver::run(session, cfg, token).await?;
     Ok(())
 }
@@ -287,9 +282,7 @@ async fn run(a: Args) -> Result<()> {
 fn main() {
     let args = Args::parse();
     cli::init_tracing("info,zenoh=warn");
-    let result = cli::runtime()
-        .context("starting the runtime")
-        .and_then(|rt| rt.block_on(run(args)));
+    let result = cli::until_signal(|token| run(args, token));
     if let Err(e) = result {
         eprintln!("emloc-rx: error: {}", cli::error_line(&e));
         std::process::exit(emloc::tools::exit::code(&e));

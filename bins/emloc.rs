@@ -859,17 +859,14 @@ fn watch_cmd(a: WatchArgs) -> Result<()> {
         wait_for_peer,
         endpoints: a.zenoh.connect_description(),
     };
-    emloc::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            let opts = (&a.zenoh).into();
-            let session = emloc::service::transport::open(&opts, emloc::service::transport::Role::Connector)
-                .await
-                .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
+    emloc::tools::cli::networked(
+        &a.zenoh,
+        emloc::service::transport::Role::Connector,
+        |session, token| async move {
             emloc::service::watch::run(session, cfg, token, &mut std::io::stdout(), &mut std::io::stderr()).await?;
             Ok(())
-        })
+        },
+    )
 }
 
 fn demo_cmd(a: DemoArgs) -> Result<()> {
@@ -917,41 +914,32 @@ fn demo_cmd(a: DemoArgs) -> Result<()> {
             None
         },
     };
-    emloc::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            emloc::tools::demo::run(cfg, token, &mut std::io::stdout()).await?;
-            Ok(())
-        })
+    emloc::tools::cli::until_signal(|token| async move {
+        emloc::tools::demo::run(cfg, token, &mut std::io::stdout()).await?;
+        Ok(())
+    })
 }
 
 fn loadtest_cmd(a: emloc::tools::loadtest::LoadtestArgs) -> Result<()> {
     emloc::tools::cli::init_tracing("warn");
     let exe = std::env::current_exe().context("locating the emloc binary")?;
     let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
-    emloc::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            let (json, text) = emloc::tools::mesh::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
-            if a.json {
-                println!("{json}");
-            } else {
-                println!("{text}");
-            }
-            Ok(())
-        })
+    emloc::tools::cli::until_signal(|token| async move {
+        let (json, text) = emloc::tools::mesh::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
+        if a.json {
+            println!("{json}");
+        } else {
+            println!("{text}");
+        }
+        Ok(())
+    })
 }
 
 fn web_cmd(a: emloc::tools::web::WebArgs) -> Result<()> {
     emloc::tools::cli::init_tracing("warn");
-    emloc::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = emloc::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            emloc::tools::web::command(&a, token, &mut std::io::stdout()).await
-        })
+    emloc::tools::cli::until_signal(|token| async move {
+        emloc::tools::web::command(&a, token, &mut std::io::stdout()).await
+    })
 }
 
 fn main() {

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use tokio_util::sync::CancellationToken;
 
 use crate::model::scenario::{Scenario, ScenarioError};
-use crate::service::transport::{Mode, ZenohOptions, DEFAULT_ENDPOINT};
+use crate::service::transport::{self, Mode, Role, Session, ZenohOptions, DEFAULT_ENDPOINT};
 use crate::service::wire::Format;
 
 /// The zenoh flags of every networked command.
@@ -189,6 +189,59 @@ pub fn shutdown_token() -> std::io::Result<CancellationToken> {
         t.cancel();
     });
     Ok(token)
+}
+
+/// The start-up every long-running command shares: the multi-thread
+/// runtime, a token cancelled on SIGINT or SIGTERM, and `body` run to its
+/// end on them. The one place the recipe is written.
+///
+/// # Errors
+/// Starting the runtime, installing the signal handlers, or `body`'s.
+pub fn until_signal<T, F, Fut>(body: F) -> anyhow::Result<T>
+where
+    F: FnOnce(CancellationToken) -> Fut,
+    Fut: std::future::Future<Output = anyhow::Result<T>>,
+{
+    use anyhow::Context;
+    runtime().context("starting the runtime")?.block_on(async {
+        let token = shutdown_token().context("installing the signal handlers")?;
+        body(token).await
+    })
+}
+
+/// Open the zenoh session of `zenoh`'s flags as `role`; a connecting
+/// process's error says where it dialled.
+///
+/// # Errors
+/// The transport's, with that context.
+pub async fn open_session(zenoh: &ZenohArgs, role: Role) -> anyhow::Result<Session> {
+    use anyhow::Context;
+    let opened = transport::open(&zenoh.into(), role).await;
+    match role {
+        Role::Connector => opened.with_context(|| {
+            format!(
+                "opening the zenoh session (connecting to {})",
+                zenoh.connect_description()
+            )
+        }),
+        _ => opened.context("opening the zenoh session"),
+    }
+}
+
+/// [`until_signal`] with the zenoh session opened first: what a networked
+/// command's arm is, in one call.
+///
+/// # Errors
+/// As [`until_signal`] and [`open_session`], or `body`'s.
+pub fn networked<T, F, Fut>(zenoh: &ZenohArgs, role: Role, body: F) -> anyhow::Result<T>
+where
+    F: FnOnce(Session, CancellationToken) -> Fut,
+    Fut: std::future::Future<Output = anyhow::Result<T>>,
+{
+    until_signal(|token| async move {
+        let session = open_session(zenoh, role).await?;
+        body(session, token).await
+    })
 }
 
 #[cfg(test)]

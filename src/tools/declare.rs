@@ -55,9 +55,7 @@ pub async fn command(a: &DeclareArgs, out: &mut impl Write) -> Result<()> {
         reason: e.to_string(),
     })?;
     let key = Topics::new(&scenario.name)?.declare();
-    let session = transport::open(&(&a.zenoh).into(), Role::Connector)
-        .await
-        .context("opening the zenoh session")?;
+    let session = cli::open_session(&a.zenoh, Role::Connector).await?;
     let result = exchange(&session, &key, text, timeout, a).await;
     transport::close(session).await;
     let replies = result?;

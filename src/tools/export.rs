@@ -906,19 +906,10 @@ pub fn command(a: &ExportArgs) -> Result<()> {
             // said now, not after the run
             eprintln!("{NO_ORIGIN_NOTE}");
         }
-        let data = crate::tools::cli::runtime()
-            .context("starting the runtime")?
-            .block_on(async {
-                let token = crate::tools::cli::shutdown_token().context("installing the signal handlers")?;
-                let opts = (&a.zenoh).into();
-                let session = transport::open(&opts, Role::Connector).await.with_context(|| {
-                    format!(
-                        "opening the zenoh session (connecting to {})",
-                        a.zenoh.connect_description()
-                    )
-                })?;
-                live(session, &cfg, &token, &mut std::io::stderr()).await
-            })?;
+        let cfg_ref = &cfg;
+        let data = crate::tools::cli::networked(&a.zenoh, Role::Connector, |session, token| async move {
+            live(session, cfg_ref, &token, &mut std::io::stderr()).await
+        })?;
         (data, config)
     } else {
         let file = a.file.as_deref().context("give a recording FILE or --live")?;

@@ -23,7 +23,7 @@ use crate::model::scenario::{Scenario, ScenarioError};
 use crate::service::daemon::failover::{self, FailoverConfig};
 use crate::service::daemon::scenarios::{DEFAULT_MAX_SCENARIOS, DEFAULT_SLICE};
 use crate::service::daemon::{Daemon, DaemonConfig, DeclareConfig, PoolConfig};
-use crate::service::transport::{self, Mode, Role};
+use crate::service::transport::{Mode, Role};
 use crate::tools::cli::{self, EncodingArg, ZenohArgs};
 
 /// The flags of `emloc-filterd`.
@@ -286,9 +286,7 @@ pub fn plan(a: &FilterdArgs) -> Result<Plan> {
 /// The session, a scenario or the declare queryable that cannot start
 /// (what started is stopped).
 pub async fn run(plan: Plan, zenoh: &ZenohArgs, token: CancellationToken) -> Result<()> {
-    let session = transport::open(&zenoh.into(), Role::Listener)
-        .await
-        .context("opening the zenoh session")?;
+    let session = crate::tools::cli::open_session(zenoh, Role::Listener).await?;
     let daemon = Daemon::new(session, plan.pool, plan.max_scenarios, token).await?;
     for cfg in plan.scenarios {
         let name = cfg.scenario.name.clone();

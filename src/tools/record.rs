@@ -10,6 +10,7 @@ use crate::model::scenario::Scenario;
 use crate::service::record::{self, RecordConfig, ReplayConfig};
 use crate::service::recording::{self, SampleLedger};
 use crate::service::transport::{self, Role};
+use crate::tools::cli::networked;
 
 /// `emloc record`.
 #[derive(Debug, Clone, clap::Args)]
@@ -106,19 +107,13 @@ pub fn record_command(a: &RecordArgs) -> Result<()> {
         wait_for_peer: secs("--wait-s", a.wait_s)?,
         endpoints: a.zenoh.connect_description(),
     };
-    let report = crate::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = crate::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            let session = transport::open(&(&a.zenoh).into(), Role::Connector)
-                .await
-                .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
-            eprintln!(
-                "recording to {} (Ctrl-C stops and finishes the file)",
-                cfg.out.display()
-            );
-            Ok::<_, anyhow::Error>(record::record(session, cfg, token).await?)
-        })?;
+    let report = networked(&a.zenoh, Role::Connector, |session, token| async move {
+        eprintln!(
+            "recording to {} (Ctrl-C stops and finishes the file)",
+            cfg.out.display()
+        );
+        Ok(record::record(session, cfg, token).await?)
+    })?;
     if report.kept_existing {
         eprintln!(
             "nothing recorded: {} left as it was (no message came before the recorder stopped)",
@@ -180,22 +175,12 @@ pub fn replay_command(a: &ReplayArgs) -> Result<()> {
         ..ReplayConfig::default()
     };
     let samples = rec.samples().count();
-    let report = crate::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = crate::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            let session = transport::open(&(&a.zenoh).into(), Role::Connector)
-                .await
-                .with_context(|| {
-                    format!(
-                        "opening the zenoh session (connecting to {})",
-                        a.zenoh.connect_description()
-                    )
-                })?;
-            let r = record::replay(&session, &rec, &cfg, &token).await;
-            transport::close(session).await;
-            Ok::<_, anyhow::Error>(r?)
-        })?;
+    let (rec_ref, cfg_ref) = (&rec, &cfg);
+    let report = networked(&a.zenoh, Role::Connector, |session, token| async move {
+        let r = record::replay(&session, rec_ref, cfg_ref, &token).await;
+        transport::close(session).await;
+        Ok(r?)
+    })?;
     eprintln!(
         "replayed {} of {samples} samples and {} truth messages in {:.2} s{}",
         report.samples,

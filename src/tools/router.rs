@@ -55,27 +55,24 @@ impl From<&RouterArgs> for ZenohOptions {
 /// A bad endpoint or file, an endpoint that cannot be bound, or the
 /// runtime's errors.
 pub fn command(a: &RouterArgs) -> Result<()> {
-    crate::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = crate::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            let config = transport::build_config(&a.into(), Role::Router)?;
-            let endpoints = transport::configured_endpoints(&config, Mode::Router);
-            let session = transport::open_config(config).await.with_context(|| {
-                format!(
-                    "starting the router (listening on {})",
-                    list_or(&endpoints.listen, "nothing")
-                )
-            })?;
-            eprintln!(
-                "emloc router {}: listening on {}; connecting to {}",
-                transport::session_id(&session),
-                list_or(&endpoints.listen, "nothing"),
-                list_or(&endpoints.connect, "no other router"),
-            );
-            run(session, token).await;
-            Ok(())
-        })
+    crate::tools::cli::until_signal(|token| async move {
+        let config = transport::build_config(&a.into(), Role::Router)?;
+        let endpoints = transport::configured_endpoints(&config, Mode::Router);
+        let session = transport::open_config(config).await.with_context(|| {
+            format!(
+                "starting the router (listening on {})",
+                list_or(&endpoints.listen, "nothing")
+            )
+        })?;
+        eprintln!(
+            "emloc router {}: listening on {}; connecting to {}",
+            transport::session_id(&session),
+            list_or(&endpoints.listen, "nothing"),
+            list_or(&endpoints.connect, "no other router"),
+        );
+        run(session, token).await;
+        Ok(())
+    })
 }
 
 fn list_or(v: &[String], empty: &str) -> String {

@@ -888,18 +888,11 @@ impl TakArgs {
 /// Bad flags or files (exit status 2), an unreachable TCP server (2), a
 /// session that cannot be opened.
 pub fn command(a: &TakArgs) -> anyhow::Result<()> {
-    use anyhow::Context;
     let cfg = a.config()?;
     let url = cfg.url.clone();
-    let report = crate::tools::cli::runtime()
-        .context("starting the runtime")?
-        .block_on(async {
-            let token = crate::tools::cli::shutdown_token().context("installing the signal handlers")?;
-            let session = transport::open(&(&a.zenoh).into(), transport::Role::Connector)
-                .await
-                .with_context(|| format!("opening the zenoh session (connecting to {})", cfg.endpoints))?;
-            Ok::<_, anyhow::Error>(run(session, cfg, token, &mut std::io::stderr()).await?)
-        })?;
+    let report = crate::tools::cli::networked(&a.zenoh, transport::Role::Connector, |session, token| async move {
+        Ok(run(session, cfg, token, &mut std::io::stderr()).await?)
+    })?;
     eprintln!(
         "sent {} CoT events to {url}; {} estimates skipped, {} events lost, {} reconnections",
         report.sent, report.skipped, report.lost, report.reconnects
