@@ -51,6 +51,7 @@ use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
 use super::loadtest::{self, Latency, LoadConfig, LoadError, LoadtestArgs, Method};
+use super::procfs;
 use crate::model::scenario::Scenario;
 use crate::model::simulate::SimulatedReceiver;
 use crate::service::keys::{self, Topics};
@@ -291,8 +292,8 @@ impl Proc {
         if let Some(f) = &self.last {
             return f.clone();
         }
-        let cpu_s = loadtest::proc_cpu_s(self.pid);
-        let (rss, hwm) = loadtest::proc_status_kb(self.pid);
+        let cpu_s = procfs::proc_cpu_s(self.pid);
+        let (rss, hwm) = procfs::proc_status_kb(self.pid);
         ProcessFigures {
             name: self.name.clone(),
             cpu_s,
@@ -879,7 +880,7 @@ async fn publish(
     let period = Duration::from_secs_f64(1.0 / cfg.rate_hz);
     let ticks = (cfg.duration_s * cfg.rate_hz).floor() as u64;
     let mut sent: Vec<Vec<Instant>> = (0..n).map(|_| Vec::with_capacity(ticks as usize)).collect();
-    let loadavg_start = loadtest::loadavg_1m();
+    let loadavg_start = procfs::loadavg_1m();
     let start = Instant::now();
     let tstart = tokio::time::Instant::from_std(start);
     let mut next_line = start + Duration::from_secs(10);
@@ -934,7 +935,7 @@ async fn publish(
                 "mesh: {elapsed:.0} s of {:.0}, tick {k}, {} samples published, load {:.1}",
                 cfg.duration_s,
                 k * (n * cfg.receivers) as u64,
-                loadtest::loadavg_1m()
+                procfs::loadavg_1m()
             ));
         }
     }
@@ -947,8 +948,8 @@ async fn publish(
         sent,
         events,
         loadavg_start,
-        driver_cpu_s: loadtest::proc_cpu_s(me),
-        driver_rss: loadtest::proc_status_kb(me),
+        driver_cpu_s: procfs::proc_cpu_s(me),
+        driver_rss: procfs::proc_status_kb(me),
     })
 }
 
@@ -1108,7 +1109,7 @@ fn summarise(cfg: &MeshConfig, scenarios: &[Scenario], p: Published, g: Gathered
         cpu: machine.cpu,
         cores: machine.cores,
         loadavg_1m_start: p.loadavg_start,
-        loadavg_1m_end: loadtest::loadavg_1m(),
+        loadavg_1m_end: procfs::loadavg_1m(),
         ticks_published: p.ticks,
         publish_s,
         samples_per_s: published as f64 / publish_s.max(1e-9),

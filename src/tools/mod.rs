@@ -1,7 +1,8 @@
 //! Command tooling, not the engine: the flags the binaries share, the
 //! loopback demo, the load test, the benchmark, the exports (GeoJSON, KML,
 //! CSV, GPX), the record and replay commands, the TAK bridge, the live
-//! page with its offline tiles, and the zenoh router. Nothing below imports from here.
+//! page with its offline tiles, the zenoh router, and what they read of
+//! the host (`/proc`: [`procfs`]). Nothing below imports from here.
 //!
 //! All but the flags ([`cli`]), the exit status ([`exit`]), the daemon's
 //! command ([`filterd`]), the router and `declare` are behind the `tools` cargo feature (on by
@@ -21,6 +22,8 @@ pub mod filterd;
 pub mod loadtest;
 #[cfg(feature = "tools")]
 pub mod mesh;
+#[cfg(feature = "tools")]
+pub mod procfs;
 #[cfg(feature = "tools")]
 pub mod record;
 pub mod router;
