@@ -70,107 +70,24 @@ where
                     per_chunk[c].push(slice);
                 }
             }
-            let screen = screen.as_ref();
-            let sweep =
-                |(((mut cols, ll_past), pending), mut rng): SweepChunk<'_>, buf: &mut SweepScratch| -> (u64, u64) {
-                    let len = ll_past.len();
-                    let SweepScratch {
-                        theta,
-                        step,
-                        keep,
-                        z,
-                        log_u,
-                        past,
-                        cur,
-                        ..
-                    } = &mut *buf;
-                    theta.resize_with(cols.len(), Vec::new);
-                    for (t, c) in theta.iter_mut().zip(cols.iter()) {
-                        t.clear();
-                        t.extend_from_slice(c);
-                    }
-                    // the proposals' normals, a column per moving coordinate
-                    // (vectorised draws), and the uniforms of the accept step
-                    // (both written whole by the fills)
-                    z.resize(active.len() * len, 0.0);
-                    crate::filter::kernel::fill_normals(&mut rng, z);
-                    log_u.resize(len, 0.0);
-                    crate::filter::kernel::fill_log_uniforms(&mut rng, log_u);
-                    // theta_k += scale * sum_{s <= r} L[r][s] z_s, a column at a
-                    // time (the sum in the same order as per particle)
-                    step.resize(len, 0.0);
-                    for (r, &k) in active.iter().enumerate() {
-                        step.fill(0.0);
-                        for (s, lrs) in chol[r].iter().take(r + 1).enumerate() {
-                            for (acc, zs) in step.iter_mut().zip(&z[s * len..(s + 1) * len]) {
-                                *acc += lrs * zs;
-                            }
-                        }
-                        for (t, d) in theta[k].iter_mut().zip(step.iter()) {
-                            *t += scale * d;
-                        }
-                    }
-                    // The prior is on the state at t = 0: a moving particle's
-                    // position is checked where its track was then (the target
-                    // follows samples back along the track, exact for q = 0),
-                    // so an emitter that has left the initial box is still
-                    // reachable.
-                    keep.clear();
-                    keep.resize(len, true);
-                    for &k in active.iter() {
-                        let (b_lo, b_hi) = bounds[k];
-                        if moving && k < 3 {
-                            let (p, v) = (&theta[k], &theta[3 + k]);
-                            for ((kp, x), u) in keep.iter_mut().zip(p).zip(v) {
-                                let at0 = x - u * t_now;
-                                *kp &= at0 >= b_lo && at0 <= b_hi;
-                            }
-                        } else {
-                            for (kp, x) in keep.iter_mut().zip(&theta[k]) {
-                                *kp &= *x >= b_lo && *x <= b_hi;
-                            }
-                        }
-                    }
-                    if let Some(screen) = screen {
-                        return delayed_acceptance(
-                            screen,
-                            DelayedChunk {
-                                history,
-                                model,
-                                target,
-                                phi,
-                                dim,
-                                has_log_amp,
-                            },
-                            (&mut cols, ll_past, pending),
-                            buf,
-                            &mut rng,
-                        );
-                    }
-                    past.resize(len, 0.0);
-                    cur.resize(len, 0.0);
-                    {
-                        let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
-                        let la = has_log_amp.then(|| &theta[dim - 1][..]);
-                        let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
-                        target.columns(history, model, pos, la, track, past, cur);
-                    }
-                    // the accept step as selects, column by column (the
-                    // decisions are coin flips: a branch per particle would
-                    // mispredict half the time)
-                    for j in 0..len {
-                        let old = ll_past[j] + phi * nan_to_neg_inf(pending[j]);
-                        let new = past[j] + phi * cur[j];
-                        keep[j] &= new.is_finite() && log_u[j] < new - old;
-                    }
-                    let accepted = keep.iter().filter(|&&a| a).count() as u64;
-                    for (col, t) in cols.iter_mut().zip(theta.iter()) {
-                        select_into(col, t, keep);
-                    }
-                    select_into(ll_past, past, keep);
-                    select_into(pending, cur, keep);
-                    (accepted, len as u64)
-                };
+            let plan = SweepPlan {
+                chol: &chol,
+                active: &active,
+                scale,
+                bounds: &bounds,
+                moving,
+                t_now,
+                screen: screen.as_ref(),
+                data: DelayedChunk {
+                    history,
+                    model,
+                    target,
+                    phi,
+                    dim,
+                    has_log_amp,
+                },
+            };
+            let sweep = |chunk: SweepChunk<'_>, buf: &mut SweepScratch| sweep_chunk(&plan, chunk, buf);
             let add = |a: (u64, u64), b: (u64, u64)| (a.0 + b.0, a.1 + b.1);
             let slots = rayon::current_num_threads() + 1;
             if self.sweep_scratch.len() < slots {
@@ -277,6 +194,121 @@ where
     }
 }
 
+/// What every chunk of one sweep shares: the proposal (the cloud's
+/// Cholesky factor over its moving coordinates, scaled), the prior box and
+/// the target with its data.
+pub(in crate::filter) struct SweepPlan<'a, L: MeasurementModel> {
+    chol: &'a [Vec<f64>],
+    active: &'a [usize],
+    scale: f64,
+    bounds: &'a [(f64, f64)],
+    moving: bool,
+    t_now: f64,
+    screen: Option<&'a history::TaylorSummary>,
+    data: DelayedChunk<'a, L>,
+}
+
+/// One chunk of a Metropolis sweep ([`Filter::mcmc_sweeps`]): Gaussian
+/// random-walk proposals from the chunk's own stream, those that leave the
+/// prior refused, then the accept step against the exact target, or
+/// [`delayed_acceptance`] when the plan has a screen. Returns (accepted,
+/// exact evaluations).
+pub(in crate::filter) fn sweep_chunk<L: MeasurementModel>(
+    plan: &SweepPlan<'_, L>,
+    (((mut cols, ll_past), pending), mut rng): SweepChunk<'_>,
+    buf: &mut SweepScratch,
+) -> (u64, u64)
+where
+    L::Prepared: Copy + Sync,
+{
+    let (chol, active, bounds, scale) = (plan.chol, plan.active, plan.bounds, plan.scale);
+    let (moving, t_now, d) = (plan.moving, plan.t_now, plan.data);
+    let len = ll_past.len();
+    let SweepScratch {
+        theta,
+        step,
+        keep,
+        z,
+        log_u,
+        past,
+        cur,
+        ..
+    } = &mut *buf;
+    theta.resize_with(cols.len(), Vec::new);
+    for (t, c) in theta.iter_mut().zip(cols.iter()) {
+        t.clear();
+        t.extend_from_slice(c);
+    }
+    // the proposals' normals, a column per moving coordinate
+    // (vectorised draws), and the uniforms of the accept step
+    // (both written whole by the fills)
+    z.resize(active.len() * len, 0.0);
+    crate::filter::kernel::fill_normals(&mut rng, z);
+    log_u.resize(len, 0.0);
+    crate::filter::kernel::fill_log_uniforms(&mut rng, log_u);
+    // theta_k += scale * sum_{s <= r} L[r][s] z_s, a column at a
+    // time (the sum in the same order as per particle)
+    step.resize(len, 0.0);
+    for (r, &k) in active.iter().enumerate() {
+        step.fill(0.0);
+        for (s, lrs) in chol[r].iter().take(r + 1).enumerate() {
+            for (acc, zs) in step.iter_mut().zip(&z[s * len..(s + 1) * len]) {
+                *acc += lrs * zs;
+            }
+        }
+        for (t, d) in theta[k].iter_mut().zip(step.iter()) {
+            *t += scale * d;
+        }
+    }
+    // The prior is on the state at t = 0: a moving particle's
+    // position is checked where its track was then (the target
+    // follows samples back along the track, exact for q = 0),
+    // so an emitter that has left the initial box is still
+    // reachable.
+    keep.clear();
+    keep.resize(len, true);
+    for &k in active.iter() {
+        let (b_lo, b_hi) = bounds[k];
+        if moving && k < 3 {
+            let (p, v) = (&theta[k], &theta[3 + k]);
+            for ((kp, x), u) in keep.iter_mut().zip(p).zip(v) {
+                let at0 = x - u * t_now;
+                *kp &= at0 >= b_lo && at0 <= b_hi;
+            }
+        } else {
+            for (kp, x) in keep.iter_mut().zip(&theta[k]) {
+                *kp &= *x >= b_lo && *x <= b_hi;
+            }
+        }
+    }
+    if let Some(screen) = plan.screen {
+        return delayed_acceptance(screen, d, (&mut cols, ll_past, pending), buf, &mut rng);
+    }
+    past.resize(len, 0.0);
+    cur.resize(len, 0.0);
+    {
+        let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
+        let la = d.has_log_amp.then(|| &theta[d.dim - 1][..]);
+        let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
+        d.target.columns(d.history, d.model, pos, la, track, past, cur);
+    }
+    // the accept step as selects, column by column (the
+    // decisions are coin flips: a branch per particle would
+    // mispredict half the time)
+    for j in 0..len {
+        let old = ll_past[j] + d.phi * nan_to_neg_inf(pending[j]);
+        let new = past[j] + d.phi * cur[j];
+        keep[j] &= new.is_finite() && log_u[j] < new - old;
+    }
+    let accepted = keep.iter().filter(|&&a| a).count() as u64;
+    for (col, t) in cols.iter_mut().zip(theta.iter()) {
+        select_into(col, t, keep);
+    }
+    select_into(ll_past, past, keep);
+    select_into(pending, cur, keep);
+    (accepted, len as u64)
+}
+
 /// One chunk of an MCMC sweep: its slices of the state columns, of the
 /// completed ticks' and of the open tick's log-likelihoods, and its stream.
 pub(in crate::filter) type SweepChunk<'a> = (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus);
@@ -313,6 +345,15 @@ pub(in crate::filter) struct DelayedChunk<'a, L: MeasurementModel> {
     dim: usize,
     has_log_amp: bool,
 }
+
+// by hand: a derive would ask L: Copy, and only references are copied
+impl<L: MeasurementModel> Clone for DelayedChunk<'_, L> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<L: MeasurementModel> Copy for DelayedChunk<'_, L> {}
 
 /// One chunk of a Metropolis sweep with delayed acceptance (Christen & Fox
 /// 2005). With the exact log-target t = ll_past + phi ll_open and the screen
