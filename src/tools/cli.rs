@@ -191,6 +191,19 @@ pub fn shutdown_token() -> std::io::Result<CancellationToken> {
     Ok(token)
 }
 
+/// [`load_scenario`], with a note on stderr for each key the file sets
+/// that the filter does not use ([`scenario_notes`]).
+///
+/// # Errors
+/// The file's [`ScenarioError`].
+pub fn load_scenario_noted(path: Option<&PathBuf>) -> anyhow::Result<Scenario> {
+    let s = load_scenario(path.map(|p| p.as_path()))?;
+    for note in scenario_notes(&s, path.map(|p| p.as_path())) {
+        eprintln!("{note}");
+    }
+    Ok(s)
+}
+
 /// The start-up every long-running command shares: the multi-thread
 /// runtime, a token cancelled on SIGINT or SIGTERM, and `body` run to its
 /// end on them. The one place the recipe is written.

@@ -30,4 +30,6 @@ pub mod router;
 #[cfg(feature = "tools")]
 pub mod tak;
 #[cfg(feature = "tools")]
+pub mod twin;
+#[cfg(feature = "tools")]
 pub mod web;
