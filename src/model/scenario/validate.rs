@@ -30,7 +30,6 @@ impl Scenario {
     /// The name, time step, geodetic origin, step count and receivers (their
     /// ids, positions and radios), as (field, message).
     pub(in crate::model::scenario) fn validate_frame(&self) -> Result<(), (String, String)> {
-        let bad = |field: &str, message: String| (field.to_string(), message);
         key_chunk(&self.name).map_err(|m| bad("name", m))?;
         positive(self.dt_s).map_err(|m| bad("dt_s", m))?;
         match (self.origin_lat_deg, self.origin_lon_deg) {
@@ -111,7 +110,6 @@ impl Scenario {
     /// `[noise]`: the relative sigma, the realistic errors' levels, the ground
     /// and the bursts.
     pub(in crate::model::scenario) fn validate_noise(&self) -> Result<(), (String, String)> {
-        let bad = |field: &str, message: String| (field.to_string(), message);
         let n = &self.noise;
         let rs = n.relative_sigma;
         if !(rs > 0.0 && rs < 1.0) {
@@ -168,7 +166,6 @@ impl Scenario {
     /// `[filter]` and `[model]`: particles, prior, thresholds, windows, and the
     /// method, motion and readings that go together.
     pub(in crate::model::scenario) fn validate_filter(&self) -> Result<(), (String, String)> {
-        let bad = |field: &str, message: String| (field.to_string(), message);
         let fl = &self.filter;
         if !(2..=50_000_000).contains(&fl.particles) {
             return Err(bad(
@@ -312,7 +309,6 @@ impl Scenario {
     /// `[daemon]`: wall-clock periods bounded so no `Duration` or `Instant`
     /// overflows, the positive limits, the counts.
     pub(in crate::model::scenario) fn validate_daemon(&self) -> Result<(), (String, String)> {
-        let bad = |field: &str, message: String| (field.to_string(), message);
         let d = &self.daemon;
         // wall-clock durations become `Duration`s and `Instant` offsets:
         // bounded so that neither can overflow
@@ -530,6 +526,13 @@ impl Scenario {
         }
         Ok(())
     }
+}
+
+/// A section check's failure: the key and what is wrong with it (the
+/// (field, message) pair [`Scenario::validate_values`] makes one
+/// [`ScenarioError`] of).
+fn bad(field: &str, message: String) -> (String, String) {
+    (field.to_string(), message)
 }
 
 /// `v <= max` with `v` finite (NaN and infinities are over any limit).
