@@ -4,7 +4,7 @@
 //! string literals and `#[cfg(test)]` modules left out: a unit test may
 //! build its fixture from a higher layer) and fails on one that points up.
 //! Two more rules: `filter` never names the file schema
-//! (`model::scenario`), and only `service/transport.rs` names zenoh. And
+//! (`model::scenario`), and only `service/transport/` names zenoh. And
 //! no two modules import each other (a folder's `mod.rs` and the files
 //! inside it may, as parent and child).
 
@@ -63,9 +63,9 @@ fn violations(layer: &str, file: &str, text: &str) -> Vec<String> {
             }
         }
         let names_zenoh = line.contains("zenoh::") || line.trim_start().starts_with("use zenoh");
-        if names_zenoh && file != "service/transport.rs" {
+        if names_zenoh && !file.starts_with("service/transport/") {
             found.push(format!(
-                "src/{file}:{}: only service/transport.rs may use zenoh: {}",
+                "src/{file}:{}: only service/transport/ may use zenoh: {}",
                 n + 1,
                 line.trim()
             ));
@@ -267,7 +267,7 @@ fn the_check_sees_an_upward_import() {
     assert_eq!(violations("eval", "eval/x.rs", schema).len(), 0);
     let z = "use zenoh::Session;\n";
     assert_eq!(violations("service", "service/daemon/mod.rs", z).len(), 1);
-    assert_eq!(violations("service", "service/transport.rs", z).len(), 0);
+    assert_eq!(violations("service", "service/transport/mod.rs", z).len(), 0);
     // comments, strings and unit tests are not imports
     let quiet = "// crate::tools::demo\nconst Q: &str = \"zenoh::net=error\";\n#[cfg(test)]\nmod tests { use crate::tools::bench; }\n";
     assert!(violations("model", "model/x.rs", quiet).is_empty());
