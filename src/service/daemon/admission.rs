@@ -1,11 +1,13 @@
 //! Validation at the edge: every check a sample passes before it may reach
-//! the filter, in this order: the receiver (admitted, within
-//! `daemon.max_receivers`, a valid key chunk), finite numbers, sane ranges
-//! (value modulus, position, speed, centre frequency, gain), the time
-//! against `seq * dt`, the future horizon, duplicates (a window of
-//! [`DEDUP_WINDOW`] recent steps per receiver). Pure: no clock but the one
-//! passed in, no I/O; the [`super::Assimilator`] counts and logs what it
-//! refuses.
+//! the filter, in one place ([`Admission::admit`]) and in this order: off
+//! the network, the key (a sample key of this scenario), the encoding, the
+//! wire version, decoding, the key's receiver against the message's; then
+//! the scenario, the receiver (admitted, within `daemon.max_receivers`, a
+//! valid key chunk), finite numbers, sane ranges (value modulus, position,
+//! speed, centre frequency, gain), the time against `seq * dt`, the future
+//! horizon, duplicates (a window of [`DEDUP_WINDOW`] recent steps per
+//! receiver). Pure: no clock but the one passed in, no I/O; the
+//! [`super::Assimilator`] counts and logs what it refuses.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::time::Instant;
@@ -15,7 +17,8 @@ use serde::{Deserialize, Serialize};
 use super::health::Receivers;
 use crate::model::measurement::Observation;
 use crate::model::scenario::Scenario;
-use crate::service::wire::WireError;
+use crate::service::keys::{self, Topic};
+use crate::service::wire::{self, SampleMsg, WireError};
 
 /// Duplicate detection remembers this many recent step numbers per receiver.
 pub const DEDUP_WINDOW: u64 = 4096;
@@ -101,9 +104,35 @@ pub struct Limits {
     pub max_receivers: usize,
 }
 
+/// A sample as it reaches the edge.
+#[derive(Debug, Clone, Copy)]
+pub enum Raw<'a> {
+    /// Off the network: its key, zenoh encoding and bytes.
+    Payload {
+        key: &'a str,
+        encoding: &'a str,
+        payload: &'a [u8],
+    },
+    /// A decoded message (its key already matched).
+    Message(&'a SampleMsg),
+    /// A typed observation (tests, the offline paths).
+    Observation(&'a Observation),
+}
+
+/// A sample the edge refused: why, whose as far as the sample says (empty
+/// when its key does not name a receiver of this scenario), and the detail
+/// a warning logs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Refusal {
+    pub reason: Reject,
+    pub receiver: String,
+    pub detail: String,
+}
+
 /// The admission checks of one scenario, and the duplicate window.
 #[derive(Debug, Clone)]
 pub struct Admission {
+    scenario: String,
     dt_s: f64,
     limits: Limits,
     max_future_s: f64,
@@ -116,6 +145,7 @@ impl Admission {
     pub fn new(scenario: &Scenario) -> Self {
         let d = &scenario.daemon;
         Self {
+            scenario: scenario.name.clone(),
             dt_s: scenario.dt_s,
             max_future_s: d.max_future_s,
             limits: Limits {
@@ -210,7 +240,83 @@ impl Admission {
         Ok(())
     }
 
+    /// Every check of a sample at the edge (module docs), once: the
+    /// observation to hand on, or why not. An admitted sample is marked
+    /// seen (duplicates) for its receiver.
+    ///
+    /// # Errors
+    /// [`Refusal`]: the first check the sample fails.
     pub fn admit(
+        &mut self,
+        raw: Raw<'_>,
+        filter_t_s: f64,
+        receivers: &mut Receivers,
+        now: Instant,
+    ) -> Result<Observation, Refusal> {
+        let obs = match raw {
+            Raw::Payload { key, encoding, payload } => self.decode(key, encoding, payload)?,
+            Raw::Message(msg) => self.of_scenario(msg)?,
+            Raw::Observation(obs) => obs.clone(),
+        };
+        match self.check(&obs, filter_t_s, receivers, now) {
+            Ok(()) => Ok(obs),
+            Err((reason, detail)) => Err(Refusal {
+                reason,
+                receiver: obs.receiver.chars().take(64).collect(),
+                detail,
+            }),
+        }
+    }
+
+    /// The key, the encoding, the wire version, decoding, the key's
+    /// receiver against the message's, the scenario.
+    fn decode(&self, key: &str, encoding: &str, payload: &[u8]) -> Result<Observation, Refusal> {
+        let key_receiver = match keys::parse(key) {
+            Some(Topic::Sample { scenario, receiver }) if scenario == self.scenario => receiver,
+            _ => {
+                return Err(Refusal {
+                    reason: Reject::KeyMismatch,
+                    receiver: String::new(),
+                    detail: key.chars().take(200).collect(),
+                })
+            }
+        };
+        let msg = match wire::Format::from_encoding(encoding).and_then(|f| wire::decode::<SampleMsg>(payload, f)) {
+            Ok(m) => m,
+            Err(e) => {
+                return Err(Refusal {
+                    reason: Reject::of_wire(&e),
+                    receiver: key_receiver,
+                    detail: e.to_string(),
+                })
+            }
+        };
+        if msg.receiver != key_receiver {
+            let detail = format!("message says {:?}", msg.receiver.chars().take(64).collect::<String>());
+            return Err(Refusal {
+                reason: Reject::KeyMismatch,
+                receiver: key_receiver,
+                detail,
+            });
+        }
+        self.of_scenario(&msg)
+    }
+
+    /// A decoded message of this scenario, as an observation.
+    fn of_scenario(&self, msg: &SampleMsg) -> Result<Observation, Refusal> {
+        if msg.scenario != self.scenario {
+            return Err(Refusal {
+                reason: Reject::WrongScenario,
+                receiver: msg.receiver.clone(),
+                detail: msg.scenario.chars().take(64).collect(),
+            });
+        }
+        Ok(msg.to_observation())
+    }
+
+    /// The checks of a typed observation: the receiver, the numbers, the
+    /// time, duplicates.
+    pub fn check(
         &mut self,
         obs: &Observation,
         filter_t_s: f64,
@@ -298,10 +404,10 @@ mod tests {
         let (_, data, mut adm, mut rx) = setup();
         let now = Instant::now();
         for k in 0..3 {
-            assert_eq!(adm.admit(&data[k][0], 0.0, &mut rx, now), Ok(()));
+            assert_eq!(adm.check(&data[k][0], 0.0, &mut rx, now), Ok(()));
         }
         assert_eq!(
-            adm.admit(&data[0][0], 0.0, &mut rx, now).unwrap_err(),
+            adm.check(&data[0][0], 0.0, &mut rx, now).unwrap_err(),
             (
                 Reject::Duplicate,
                 "seq 1 again (this receiver is at seq 3): a receiver restarted from its first step? \
@@ -310,7 +416,7 @@ mod tests {
             )
         );
         // another receiver's step 1 is not a duplicate
-        assert_eq!(adm.admit(&data[0][1], 0.0, &mut rx, now), Ok(()));
+        assert_eq!(adm.check(&data[0][1], 0.0, &mut rx, now), Ok(()));
     }
 
     #[test]
@@ -321,19 +427,19 @@ mod tests {
         for k in 1..=(DEDUP_WINDOW + 10) {
             obs.seq = k;
             obs.t_s = k as f64 * s.dt_s;
-            assert_eq!(adm.admit(&obs, obs.t_s, &mut rx, now), Ok(()), "seq {k}");
+            assert_eq!(adm.check(&obs, obs.t_s, &mut rx, now), Ok(()), "seq {k}");
         }
         let kept = &adm.seen_snapshot()[&obs.receiver];
         assert!(kept.len() as u64 <= DEDUP_WINDOW + 1, "{}", kept.len());
         // older than the window: cannot tell, refused as a duplicate
         obs.seq = 2;
         obs.t_s = 2.0 * s.dt_s;
-        assert_eq!(reason(adm.admit(&obs, 1e5, &mut rx, now)), Some(Reject::Duplicate));
+        assert_eq!(reason(adm.check(&obs, 1e5, &mut rx, now)), Some(Reject::Duplicate));
         let mut other = Admission::new(&s);
         other.restore_seen(adm.seen_snapshot());
         obs.seq = DEDUP_WINDOW + 5;
         obs.t_s = obs.seq as f64 * s.dt_s;
-        assert_eq!(reason(other.admit(&obs, 1e5, &mut rx, now)), Some(Reject::Duplicate));
+        assert_eq!(reason(other.check(&obs, 1e5, &mut rx, now)), Some(Reject::Duplicate));
     }
 
     #[test]
@@ -369,10 +475,10 @@ mod tests {
             ),
         ];
         for (obs, want) in cases {
-            assert_eq!(reason(adm.admit(&obs, 0.0, &mut rx, now)), Some(want), "{obs:?}");
+            assert_eq!(reason(adm.check(&obs, 0.0, &mut rx, now)), Some(want), "{obs:?}");
         }
         // none of the refused ones took the step: the sound sample still passes
-        assert_eq!(adm.admit(&good, 0.0, &mut rx, now), Ok(()));
+        assert_eq!(adm.check(&good, 0.0, &mut rx, now), Ok(()));
     }
 
     #[test]
@@ -386,10 +492,10 @@ mod tests {
         let now = Instant::now();
         let mut o = data[0][0].clone();
         o.receiver = "extra1".into();
-        assert_eq!(adm.admit(&o, 0.0, &mut rx, now), Ok(()));
+        assert_eq!(adm.check(&o, 0.0, &mut rx, now), Ok(()));
         o.receiver = "extra2".into();
-        assert_eq!(reason(adm.admit(&o, 0.0, &mut rx, now)), Some(Reject::ReceiverLimit));
+        assert_eq!(reason(adm.check(&o, 0.0, &mut rx, now)), Some(Reject::ReceiverLimit));
         o.receiver = "bad/id".into();
-        assert_eq!(reason(adm.admit(&o, 0.0, &mut rx, now)), Some(Reject::ReceiverLimit));
+        assert_eq!(reason(adm.check(&o, 0.0, &mut rx, now)), Some(Reject::ReceiverLimit));
     }
 }
