@@ -11,7 +11,11 @@
 //! End-to-end latency and the daemon's memory are measured over real
 //! processes by [`crate::tools::loadtest`] and folded into the same report.
 
+use std::path::PathBuf;
 use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
 
 use serde::{Deserialize, Serialize};
 
@@ -577,4 +581,128 @@ pub fn markdown(r: &BenchReport) -> String {
     }
     s.push_str(&crate::tools::loadtest::bench_markdown(&r.latency, &r.memory));
     s
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Shorter measurements (under a minute in all).
+    #[arg(long)]
+    pub quick: bool,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Particle counts to measure (comma-separated); default 1e3,1e4,1e5,1e6.
+    #[arg(long, value_delimiter = ',')]
+    pub sizes: Option<Vec<usize>>,
+    /// Also write the report as Markdown to this file (docs/PERFORMANCE.md).
+    #[arg(long)]
+    pub write_doc: Option<PathBuf>,
+    /// Only the in-process filter rows (paper and default methods): no
+    /// phase-stage table, no daemon processes (latency, rate, memory).
+    #[arg(long)]
+    pub filter_only: bool,
+    /// Thread counts for the rows (comma-separated); default 1,2.
+    #[arg(long, value_delimiter = ',')]
+    pub threads: Option<Vec<usize>>,
+}
+
+/// `emloc bench`: the table (or `--json`) on stdout, `--write-doc` to a file.
+///
+/// # Errors
+/// A bad flag, a failed measurement, a file that cannot be written.
+pub fn command(a: BenchArgs) -> anyhow::Result<()> {
+    let mut opts = if a.quick {
+        BenchOptions::quick()
+    } else {
+        BenchOptions::full()
+    };
+    if let Some(sizes) = a.sizes {
+        anyhow::ensure!(
+            sizes.iter().all(|&n| (2..=50_000_000).contains(&n)),
+            "--sizes must be in 2..=50000000"
+        );
+        opts.sizes = sizes;
+    }
+    if let Some(threads) = a.threads {
+        anyhow::ensure!(
+            threads.iter().all(|&t| (1..=1024).contains(&t)),
+            "--threads must be in 1..=1024"
+        );
+        opts.threads = threads;
+    }
+    if a.filter_only {
+        opts.phase = false;
+        opts.processes = None;
+    }
+    let json = a.json;
+    if !json {
+        println!(
+            "{:>7} {:>9} {:>10} {:>3} {:>10} {:>10} {:>11} {:>12} {:>12} {:>9}",
+            "method",
+            "particles",
+            "likelihood",
+            "thr",
+            "pass_ms",
+            "step_ms",
+            "run_step_ms",
+            "scalar_ms",
+            "evals/s",
+            "scalar/step"
+        );
+    }
+    let report = run(&opts, &|r| {
+        let line = format!(
+            "{:>7} {:>9} {:>10} {:>3} {:>10.3} {:>10.3} {:>11} {:>12.3} {:>12.3e} {:>9.1}x",
+            r.method,
+            r.particles,
+            r.likelihood,
+            r.threads,
+            r.pass_ms,
+            r.step_ms,
+            r.run_step_ms.map_or("-".to_string(), |v| format!("{v:.3}")),
+            r.scalar_pass_ms,
+            r.evals_per_s,
+            r.step_speedup_vs_scalar_pass
+        );
+        if json {
+            eprintln!("{line}")
+        } else {
+            println!("{line}")
+        }
+    });
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "machine: {} ({} cores, kernels: {})",
+            report.machine.cpu, report.machine.cores, report.machine.simd
+        );
+        println!("1 and 2 threads give identical estimates: {}", report.threads_identical);
+        for p in &report.phase {
+            println!(
+                "phase stages: {} particles, {}: {:.2} ms/step against {:.2} modulus only ({:.1}x), final stage {}",
+                p.particles,
+                p.nuisances,
+                p.step_ms,
+                p.modulus_step_ms,
+                p.step_ms / p.modulus_step_ms,
+                p.final_stage
+            );
+        }
+        for c in &report.check {
+            println!(
+                "self-check: {} particles, {}: {:.3} ms/step checked, {:.3} unchecked ({:.2}x, {} runs each)",
+                c.particles,
+                c.data,
+                c.step_ms,
+                c.unchecked_step_ms,
+                c.step_ms / c.unchecked_step_ms,
+                c.runs
+            );
+        }
+    }
+    if let Some(path) = a.write_doc {
+        std::fs::write(&path, markdown(&report)).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }

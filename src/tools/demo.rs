@@ -18,6 +18,8 @@ use std::path::{Path, PathBuf};
 use std::process::{ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+use anyhow::Context as _;
+use clap::Args;
 use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
@@ -547,5 +549,105 @@ fn summarise(
         streamed,
         twin: offline,
         max_relative_difference: max_rel,
+    })
+}
+
+/// `config/scenarios/iq.toml`: the scenario of `emloc demo --sigmf`.
+const IQ_TOML: &str = include_str!("../../config/scenarios/iq.toml");
+
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Scenario file (TOML); default: the built-in paper scenario.
+    #[arg(long, short)]
+    pub config: Option<PathBuf>,
+    /// Steps each receiver publishes; default: the scenario's (paper: 100).
+    #[arg(long, value_name = "N")]
+    pub steps: Option<u32>,
+    /// Samples per second per receiver (the paper's tick is 1 s).
+    #[arg(long, value_name = "HZ", default_value_t = 4.0)]
+    pub rate: f64,
+    /// Run seed; default: the scenario's.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Encoding of every message.
+    #[arg(long, value_enum, default_value_t = crate::tools::cli::EncodingArg::Bincode)]
+    pub encoding: crate::tools::cli::EncodingArg,
+    /// Print only the summary, not a line per estimate.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Also serve the live map page (emloc web) for this demo and print
+    /// its URL; it stays up --web-linger-s after the run (Ctrl-C stops it).
+    #[arg(long)]
+    pub web: bool,
+    /// The page's HTTP address with --web.
+    #[arg(long, value_name = "ADDR", default_value = crate::tools::web::DEFAULT_LISTEN, requires = "web")]
+    pub listen: String,
+    /// Seconds the page stays up after the run, with --web.
+    #[arg(long, value_name = "SECS", default_value_t = 300.0, requires = "web")]
+    pub web_linger_s: f64,
+    /// The real IQ path: write every receiver's SigMF recording into DIR
+    /// (default: a new directory under the system's temp dir), then run each
+    /// emloc-rx on its recording (--sigmf) instead of its simulator. Without
+    /// --config the scenario is config/scenarios/iq.toml (built in).
+    #[arg(long, value_name = "DIR", num_args = 0..=1)]
+    pub sigmf: Option<Option<PathBuf>>,
+}
+
+/// `emloc demo`: the flags checked, the scenario loaded (the built-in IQ
+/// one for --sigmf without --config), [`run`] until its end or Ctrl-C.
+///
+/// # Errors
+/// A bad flag or scenario, a child that fails, a lost estimate.
+pub fn command(a: DemoArgs) -> anyhow::Result<()> {
+    crate::tools::cli::init_tracing("warn");
+    let sigmf = a.sigmf.as_ref().map(|d| match d {
+        None => std::env::temp_dir().join(format!("emloc-demo-sigmf-{}", std::process::id())),
+        Some(d) => d.clone(),
+    });
+    let (scenario, scenario_file) = match (&sigmf, &a.config) {
+        (Some(dir), None) => {
+            // the built-in IQ scenario, written where the children read it
+            let s = Scenario::from_toml_str(IQ_TOML, "the built-in iq scenario")?;
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let file = dir.join("iq.toml");
+            std::fs::write(&file, IQ_TOML).with_context(|| format!("writing {}", file.display()))?;
+            (s, Some(file))
+        }
+        _ => (
+            crate::tools::cli::load_scenario_noted(a.config.as_ref())?,
+            a.config.clone(),
+        ),
+    };
+    anyhow::ensure!(a.steps != Some(0), "--steps must be at least 1");
+    anyhow::ensure!(
+        a.rate.is_finite() && a.rate > 0.0,
+        "--rate must be finite and > 0, got {}",
+        a.rate
+    );
+    let exe = std::env::current_exe().context("locating the emloc binary")?;
+    let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
+    let cfg = DemoConfig {
+        bin_dir,
+        scenario_file,
+        sigmf,
+        steps: a.steps.unwrap_or(scenario.steps),
+        seed: a.seed.unwrap_or(scenario.seed),
+        scenario,
+        rate_hz: a.rate,
+        format: a.encoding.into(),
+        live: !a.quiet,
+        web: if a.web {
+            Some(DemoWeb {
+                listen: a.listen,
+                linger: std::time::Duration::try_from_secs_f64(a.web_linger_s)
+                    .context("--web-linger-s must be a number of seconds >= 0")?,
+            })
+        } else {
+            None
+        },
+    };
+    crate::tools::cli::until_signal(|token| async move {
+        run(cfg, token, &mut std::io::stdout()).await?;
+        Ok(())
     })
 }

@@ -26,10 +26,14 @@ pub mod mesh;
 pub mod procfs;
 #[cfg(feature = "tools")]
 pub mod record;
+#[cfg(feature = "tools")]
+pub mod report;
 pub mod router;
 #[cfg(feature = "tools")]
 pub mod tak;
 #[cfg(feature = "tools")]
 pub mod twin;
+#[cfg(feature = "tools")]
+pub mod watch;
 #[cfg(feature = "tools")]
 pub mod web;
