@@ -29,6 +29,7 @@ pub mod record;
 #[cfg(feature = "tools")]
 pub mod report;
 pub mod router;
+pub mod rx;
 #[cfg(feature = "tools")]
 pub mod tak;
 #[cfg(feature = "tools")]
