@@ -588,6 +588,100 @@ async fn drive(
     token: &CancellationToken,
     progress: &dyn Fn(&str),
 ) -> Result<LoadReport, LoadError> {
+    let (est_sub, health_sub, pubs) = connect(s, session, endpoint, daemon, token).await?;
+    let (seen_tx, mut seen_rx) = tokio::sync::watch::channel(Seen::default());
+    let stop = CancellationToken::new();
+    let collector = tokio::spawn(collect(est_sub, health_sub, seen_tx, stop.clone()));
+    let sims: Vec<SimulatedReceiver> = (0..s.receivers.len())
+        .map(|i| SimulatedReceiver::new(s, i, cfg.seed))
+        .collect();
+
+    let (rss_idle_kb, _) = daemon.memory_kb();
+    let cpu_idle_s = proc_cpu_s(daemon.pid);
+    let loadavg_1m = loadavg_1m();
+    let start = Instant::now();
+    let mut run = Publishing {
+        pubs,
+        sims,
+        start,
+        k: 0,
+        sent: Vec::new(),
+        series: Vec::new(),
+    };
+    let outcome = run.ticks(cfg, s, daemon, &mut seen_rx, token, progress).await;
+    let publish_end = Instant::now();
+    let publish_s = (publish_end - start).as_secs_f64();
+    if let Err(e) = outcome {
+        stop.cancel();
+        let _ = collector.await;
+        return Err(e);
+    }
+    let k = run.k;
+    // wait for the last tick's estimate (it closes at once when complete,
+    // else on the daemon's tick timeout) while estimates keep coming
+    let wait = Duration::from_secs_f64(s.daemon.tick_timeout_s + 5.0);
+    let drained = wait_for_tick(&mut seen_rx, k, wait, token).await;
+    if !drained && !token.is_cancelled() {
+        tracing::warn!(tick = k, "no estimate of the last tick; counting what arrived");
+    }
+    let (rss_end_kb, hwm_kb) = daemon.memory_kb();
+    let daemon_cpu_s = proc_cpu_s(daemon.pid) - cpu_idle_s;
+    // a daemon that publishes its health: wait (briefly) for a message that
+    // counts every sample published as received and decided on (used or
+    // refused), so that samples used after the last tick's estimate (late
+    // ones) count too
+    let published = k * run.pubs.len() as u64;
+    if seen_rx.borrow().health_received.is_some() {
+        let _ = tokio::time::timeout(
+            HEALTH_WAIT,
+            seen_rx.wait_for(|s| {
+                s.health_received.is_some_and(|r| r >= published) && s.health_decided.is_some_and(|d| d >= published)
+            }),
+        )
+        .await;
+    }
+    let health_used = seen_rx.borrow().health_used;
+    stop.cancel();
+    let c = collector.await.unwrap_or_default();
+    if token.is_cancelled() {
+        return Err(LoadError::Interrupted);
+    }
+    let series = run.series;
+    Ok(summarise(
+        cfg,
+        s,
+        Summary {
+            c,
+            sent: run.sent,
+            start,
+            publish_end,
+            publish_s,
+            loadavg_1m,
+            daemon_cpu_s,
+            ticks: k,
+            health_used,
+            memory: Memory {
+                rss_idle_kb,
+                rss_start_kb: series.get(1).or(series.first()).copied().unwrap_or(rss_idle_kb),
+                rss_end_kb,
+                hwm_kb,
+                growth_kb: 0,
+                late_slope_kb_per_min: 0.0,
+                rss_series_kb: series,
+            },
+        },
+    ))
+}
+
+/// Subscribe to the scenario's estimates and health, wait for the daemon,
+/// and declare one sample publisher per receiver once it subscribes.
+async fn connect(
+    s: &Scenario,
+    session: &Session,
+    endpoint: &str,
+    daemon: &mut Daemon,
+    token: &CancellationToken,
+) -> Result<(Subscriber, Subscriber, Vec<Publisher>), LoadError> {
     let topics = Topics::new(&s.name).map_err(TransportError::from)?;
     let est_sub = transport::subscribe(session, topics.estimate()).await?;
     let health_sub = transport::subscribe(session, topics.health()).await?;
@@ -614,30 +708,44 @@ async fn drive(
     }
     // let the daemon learn of our estimate subscriber
     tokio::time::sleep(Duration::from_millis(200)).await;
+    Ok((est_sub, health_sub, pubs))
+}
 
-    let (seen_tx, mut seen_rx) = tokio::sync::watch::channel(Seen::default());
-    let stop = CancellationToken::new();
-    let collector = tokio::spawn(collect(est_sub, health_sub, seen_tx, stop.clone()));
-    let mut sims: Vec<SimulatedReceiver> = (0..s.receivers.len())
-        .map(|i| SimulatedReceiver::new(s, i, cfg.seed))
-        .collect();
+/// The publishing loop's state: the receivers' publishers and simulators,
+/// the ticks published, when each tick's last sample went out, the
+/// daemon's memory once a second.
+struct Publishing {
+    pubs: Vec<Publisher>,
+    sims: Vec<SimulatedReceiver>,
+    start: Instant,
+    k: u64,
+    sent: Vec<Instant>,
+    series: Vec<u64>,
+}
 
-    let (rss_idle_kb, _) = daemon.memory_kb();
-    let cpu_idle_s = proc_cpu_s(daemon.pid);
-    let loadavg_1m = loadavg_1m();
-    let mut series = Vec::new();
-    let duration = Duration::from_secs_f64(cfg.duration_s);
-    let max_ticks = cfg.max_ticks.unwrap_or(u64::MAX).min(u64::from(u32::MAX));
-    let period = cfg.rate_hz.map(|r| Duration::from_secs_f64(1.0 / r));
-    let mut sent: Vec<Instant> = Vec::new();
-    let start = Instant::now();
-    let tstart = tokio::time::Instant::from_std(start);
-    let mut next_probe = start;
-    let mut next_line = start + Duration::from_secs(5);
-    let mut k: u64 = 0;
-    let outcome: Result<(), LoadError> = async {
-        while k < max_ticks && start.elapsed() < duration {
-            k += 1;
+impl Publishing {
+    /// Publish tick after tick (paced by --rate, at most --in-flight ahead
+    /// of the estimates) until --duration-s or --ticks; probe the daemon
+    /// once a second and print a progress line every 5 s.
+    async fn ticks(
+        &mut self,
+        cfg: &LoadConfig,
+        s: &Scenario,
+        daemon: &mut Daemon,
+        seen_rx: &mut tokio::sync::watch::Receiver<Seen>,
+        token: &CancellationToken,
+        progress: &dyn Fn(&str),
+    ) -> Result<(), LoadError> {
+        let duration = Duration::from_secs_f64(cfg.duration_s);
+        let max_ticks = cfg.max_ticks.unwrap_or(u64::MAX).min(u64::from(u32::MAX));
+        let period = cfg.rate_hz.map(|r| Duration::from_secs_f64(1.0 / r));
+        let start = self.start;
+        let tstart = tokio::time::Instant::from_std(start);
+        let mut next_probe = start;
+        let mut next_line = start + Duration::from_secs(5);
+        while self.k < max_ticks && start.elapsed() < duration {
+            self.k += 1;
+            let k = self.k;
             if let Some(p) = period {
                 let due = tstart + p.mul_f64((k - 1) as f64);
                 tokio::select! {
@@ -658,11 +766,11 @@ async fn drive(
                     _ = tokio::time::timeout(wait, seen_rx.wait_for(|s| s.tick >= k - w)) => {}
                 }
             }
-            let last = pubs.len() - 1;
-            for (i, (p, sim)) in pubs.iter().zip(&mut sims).enumerate() {
+            let last = self.pubs.len() - 1;
+            for (i, (p, sim)) in self.pubs.iter().zip(&mut self.sims).enumerate() {
                 let msg = SampleMsg::from_observation(&s.name, &sim.sample(k as u32));
                 if i == last {
-                    sent.push(Instant::now());
+                    self.sent.push(Instant::now());
                 }
                 p.put(&msg).await?;
             }
@@ -670,32 +778,31 @@ async fn drive(
             if now >= next_probe {
                 next_probe += Duration::from_secs(1);
                 daemon.check_alive()?;
-                series.push(daemon.memory_kb().0);
+                self.series.push(daemon.memory_kb().0);
                 if now >= next_line {
                     next_line += Duration::from_secs(5);
                     progress(&format!(
                         "loadtest: {:.0} s, {k} ticks, {} samples published, last estimate tick {}, daemon RSS {:.1} MB",
                         start.elapsed().as_secs_f64(),
-                        k * pubs.len() as u64,
+                        k * self.pubs.len() as u64,
                         seen_rx.borrow().tick,
-                        *series.last().unwrap_or(&0) as f64 / 1024.0
+                        *self.series.last().unwrap_or(&0) as f64 / 1024.0
                     ));
                 }
             }
         }
         Ok(())
     }
-    .await;
-    let publish_end = Instant::now();
-    let publish_s = (publish_end - start).as_secs_f64();
-    if let Err(e) = outcome {
-        stop.cancel();
-        let _ = collector.await;
-        return Err(e);
-    }
-    // wait for the last tick's estimate (it closes at once when complete,
-    // else on the daemon's tick timeout) while estimates keep coming
-    let wait = Duration::from_secs_f64(s.daemon.tick_timeout_s + 5.0);
+}
+
+/// Wait until the estimates reach tick `k`, as long as each next one comes
+/// within `wait`; whether they did.
+async fn wait_for_tick(
+    seen_rx: &mut tokio::sync::watch::Receiver<Seen>,
+    k: u64,
+    wait: Duration,
+    token: &CancellationToken,
+) -> bool {
     let mut last = seen_rx.borrow_and_update().tick;
     while last < k {
         let advanced = tokio::select! {
@@ -707,56 +814,7 @@ async fn drive(
             None => break,
         }
     }
-    let drained = last >= k;
-    if !drained && !token.is_cancelled() {
-        tracing::warn!(tick = k, "no estimate of the last tick; counting what arrived");
-    }
-    let (rss_end_kb, hwm_kb) = daemon.memory_kb();
-    let daemon_cpu_s = proc_cpu_s(daemon.pid) - cpu_idle_s;
-    // a daemon that publishes its health: wait (briefly) for a message that
-    // counts every sample published as received and decided on (used or
-    // refused), so that samples used after the last tick's estimate (late
-    // ones) count too
-    let published = k * pubs.len() as u64;
-    if seen_rx.borrow().health_received.is_some() {
-        let _ = tokio::time::timeout(
-            HEALTH_WAIT,
-            seen_rx.wait_for(|s| {
-                s.health_received.is_some_and(|r| r >= published) && s.health_decided.is_some_and(|d| d >= published)
-            }),
-        )
-        .await;
-    }
-    let health_used = seen_rx.borrow().health_used;
-    stop.cancel();
-    let c = collector.await.unwrap_or_default();
-    if token.is_cancelled() {
-        return Err(LoadError::Interrupted);
-    }
-    Ok(summarise(
-        cfg,
-        s,
-        Summary {
-            c,
-            sent,
-            start,
-            publish_end,
-            publish_s,
-            loadavg_1m,
-            daemon_cpu_s,
-            ticks: k,
-            health_used,
-            memory: Memory {
-                rss_idle_kb,
-                rss_start_kb: series.get(1).or(series.first()).copied().unwrap_or(rss_idle_kb),
-                rss_end_kb,
-                hwm_kb,
-                growth_kb: 0,
-                late_slope_kb_per_min: 0.0,
-                rss_series_kb: series,
-            },
-        },
-    ))
+    last >= k
 }
 
 struct Summary {
