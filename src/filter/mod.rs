@@ -549,6 +549,15 @@ where
         &self.state.particles
     }
 
+    /// The phase stage in force (`None` without phase stages): the
+    /// ladder's rung that the state's index names.
+    pub fn stage(&self) -> Option<Stage> {
+        self.config
+            .phase
+            .as_ref()
+            .map(|c| c.ladder[self.state.stage.min(c.ladder.len() - 1)])
+    }
+
     /// The motion of the next prediction. While a phase stage is in force a
     /// moving emitter's tracks follow the exact constant-velocity model that
     /// the MCMC moves target (their diversity comes from the moves): the
@@ -557,11 +566,7 @@ where
     /// manoeuvre then shows as a phase slip, the filter falls back to a
     /// coarser stage and the kicks resume (docs/MODEL.md).
     fn motion_now(&self) -> M {
-        let phase_in_force = self
-            .config
-            .phase
-            .as_ref()
-            .is_some_and(|c| c.ladder[self.state.stage.min(c.ladder.len() - 1)].degree().is_some());
+        let phase_in_force = self.stage().is_some_and(|s| s != Stage::Amplitude);
         if phase_in_force && self.motion.has_velocity() {
             self.motion.quiet()
         } else {
@@ -814,11 +819,7 @@ where
             status,
             log_evidence,
             resampled,
-            stage: self
-                .config
-                .phase
-                .as_ref()
-                .map(|c| c.ladder[self.state.stage.min(c.ladder.len() - 1)]),
+            stage: self.stage(),
             stage_fell_back: self.fell_back,
             consistency: None,
         }

@@ -161,11 +161,7 @@ where
     ) -> Option<history::TaylorSummary> {
         let h = &self.state.history;
         let p = &self.state.particles;
-        if !self.config.mcmc_delayed_acceptance
-            || target.from.is_some()
-            || target.to.is_some()
-            || p.vel.is_some()
-            || h.raw_len() < SCREEN_MIN_RAW
+        if !self.config.mcmc_delayed_acceptance || target.has_phase() || p.vel.is_some() || h.raw_len() < SCREEN_MIN_RAW
         {
             return None;
         }
@@ -434,7 +430,7 @@ where
     // (the open tick's terms at the survivors are the screen's: the
     // amplitude target has no phase parts, so `Target::columns` would add
     // only the completed ticks to them)
-    debug_assert!(c.target.from.is_none() && c.target.to.is_none());
+    debug_assert!(!c.target.has_phase());
     past.resize(m, 0.0);
     {
         let pos = [&gathered[0][..], &gathered[1][..], &gathered[2][..]];

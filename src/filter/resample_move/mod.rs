@@ -144,12 +144,12 @@ where
         } else {
             plan_old.clone()
         };
-        let (d_old, d_new) = (ladder[old].degree(), ladder[new].degree());
-        let switched = (new != old || chains_changed) && (d_old.is_some() || d_new.is_some());
+        let (s_old, s_new) = (ladder[old], ladder[new]);
+        let switched = (new != old || chains_changed) && (s_old != Stage::Amplitude || s_new != Stage::Amplitude);
         if switched {
             let sw = Target {
-                from: d_old,
-                to: d_new,
+                from: s_old,
+                to: s_new,
                 plan_from: plan_old,
                 plan_to: plan_new.clone(),
                 same: false,
@@ -164,8 +164,8 @@ where
             self.state.pending = tick;
         }
         let target = Target {
-            from: d_new,
-            to: d_new,
+            from: s_new,
+            to: s_new,
             plan_from: plan_new.clone(),
             plan_to: plan_new,
             same: true,
@@ -387,18 +387,16 @@ where
     /// The target of the completed ticks as they stand: the stage in force
     /// over the current chains.
     pub(in crate::filter) fn past_target(&self) -> Target<L::Prepared> {
-        match &self.config.phase {
-            None => Target::amplitude(),
-            Some(cfg) => {
-                let d = cfg.ladder[self.state.stage.min(cfg.ladder.len() - 1)].degree();
-                let plan = if d.is_some() {
-                    self.phase_plan()
-                } else {
+        match (&self.config.phase, self.stage()) {
+            (Some(cfg), Some(stage)) => {
+                let plan = if stage == Stage::Amplitude {
                     phase::Plan::default()
+                } else {
+                    self.phase_plan()
                 };
                 Target {
-                    from: d,
-                    to: d,
+                    from: stage,
+                    to: stage,
                     plan_from: plan.clone(),
                     plan_to: plan,
                     same: true,
@@ -407,6 +405,7 @@ where
                     noise_dof: cfg.noise_dof,
                 }
             }
+            _ => Target::amplitude(),
         }
     }
 
@@ -540,8 +539,8 @@ where
 /// open tick's samples.
 #[derive(Debug, Clone)]
 pub(in crate::filter) struct Target<P> {
-    from: Option<usize>,
-    to: Option<usize>,
+    from: Stage,
+    to: Stage,
     plan_from: phase::Plan<P>,
     plan_to: phase::Plan<P>,
     /// `from` and `to` are one stage over one plan: one pass serves both.
@@ -552,11 +551,16 @@ pub(in crate::filter) struct Target<P> {
 }
 
 impl<P: Copy + Sync> Target<P> {
+    /// Whether either end of the target weighs the phase.
+    pub(in crate::filter) fn has_phase(&self) -> bool {
+        self.from != Stage::Amplitude || self.to != Stage::Amplitude
+    }
+
     /// No phase: the amplitude history and the open tick.
     pub(in crate::filter) fn amplitude() -> Self {
         Self {
-            from: None,
-            to: None,
+            from: Stage::Amplitude,
+            to: Stage::Amplitude,
             plan_from: phase::Plan::default(),
             plan_to: phase::Plan::default(),
             same: true,
@@ -575,7 +579,7 @@ impl<P: Copy + Sync> Target<P> {
         past: &mut [f64],
         cur: &mut [f64],
     ) {
-        if self.from.is_none() && self.to.is_none() {
+        if !self.has_phase() {
             return;
         }
         let n = past.len();
@@ -597,11 +601,11 @@ impl<P: Copy + Sync> Target<P> {
             }
             (p, a)
         };
-        let (from_past, from_all) = eval(self.from, &self.plan_from);
+        let (from_past, from_all) = eval(self.from.degree(), &self.plan_from);
         let (to_past, to_all) = if self.same {
             (from_past.clone(), from_all)
         } else {
-            eval(self.to, &self.plan_to)
+            eval(self.to.degree(), &self.plan_to)
         };
         let to_val = if self.with_pending { to_all } else { to_past };
         for i in 0..n {

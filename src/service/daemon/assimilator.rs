@@ -670,21 +670,27 @@ impl Assimilator {
                 recovering: self.monitor.recovering,
             },
             checkpoint: CheckpointHealth::default(),
-            phase: self.filter.config().phase.as_ref().map(|c| {
-                let st = self.filter.state();
-                wire::PhaseHealth {
-                    stage: c.ladder[st.stage.min(c.ladder.len() - 1)],
-                    stage_ticks: c
-                        .ladder
-                        .iter()
-                        .enumerate()
-                        .map(|(i, s)| (*s, st.counters.stage_ticks.get(i).copied().unwrap_or(0)))
-                        .collect(),
-                    fallbacks: st.counters.stage_fallbacks,
-                    slips: st.counters.phase_slips,
-                    segments: self.filter.phase_segments() as u64,
-                }
-            }),
+            phase: self
+                .filter
+                .config()
+                .phase
+                .as_ref()
+                .zip(self.filter.stage())
+                .map(|(c, stage)| {
+                    let st = self.filter.state();
+                    wire::PhaseHealth {
+                        stage,
+                        stage_ticks: c
+                            .ladder
+                            .iter()
+                            .enumerate()
+                            .map(|(i, s)| (*s, st.counters.stage_ticks.get(i).copied().unwrap_or(0)))
+                            .collect(),
+                        fallbacks: st.counters.stage_fallbacks,
+                        slips: st.counters.phase_slips,
+                        segments: self.filter.phase_segments() as u64,
+                    }
+                }),
             failover: None,
             overload: wire::OverloadHealth {
                 merged_ticks: self.counters.merged_ticks,
