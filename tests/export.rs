@@ -10,16 +10,15 @@ mod common;
 
 use std::time::Duration;
 
-use common::{free_endpoint, within};
+use common::{within, Loopback};
 use emloc::model::geodetic::Geodetic;
 use emloc::model::scenario::Scenario;
-use emloc::service::daemon::{self, DaemonConfig};
+use emloc::service::daemon::DaemonConfig;
 use emloc::service::receiver::{self, ReceiverConfig};
 use emloc::service::recording;
-use emloc::service::transport::{self, Role, ZenohOptions};
+use emloc::service::transport::{self, Role};
 use emloc::service::wire::{EstimateMsg, Format};
 use emloc::tools::export::{self, ExportData, ExportFormat, CSV_HEADER, ELLIPSE_VERTICES};
-use tokio_util::sync::CancellationToken;
 
 /// The paper's geometry about a geodetic origin, the default static
 /// method (a tight final estimate).
@@ -450,12 +449,8 @@ fn the_command_line_records_a_twin_and_exports_it() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_live_export_collects_the_daemons_estimates_and_tracks() {
     let s = scenario(20);
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
-    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .unwrap();
-    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start(DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let viewer = within(10, "viewer", transport::open(&opts, Role::Connector))
         .await
         .unwrap();
@@ -496,7 +491,7 @@ async fn a_live_export_collects_the_daemons_estimates_and_tracks() {
     for r in receivers {
         let _ = within(20, "receiver ends", r).await;
     }
-    within(20, "daemon stops", daemon).await.unwrap().unwrap();
+    lb.stop(20).await;
     assert_eq!(data.estimates.len(), 20);
     assert_eq!(data.tracks.len(), 4);
     let text = export::render(&data, ExportFormat::Geojson, s.geodetic_frame(), false).unwrap();

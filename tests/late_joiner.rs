@@ -11,14 +11,13 @@ mod common;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, within};
+use common::{within, Loopback};
 use emloc::model::scenario::Scenario;
 use emloc::model::simulate::SimulatedReceiver;
-use emloc::service::daemon::{self, DaemonConfig};
+use emloc::service::daemon::DaemonConfig;
 use emloc::service::keys::{self, Topics};
-use emloc::service::transport::{self, Role, ZenohOptions};
+use emloc::service::transport::{self, Role};
 use emloc::service::wire::{EstimateMsg, Format, HealthMsg, SampleMsg};
-use tokio_util::sync::CancellationToken;
 
 const STEPS: u32 = 6;
 
@@ -26,12 +25,8 @@ const STEPS: u32 = 6;
 async fn a_late_joiner_gets_the_last_estimate_with_a_plain_get() {
     let mut s = Scenario::paper();
     s.name = "late".into();
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
-    let daemon_session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .unwrap();
-    let daemon = tokio::spawn(daemon::run(daemon_session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start(DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let topics = Topics::new(&s.name).unwrap();
 
     // an early subscriber sees every estimate as published
@@ -97,7 +92,7 @@ async fn a_late_joiner_gets_the_last_estimate_with_a_plain_get() {
     }
 
     token.cancel();
-    let report = within(30, "daemon stops", daemon).await.unwrap().unwrap();
+    let report = lb.stop(30).await;
     assert_eq!(report.estimates, u64::from(STEPS));
     for c in [late, sender, early] {
         within(10, "close", transport::close(c)).await;
@@ -115,12 +110,8 @@ const JOIN_BUDGET_S: f64 = 0.1;
 async fn a_subscriber_joining_mid_run_gets_the_last_estimate_and_the_health_from_the_cache_within_100_ms() {
     let mut s = Scenario::paper();
     s.name = "late-slow".into();
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
-    let daemon_session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .unwrap();
-    let daemon = tokio::spawn(daemon::run(daemon_session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start(DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let topics = Topics::new(&s.name).unwrap();
     let early = within(10, "early session", transport::open(&opts, Role::Connector))
         .await
@@ -231,7 +222,7 @@ async fn a_subscriber_joining_mid_run_gets_the_last_estimate_and_the_health_from
 
     token.cancel();
     within(10, "sender stops", ticking).await.unwrap();
-    within(30, "daemon stops", daemon).await.unwrap().unwrap();
+    lb.stop(30).await;
     for c in [late, sender, early] {
         within(10, "close", transport::close(c)).await;
     }

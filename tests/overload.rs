@@ -8,14 +8,13 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, within};
+use common::{free_endpoint, within, Loopback};
 use emloc::model::scenario::{LikelihoodKind, MethodKind, Scenario};
 use emloc::service::daemon::{self, DaemonConfig};
 use emloc::service::keys::Topics;
 use emloc::service::receiver::{self, ReceiverConfig};
 use emloc::service::transport::{self, Role, ZenohOptions};
 use emloc::service::wire::{EstimateMsg, HealthMsg, HealthStatus};
-use tokio_util::sync::CancellationToken;
 
 /// One health query: the reply and how long it took.
 async fn ask(session: &transport::Session, key: &str) -> (Option<HealthMsg>, Duration) {
@@ -54,12 +53,8 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
     let s = heavy("overload", 1_000_000, 1200, |s| s.daemon.max_lag_s = 1.0);
     let rate_hz = 120.0;
     let endpoint = free_endpoint();
-    let opts = ZenohOptions::loopback(&endpoint);
-    let token = CancellationToken::new();
-    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .unwrap();
-    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start_on(ZenohOptions::loopback(&endpoint), DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let topics = Topics::new(&s.name).unwrap();
     let probe = within(10, "probe session", transport::open(&opts, Role::Connector))
         .await
@@ -115,7 +110,7 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
     }
     let h = ask(&probe, &topics.health()).await.0.expect("health");
     token.cancel();
-    let report = within(60, "daemon stops", daemon).await.unwrap().unwrap();
+    let report = lb.stop(60).await;
     while let Ok(Some(r)) = tokio::time::timeout(Duration::from_millis(500), estimates.recv()).await {
         got.push(r.decode().unwrap());
     }
@@ -187,10 +182,8 @@ async fn an_overloaded_daemon_answers_health_says_so_and_keeps_its_lag_bounded()
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_refuses_and_counts_never_silently() {
     let s = heavy("overflow", 200_000, 100, |s| s.daemon.queue_samples = 8);
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
-    let session = transport::open(&opts, Role::Listener).await.unwrap();
-    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start(DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let topics = Topics::new(&s.name).unwrap();
     let probe = transport::open(&opts, Role::Connector).await.unwrap();
     assert!(transport::wait_for_peer(&probe, Duration::from_secs(10), &token).await);
@@ -218,7 +211,7 @@ async fn a_full_queue_refuses_and_counts_never_silently() {
     }
     let h = h.expect("the daemon took or refused every sample");
     token.cancel();
-    let report = within(60, "daemon stops", daemon).await.unwrap().unwrap();
+    let report = lb.stop(60).await;
     let overflowed = report.overload.overflowed;
     eprintln!("overflowed {overflowed} of {} samples", 4 * s.steps);
     assert!(

@@ -14,9 +14,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
-use common::{free_endpoint, within};
+use common::{free_endpoint, within, Loopback as Daemon};
 use emloc::model::scenario::Scenario;
-use emloc::service::daemon::{self, DaemonConfig, DaemonReport};
+use emloc::service::daemon::{DaemonConfig, DaemonReport};
 use emloc::service::keys::{self, Topic, Topics};
 use emloc::service::receiver::{self, ReceiverConfig};
 use emloc::service::record::{self, RecordConfig, Recorder, ReplayConfig};
@@ -37,33 +37,11 @@ async fn session(opts: &ZenohOptions, role: Role) -> Session {
 }
 
 /// A daemon of `s` with `seed` on a new loopback endpoint.
-struct Daemon {
-    opts: ZenohOptions,
-    zid: zenoh::session::ZenohId,
-    token: CancellationToken,
-    task: tokio::task::JoinHandle<Result<DaemonReport, transport::TransportError>>,
-}
-
 async fn start_daemon(s: &Scenario, seed: u64, format: Format) -> Daemon {
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
     let mut cfg = DaemonConfig::new(s.clone());
     cfg.seed = seed;
     cfg.format = format;
-    let session = session(&opts, Role::Listener).await;
-    let zid = session.zid();
-    let task = tokio::spawn(daemon::run(session, cfg, token.clone()));
-    Daemon { opts, zid, token, task }
-}
-
-impl Daemon {
-    async fn stop(self) -> DaemonReport {
-        self.token.cancel();
-        within(15, "daemon stops", self.task)
-            .await
-            .expect("daemon task")
-            .expect("daemon run")
-    }
+    Daemon::start(cfg).await
 }
 
 /// A watcher of the daemon's estimates, connected.
@@ -156,7 +134,7 @@ async fn record_live_run(s: &Scenario, seed: u64, path: &Path) -> record::Record
         .unwrap()
         .expect("recording");
     within(10, "recorder session closes", transport::close(rec_session)).await;
-    let daemon = d.stop().await;
+    let daemon = d.stop(15).await;
     assert_eq!(daemon.counters.assimilated, 4 * u64::from(s.steps));
     report
 }
@@ -185,7 +163,7 @@ async fn replay_into_daemon(
     let got = next_estimates(&sub, n).await;
     within(10, "player closes", transport::close(player)).await;
     within(10, "watcher closes", transport::close(w)).await;
-    (got, d.stop().await)
+    (got, d.stop(15).await)
 }
 
 fn estimate_payloads(rec: &Recording) -> Vec<Vec<u8>> {
@@ -450,7 +428,7 @@ async fn an_interrupted_recorder_replaces_the_file_with_a_complete_recording() {
     for task in receivers {
         let _ = within(20, "receiver ends", task).await;
     }
-    d.stop().await;
+    d.stop(15).await;
 }
 
 #[test]
@@ -527,5 +505,5 @@ async fn a_killed_recorder_leaves_a_partial_file_that_reads_to_its_last_whole_re
     for task in receivers {
         let _ = within(20, "receiver ends", task).await;
     }
-    d.stop().await;
+    d.stop(15).await;
 }

@@ -9,13 +9,13 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use common::{free_endpoint, within};
+use common::{within, Loopback};
 use emloc::eval::twin;
 use emloc::model::scenario::Scenario;
 use emloc::model::simulate::SimulatedReceiver;
 use emloc::service::daemon::checkpoint;
 use emloc::service::daemon::health::ReceiverState;
-use emloc::service::daemon::{self, DaemonConfig, DaemonReport, Snapshot};
+use emloc::service::daemon::{DaemonConfig, DaemonReport, Snapshot};
 use emloc::service::keys::Topics;
 use emloc::service::receiver::{self, ReceiverConfig, TruthPolicy};
 use emloc::service::transport::{self, Publisher, Role, Session, ZenohOptions};
@@ -41,18 +41,12 @@ async fn session(opts: &ZenohOptions, role: Role) -> Session {
         .expect("zenoh session")
 }
 
-/// The daemon as a task on its own session.
-async fn start_daemon(
-    s: &Scenario,
-    opts: &ZenohOptions,
-    checkpoint: Option<PathBuf>,
-    token: &CancellationToken,
-) -> JoinHandle<Result<DaemonReport, transport::TransportError>> {
+/// The daemon as a task on its own session and loopback port.
+async fn start_daemon(s: &Scenario, checkpoint: Option<PathBuf>) -> Loopback {
     let mut cfg = DaemonConfig::new(s.clone());
     cfg.seed = SEED;
     cfg.checkpoint = checkpoint;
-    let session = session(opts, Role::Listener).await;
-    tokio::spawn(daemon::run(session, cfg, token.clone()))
+    Loopback::start(cfg).await
 }
 
 /// One receiver task per receiver of `s`, steps `first..=last` at `rate_hz`.
@@ -208,9 +202,8 @@ fn bad_inputs(s: &Scenario) -> Vec<(&'static str, &'static str, Vec<u8>, &'stati
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn every_kind_of_bad_input_is_counted_and_the_estimates_stay_the_twins() {
     let s = scenario(60);
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
-    let daemon = start_daemon(&s, &opts, None, &token).await;
+    let lb = start_daemon(&s, None).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let (w, sub) = watcher(&s, &opts, &token).await;
     let topics = Topics::new(&s.name).unwrap();
     let health_sub = within(10, "subscribe health", transport::subscribe(&w, topics.health()))
@@ -289,9 +282,9 @@ async fn every_kind_of_bad_input_is_counted_and_the_estimates_stay_the_twins() {
     for task in receivers {
         within(10, "receiver ends", task).await.unwrap().unwrap();
     }
-    assert!(!daemon.is_finished(), "the daemon keeps running");
+    assert!(lb.is_running(), "the daemon keeps running");
     token.cancel();
-    let report = within(10, "daemon stops", daemon).await.unwrap().unwrap();
+    let report = lb.stop(10).await;
     assert_eq!(report.counters.rejected_total(), inputs.len() as u64);
     assert_eq!(report.counters.recoveries, 0);
     within(10, "close", transport::close(w)).await;
@@ -301,9 +294,8 @@ async fn every_kind_of_bad_input_is_counted_and_the_estimates_stay_the_twins() {
 /// One daemon run: receivers publish `first..=last`; returns the estimates
 /// and the daemon's report.
 async fn run_with_checkpoint(s: &Scenario, path: &Path, first: u32, last: u32) -> (Vec<EstimateMsg>, DaemonReport) {
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
-    let daemon = start_daemon(s, &opts, Some(path.to_path_buf()), &token).await;
+    let lb = start_daemon(s, Some(path.to_path_buf())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let (w, sub) = watcher(s, &opts, &token).await;
     let receivers = start_receivers(s, &opts, first, last, 100.0, &token).await;
     let mut estimates = Vec::new();
@@ -314,7 +306,7 @@ async fn run_with_checkpoint(s: &Scenario, path: &Path, first: u32, last: u32) -
         within(10, "receiver ends", task).await.unwrap().unwrap();
     }
     token.cancel();
-    let report = within(10, "daemon stops", daemon).await.unwrap().unwrap();
+    let report = lb.stop(10).await;
     within(10, "close", transport::close(w)).await;
     (estimates, report)
 }
@@ -398,12 +390,11 @@ async fn an_unexplainable_sample_from_an_excluded_receiver_and_failing_puts_do_n
     // let a value through that no particle can explain: its likelihood
     // underflows to 0 (score -inf) for every particle
     s.daemon.max_abs_value = 1e300;
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
     let mut cfg = DaemonConfig::new(s.clone());
     cfg.seed = SEED;
     let fail_puts = cfg.fail_puts.clone();
-    let daemon = tokio::spawn(daemon::run(session(&opts, Role::Listener).await, cfg, token.clone()));
+    let lb = Loopback::start(cfg).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let (w, sub) = watcher(&s, &opts, &token).await;
     let topics = Topics::new(&s.name).unwrap();
     let health_sub = within(10, "subscribe health", transport::subscribe(&w, topics.health()))
@@ -463,9 +454,9 @@ async fn an_unexplainable_sample_from_an_excluded_receiver_and_failing_puts_do_n
             .iter()
             .all(|r| r.last_deficit_nats.is_none_or(f64::is_finite)));
     }
-    assert!(!daemon.is_finished(), "the daemon keeps running");
+    assert!(lb.is_running(), "the daemon keeps running");
     token.cancel();
-    let report = within(10, "daemon stops", daemon).await.unwrap().unwrap();
+    let report = lb.stop(10).await;
     assert_eq!(report.overload.publish_failures, 3);
     // every tick got its estimate; at most the three failed puts are missing
     assert!(

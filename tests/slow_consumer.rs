@@ -17,15 +17,14 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, within};
+use common::{within, Loopback};
 use emloc::eval::twin;
 use emloc::model::scenario::Scenario;
 use emloc::model::simulate::SimulatedReceiver;
-use emloc::service::daemon::{self, DaemonConfig};
+use emloc::service::daemon::DaemonConfig;
 use emloc::service::keys::Topics;
-use emloc::service::transport::{self, Role, ZenohOptions};
+use emloc::service::transport::{self, Role};
 use emloc::service::wire::{EstimateMsg, Format, SampleMsg};
-use tokio_util::sync::CancellationToken;
 
 const RATE_HZ: f64 = 20.0;
 const ALONE_S: f64 = 20.0;
@@ -59,12 +58,8 @@ async fn a_stalled_viewer_holds_back_nobody() {
     s.daemon.cloud_particles = s.filter.particles; // the whole cloud, 32 kB
     s.daemon.cloud_every_s = 0.0; // with every estimate: 640 kB/s
     s.daemon.health_every_s = 0.1;
-    let opts = ZenohOptions::loopback(&free_endpoint());
-    let token = CancellationToken::new();
-    let daemon_session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .unwrap();
-    let daemon = tokio::spawn(daemon::run(daemon_session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start(DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let topics = Topics::new(&s.name).unwrap();
 
     // the healthy subscriber: estimates with their arrival times
@@ -152,7 +147,7 @@ async fn a_stalled_viewer_holds_back_nobody() {
         }
     }
     token.cancel();
-    let report = within(30, "daemon stops", daemon).await.unwrap().unwrap();
+    let report = lb.stop(30).await;
     // what the stalled viewer's queues hold once the daemon is gone: the
     // stall was real
     let mut stalled_got = 0;

@@ -18,7 +18,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use base64::Engine;
-use common::{free_endpoint, spawn_receivers, within};
+use common::{free_endpoint, spawn_receivers, within, Loopback};
 use emloc::model::scenario::Scenario;
 use emloc::service::daemon::{self, DaemonConfig};
 use emloc::service::transport::{self, Role, ZenohOptions};
@@ -480,12 +480,8 @@ async fn several_pages_at_once_a_page_that_leaves_and_the_page_limit() {
     s.name = "pages".into();
     s.steps = 400;
     let endpoint = free_endpoint();
-    let opts = ZenohOptions::loopback(&endpoint);
-    let token = CancellationToken::new();
-    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .expect("daemon session");
-    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start_on(ZenohOptions::loopback(&endpoint), DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let (url, server) = serve_page(&opts, &endpoint, &s, &token).await;
     let receivers = spawn_receivers(&opts, &s, 20.0, &token).await;
 
@@ -525,7 +521,7 @@ async fn several_pages_at_once_a_page_that_leaves_and_the_page_limit() {
     for r in receivers {
         let _ = within(30, "receiver stops", r).await;
     }
-    within(30, "daemon stops", daemon).await.unwrap().unwrap();
+    lb.stop(30).await;
     within(30, "server stops", server).await.unwrap().expect("server run");
 }
 
@@ -628,12 +624,8 @@ async fn the_page_shows_the_tiles_of_an_mbtiles_file() {
     assert!(made > 100, "{made} tiles");
 
     let endpoint = free_endpoint();
-    let opts = ZenohOptions::loopback(&endpoint);
-    let token = CancellationToken::new();
-    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .expect("daemon session");
-    let daemon = tokio::spawn(daemon::run(session, DaemonConfig::new(s.clone()), token.clone()));
+    let lb = Loopback::start_on(ZenohOptions::loopback(&endpoint), DaemonConfig::new(s.clone())).await;
+    let (opts, token) = (lb.opts.clone(), lb.token.clone());
     let web_session = within(10, "web session", transport::open(&opts, Role::Connector))
         .await
         .expect("web session");
@@ -680,7 +672,7 @@ async fn the_page_shows_the_tiles_of_an_mbtiles_file() {
     for r in receivers {
         let _ = within(15, "receiver stops", r).await;
     }
-    within(15, "daemon stops", daemon).await.unwrap().unwrap();
+    lb.stop(15).await;
     within(15, "page server stops", server)
         .await
         .unwrap()

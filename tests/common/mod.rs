@@ -126,33 +126,80 @@ pub async fn next_estimate(sub: &transport::Subscriber, secs: u64) -> EstimateMs
     r.decode().expect("an estimate decodes")
 }
 
+/// A daemon task listening on a loopback endpoint of its own (a fresh
+/// port), with an in-process session: what the streaming tests start with.
+pub struct Loopback {
+    /// What the test's other sessions connect with.
+    pub opts: ZenohOptions,
+    /// Stops the daemon, and whatever the test hands it to.
+    pub token: CancellationToken,
+    /// The daemon session's zenoh id.
+    pub zid: zenoh::session::ZenohId,
+    daemon: tokio::task::JoinHandle<Result<DaemonReport, transport::TransportError>>,
+}
+
+impl Loopback {
+    /// `cfg`'s daemon on a free loopback port.
+    pub async fn start(cfg: DaemonConfig) -> Self {
+        Self::start_on(ZenohOptions::loopback(&free_endpoint()), cfg).await
+    }
+
+    /// `cfg`'s daemon listening with `opts`.
+    pub async fn start_on(opts: ZenohOptions, cfg: DaemonConfig) -> Self {
+        let token = CancellationToken::new();
+        let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
+            .await
+            .expect("daemon session");
+        let zid = session.zid();
+        let daemon = tokio::spawn(daemon::run(session, cfg, token.clone()));
+        Self {
+            opts,
+            token,
+            zid,
+            daemon,
+        }
+    }
+
+    /// A new session connected to the daemon's endpoint.
+    pub async fn connect(&self) -> transport::Session {
+        within(10, "session", transport::open(&self.opts, Role::Connector))
+            .await
+            .expect("a session")
+    }
+
+    /// Whether the daemon task still runs.
+    pub fn is_running(&self) -> bool {
+        !self.daemon.is_finished()
+    }
+
+    /// Stop the daemon (cancel the token) and take its report, within `secs`.
+    pub async fn stop(self, secs: u64) -> DaemonReport {
+        self.token.cancel();
+        within(secs, "daemon stops", self.daemon)
+            .await
+            .expect("daemon task")
+            .expect("daemon run")
+    }
+}
+
 /// Run a daemon and one receiver task per receiver of `s` on loopback,
 /// at `rate_hz`, and collect `s.steps` estimates with a watcher session.
 pub async fn run_pipeline(s: &Scenario, seed: u64, format: Format, rate_hz: f64) -> Pipeline {
-    let endpoint = free_endpoint();
-    let opts = ZenohOptions::loopback(&endpoint);
-    let token = CancellationToken::new();
-    let session = within(10, "daemon session", transport::open(&opts, Role::Listener))
-        .await
-        .expect("daemon session");
     let mut cfg = DaemonConfig::new(s.clone());
     cfg.seed = seed;
     cfg.format = format;
-    let daemon = tokio::spawn(daemon::run(session, cfg, token.clone()));
-
-    let (watcher, sub) = estimate_watcher(&opts, &s.name, &token).await;
+    let lb = Loopback::start(cfg).await;
+    let (watcher, sub) = estimate_watcher(&lb.opts, &s.name, &lb.token).await;
 
     let mut receivers = Vec::new();
     for r in &s.receivers {
-        let session = within(10, "receiver session", transport::open(&opts, Role::Connector))
-            .await
-            .expect("receiver session");
+        let session = lb.connect().await;
         let mut cfg = ReceiverConfig::new(s.clone(), &r.id);
         cfg.seed = seed;
         cfg.rate_hz = Some(rate_hz);
         cfg.format = format;
         cfg.wait_for_subscriber = Duration::from_secs(10);
-        receivers.push(tokio::spawn(receiver::run(session, cfg, token.clone())));
+        receivers.push(tokio::spawn(receiver::run(session, cfg, lb.token.clone())));
     }
 
     let mut estimates = Vec::new();
@@ -171,11 +218,7 @@ pub async fn run_pipeline(s: &Scenario, seed: u64, format: Format, rate_hz: f64)
         assert_eq!(report.published, s.steps);
         assert!(!report.cancelled);
     }
-    token.cancel();
-    let daemon = within(10, "daemon stops", daemon)
-        .await
-        .expect("daemon task")
-        .expect("daemon run");
+    let daemon = lb.stop(10).await;
     within(10, "watcher closes", transport::close(watcher)).await;
     Pipeline { estimates, daemon }
 }
