@@ -46,9 +46,5 @@ async fn run(a: Args, token: CancellationToken) -> Result<()> {
 fn main() {
     let args = Args::parse();
     cli::init_tracing("info,zenoh=warn");
-    let result = cli::until_signal(|token| run(args, token));
-    if let Err(e) = result {
-        eprintln!("emloc-filterd: error: {}", cli::error_line(&e));
-        std::process::exit(emloc::tools::exit::code(&e));
-    }
+    emloc::tools::exit::finish("emloc-filterd: ", cli::until_signal(|token| run(args, token)));
 }

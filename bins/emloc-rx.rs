@@ -27,9 +27,5 @@ struct Args {
 fn main() {
     let args = Args::parse();
     cli::init_tracing("info,zenoh=warn");
-    let result = cli::until_signal(|token| rx::run(args.rx, token));
-    if let Err(e) = result {
-        eprintln!("emloc-rx: error: {}", cli::error_line(&e));
-        std::process::exit(emloc::tools::exit::code(&e));
-    }
+    emloc::tools::exit::finish("emloc-rx: ", cli::until_signal(|token| rx::run(args.rx, token)));
 }

@@ -3,7 +3,6 @@
 //! command's flags and start-up live in its module of `emloc::tools`
 //! (`tools::twin`, `tools::demo`, `tools::watch`, ...); its arm here calls it.
 
-use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -145,28 +144,6 @@ enum Command {
     Declare(emloc::tools::declare::DeclareArgs),
 }
 
-fn loadtest_cmd(a: emloc::tools::loadtest::LoadtestArgs) -> Result<()> {
-    emloc::tools::cli::init_tracing("warn");
-    let exe = std::env::current_exe().context("locating the emloc binary")?;
-    let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
-    emloc::tools::cli::until_signal(|token| async move {
-        let (json, text) = emloc::tools::mesh::command(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
-        if a.json {
-            println!("{json}");
-        } else {
-            println!("{text}");
-        }
-        Ok(())
-    })
-}
-
-fn web_cmd(a: emloc::tools::web::WebArgs) -> Result<()> {
-    emloc::tools::cli::init_tracing("warn");
-    emloc::tools::cli::until_signal(|token| async move {
-        emloc::tools::web::command(&a, token, &mut std::io::stdout()).await
-    })
-}
-
 fn main() {
     let cli = Cli::parse();
     if !matches!(cli.command, Command::Demo(_) | Command::Loadtest(_)) {
@@ -180,38 +157,15 @@ fn main() {
         Command::Report(a) => emloc::tools::report::command(a),
         Command::Watch(a) => emloc::tools::watch::command(a),
         Command::Demo(a) => emloc::tools::demo::command(a),
-        Command::Loadtest(a) => loadtest_cmd(a),
-        Command::Record(a) => {
-            emloc::tools::cli::init_tracing("warn");
-            emloc::tools::record::record_command(&a)
-        }
-        Command::Replay(a) => {
-            emloc::tools::cli::init_tracing("warn");
-            emloc::tools::record::replay_command(&a)
-        }
-        Command::Export(a) => {
-            emloc::tools::cli::init_tracing("warn");
-            emloc::tools::export::command(&a)
-        }
-        Command::Web(a) => web_cmd(a),
-        Command::Tak(a) => {
-            emloc::tools::cli::init_tracing("warn");
-            emloc::tools::tak::command(&a)
-        }
-        Command::Router(a) => {
-            emloc::tools::cli::init_tracing("info,zenoh=warn");
-            emloc::tools::router::command(&a)
-        }
-        Command::Declare(a) => {
-            emloc::tools::cli::init_tracing("warn");
-            emloc::tools::cli::runtime()
-                .context("starting the runtime")
-                .and_then(|rt| rt.block_on(emloc::tools::declare::command(&a, &mut std::io::stdout())))
-        }
+        Command::Loadtest(a) => emloc::tools::mesh::command(a),
+        Command::Record(a) => emloc::tools::record::record_command(&a),
+        Command::Replay(a) => emloc::tools::record::replay_command(&a),
+        Command::Export(a) => emloc::tools::export::command(&a),
+        Command::Web(a) => emloc::tools::web::command(a),
+        Command::Tak(a) => emloc::tools::tak::command(&a),
+        Command::Router(a) => emloc::tools::router::command(&a),
+        Command::Declare(a) => emloc::tools::declare::command(a),
     };
-    if let Err(e) = result {
-        eprintln!("error: {}", emloc::tools::cli::error_line(&e));
-        // 2 for a bad scenario (or flag overriding it), 1 for the rest
-        std::process::exit(emloc::tools::exit::code(&e));
-    }
+    // 2 for a bad scenario (or flag overriding it), 1 for the rest
+    emloc::tools::exit::finish("", result);
 }

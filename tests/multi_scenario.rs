@@ -547,7 +547,7 @@ async fn a_declared_scenario_runs_without_a_restart_and_bad_ones_are_refused() {
         },
     };
     let mut out = Vec::new();
-    within(30, "emloc declare", emloc::tools::declare::command(&args, &mut out))
+    within(30, "emloc declare", emloc::tools::declare::send(&args, &mut out))
         .await
         .expect("declared");
     let reply: DeclaredMsg = serde_json::from_slice(&out).expect("the reply, one JSON line");
@@ -567,7 +567,7 @@ async fn a_declared_scenario_runs_without_a_restart_and_bad_ones_are_refused() {
     let mut out = Vec::new();
     let file = write_scenario(dir.path(), &delta);
     let args = emloc::tools::declare::DeclareArgs { file, ..args.clone() };
-    let err = emloc::tools::declare::command(&args, &mut out)
+    let err = emloc::tools::declare::send(&args, &mut out)
         .await
         .unwrap_err()
         .to_string();

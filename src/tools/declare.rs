@@ -38,13 +38,24 @@ pub struct DeclareArgs {
     pub zenoh: ZenohArgs,
 }
 
+/// `emloc declare` from its flags: [`send`] with the reply on stdout.
+///
+/// # Errors
+/// As [`send`].
+pub fn command(a: DeclareArgs) -> Result<()> {
+    cli::init_tracing("warn");
+    cli::runtime()
+        .context("starting the runtime")
+        .and_then(|rt| rt.block_on(send(&a, &mut std::io::stdout())))
+}
+
 /// Run `emloc declare`: the daemon's reply on `out` (one JSON line), a
 /// summary on stderr.
 ///
 /// # Errors
 /// The file's [`ScenarioError`] (exit status 2); no peer; no reply within
 /// `--timeout-s`; the daemon's refusal, with its message.
-pub async fn command(a: &DeclareArgs, out: &mut impl Write) -> Result<()> {
+pub async fn send(a: &DeclareArgs, out: &mut impl Write) -> Result<()> {
     let timeout = Duration::try_from_secs_f64(a.timeout_s)
         .ok()
         .filter(|t| !t.is_zero())

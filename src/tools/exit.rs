@@ -6,6 +6,16 @@
 use crate::model::scenario::ScenarioError;
 use crate::tools::cli::BadInput;
 
+/// The end of every binary's `main`: on an error, print `<prefix>error:`
+/// and its causes in one line ([`crate::tools::cli::error_line`]) and exit
+/// with [`code`]; on success, return.
+pub fn finish(prefix: &str, result: anyhow::Result<()>) {
+    if let Err(e) = result {
+        eprintln!("{prefix}error: {}", crate::tools::cli::error_line(&e));
+        std::process::exit(code(&e));
+    }
+}
+
 /// The exit status for a failed run: 2 when the input is bad (the scenario
 /// or a flag that overrides it, a [`BadInput`], a file given as a recording
 /// that is not MCAP, a SigMF recording, a track, a `--cot` target or a

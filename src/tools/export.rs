@@ -881,6 +881,7 @@ fn write_out(out: Option<&Path>, text: &str) -> Result<()> {
 /// # Errors
 /// One-line errors naming the file, the flag or the missing origin.
 pub fn command(a: &ExportArgs) -> Result<()> {
+    crate::tools::cli::init_tracing("warn");
     let config = a.config.as_deref().map(Scenario::from_file).transpose()?;
     let (data, scenario) = if a.live {
         let name = match (&a.scenario, &config) {

@@ -599,12 +599,33 @@ fn mesh_config(a: &LoadtestArgs, bin_dir: &Path) -> MeshConfig {
     m
 }
 
+/// `emloc loadtest` from its flags: [`dispatch`] with the binaries beside
+/// this one, progress on stderr, the report on stdout (JSON with --json).
+///
+/// # Errors
+/// [`LoadError`], or no directory for the running binary.
+pub fn command(a: LoadtestArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    crate::tools::cli::init_tracing("warn");
+    let exe = std::env::current_exe().context("locating the emloc binary")?;
+    let bin_dir = exe.parent().context("the emloc binary has no directory")?.to_path_buf();
+    crate::tools::cli::until_signal(|token| async move {
+        let (json, text) = dispatch(&a, &bin_dir, &token, &|l| eprintln!("{l}")).await?;
+        if a.json {
+            println!("{json}");
+        } else {
+            println!("{text}");
+        }
+        Ok(())
+    })
+}
+
 /// `emloc loadtest`: the mesh with `--mesh`, else [`loadtest::command`];
 /// returns the report as JSON and as text lines.
 ///
 /// # Errors
 /// [`LoadError`].
-pub async fn command(
+pub async fn dispatch(
     a: &LoadtestArgs,
     bin_dir: &Path,
     token: &CancellationToken,

@@ -88,6 +88,7 @@ fn secs(what: &str, v: f64) -> Result<Duration> {
 /// # Errors
 /// A bad flag or scenario file, no peer, or the file's errors.
 pub fn record_command(a: &RecordArgs) -> Result<()> {
+    crate::tools::cli::init_tracing("warn");
     let (scenario, toml) = match &a.config {
         Some(p) => {
             let s = Scenario::from_file(p)?;
@@ -151,6 +152,7 @@ pub fn location_fix_note(fixes: Option<u64>) -> String {
 /// # Errors
 /// A bad flag, an unreadable recording, no subscriber, transport errors.
 pub fn replay_command(a: &ReplayArgs) -> Result<()> {
+    crate::tools::cli::init_tracing("warn");
     let rec = recording::read(&a.file)?;
     if let Some(t) = &rec.truncated {
         eprintln!("warning: {}: {t}; replaying what it holds", a.file.display());

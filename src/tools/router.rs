@@ -55,6 +55,7 @@ impl From<&RouterArgs> for ZenohOptions {
 /// A bad endpoint or file, an endpoint that cannot be bound, or the
 /// runtime's errors.
 pub fn command(a: &RouterArgs) -> Result<()> {
+    crate::tools::cli::init_tracing("info,zenoh=warn");
     crate::tools::cli::until_signal(|token| async move {
         let config = transport::build_config(&a.into(), Role::Router)?;
         let endpoints = transport::configured_endpoints(&config, Mode::Router);

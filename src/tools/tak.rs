@@ -888,6 +888,7 @@ impl TakArgs {
 /// Bad flags or files (exit status 2), an unreachable TCP server (2), a
 /// session that cannot be opened.
 pub fn command(a: &TakArgs) -> anyhow::Result<()> {
+    crate::tools::cli::init_tracing("warn");
     let cfg = a.config()?;
     let url = cfg.url.clone();
     let report = crate::tools::cli::networked(&a.zenoh, transport::Role::Connector, |session, token| async move {

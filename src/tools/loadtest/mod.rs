@@ -1033,7 +1033,7 @@ pub struct LoadtestArgs {
     pub json: bool,
 }
 
-/// `emloc loadtest` without `--mesh` ([`crate::tools::mesh::command`] is
+/// `emloc loadtest` without `--mesh` ([`crate::tools::mesh::dispatch`] is
 /// the whole command): run what `a` asks with the daemon binary in
 /// `bin_dir`; returns the report as JSON and as text lines.
 ///

@@ -463,6 +463,15 @@ impl WebArgs {
     }
 }
 
+/// `emloc web` from its flags: [`serve_command`] on stdout until Ctrl-C.
+///
+/// # Errors
+/// As [`serve_command`].
+pub fn command(a: WebArgs) -> anyhow::Result<()> {
+    crate::tools::cli::init_tracing("warn");
+    crate::tools::cli::until_signal(|token| async move { serve_command(&a, token, &mut std::io::stdout()).await })
+}
+
 /// `emloc web`: load the scenario file, bind, open the session, print the
 /// URL on `out`, serve until `token` is cancelled.
 ///
@@ -470,7 +479,7 @@ impl WebArgs {
 /// A bad scenario file (as [`crate::model::scenario::ScenarioError`]), a
 /// bad flag, an address that cannot be bound, a session that cannot be
 /// opened.
-pub async fn command(
+pub async fn serve_command(
     a: &WebArgs,
     token: CancellationToken,
     out: &mut (dyn std::io::Write + Send),
