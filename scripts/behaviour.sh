@@ -10,11 +10,15 @@
 # OUT_DIR/<name>.demo.txt: `emloc demo` on loopback (emloc-filterd and one
 # emloc-rx per receiver as processes), every estimate line it prints (status,
 # ESS, mean, sd) and its comparison of the streamed estimates with the
-# offline twin's (mean and covariance, relative), without the run's timing.
+# offline twin's (mean and covariance, relative), without the run's timing;
+# and for the built-in scenario and config/scenarios/paper_phase.toml
+# OUT_DIR/<name>.stream.jsonl: the daemon's estimate stream itself, every
+# estimate as `emloc watch --json` prints it (full precision), from
+# emloc-filterd and one emloc-rx per receiver on a free loopback port.
 # BIN_DIR (default target/release) holds emloc, emloc-filterd, emloc-rx:
 # copy the binaries of the "before" build elsewhere before rebuilding.
 # RUNS (default 20) and DEMO_STEPS (default 30) scale it; DEMO=0 skips the
-# streaming part.
+# streaming parts.
 set -euo pipefail
 out=${1:?usage: scripts/behaviour.sh OUT_DIR [BIN_DIR]}
 bin=${2:-target/release}
@@ -45,3 +49,27 @@ for f in "${files[@]}"; do
     fi
     echo "$name: $(wc -l < "$out/$name.twin.json") twin lines, $(wc -l < "$out/$name.demo.txt" 2>/dev/null || echo 0) demo lines"
 done
+[[ ${DEMO:-1} != 0 ]] || exit 0
+stream() { # name [--config FILE]
+    local name=$1; shift
+    local port ep fd watch
+    port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+    ep=tcp/127.0.0.1:$port
+    "$bin/emloc-filterd" "$@" --listen "$ep" --connect "$ep" 2>/dev/null &
+    fd=$!
+    "$bin/emloc" watch "$@" --json --count "$steps" --timeout-s 120 --connect "$ep" > "$out/$name.stream.jsonl" 2>/dev/null &
+    watch=$!
+    sleep 1
+    local receivers
+    receivers=$(python3 -c 'import sys, tomllib; print(" ".join(r["id"] for r in tomllib.load(open(sys.argv[1], "rb"))["receivers"]))' "${2:-config/paper.toml}")
+    for r in $receivers; do
+        "$bin/emloc-rx" "$@" -r "$r" --rate 20 --steps "$steps" --connect "$ep" 2>/dev/null &
+    done
+    wait "$watch" || true
+    kill "$fd" 2>/dev/null || true
+    wait 2>/dev/null || true
+    echo "$name: $(wc -l < "$out/$name.stream.jsonl") streamed estimates"
+}
+stream builtin
+stream paper_phase --config config/scenarios/paper_phase.toml
+
