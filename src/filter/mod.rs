@@ -33,6 +33,7 @@ mod error;
 pub mod history;
 pub mod kernel;
 pub mod motion;
+pub mod nuisance;
 mod numeric;
 pub mod particles;
 pub mod phase;
