@@ -22,7 +22,7 @@ use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{free_endpoint, lines, spawn_receivers, within, Children};
+use common::{first_line_where, free_endpoint, lines, spawn_receivers, within, Children};
 use emloc::model::geodetic::LocalFrame;
 use emloc::model::scenario::Scenario;
 use emloc::service::daemon::{self, DaemonConfig};
@@ -226,10 +226,9 @@ async fn cot_events_over_udp_parse_with_takproto_and_land_on_the_estimates() {
         .expect("start emloc tak");
     let tak_err = lines(tak_child.stderr.take().unwrap());
     children.0.push(("tak".into(), tak_child));
-    let first = tak_err
-        .recv_timeout(Duration::from_secs(20))
-        .expect("emloc tak's status line");
-    assert!(first.starts_with("connected to ") && first.contains(&cot), "{first}");
+    let first = first_line_where(&tak_err, 20, |l| l.starts_with("connected to "))
+        .unwrap_or_else(|before| panic!("no status line from emloc tak in 20 s: {before:?}"));
+    assert!(first.contains(&cot), "{first}");
 
     let rx = spawn_receivers(&opts, &s, 10.0, &token).await;
     let mut events = Vec::new();

@@ -81,6 +81,26 @@ pub fn lines(pipe: impl std::io::Read + Send + 'static) -> mpsc::Receiver<String
     rx
 }
 
+/// The first line on `rx` within `secs` that satisfies `wanted`, with the
+/// lines before it (a child's log lines may come first: zenoh warns of a
+/// late scouting under load, for one).
+pub fn first_line_where(
+    rx: &mpsc::Receiver<String>,
+    secs: u64,
+    wanted: impl Fn(&str) -> bool,
+) -> Result<String, Vec<String>> {
+    let until = std::time::Instant::now() + Duration::from_secs(secs);
+    let mut before = Vec::new();
+    loop {
+        let left = until.saturating_duration_since(std::time::Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(line) if wanted(&line) => return Ok(line),
+            Ok(line) => before.push(line),
+            Err(_) => return Err(before),
+        }
+    }
+}
+
 /// Await `f`, failing the test after `secs`.
 pub async fn within<T>(secs: u64, what: &str, f: impl Future<Output = T>) -> T {
     tokio::time::timeout(Duration::from_secs(secs), f)
