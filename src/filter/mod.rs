@@ -403,6 +403,10 @@ pub struct Filter<M, L: MeasurementModel, R = Xoshiro256PlusPlus> {
     sweep_scratch: Vec<std::sync::Mutex<SweepScratch>>,
     /// This tick fell back to a coarser phase stage (for its estimate).
     fell_back: bool,
+    /// Each particle's running sums of the phase stage in force
+    /// ([`phase::Running`]): a cache of what the next tick's increment
+    /// would recompute from every chain's first sample, not state.
+    phase_running: Option<phase::Running>,
 }
 
 impl<M, L, R> Filter<M, L, R>
@@ -505,6 +509,7 @@ where
             scratch: Vec::new(),
             sweep_scratch: Vec::new(),
             fell_back: false,
+            phase_running: None,
         }
     }
 

@@ -109,6 +109,13 @@ where
         self.state
             .particles
             .gather(&self.ancestors, &mut self.scratch, &uniform);
+        if let Some(running) = &mut self.phase_running {
+            if self.ancestors.iter().all(|&a| (a as usize) < running.len()) {
+                running.gather(&self.ancestors);
+            } else {
+                self.phase_running = None;
+            }
+        }
         // uniform after resampling
         particles::fill_column(&mut self.weights, n, 1.0 / n as f64);
         self.weights_valid = true;

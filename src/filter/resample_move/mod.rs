@@ -219,9 +219,38 @@ where
 
     /// `out[i] = phase_to(G_i) - phase_from(G_i)` for the current particles:
     /// the phase part of the target's step beyond the cached past.
-    pub(in crate::filter) fn phase_increment(&self, target: &Target<L::Prepared>, out: &mut [f64]) {
+    ///
+    /// The tick's own target (one stage, with the open tick) of a still
+    /// emitter continues each particle's running sums of the last tick
+    /// ([`phase::Running`]): the same numbers, at the cost of the new
+    /// samples for every particle the moves left where it was.
+    pub(in crate::filter) fn phase_increment(&mut self, target: &Target<L::Prepared>, out: &mut [f64]) {
         let n = out.len();
         out.iter_mut().for_each(|v| *v = 0.0);
+        if let (true, true, Some(degree), None) = (
+            target.same,
+            target.with_pending,
+            target.from.degree(),
+            &self.state.particles.vel,
+        ) {
+            let p = &self.state.particles;
+            let (mut past, mut all) = (vec![0.0; n], vec![0.0; n]);
+            self.phase_running = phase::Running::add_log_likelihood(
+                self.phase_running.as_ref(),
+                &self.model,
+                &target.plan_from,
+                degree,
+                target.sigma_turns,
+                target.noise_dof,
+                [&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]],
+                &mut past,
+                &mut all,
+            );
+            for ((o, a), p) in out.iter_mut().zip(&all).zip(&past) {
+                *o += a - p;
+            }
+            return;
+        }
         let p = &self.state.particles;
         let t_now = self.state.t_s;
         let model = &self.model;

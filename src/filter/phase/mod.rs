@@ -37,6 +37,8 @@
 //! A chain breaks (a new segment with its own offsets) at a gap longer than
 //! `max_gap_s` and wherever a slip was detected ([`slips_at`]).
 
+mod running;
+
 use serde::{Deserialize, Serialize};
 
 use crate::model::measurement::MeasurementModel;
@@ -232,6 +234,7 @@ fn position_at(pos: [&[f64]; 3], track: Option<([&[f64]; 3], f64)>, i: usize, t_
 }
 
 pub use crate::model::propagation::wrap_turns as wrap;
+pub use running::Running;
 
 /// The extrapolation of degree `degree` at `t` from the previous values.
 #[inline]
