@@ -181,7 +181,7 @@ pub struct PhaseRow {
     pub bound_m: [f64; 2],
 }
 
-/// Time one [`PhaseRow`].
+/// Time one [`PhaseRow`]: the medians of 3 runs each, alternating.
 pub fn measure_phase(n: usize, frequency_offset_hz: f64) -> PhaseRow {
     let mut s = phase_scenario("bench, phase");
     s.filter.particles = n;
@@ -191,17 +191,11 @@ pub fn measure_phase(n: usize, frequency_offset_hz: f64) -> PhaseRow {
         .build()
         .expect("thread pool");
     let data = twin::simulate(&s, s.seed);
-    let timed = |s: &Scenario| {
-        pool.install(|| {
-            let t = Instant::now();
-            let r = twin::run_on_data(s, s.seed, &data);
-            (t.elapsed().as_secs_f64() * 1e3 / f64::from(s.steps), r)
-        })
-    };
-    let (step_ms, r) = timed(&s);
+    let r = pool.install(|| twin::run_on_data(&s, s.seed, &data));
     let mut m = s.clone();
     m.filter.use_phase = Some(false);
-    let (modulus_step_ms, _) = timed(&m);
+    // medians of at least 3 runs each, alternating
+    let (step_ms, modulus_step_ms, _) = alternating_steps_ms([&s, &m], &data, 1, 0.0);
     let stage = r.estimates.last().and_then(|e| e.stage);
     let bound = stage.map(|st| crate::eval::crlb::stage_bound(&s, st));
     PhaseRow {
@@ -229,6 +223,9 @@ pub struct BenchOptions {
     pub budget_s: f64,
     /// The phase stages' table ([`PhaseRow`]).
     pub phase: bool,
+    /// The filter's rows (likelihood pass, step, the self-check); without
+    /// them only the phase table and the process-level runs.
+    pub filter_rows: bool,
     /// The process-level runs (latency, sustained rate, memory of the real
     /// daemon, [`crate::tools::loadtest`]); `None` skips them.
     pub processes: Option<crate::tools::loadtest::Suite>,
@@ -241,6 +238,7 @@ impl BenchOptions {
             threads: vec![1, 2],
             budget_s: 1.5,
             phase: true,
+            filter_rows: true,
             processes: Some(crate::tools::loadtest::Suite::full()),
         }
     }
@@ -434,7 +432,7 @@ pub fn machine() -> Machine {
 /// Run the filter benchmarks; `progress` gets a line per row.
 pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
     let mut rows = Vec::new();
-    for &n in &opts.sizes {
+    for &n in opts.sizes.iter().filter(|_| opts.filter_rows) {
         for kind in [LikelihoodKind::Complex, LikelihoodKind::Amplitude] {
             for &t in &opts.threads {
                 let row = measure("paper", n, kind, t, opts.budget_s);
@@ -470,7 +468,7 @@ pub fn run(opts: &BenchOptions, progress: &dyn Fn(&Row)) -> BenchReport {
         }
     }
     let mut check = Vec::new();
-    for &n in opts.sizes.iter().filter(|n| **n <= 10_000) {
+    for &n in opts.sizes.iter().filter(|n| opts.filter_rows && **n <= 10_000) {
         check.push(measure_check(n, false, opts.budget_s));
         if opts.phase && n <= 1_000 {
             check.push(measure_check(n, true, opts.budget_s));
@@ -548,7 +546,7 @@ pub fn markdown(r: &BenchReport) -> String {
         }
     }
     if !r.phase.is_empty() {
-        s.push_str("\n## Phase stages\n\nThe default method (`resample_move`) on the paper scenario with complex data and unknown offsets per receiver, one thread: the mean step over a whole 100-step run (amortised: stage switches, tempering and MCMC moves included), next to the same run weighing the modulus only (`use_phase = false`).\n\n| particles | nuisances | step, phase stages (ms) | step, modulus only (ms) | ratio | final stage | final error x / y (m) | its bound x / y (m) |\n|---:|---|---:|---:|---:|---|---:|---:|\n");
+        s.push_str("\n## Phase stages\n\nThe default method (`resample_move`) on the paper scenario with complex data and unknown offsets per receiver, one thread: the mean step over a whole 100-step run (amortised: stage switches, tempering and MCMC moves included), median of 3 runs, next to the same run weighing the modulus only (`use_phase = false`), runs alternating. `emloc bench --phase-only --sizes 1000,10000` reruns this table alone.\n\n| particles | nuisances | step, phase stages (ms) | step, modulus only (ms) | ratio | final stage | final error x / y (m) | its bound x / y (m) |\n|---:|---|---:|---:|---:|---|---:|---:|\n");
         for p in &r.phase {
             s.push_str(&format!(
                 "| {} | {} | {:.2} | {:.2} | {:.1}x | {} | {:.3} / {:.3} | {:.3} / {:.3} |\n",
@@ -601,6 +599,10 @@ pub struct BenchArgs {
     /// phase-stage table, no daemon processes (latency, rate, memory).
     #[arg(long)]
     pub filter_only: bool,
+    /// Only the phase stages' table (mean step with the phase stages
+    /// against the modulus only, 1e3 and 1e4 particles of --sizes).
+    #[arg(long, conflicts_with = "filter_only")]
+    pub phase_only: bool,
     /// Thread counts for the rows (comma-separated); default 1,2.
     #[arg(long, value_delimiter = ',')]
     pub threads: Option<Vec<usize>>,
@@ -632,6 +634,10 @@ pub fn command(a: BenchArgs) -> anyhow::Result<()> {
     }
     if a.filter_only {
         opts.phase = false;
+        opts.processes = None;
+    }
+    if a.phase_only {
+        opts.filter_rows = false;
         opts.processes = None;
     }
     let json = a.json;
