@@ -97,6 +97,15 @@ const SCREEN_MIN_RAW: usize = 16;
 /// keeps the target exact whatever the screen.)
 const SCREEN_SPREAD: f64 = 0.1;
 
+/// Particles a phase target's screen is fitted to, at most (a systematic
+/// subset of the cloud): a 10- or 15-coefficient quadratic.
+const SCREEN_FIT_POINTS: usize = 2048;
+
+/// A phase target's fitted screen is used when its rms error over the
+/// cloud is at most this (nat): the second stage's correction then
+/// accepts most of what passed the first.
+const SCREEN_FIT_RMS: f64 = 0.5;
+
 /// The uniform prior of the initial particles (Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Prior {
@@ -1083,7 +1092,14 @@ mod tests {
         let mut exact = copy(&f);
         exact.mcmc_sweeps(1.0, &target, None);
         let mut delayed = copy(&f);
-        delayed.mcmc_sweeps(1.0, &target, Some(wrong));
+        delayed.mcmc_sweeps(
+            1.0,
+            &target,
+            Some(super::Screen {
+                quad: wrong,
+                whole: false,
+            }),
+        );
         let (me, _) = moments(&exact);
         let (md, sdd) = moments(&delayed);
         for a in 0..2 {
@@ -1115,6 +1131,136 @@ mod tests {
             "the screen rejected some: {evaluated} of {proposed}"
         );
         let (proposed, evaluated) = sweeps(&exact);
+        assert_eq!(evaluated, proposed);
+    }
+
+    /// A locked phase stage's moves screened by the quadratic fitted to the
+    /// cloud keep the exact target: from one resampled cloud, sweeps with
+    /// the fitted screen, with a wrong one (moved 3 sd in y) and with none
+    /// all end at the grid posterior's mean and spread (the target over a
+    /// 161 x 161 grid of +-6 sd around the cloud), and the fitted screen
+    /// spares most exact evaluations.
+    #[test]
+    fn the_phase_screen_keeps_the_target() {
+        let path = format!("{}/config/scenarios/paper_phase.toml", env!("CARGO_MANIFEST_DIR"));
+        let mut s = Scenario::from_file(std::path::Path::new(&path)).expect("paper_phase.toml");
+        s.filter.particles = 3000;
+        let data = crate::eval::twin::simulate(&s, 2);
+        let mut f = crate::eval::setup::build_filter(&s, 2);
+        for (k, obs) in data[..40].iter().enumerate() {
+            f.step(s.dt_s * (k + 1) as f64, obs);
+        }
+        assert!(f.stage().is_some_and(|st| st.degree().is_some()), "{:?}", f.stage());
+        f.resample();
+        f.config.mcmc_moves = 12;
+        f.config.mcmc_mixed_correlation = 0.0;
+        type Twin = super::Filter<crate::model::motion::Motion, crate::model::measurement::EmitterModel>;
+        let moments = |f: &Twin| {
+            let p = &f.state().particles;
+            let n = p.len() as f64;
+            let m: Vec<f64> = (0..2).map(|a| p.pos[a].iter().sum::<f64>() / n).collect();
+            let sd: Vec<f64> = (0..2)
+                .map(|a| (p.pos[a].iter().map(|v| (v - m[a]).powi(2)).sum::<f64>() / n).sqrt())
+                .collect();
+            (m, sd)
+        };
+        let (m0, sd0) = moments(&f);
+        let target = f.past_target();
+        assert!(target.has_phase());
+        // the grid posterior of the same target
+        let z = f.state().particles.pos[2][0];
+        let k = 161;
+        let axis = |a: usize| -> Vec<f64> {
+            (0..k)
+                .map(|i| m0[a] + sd0[a] * 6.0 * (2.0 * i as f64 / (k - 1) as f64 - 1.0))
+                .collect()
+        };
+        let (gx, gy) = (axis(0), axis(1));
+        let xs: Vec<f64> = gx.iter().flat_map(|&x| std::iter::repeat_n(x, k)).collect();
+        let ys: Vec<f64> = (0..k).flat_map(|_| gy.iter().copied()).collect();
+        let zs = vec![z; k * k];
+        let (mut past, mut cur) = (vec![0.0; k * k], vec![0.0; k * k]);
+        target.columns(
+            &f.state().history,
+            f.model(),
+            [&xs, &ys, &zs],
+            None,
+            None,
+            &mut past,
+            &mut cur,
+        );
+        let ll: Vec<f64> = past.iter().zip(&cur).map(|(p, c)| p + c).collect();
+        let top = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let w: Vec<f64> = ll.iter().map(|l| (l - top).exp()).collect();
+        let total: f64 = w.iter().sum();
+        let gm = [
+            xs.iter().zip(&w).map(|(x, w)| x * w).sum::<f64>() / total,
+            ys.iter().zip(&w).map(|(y, w)| y * w).sum::<f64>() / total,
+        ];
+        let gsd = [
+            (xs.iter().zip(&w).map(|(x, w)| (x - gm[0]).powi(2) * w).sum::<f64>() / total).sqrt(),
+            (ys.iter().zip(&w).map(|(y, w)| (y - gm[1]).powi(2) * w).sum::<f64>() / total).sqrt(),
+        ];
+        // the grid holds the posterior: its edges carry nothing
+        let edge: f64 = (0..k * k)
+            .filter(|i| i / k == 0 || i / k == k - 1 || i % k == 0 || i % k == k - 1)
+            .map(|i| w[i])
+            .sum();
+        assert!(edge < 1e-6 * total, "edge {edge} of {total}");
+        let copy = |f: &Twin| -> Twin {
+            super::Filter::from_state(f.config().clone(), *f.motion(), *f.model(), f.state().clone()).unwrap()
+        };
+        let mut exact = copy(&f);
+        exact.config.mcmc_delayed_acceptance = false;
+        exact.mcmc_sweeps(1.0, &target, None);
+        let mut fitted = copy(&f);
+        fitted.mcmc_sweeps(1.0, &target, None);
+        let quad = fitted
+            .fitted_screen(1.0, &[0, 1])
+            .expect("a locked stage's cloud is fitted");
+        let mut wrong = quad.clone();
+        wrong.theta0[1] += 3.0 * sd0[1];
+        let mut misled = copy(&f);
+        misled.mcmc_sweeps(
+            1.0,
+            &target,
+            Some(super::Screen {
+                quad: wrong,
+                whole: true,
+            }),
+        );
+        for (name, g) in [("exact", &exact), ("fitted", &fitted), ("wrong", &misled)] {
+            let (m, sd) = moments(g);
+            for a in 0..2 {
+                assert!(
+                    (m[a] - gm[a]).abs() < 0.15 * gsd[a],
+                    "{name}, axis {a}: sweeps end at {}, the grid posterior's mean is {} (sd {})",
+                    m[a],
+                    gm[a],
+                    gsd[a]
+                );
+                assert!(
+                    (sd[a] / gsd[a] - 1.0).abs() < 0.2,
+                    "{name}, axis {a}: sd {} against the grid's {}",
+                    sd[a],
+                    gsd[a]
+                );
+            }
+        }
+        let sweeps = |g: &Twin| {
+            let (a, b) = (&g.state().counters, &f.state().counters);
+            (
+                a.mcmc_proposals - b.mcmc_proposals,
+                a.mcmc_exact_evaluations - b.mcmc_exact_evaluations,
+                a.mcmc_accepts - b.mcmc_accepts,
+            )
+        };
+        let (proposed, evaluated, accepted) = sweeps(&fitted);
+        assert!(
+            evaluated * 2 < proposed && accepted * 2 > evaluated,
+            "the fitted screen: {evaluated} of {proposed} evaluated, {accepted} accepted"
+        );
+        let (proposed, evaluated, _) = sweeps(&exact);
         assert_eq!(evaluated, proposed);
     }
 

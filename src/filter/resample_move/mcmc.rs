@@ -15,18 +15,17 @@ where
     /// Random-walk Metropolis sweeps targeting prior x exp(ll_past + phi
     /// ll_open_tick), with a proposal from the cloud's covariance.
     pub(in crate::filter) fn mcmc_moves(&mut self, phi: f64, target: &Target<L::Prepared>) {
-        let screen = self.delayed_acceptance_screen(target);
+        let screen = self
+            .delayed_acceptance_screen(target)
+            .map(|quad| Screen { quad, whole: false });
         self.mcmc_sweeps(phi, target, screen);
     }
 
     /// [`Filter::mcmc_moves`] with the delayed-acceptance screen given
-    /// (`None`: every proposal evaluated exactly).
-    pub(in crate::filter) fn mcmc_sweeps(
-        &mut self,
-        phi: f64,
-        target: &Target<L::Prepared>,
-        screen: Option<history::TaylorSummary>,
-    ) {
+    /// (`None`: a phase target's is fitted before each sweep,
+    /// [`Filter::fitted_screen`]; otherwise every proposal is evaluated
+    /// exactly).
+    pub(in crate::filter) fn mcmc_sweeps(&mut self, phi: f64, target: &Target<L::Prepared>, screen: Option<Screen>) {
         let sweeps = self.config.mcmc_moves;
         if sweeps == 0 {
             return;
@@ -56,6 +55,16 @@ where
         let stop_at = self.config.mcmc_mixed_correlation;
         for done in 0..sweeps {
             let (_, chol, active) = self.cloud_gaussian();
+            // a phase target: a screen fitted to the cloud as it stands
+            // (fixed during the sweep)
+            let fitted = match &screen {
+                None if target.has_phase() => self
+                    .fitted_screen(phi, &active)
+                    .map(|quad| Screen { quad, whole: true }),
+                _ => None,
+            };
+            let screen = fitted.as_ref().or(screen.as_ref());
+            let whole_screen = screen.is_some_and(|s| s.whole);
             let scale = self.state.mcmc_scale;
             let rngs = chunk_rngs(&mut self.state.rng, n);
             // Proposals, their log-likelihoods and the accept step chunk by
@@ -77,7 +86,7 @@ where
                 bounds: &bounds,
                 moving,
                 t_now,
-                screen: screen.as_ref(),
+                screen: screen.map(|s| &s.quad),
                 data: DelayedChunk {
                     history,
                     model,
@@ -85,6 +94,7 @@ where
                     phi,
                     dim,
                     has_log_amp,
+                    whole_screen,
                 },
             };
             let sweep = |chunk: SweepChunk<'_>, buf: &mut SweepScratch| sweep_chunk(&plan, chunk, buf);
@@ -188,6 +198,137 @@ where
         }
         h.expansion(&self.model, &theta0, p.log_amp.is_some())
     }
+}
+
+impl<M, L, R> Filter<M, L, R>
+where
+    M: MotionModel + Clone,
+    L: MeasurementModel,
+    L::Prepared: Serialize,
+    R: RngCore + Clone,
+{
+    /// The screen of delayed acceptance for a phase target: a quadratic in
+    /// the moving coordinates fitted by least squares to the tempered
+    /// target's exact values at the cloud (each particle's cached
+    /// `ll_past + phi pending`; a systematic subset of at most
+    /// [`SCREEN_FIT_POINTS`]), around the cloud's mean. `None` (every
+    /// proposal evaluated exactly) for a moving state, a cloud too small
+    /// for the fit, or a fit whose rms error exceeds [`SCREEN_FIT_RMS`]:
+    /// the screen is used only where the target is close to a quadratic
+    /// at the cloud's scale, as a locked phase stage's is. Whatever the
+    /// screen, the second stage keeps the target exact.
+    pub(in crate::filter) fn fitted_screen(&self, phi: f64, active: &[usize]) -> Option<history::TaylorSummary> {
+        let p = &self.state.particles;
+        let dims = if p.log_amp.is_some() { 4 } else { 3 };
+        if !self.config.mcmc_delayed_acceptance || p.vel.is_some() || active.iter().any(|&k| k >= dims) {
+            return None;
+        }
+        let d = active.len();
+        let m = 1 + d + d * (d + 1) / 2;
+        let n = p.len();
+        let cols = p.columns();
+        let stride = n.div_ceil(SCREEN_FIT_POINTS).max(1);
+        let pts: Vec<(usize, f64)> = (0..n)
+            .step_by(stride)
+            .map(|i| (i, self.state.ll_past[i] + phi * nan_to_neg_inf(self.state.pending[i])))
+            .filter(|(_, y)| y.is_finite())
+            .collect();
+        if d == 0 || pts.len() < 4 * m {
+            return None;
+        }
+        let cnt = pts.len() as f64;
+        let mean: Vec<f64> = active
+            .iter()
+            .map(|&k| pts.iter().map(|&(i, _)| cols[k][i]).sum::<f64>() / cnt)
+            .collect();
+        let sd: Vec<f64> = active
+            .iter()
+            .zip(&mean)
+            .map(|(&k, mu)| (pts.iter().map(|&(i, _)| (cols[k][i] - mu).powi(2)).sum::<f64>() / cnt).sqrt())
+            .collect();
+        if sd.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+            return None;
+        }
+        let y_mean = pts.iter().map(|&(_, y)| y).sum::<f64>() / cnt;
+        // features: 1, u_a, u_a u_b (a <= b), u = (theta - mean) / sd
+        let features = |i: usize, f: &mut [f64]| {
+            let u: Vec<f64> = active
+                .iter()
+                .zip(mean.iter().zip(&sd))
+                .map(|(&k, (mu, s))| (cols[k][i] - mu) / s)
+                .collect();
+            f[0] = 1.0;
+            f[1..=d].copy_from_slice(&u);
+            let mut at = d + 1;
+            for a in 0..d {
+                for b in a..d {
+                    f[at] = u[a] * u[b];
+                    at += 1;
+                }
+            }
+        };
+        let mut ata = nalgebra::DMatrix::<f64>::zeros(m, m);
+        let mut aty = nalgebra::DVector::<f64>::zeros(m);
+        let mut f = vec![0.0; m];
+        for &(i, y) in &pts {
+            features(i, &mut f);
+            for r in 0..m {
+                aty[r] += f[r] * (y - y_mean);
+                for c in 0..=r {
+                    ata[(r, c)] += f[r] * f[c];
+                }
+            }
+        }
+        for r in 0..m {
+            for c in 0..r {
+                ata[(c, r)] = ata[(r, c)];
+            }
+        }
+        let beta = ata.cholesky()?.solve(&aty);
+        let mut sse = 0.0;
+        for &(i, y) in &pts {
+            features(i, &mut f);
+            let fit: f64 = f.iter().zip(beta.iter()).map(|(a, b)| a * b).sum();
+            sse += (y - y_mean - fit).powi(2);
+        }
+        let rms = (sse / (cnt - m as f64)).sqrt();
+        if !(rms <= SCREEN_FIT_RMS) {
+            return None;
+        }
+        let mut q = history::TaylorSummary {
+            c: y_mean + beta[0],
+            ..Default::default()
+        };
+        for (a, &k) in active.iter().enumerate() {
+            q.theta0[k] = mean[a];
+            q.g[k] = beta[1 + a] / sd[a];
+        }
+        let mut at = d + 1;
+        for a in 0..d {
+            for b in a..d {
+                let (ka, kb) = (active[a], active[b]);
+                let h = beta[at] / (sd[a] * sd[b]);
+                if a == b {
+                    q.h[ka][ka] = 2.0 * h;
+                } else {
+                    q.h[ka][kb] = h;
+                    q.h[kb][ka] = h;
+                }
+                at += 1;
+            }
+        }
+        Some(q)
+    }
+}
+
+/// A delayed-acceptance screen: a quadratic in the state, standing for the
+/// completed ticks with the open tick evaluated exactly (`whole` false: the
+/// history's expansion), or for the whole tempered target (`whole` true: a
+/// phase target's fit).
+#[derive(Debug, Clone)]
+pub(in crate::filter) struct Screen {
+    pub(in crate::filter) quad: history::TaylorSummary,
+    pub(in crate::filter) whole: bool,
 }
 
 /// What every chunk of one sweep shares: the proposal (the cloud's
@@ -340,6 +481,10 @@ pub(in crate::filter) struct DelayedChunk<'a, L: MeasurementModel> {
     phi: f64,
     dim: usize,
     has_log_amp: bool,
+    /// The screen stands for the whole tempered target (a phase target's
+    /// fit, [`Filter::fitted_screen`]), not for the completed ticks with the
+    /// open tick exact.
+    whole_screen: bool,
 }
 
 // by hand: a derive would ask L: Copy, and only references are copied
@@ -397,7 +542,7 @@ where
         v.resize(n, 0.0);
     };
     zeroed(cur_new, len);
-    if c.target.with_pending {
+    if c.target.with_pending && !c.whole_screen {
         c.history.pending_columns(c.model, pos_new, la_new, cur_new);
     }
     zeroed(q_new, len);
@@ -411,7 +556,11 @@ where
     passed.clear();
     ratio.resize(len, 0.0);
     for j in 0..len {
-        let d = (q_new[j] + c.phi * cur_new[j]) - (q_old[j] + c.phi * nan_to_neg_inf(pending[j]));
+        let d = if c.whole_screen {
+            q_new[j] - q_old[j]
+        } else {
+            (q_new[j] + c.phi * cur_new[j]) - (q_old[j] + c.phi * nan_to_neg_inf(pending[j]))
+        };
         ratio[j] = d;
         if keep[j] && cur_new[j].is_finite() && log_u[j] < d {
             passed.push(j);
@@ -427,18 +576,26 @@ where
         g.clear();
         g.extend(passed.iter().map(|&j| t[j]));
     }
-    // (the open tick's terms at the survivors are the screen's: the
-    // amplitude target has no phase parts, so `Target::columns` would add
-    // only the completed ticks to them)
-    debug_assert!(!c.target.has_phase());
     past.resize(m, 0.0);
     {
         let pos = [&gathered[0][..], &gathered[1][..], &gathered[2][..]];
         let la = c.has_log_amp.then(|| &gathered[c.dim - 1][..]);
-        c.history.past_columns(c.model, pos, la, &mut past[..m]);
+        if c.whole_screen {
+            // the whole target at the survivors, phase parts included
+            cur.clear();
+            cur.resize(m, 0.0);
+            c.target
+                .columns(c.history, c.model, pos, la, None, &mut past[..m], &mut cur[..m]);
+        } else {
+            // (the open tick's terms at the survivors are the screen's:
+            // the amplitude target has no phase parts, so
+            // `Target::columns` would add only the completed ticks to them)
+            debug_assert!(!c.target.has_phase());
+            c.history.past_columns(c.model, pos, la, &mut past[..m]);
+            cur.clear();
+            cur.extend(passed.iter().map(|&j| cur_new[j]));
+        }
     }
-    cur.clear();
-    cur.extend(passed.iter().map(|&j| cur_new[j]));
     log_u2.resize(m, 0.0);
     crate::filter::kernel::fill_log_uniforms(rng, &mut log_u2[..m]);
     let mut accepted = 0;
