@@ -177,7 +177,8 @@ impl Running {
             let from = prev.and_then(|p| {
                 let k = *index.get(&(chain, t0.to_bits()))?;
                 let c = p.segments[k];
-                (c.links <= n_past && c.times == times_hash(seg[..c.links].iter().map(|l| l.t_s))).then_some((k, c.links))
+                (c.links <= n_past && c.times == times_hash(seg[..c.links].iter().map(|l| l.t_s)))
+                    .then_some((k, c.links))
             });
             shared.push(Shared {
                 t,
@@ -212,9 +213,8 @@ impl Running {
             for (k, (pv, av)) in past.iter_mut().zip(all.iter_mut()).enumerate() {
                 let i = base + k;
                 let g = [pos[0][i], pos[1][i], pos[2][i]];
-                let reuse = prev.filter(|p| {
-                    p.len() == n && p.pos[0][i] == g[0] && p.pos[1][i] == g[1] && p.pos[2][i] == g[2]
-                });
+                let reuse =
+                    prev.filter(|p| p.len() == n && p.pos[0][i] == g[0] && p.pos[1][i] == g[1] && p.pos[2][i] == g[2]);
                 for (s, (seg, sh)) in plan.segments.iter().zip(&shared).enumerate() {
                     let (mut row, start) = match (reuse, sh.from) {
                         (Some(p), Some((ps, links))) => {
@@ -338,7 +338,14 @@ mod tests {
                             samples.push((model.prepare(&obs(&s, i, f64::from(t))), pending));
                         }
                     }
-                    let breaks = if k >= 12 { vec![Break { chain: chain2, t_s: 12.0 }] } else { vec![] };
+                    let breaks = if k >= 12 {
+                        vec![Break {
+                            chain: chain2,
+                            t_s: 12.0,
+                        }]
+                    } else {
+                        vec![]
+                    };
                     let plan = Plan::new(&model, samples.into_iter(), 1.5, &breaks);
                     if k == 8 {
                         let anc: Vec<u32> = (0..n as u32).map(|i| (i / 3) * 2).collect();

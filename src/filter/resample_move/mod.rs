@@ -471,6 +471,7 @@ where
         if let Some(la) = &self.state.particles.log_amp {
             theta0.push(la.iter().zip(ww.iter()).map(|(a, b)| a * b).sum());
         }
+        let chains_before = self.config.phase.is_some().then(|| self.chains_fingerprint());
         let h = &self.state.history;
         let candidates: Vec<L::Prepared> = h.raw.iter().take(h.raw_len() - window).copied().collect();
         let (before, dropped_before) = (h.summary.clone(), h.dropped);
@@ -483,8 +484,11 @@ where
         }
         self.state.counters.folded_samples += folded as u64;
         // the summary replaces raw terms: the cached ll_past follows, so that
-        // moves compare like with like
-        if self.config.phase.is_none() && self.state.history.dropped == dropped_before {
+        // moves compare like with like (the phase stages' part of it stays
+        // as it is while their chains do: the folded samples stay in them,
+        // kept for the phase)
+        let same_chains = chains_before.is_none_or(|c| c == self.chains_fingerprint());
+        if same_chains && self.state.history.dropped == dropped_before {
             // each particle's past changes by the new terms' expansion less
             // their exact terms: one pass per folded sample, not per kept one
             if !self.fold_into_ll_past(&candidates[..folded], before.as_ref()) {
@@ -494,6 +498,29 @@ where
             // samples dropped, or phase chains that changed with them
             self.refresh_ll_past(&self.past_target());
         }
+    }
+
+    /// The phase stages' chains link by link (segment, chain, time, and
+    /// the sample's residual at the origin for its value): what a fold must
+    /// leave alone for the phase part of `ll_past` to stand.
+    fn chains_fingerprint(&self) -> Vec<(usize, u64, u64, bool, u64)> {
+        let plan = self.phase_plan();
+        let model = &self.model;
+        plan.segments
+            .iter()
+            .enumerate()
+            .flat_map(|(k, seg)| {
+                seg.iter().map(move |l| {
+                    (
+                        k,
+                        model.phase_chain(&l.sample).unwrap_or(u64::MAX),
+                        l.t_s.to_bits(),
+                        l.pending,
+                        model.phase_residual_turns(&l.sample, [0.0; 3]).to_bits(),
+                    )
+                })
+            })
+            .collect()
     }
 
     /// `ll_past_i += (summary - before)(theta_i) - sum_s ll_s(theta_i)` over
