@@ -1134,6 +1134,42 @@ mod tests {
         assert_eq!(evaluated, proposed);
     }
 
+    /// With phase stages, a fold that leaves the chains as they were
+    /// updates each particle's cached history by the folded amplitude terms
+    /// alone, and one that shortens them recomputes it: either way the
+    /// result is the whole recompute's, to rounding.
+    #[test]
+    fn a_phase_fold_keeps_the_cached_history() {
+        let path = format!("{}/config/scenarios/paper_phase.toml", env!("CARGO_MANIFEST_DIR"));
+        let mut s = Scenario::from_file(std::path::Path::new(&path)).expect("paper_phase.toml");
+        s.filter.particles = 500;
+        s.filter.history_window = 16;
+        // from tick 20 on each fold also drops the oldest phase samples:
+        // those chains changed, and the cache must be recomputed
+        s.filter.phase_window = 64;
+        let data = crate::eval::twin::simulate(&s, 3);
+        let mut f = crate::eval::setup::build_filter(&s, 3);
+        let mut checked = 0;
+        for (k, obs) in data[..60].iter().enumerate() {
+            let folded = f.state().counters.folded_samples;
+            f.step(s.dt_s * (k + 1) as f64, obs);
+            f.settle();
+            if f.state().counters.folded_samples == folded || f.stage().and_then(|st| st.degree()).is_none() {
+                continue;
+            }
+            let cached = f.state.ll_past.clone();
+            f.refresh_ll_past(&f.past_target());
+            for (i, (a, b)) in cached.iter().zip(&f.state.ll_past).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-9 * b.abs().max(1.0),
+                    "tick {k}, particle {i}: cached {a}, recomputed {b}"
+                );
+            }
+            checked += 1;
+        }
+        assert!(checked >= 10, "{checked} folds under a phase stage");
+    }
+
     /// A locked phase stage's moves screened by the quadratic fitted to the
     /// cloud keep the exact target: from one resampled cloud, sweeps with
     /// the fitted screen, with a wrong one (moved 3 sd in y) and with none
