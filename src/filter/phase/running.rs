@@ -207,7 +207,7 @@ impl Running {
             }
         };
         let continued = std::sync::atomic::AtomicUsize::new(0);
-        let run = |(c, ((past, all), rows)): (usize, ((&mut [f64], &mut [f64]), &mut [Row]))| {
+        let run = |(c, ((past, all), rows)): ChunkOf<'_>| {
             let base = c * CHUNK;
             let mut went_on = 0;
             for (k, (pv, av)) in past.iter_mut().zip(all.iter_mut()).enumerate() {
@@ -281,6 +281,9 @@ impl Running {
         })
     }
 }
+
+/// One chunk of the pass: its index, its particles' (past, all) and rows.
+type ChunkOf<'a> = (usize, ((&'a mut [f64], &'a mut [f64]), &'a mut [Row]));
 
 /// Particles per chunk of the parallel pass (the filter's).
 const CHUNK: usize = crate::filter::CHUNK;

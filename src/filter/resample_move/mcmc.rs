@@ -1,7 +1,8 @@
 //! The Metropolis moves of `resample_move`: random-walk sweeps over the
 //! cloud against the whole history's log-likelihood, and delayed
-//! acceptance, which screens each proposal by the history's Taylor
-//! summary and evaluates the exact history only for those that pass.
+//! acceptance, which screens each proposal by a quadratic (the history's
+//! Taylor summary; under a phase stage, one fitted to the cloud's exact
+//! target values) and evaluates the exact target only for those that pass.
 
 use super::*;
 
@@ -292,7 +293,7 @@ where
             sse += (y - y_mean - fit).powi(2);
         }
         let rms = (sse / (cnt - m as f64)).sqrt();
-        if !(rms <= SCREEN_FIT_RMS) {
+        if rms.is_nan() || rms > SCREEN_FIT_RMS {
             return None;
         }
         let mut q = history::TaylorSummary {
