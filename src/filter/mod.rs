@@ -1134,6 +1134,43 @@ mod tests {
         assert_eq!(evaluated, proposed);
     }
 
+    /// The particles the moves carried elsewhere keep their phase rows:
+    /// the exact evaluation that accepted them wrote their rows at the new
+    /// place, so the next tick continues every particle's sums (without
+    /// that, a moved particle's chains start over: about the acceptance
+    /// rate's share of them after a sweep).
+    #[test]
+    fn moved_particles_keep_their_phase_rows() {
+        let path = format!("{}/config/scenarios/paper_phase.toml", env!("CARGO_MANIFEST_DIR"));
+        let mut s = Scenario::from_file(std::path::Path::new(&path)).expect("paper_phase.toml");
+        s.filter.particles = 1000;
+        let data = crate::eval::twin::simulate(&s, 4);
+        let mut f = crate::eval::setup::build_filter(&s, 4);
+        let mut after_moves = Vec::new();
+        // (a tick that switched stages evaluates its chains whole: the
+        // tick after it has no rows of its stage to continue)
+        let (mut moved, mut stage, mut before) = (false, None, None);
+        for (k, obs) in data[..60].iter().enumerate() {
+            let accepts = f.state().counters.mcmc_accepts;
+            f.step(s.dt_s * (k + 1) as f64, obs);
+            f.settle();
+            let same_stage = f.stage() == stage && stage == before && !f.fell_back;
+            if moved && same_stage && f.stage().and_then(|st| st.degree()).is_some() {
+                let rows = f.phase_running.as_ref().expect("running rows under a phase stage");
+                let n = f.state().particles.len();
+                after_moves.push(rows.continued() as f64 / (n * f.phase_segments()) as f64);
+            }
+            moved = f.state().counters.mcmc_accepts > accepts;
+            before = stage;
+            stage = f.stage();
+        }
+        assert!(after_moves.len() >= 5, "{after_moves:?}");
+        assert!(
+            after_moves.iter().all(|&c| c == 1.0),
+            "share of rows continued after a tick with moves: {after_moves:?}"
+        );
+    }
+
     /// With phase stages, a fold that leaves the chains as they were
     /// updates each particle's cached history by the folded amplitude terms
     /// alone, and one that shortens them recomputes it: either way the

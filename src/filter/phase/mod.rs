@@ -234,7 +234,7 @@ fn position_at(pos: [&[f64]; 3], track: Option<([&[f64]; 3], f64)>, i: usize, t_
 }
 
 pub use crate::model::propagation::wrap_turns as wrap;
-pub use running::Running;
+pub use running::{RowsChunk, Running};
 
 /// The extrapolation of degree `degree` at `t` from the previous values.
 #[inline]

@@ -62,6 +62,34 @@ pub struct Running {
     continued: usize,
 }
 
+/// One chunk of a [`Running`]'s particles, to be written by the MCMC
+/// sweep that moves them ([`Running::chunks_mut`]).
+#[derive(Debug)]
+pub struct RowsChunk<'a> {
+    degree: usize,
+    segments: &'a [Covered],
+    rows: &'a mut [Row],
+    pos: [&'a mut [f64]; 3],
+}
+
+impl RowsChunk<'_> {
+    /// Particle `j` of the chunk moved to `g`, where `from` (rows over the
+    /// same plan, as [`Running::add_log_likelihood`] returned them for the
+    /// proposals) holds its rows as particle `i`. Rows over another plan or
+    /// degree are not taken: the particle then starts over at the next
+    /// tick, as it would without them.
+    pub fn take(&mut self, j: usize, from: &Running, i: usize, g: [f64; 3]) {
+        if from.degree != self.degree || from.segments != self.segments {
+            return;
+        }
+        let s = self.segments.len();
+        self.rows[j * s..(j + 1) * s].copy_from_slice(&from.rows[i * s..(i + 1) * s]);
+        for (col, v) in self.pos.iter_mut().zip(g) {
+            col[j] = v;
+        }
+    }
+}
+
 /// A hash of the first `links` link times of a segment (FNV-1a over their
 /// bits): what tells a segment that only grew from one that changed inside.
 fn times_hash(times: impl Iterator<Item = f64>) -> u64 {
@@ -101,6 +129,28 @@ impl Running {
     /// continued from the previous ones instead of starting over.
     pub fn continued(&self) -> usize {
         self.continued
+    }
+
+    /// The rows and positions in chunks of `size` particles, for the
+    /// sweeps that move them.
+    pub fn chunks_mut(&mut self, size: usize) -> Vec<RowsChunk<'_>> {
+        let s = self.segments.len();
+        let (degree, segments) = (self.degree, &self.segments[..]);
+        let [x, y, z] = &mut self.pos;
+        let rows: Vec<&mut [Row]> = if s == 0 {
+            (0..x.len().div_ceil(size)).map(|_| <&mut [Row]>::default()).collect()
+        } else {
+            self.rows.chunks_mut(size * s).collect()
+        };
+        rows.into_iter()
+            .zip(x.chunks_mut(size).zip(y.chunks_mut(size)).zip(z.chunks_mut(size)))
+            .map(|(rows, ((x, y), z))| RowsChunk {
+                degree,
+                segments,
+                rows,
+                pos: [x, y, z],
+            })
+            .collect()
     }
 
     /// Follow a resampling: particle i of the new cloud is particle

@@ -71,6 +71,14 @@ where
             // Proposals, their log-likelihoods and the accept step chunk by
             // chunk, each chunk with its own stream (in parallel and
             // deterministic) and its own slices of the columns.
+            // the moved particles' phase rows, where the target is the
+            // tick's own (its rows are the running ones)
+            let rows_target = target.same && target.with_pending && target.from.degree().is_some() && !moving;
+            let mut row_chunks: Vec<Option<phase::RowsChunk<'_>>> = match &mut self.phase_running {
+                Some(r) if rows_target && r.len() == n => r.chunks_mut(CHUNK).into_iter().map(Some).collect(),
+                _ => (0..rngs.len()).map(|_| None).collect(),
+            };
+            row_chunks.resize_with(rngs.len(), || None);
             let st = &mut self.state;
             let (history, model) = (&st.history, &self.model);
             let mut columns = st.particles.columns_mut();
@@ -124,6 +132,7 @@ where
                     .zip(st.ll_past.par_chunks_mut(CHUNK))
                     .zip(st.pending.par_chunks_mut(CHUNK))
                     .zip(rngs)
+                    .zip(row_chunks)
                     .map(sweep)
                     .reduce(|| (0, 0), add)
             } else {
@@ -132,6 +141,7 @@ where
                     .zip(st.ll_past.chunks_mut(CHUNK))
                     .zip(st.pending.chunks_mut(CHUNK))
                     .zip(rngs)
+                    .zip(row_chunks)
                     .map(sweep)
                     .fold((0, 0), add)
             };
@@ -353,7 +363,7 @@ pub(in crate::filter) struct SweepPlan<'a, L: MeasurementModel> {
 /// exact evaluations).
 pub(in crate::filter) fn sweep_chunk<L: MeasurementModel>(
     plan: &SweepPlan<'_, L>,
-    (((mut cols, ll_past), pending), mut rng): SweepChunk<'_>,
+    ((((mut cols, ll_past), pending), mut rng), mut rows): SweepChunk<'_>,
     buf: &mut SweepScratch,
 ) -> (u64, u64)
 where
@@ -420,16 +430,21 @@ where
         }
     }
     if let Some(screen) = plan.screen {
-        return delayed_acceptance(screen, d, (&mut cols, ll_past, pending), buf, &mut rng);
+        return delayed_acceptance(screen, d, (&mut cols, ll_past, pending, rows.as_mut()), buf, &mut rng);
     }
     past.resize(len, 0.0);
     cur.resize(len, 0.0);
-    {
+    let evaluated = {
         let pos = [&theta[0][..], &theta[1][..], &theta[2][..]];
         let la = d.has_log_amp.then(|| &theta[d.dim - 1][..]);
-        let track = moving.then(|| ([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
-        d.target.columns(d.history, d.model, pos, la, track, past, cur);
-    }
+        if moving {
+            let track = Some(([&theta[3][..], &theta[4][..], &theta[5][..]], t_now));
+            d.target.columns(d.history, d.model, pos, la, track, past, cur);
+            None
+        } else {
+            exact_columns(d, pos, la, past, cur, rows.is_some())
+        }
+    };
     // the accept step as selects, column by column (the
     // decisions are coin flips: a branch per particle would
     // mispredict half the time)
@@ -439,6 +454,11 @@ where
         keep[j] &= new.is_finite() && log_u[j] < new - old;
     }
     let accepted = keep.iter().filter(|&&a| a).count() as u64;
+    if let (Some(rows), Some(from)) = (rows.as_mut(), evaluated.as_ref()) {
+        for j in (0..len).filter(|&j| keep[j]) {
+            rows.take(j, from, j, [theta[0][j], theta[1][j], theta[2][j]]);
+        }
+    }
     for (col, t) in cols.iter_mut().zip(theta.iter()) {
         select_into(col, t, keep);
     }
@@ -448,8 +468,55 @@ where
 }
 
 /// One chunk of an MCMC sweep: its slices of the state columns, of the
-/// completed ticks' and of the open tick's log-likelihoods, and its stream.
-pub(in crate::filter) type SweepChunk<'a> = (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus);
+/// completed ticks' and of the open tick's log-likelihoods, its stream, and
+/// its particles' running phase rows when the target is the tick's own.
+pub(in crate::filter) type SweepChunk<'a> = (
+    (((Vec<&'a mut [f64]>, &'a mut [f64]), &'a mut [f64]), Xoshiro256PlusPlus),
+    Option<phase::RowsChunk<'a>>,
+);
+
+/// The exact target (`Target::columns`) at points of a still emitter; with
+/// `rows`, for the tick's own phase target, through [`phase::Running`],
+/// whose rows it returns (the same numbers bit for bit) for the particles
+/// that are moved there.
+fn exact_columns<L: MeasurementModel>(
+    d: DelayedChunk<'_, L>,
+    pos: [&[f64]; 3],
+    la: Option<&[f64]>,
+    past: &mut [f64],
+    cur: &mut [f64],
+    rows: bool,
+) -> Option<phase::Running>
+where
+    L::Prepared: Copy + Sync,
+{
+    let t = d.target;
+    let degree = t.from.degree().filter(|_| rows && t.same && t.with_pending);
+    let Some(degree) = degree else {
+        t.columns(d.history, d.model, pos, la, None, past, cur);
+        return None;
+    };
+    // Target::columns, its phase part by the running sums
+    d.history.log_likelihood_columns(d.model, pos, la, None, past, cur);
+    let m = past.len();
+    let (mut from_past, mut from_all) = (vec![0.0; m], vec![0.0; m]);
+    let out = phase::Running::add_log_likelihood(
+        None,
+        d.model,
+        &t.plan_from,
+        degree,
+        t.sigma_turns,
+        t.noise_dof,
+        pos,
+        &mut from_past,
+        &mut from_all,
+    );
+    for i in 0..m {
+        past[i] += from_past[i];
+        cur[i] += from_all[i] - from_past[i];
+    }
+    out
+}
 
 /// The buffers of a chunk of an MCMC sweep (see [`Filter::mcmc_sweeps`]
 /// and [`delayed_acceptance`]): sized at each use, reused by the chunks a
@@ -497,6 +564,15 @@ impl<L: MeasurementModel> Clone for DelayedChunk<'_, L> {
 
 impl<L: MeasurementModel> Copy for DelayedChunk<'_, L> {}
 
+/// What a delayed-acceptance chunk changes: its state columns, its
+/// completed ticks' and open tick's log-likelihoods, its phase rows.
+pub(in crate::filter) type DelayedState<'a, 'r> = (
+    &'a mut [&'r mut [f64]],
+    &'a mut [f64],
+    &'a mut [f64],
+    Option<&'a mut phase::RowsChunk<'r>>,
+);
+
 /// One chunk of a Metropolis sweep with delayed acceptance (Christen & Fox
 /// 2005). With the exact log-target t = ll_past + phi ll_open and the screen
 /// s = q + phi ll_open (q: the quadratic expansion of the completed ticks,
@@ -512,7 +588,7 @@ impl<L: MeasurementModel> Copy for DelayedChunk<'_, L> {}
 pub(in crate::filter) fn delayed_acceptance<L: MeasurementModel>(
     screen: &history::TaylorSummary,
     c: DelayedChunk<'_, L>,
-    (cols, ll_past, pending): (&mut [&mut [f64]], &mut [f64], &mut [f64]),
+    (cols, ll_past, pending, mut rows): DelayedState<'_, '_>,
     buf: &mut SweepScratch,
     rng: &mut Xoshiro256PlusPlus,
 ) -> (u64, u64)
@@ -578,6 +654,7 @@ where
         g.extend(passed.iter().map(|&j| t[j]));
     }
     past.resize(m, 0.0);
+    let mut evaluated = None;
     {
         let pos = [&gathered[0][..], &gathered[1][..], &gathered[2][..]];
         let la = c.has_log_amp.then(|| &gathered[c.dim - 1][..]);
@@ -585,8 +662,7 @@ where
             // the whole target at the survivors, phase parts included
             cur.clear();
             cur.resize(m, 0.0);
-            c.target
-                .columns(c.history, c.model, pos, la, None, &mut past[..m], &mut cur[..m]);
+            evaluated = exact_columns(c, pos, la, &mut past[..m], &mut cur[..m], rows.is_some());
         } else {
             // (the open tick's terms at the survivors are the screen's:
             // the amplitude target has no phase parts, so
@@ -611,6 +687,9 @@ where
             (new - old) - ratio[j]
         };
         if new.is_finite() && log_u2[i] < correction {
+            if let (Some(rows), Some(from)) = (rows.as_deref_mut(), evaluated.as_ref()) {
+                rows.take(j, from, i, [theta[0][j], theta[1][j], theta[2][j]]);
+            }
             for (col, t) in cols.iter_mut().zip(theta.iter()) {
                 col[j] = t[j];
             }
