@@ -271,6 +271,21 @@ fn rss(degree: usize, k: &Sums, se: f64, ste: f64, see: f64) -> f64 {
     r.max(0.0)
 }
 
+/// A segment's stage log-likelihood from its residual sum of squares `r`
+/// (turns^2) and its `nu = n - p - 1` degrees of freedom, under the noise
+/// form of `noise_dof` ([`add_log_likelihood`]).
+fn stage_term(sigma_turns: f64, noise_dof: f64) -> impl Fn(f64, f64) -> f64 {
+    let inv2s2 = 1.0 / (2.0 * sigma_turns * sigma_turns);
+    let ln_norm = (std::f64::consts::TAU.sqrt() * std::f64::consts::TAU * sigma_turns).ln();
+    move |r: f64, nu: f64| {
+        if noise_dof.is_finite() {
+            -0.5 * (nu + noise_dof) * (r * inv2s2 * 2.0 / noise_dof).ln_1p() - nu * ln_norm
+        } else {
+            -r * inv2s2 - nu * ln_norm
+        }
+    }
+}
+
 /// Add the stage log-likelihood (module docs) of every segment of `plan` to
 /// `past` (completed ticks' samples only) and `all` (with the open tick's)
 /// for each point of a block given as columns.
@@ -296,8 +311,6 @@ pub fn add_log_likelihood<L: MeasurementModel>(
     all: &mut [f64],
 ) {
     let n = past.len();
-    let inv2s2 = 1.0 / (2.0 * sigma_turns * sigma_turns);
-    let ln_norm = (std::f64::consts::TAU.sqrt() * std::f64::consts::TAU * sigma_turns).ln();
     let mut e1 = vec![0.0; n];
     let mut e2 = vec![0.0; n];
     let mut sums = vec![[0.0f64; 6]; n];
@@ -345,13 +358,7 @@ pub fn add_log_likelihood<L: MeasurementModel>(
             t1 = t;
         }
         let dof = (degree + 1) as f64;
-        let term = |r: f64, nu: f64| {
-            if noise_dof.is_finite() {
-                -0.5 * (nu + noise_dof) * (r * inv2s2 * 2.0 / noise_dof).ln_1p() - nu * ln_norm
-            } else {
-                -r * inv2s2 - nu * ln_norm
-            }
-        };
+        let term = stage_term(sigma_turns, noise_dof);
         for i in 0..n {
             let s = &sums[i];
             if ka.n > dof {

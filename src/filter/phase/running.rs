@@ -26,7 +26,7 @@
 
 use std::collections::HashMap;
 
-use super::{extrapolate, rss, wrap, Plan, Sums};
+use super::{extrapolate, rss, stage_term, wrap, Plan, Sums};
 use crate::model::measurement::MeasurementModel;
 
 /// One particle's running state in one segment: the last two unwrapped
@@ -246,16 +246,8 @@ impl Running {
         }
         let s_new = plan.segments.len();
         let mut rows = vec![Row::default(); n * s_new];
-        let inv2s2 = 1.0 / (2.0 * sigma_turns * sigma_turns);
-        let ln_norm = (std::f64::consts::TAU.sqrt() * std::f64::consts::TAU * sigma_turns).ln();
         let dof = (degree + 1) as f64;
-        let term = |r: f64, nu: f64| {
-            if noise_dof.is_finite() {
-                -0.5 * (nu + noise_dof) * (r * inv2s2 * 2.0 / noise_dof).ln_1p() - nu * ln_norm
-            } else {
-                -r * inv2s2 - nu * ln_norm
-            }
-        };
+        let term = stage_term(sigma_turns, noise_dof);
         let continued = std::sync::atomic::AtomicUsize::new(0);
         let run = |(c, ((past, all), rows)): ChunkOf<'_>| {
             let base = c * CHUNK;
