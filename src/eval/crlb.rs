@@ -249,7 +249,7 @@ pub fn static_bound_with(s: &Scenario, kind: LikelihoodKind, estimate_amplitude:
     let w = information_weights(kind, likelihood_sigma(s, kind), form);
     // the complex model's constant phase per receiver is the degree-0 stage
     let phase = (w.phase > 0.0).then_some((w.phase, 0));
-    static_stage_bound(s, w.ln_amplitude, phase, estimate_amplitude)
+    static_stage_bound(s, w.ln_amplitude, phase, Default::default(), estimate_amplitude)
 }
 
 fn finish(per_step: Vec<[f64; 2]>, amplitude_rel: Option<f64>, velocity_mps: Option<[f64; 2]>) -> Bound {
@@ -448,7 +448,60 @@ pub fn stage_bound(s: &Scenario, stage: crate::filter::Stage) -> Bound {
         // the phase's information would otherwise be limited by.
         return moving_bound_channels(s, w_u, phase, s.filter.estimate_amplitude, [0.0; 3]);
     }
-    static_stage_bound(s, w_u, phase, s.filter.estimate_amplitude)
+    let wander = crate::filter::phase::Wander {
+        phase_walk: s.filter.phase_noise_rad_per_sqrt_s / std::f64::consts::TAU,
+        frequency_walk: s.filter.frequency_random_walk_hz_per_sqrt_s,
+    };
+    static_stage_bound(s, w_u, phase, wander, s.filter.estimate_amplitude)
+}
+
+/// One receiver's phase information about (x, y) with the oscillator's
+/// wander and the stage's polynomial marginalised: the Kalman filter of
+/// [`crate::filter::nuisance`] run on the phase gradients (turns/m), whose
+/// generalised residual sum of squares is the quadratic form g' M g of the
+/// information (M the precision left once the nuisances are integrated
+/// out); the cross term by polarisation. The gradients are shifted by
+/// their first value, which the polynomial absorbs.
+#[derive(Debug, Clone)]
+struct WanderSums {
+    chain: crate::filter::nuisance::Chain,
+    first: Option<Vector2<f64>>,
+    tracks: [crate::filter::nuisance::Track; 3],
+}
+
+impl WanderSums {
+    fn new(degree: usize, sigma_turns: f64, w: crate::filter::phase::Wander) -> Self {
+        let model = crate::filter::nuisance::NuisanceModel {
+            degree,
+            sigma_turns,
+            phase_walk: w.phase_walk,
+            frequency_walk: w.frequency_walk,
+        };
+        Self {
+            chain: crate::filter::nuisance::Chain::new(model),
+            first: None,
+            tracks: Default::default(),
+        }
+    }
+
+    /// A sample at `t` of phase gradient `g`, rad/m.
+    fn push(&mut self, t: f64, g: Vector2<f64>) {
+        let g = g / std::f64::consts::TAU;
+        let g0 = *self.first.get_or_insert(g);
+        let d = g - g0;
+        let gain = self.chain.step(t);
+        for (track, v) in self.tracks.iter_mut().zip([d[0], d[1], d[0] + d[1]]) {
+            track.update(&gain, v);
+        }
+    }
+
+    /// The information, 1/m^2.
+    fn information(&self) -> Matrix2<f64> {
+        let q = |k: usize| self.chain.form(&self.tracks[k]).unwrap_or(0.0);
+        let (xx, yy, ss) = (q(0), q(1), q(2));
+        let xy = 0.5 * (ss - xx - yy);
+        Matrix2::new(xx, xy, xy, yy)
+    }
 }
 
 /// Running sums of one receiver's phase gradients (x, y) and times,
@@ -496,9 +549,23 @@ impl PhaseSums {
     }
 }
 
-fn static_stage_bound(s: &Scenario, w_u: f64, phase: Option<(f64, usize)>, estimate_amplitude: bool) -> Bound {
+fn static_stage_bound(
+    s: &Scenario,
+    w_u: f64,
+    phase: Option<(f64, usize)>,
+    wander: crate::filter::phase::Wander,
+    estimate_amplitude: bool,
+) -> Bound {
     let mut amp = Matrix3::<f64>::zeros(); // over (x, y, ln|s|)
     let mut sums = vec![PhaseSums::default(); s.receivers.len()];
+    // with wander: the Kalman form, at the stage's white noise sd
+    let mut wandering: Option<Vec<WanderSums>> = match phase {
+        Some((w_psi, degree)) if !wander.is_none() => {
+            let sigma_turns = 1.0 / (w_psi.sqrt() * std::f64::consts::TAU);
+            Some(vec![WanderSums::new(degree, sigma_turns, wander); s.receivers.len()])
+        }
+        _ => None,
+    };
     let mut per_step = Vec::with_capacity(s.steps as usize);
     let mut amplitude_rel = None;
     for step in truth_samples(s) {
@@ -506,12 +573,17 @@ fn static_stage_bound(s: &Scenario, w_u: f64, phase: Option<(f64, usize)>, estim
             let gr = gradients(p, *g);
             let hu = Vector3::new(gr.ln_amplitude[0], gr.ln_amplitude[1], 1.0);
             amp += w_u * hu * hu.transpose();
-            if phase.is_some() {
+            if let Some(w) = wandering.as_mut() {
+                w[i].push(p.t_s, Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
+            } else if phase.is_some() {
                 sums[i].push(p.t_s, Vector2::new(gr.phase_rad[0], gr.phase_rad[1]));
             }
         }
         let mut j = amp;
-        if let Some((w_psi, degree)) = phase {
+        if let Some(w) = &wandering {
+            let info: Matrix2<f64> = w.iter().map(WanderSums::information).sum();
+            j.fixed_view_mut::<2, 2>(0, 0).add_assign(info);
+        } else if let Some((w_psi, degree)) = phase {
             let projected: Matrix2<f64> = sums.iter().map(|p| p.projected(degree)).sum();
             j.fixed_view_mut::<2, 2>(0, 0).add_assign(projected * w_psi);
         }
@@ -994,8 +1066,7 @@ mod tests {
             model,
             plan,
             degree,
-            sigma,
-            f64::INFINITY,
+            crate::filter::phase::PhaseNoise::known(sigma),
             [&[g[0]], &[g[1]], &[g[2]]],
             None,
             &mut past,
@@ -1166,5 +1237,80 @@ mod tests {
         // the first-difference stage is the complex bound with a phase per receiver
         let c = static_bound(&s, LikelihoodKind::Complex, false);
         assert!((c.x_m / d1.x_m - 1.0).abs() < 0.01 && (c.y_m / d1.y_m - 1.0).abs() < 0.01);
+    }
+
+    /// The stage information with wander is the dense g' M g (M the
+    /// precision left once the polynomial and the wander are integrated
+    /// out) of each receiver's phase gradients, to 1e-6; with the walks
+    /// near zero it is the plain projection's; and the wander costs
+    /// information: the bound with it is above the bound without.
+    #[test]
+    fn the_stage_bound_with_wander_is_the_dense_information() {
+        use crate::filter::phase::Wander;
+        use crate::filter::Stage;
+        use nalgebra::{DMatrix, DVector};
+        let (mut s, _) = phase_data(40, None);
+        s.noise.frequency_offset_hz = 0.0;
+        let sd = crate::model::measurement::phase_noise_sd_rad(s.noise.relative_sigma);
+        let sigma_turns = sd / std::f64::consts::TAU;
+        let w = Wander {
+            phase_walk: 0.01,
+            frequency_walk: 0.002,
+        };
+        let steps = truth_samples(&s);
+        for degree in [0, 1] {
+            let mut ws = WanderSums::new(degree, sigma_turns, w);
+            let mut tiny = WanderSums::new(
+                degree,
+                sigma_turns,
+                Wander {
+                    phase_walk: 1e-12,
+                    frequency_walk: 0.0,
+                },
+            );
+            let mut plain = PhaseSums::default();
+            let (mut t, mut g) = (Vec::new(), Vec::new());
+            for step in &steps {
+                let (p, pos) = &step[1];
+                let gr = gradients(p, *pos);
+                let v = Vector2::new(gr.phase_rad[0], gr.phase_rad[1]);
+                ws.push(p.t_s, v);
+                tiny.push(p.t_s, v);
+                plain.push(p.t_s, v);
+                t.push(p.t_s);
+                g.push(v / std::f64::consts::TAU);
+            }
+            let n = t.len();
+            let (qp, qf) = (w.phase_walk.powi(2), w.frequency_walk.powi(2));
+            let cov = DMatrix::from_fn(n, n, |i, j| {
+                let (a, b) = (t[i] - t[0], t[j] - t[0]);
+                let m = a.min(b);
+                qp * m
+                    + qf * (m * m * a.max(b) / 2.0 - m.powi(3) / 6.0)
+                    + if i == j { sigma_turns.powi(2) } else { 0.0 }
+            });
+            let si = cov.try_inverse().expect("a covariance");
+            let x = DMatrix::from_fn(n, degree + 1, |i, j| (t[i] - t[0]).powi(j as i32));
+            let xsx = (x.transpose() * &si * &x).try_inverse().expect("determined");
+            let m = &si - &si * &x * xsx * x.transpose() * &si;
+            let col = |a: usize| DVector::from_iterator(n, g.iter().map(|v| v[a] - g[0][a]));
+            let dense = Matrix2::from_fn(|a, b| (col(a).transpose() * &m * col(b))[(0, 0)]);
+            let got = ws.information();
+            assert!(
+                (got - dense).norm() < 1e-6 * dense.norm(),
+                "degree {degree}: {got} vs {dense}"
+            );
+            let want = plain.projected(degree) / (sd * sd);
+            let near = tiny.information();
+            assert!(
+                (near - want).norm() < 1e-6 * want.norm(),
+                "degree {degree}: {near} vs {want}"
+            );
+            assert!(got[(0, 0)] < want[(0, 0)] && got[(1, 1)] < want[(1, 1)]);
+        }
+        let plain = stage_bound(&s, Stage::FirstDifference);
+        s.filter.phase_noise_rad_per_sqrt_s = 0.05;
+        let with = stage_bound(&s, Stage::FirstDifference);
+        assert!(with.x_m > plain.x_m && with.y_m > plain.y_m, "{with:?} vs {plain:?}");
     }
 }

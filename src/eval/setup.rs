@@ -68,6 +68,11 @@ pub fn filter_config(s: &Scenario) -> FilterConfig {
                     noise_dof: crate::filter::phase::NOISE_PRIOR_DOF,
                     max_gap_s: f.phase_max_gap_ticks * s.dt_s,
                     window: f.phase_window,
+                    wander: crate::filter::phase::Wander {
+                        phase_walk: f.phase_noise_rad_per_sqrt_s / std::f64::consts::TAU,
+                        frequency_walk: f.frequency_random_walk_hz_per_sqrt_s,
+                    },
+                    tick_s: s.dt_s,
                 }
             }),
         }

@@ -435,6 +435,10 @@ pub struct PhaseJudged {
     pub degree: usize,
     pub sigma_turns: f64,
     pub max_gap_s: f64,
+    /// The oscillators' wander the stage models: with it, the residuals,
+    /// the polynomial and the gradients are whitened by each segment's
+    /// whole noise covariance (white plus wander) before the projection.
+    pub wander: crate::filter::phase::Wander,
 }
 
 /// The dispersions of a tick's windows, and the information they weigh.
@@ -618,6 +622,9 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
     if n < MIN_SAMPLES.max(free + 2) {
         return None;
     }
+    if !ph.wander.is_none() {
+        return whitened_phase_dispersion(&t, &r, &g, &segments, free, ph, lags);
+    }
     let mut x = nalgebra::DMatrix::<f64>::zeros(n, k * segments.len());
     for (g, &(a, b)) in segments.iter().enumerate() {
         let t0 = t[a..b].iter().sum::<f64>() / (b - a) as f64;
@@ -651,6 +658,73 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
         }
     }
     let zv = nalgebra::DVector::from_vec(z);
+    let score = Vector3::from_fn(|a, _| cols[a].dot(&zv));
+    Some((phi, j, score))
+}
+
+/// [`phase_dispersion`] under a stage with wander: each segment's
+/// residuals, polynomial and gradients whitened by the Cholesky factor of
+/// its noise covariance sigma^2 I + Sigma_w (Sigma_w the wander's, which
+/// starts at 0 at the segment's first sample, as in
+/// [`crate::filter::nuisance`]), then projected off the whitened
+/// polynomial. On the model's own data the result is white of unit
+/// variance, as the plain form's is without wander.
+fn whitened_phase_dispersion(
+    t: &[f64],
+    r: &[f64],
+    g: &[[f64; 3]],
+    segments: &[(usize, usize)],
+    free: usize,
+    ph: PhaseJudged,
+    lags: usize,
+) -> Option<(f64, Matrix3<f64>, Vector3<f64>)> {
+    use nalgebra::{DMatrix, DVector};
+    let n = t.len();
+    let k = ph.degree + 1;
+    let (qp, qf) = (ph.wander.phase_walk.powi(2), ph.wander.frequency_walk.powi(2));
+    let mut cov = DMatrix::<f64>::zeros(n, n);
+    for &(a, b) in segments {
+        for i in a..b {
+            for j in a..b {
+                let (u, v) = (t[i] - t[a], t[j] - t[a]);
+                let m = u.min(v);
+                cov[(i, j)] = qp * m + qf * (m * m * u.max(v) / 2.0 - m.powi(3) / 6.0);
+            }
+            cov[(i, i)] += ph.sigma_turns.powi(2);
+        }
+    }
+    let chol = cov.cholesky()?;
+    let white = |v: DVector<f64>| chol.l().solve_lower_triangular(&v).expect("a nonsingular factor");
+    let mut x = DMatrix::<f64>::zeros(n, k * segments.len());
+    for (s, &(a, b)) in segments.iter().enumerate() {
+        let t0 = t[a..b].iter().sum::<f64>() / (b - a) as f64;
+        let span = t[a..b].iter().map(|v| (v - t0).abs()).fold(0.0, f64::max).max(1e-12);
+        for i in a..b {
+            for p in 0..k.min(b - a) {
+                x[(i, s * k + p)] = ((t[i] - t0) / span).powi(p as i32);
+            }
+        }
+    }
+    let xw = DMatrix::from_columns(
+        &(0..x.ncols())
+            .map(|c| white(x.column(c).into_owned()))
+            .collect::<Vec<_>>(),
+    );
+    let svd = xw.svd(true, false);
+    let u = svd.u.expect("asked for u");
+    let top = svd.singular_values.max();
+    let keep: Vec<usize> = (0..svd.singular_values.len())
+        .filter(|&i| svd.singular_values[i] > 1e-9 * top)
+        .collect();
+    let q = u.select_columns(&keep);
+    let project = |v: DVector<f64>| &v - &q * (q.transpose() * &v);
+    let zv = project(white(DVector::from_column_slice(r)));
+    let z: Vec<f64> = zv.iter().copied().collect();
+    let phi = long_run_variance(&z, free, lags);
+    let cols: Vec<DVector<f64>> = (0..3)
+        .map(|a| project(white(DVector::from_iterator(n, g.iter().map(|v| v[a])))))
+        .collect();
+    let j = Matrix3::from_fn(|a, b| cols[a].dot(&cols[b]));
     let score = Vector3::from_fn(|a, _| cols[a].dot(&zv));
     Some((phi, j, score))
 }
@@ -903,5 +977,63 @@ mod tests {
         // at 20 % noise a 3 dB fade is still a signal
         assert!(!silence_test(&[parts(0.7, 1.0, 0.2)], &w));
         assert!(silence_test(&[parts(0.25, 1.0, 0.2)], &w));
+    }
+
+    /// A receiver's phase with a Wiener wander (0.02 turns per sqrt(s)) and
+    /// white noise at the stage's sigma, at the truth: judged about the
+    /// offset alone it reads far above 1; whitened by the wander it models
+    /// (the same level), it reads 1 within its spread (mean of 40 windows
+    /// of 128 samples).
+    #[test]
+    fn a_modelled_wander_is_not_misfit() {
+        use crate::filter::phase::Wander;
+        use crate::model::measurement::{EmitterModel, MeasurementModel, Observation};
+        use crate::model::scenario::Scenario;
+        let s = Scenario::paper();
+        let model = EmitterModel::from_scenario(&s);
+        let truth = s.truth();
+        let g = s.emitter.position_m;
+        let judged = |wander: Wander| PhaseJudged {
+            degree: 0,
+            sigma_turns: 0.008,
+            max_gap_s: 1.5,
+            wander,
+        };
+        let walk = Wander {
+            phase_walk: 0.02,
+            frequency_walk: 0.0,
+        };
+        let (mut plain, mut whitened) = (Vec::new(), Vec::new());
+        for seed in 0..40 {
+            let a = normals(128, 1000 + seed);
+            let b = normals(128, 2000 + seed);
+            let mut psi = 0.0;
+            let samples: Vec<_> = (0..128)
+                .map(|k| {
+                    let t = f64::from(k + 1);
+                    let (rx, r) = truth.received(1, t);
+                    psi += 0.02 * a[k as usize];
+                    let turn = psi + 0.008 * b[k as usize];
+                    model.prepare(&Observation {
+                        receiver: s.receivers[1].id.clone(),
+                        seq: k as u64,
+                        t_s: t,
+                        rx,
+                        value: r.complex() * num_complex::Complex64::from_polar(1.0, std::f64::consts::TAU * turn),
+                        noise_sigma: None,
+                    })
+                })
+                .collect();
+            let read = |w| {
+                phase_dispersion(&model, samples.iter(), g, judged(w), 16)
+                    .expect("judged")
+                    .0
+            };
+            plain.push(read(Wander::default()));
+            whitened.push(read(walk));
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        assert!(mean(&plain) > 4.0, "plain: {}", mean(&plain));
+        assert!((mean(&whitened) - 1.0).abs() < 0.2, "whitened: {}", mean(&whitened));
     }
 }

@@ -669,6 +669,7 @@ where
                     degree,
                     sigma_turns: pc.sigma_turns,
                     max_gap_s: pc.max_gap_s,
+                    wander: pc.wander,
                 }),
                 _ => None,
             };

@@ -1,8 +1,7 @@
 //! The phase nuisances of one receiver's chain marginalised by a Kalman
-//! filter, in O(1) per sample: the groundwork of the Rao-Blackwellised
-//! phase stages (issues 21 and 22). Not yet used by the filter's stages,
-//! which still evaluate [`super::phase::add_log_likelihood`] over the
-//! whole chain.
+//! filter, in O(1) per sample. The phase stages use it when the
+//! oscillators' wander is modelled ([`super::phase::Wander`]); without it
+//! they keep their white-noise form, which this equals.
 //!
 //! **The model.** One chain's unwrapped phase residuals e_k (turns) at
 //! times t_k are
@@ -102,6 +101,13 @@ pub struct Track {
     q: f64,
 }
 
+impl Gain {
+    /// The innovation variance of this sample, turns^2.
+    pub fn innovation_variance(&self) -> f64 {
+        self.f
+    }
+}
+
 impl Chain {
     pub fn new(model: NuisanceModel) -> Self {
         Self {
@@ -194,6 +200,32 @@ impl Chain {
     /// `f64::INFINITY`: the levels are known.
     pub fn log_marginal_scaled(&self, t: &Track, noise_dof: f64) -> Option<f64> {
         let q = self.q();
+        let (form, ln_det) = self.form_and_ln_det(t)?;
+        let weight = if noise_dof.is_finite() {
+            let nu = (self.samples - q) as f64;
+            -0.5 * (nu + noise_dof) * (form / noise_dof).ln_1p()
+        } else {
+            -0.5 * form
+        };
+        Some(-0.5 * self.sum_ln_f + weight + 0.5 * q as f64 * std::f64::consts::TAU.ln() - 0.5 * ln_det)
+    }
+
+    /// The track's generalised residual sum of squares Q = q - s' S^-1 s
+    /// (the quadratic form of the module docs, in units of the nominal
+    /// levels: its expectation is the samples beyond the polynomial's),
+    /// `None` until the polynomial is determined. Without wander,
+    /// sigma_turns^2 Q is the RSS after the polynomial's least-squares fit.
+    pub fn form(&self, t: &Track) -> Option<f64> {
+        self.form_and_ln_det(t).map(|(f, _)| f)
+    }
+
+    /// The samples beyond the polynomial's coefficients.
+    pub fn dof(&self) -> usize {
+        self.samples.saturating_sub(self.q())
+    }
+
+    fn form_and_ln_det(&self, t: &Track) -> Option<(f64, f64)> {
+        let q = self.q();
         if self.samples <= q {
             return None;
         }
@@ -215,14 +247,7 @@ impl Chain {
                 )
             }
         };
-        let form = (t.q - quad).max(0.0);
-        let weight = if noise_dof.is_finite() {
-            let nu = (self.samples - q) as f64;
-            -0.5 * (nu + noise_dof) * (form / noise_dof).ln_1p()
-        } else {
-            -0.5 * form
-        };
-        Some(-0.5 * self.sum_ln_f + weight + 0.5 * q as f64 * std::f64::consts::TAU.ln() - 0.5 * ln_det)
+        Some(((t.q - quad).max(0.0), ln_det))
     }
 
     /// The particle's one-step prediction of the next residual at the
@@ -444,8 +469,10 @@ mod tests {
                     &model,
                     &plan,
                     degree,
-                    sigma,
-                    dof,
+                    phase::PhaseNoise {
+                        noise_dof: dof,
+                        ..phase::PhaseNoise::known(sigma)
+                    },
                     [&[g[0]], &[g[1]], &[g[2]]],
                     None,
                     &mut past,

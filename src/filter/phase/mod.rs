@@ -94,6 +94,72 @@ pub struct PhaseConfig {
     pub max_gap_s: f64,
     /// Raw samples kept for the chains beyond the amplitude's window.
     pub window: usize,
+    /// The receivers' oscillator wander the stages marginalise besides the
+    /// polynomial; none: today's white-noise stages, bit for bit.
+    #[serde(default)]
+    pub wander: Wander,
+    /// The sampling interval the wander's share of a difference's noise is
+    /// judged at, s.
+    #[serde(default = "default_tick_s")]
+    pub tick_s: f64,
+}
+
+fn default_tick_s() -> f64 {
+    1.0
+}
+
+/// A receiver oscillator's wander, as the phase stages model it
+/// ([`crate::filter::nuisance`]): a Wiener phase and a random walk of the
+/// frequency on top of the stage's unknown polynomial. The two levels are
+/// nominal: with `noise_dof` finite the stages learn one scale common to
+/// them and to the white noise (the Student-t form).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Wander {
+    /// Wiener phase noise, turns per sqrt(s).
+    pub phase_walk: f64,
+    /// Random walk of the frequency, turns/s per sqrt(s).
+    pub frequency_walk: f64,
+}
+
+impl Wander {
+    /// No wander: the stages' white-noise form.
+    pub fn is_none(&self) -> bool {
+        self.phase_walk == 0.0 && self.frequency_walk == 0.0
+    }
+
+    /// The variance the wander adds to a (p+1)-th difference of phases
+    /// `dt` apart, turns^2: p = 0, q_phi dt + q_f dt^3 / 3; p = 1, 2 q_phi dt
+    /// + 2/3 q_f dt^3.
+    pub fn difference_variance(&self, degree: usize, dt: f64) -> f64 {
+        let (qp, qf) = (self.phase_walk.powi(2), self.frequency_walk.powi(2));
+        let one = qp * dt + qf * dt.powi(3) / 3.0;
+        if degree == 0 {
+            one
+        } else {
+            2.0 * one
+        }
+    }
+}
+
+/// The noise a stage's density assumes for one sample's phase.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhaseNoise {
+    /// White noise sd, turns.
+    pub sigma_turns: f64,
+    /// Pseudo-samples of the prior on the noise's scale; infinite: known.
+    pub noise_dof: f64,
+    pub wander: Wander,
+}
+
+impl PhaseNoise {
+    /// Known white noise of sd `sigma_turns`, no wander.
+    pub fn known(sigma_turns: f64) -> Self {
+        Self {
+            sigma_turns,
+            noise_dof: f64::INFINITY,
+            wander: Wander::default(),
+        }
+    }
 }
 
 /// The default prior weight on each segment's phase noise variance.
@@ -127,15 +193,52 @@ pub fn slip_threshold(diff_sd: f64) -> f64 {
 impl PhaseConfig {
     /// Noise sd of a (p+1)-th difference of independent phases, turns:
     /// sigma sqrt(2) (p = 0) or sigma sqrt(6) (p = 1).
+    /// With wander, its share over one tick is added in quadrature.
     pub fn difference_noise_turns(&self, degree: usize) -> f64 {
-        self.sigma_turns * if degree == 0 { 2f64.sqrt() } else { 6f64.sqrt() }
+        let white = self.sigma_turns * if degree == 0 { 2f64.sqrt() } else { 6f64.sqrt() };
+        if self.wander.is_none() {
+            white
+        } else {
+            (white * white + self.wander.difference_variance(degree, self.tick_s)).sqrt()
+        }
+    }
+
+    /// Noise sd of the prediction a stage unwraps a sample against, turns:
+    /// without wander the (p+1)-th difference's
+    /// ([`PhaseConfig::difference_noise_turns`]); with it, the steady
+    /// one-step innovation sd of the wander's Kalman filter at one sample a
+    /// tick, which smooths the white noise the raw differences carry whole.
+    pub fn unwrap_noise_turns(&self, degree: usize) -> f64 {
+        if self.wander.is_none() {
+            return self.difference_noise_turns(degree);
+        }
+        let mut chain = crate::filter::nuisance::Chain::new(crate::filter::nuisance::NuisanceModel {
+            degree,
+            sigma_turns: self.sigma_turns,
+            phase_walk: self.wander.phase_walk,
+            frequency_walk: self.wander.frequency_walk,
+        });
+        let mut f = 0.0;
+        for k in 0..256 {
+            f = chain.step(k as f64 * self.tick_s).innovation_variance();
+        }
+        f.sqrt()
+    }
+
+    /// The noise the stages' densities assume.
+    pub fn noise(&self) -> PhaseNoise {
+        PhaseNoise {
+            sigma_turns: self.sigma_turns,
+            noise_dof: self.noise_dof,
+            wander: self.wander,
+        }
     }
 
     /// Whether the noise allows the stage at all.
     pub fn usable(&self, stage: Stage) -> bool {
         stage
             .degree()
-            .is_none_or(|p| self.difference_noise_turns(p) <= MAX_DIFFERENCE_NOISE_TURNS)
+            .is_none_or(|p| self.unwrap_noise_turns(p) <= MAX_DIFFERENCE_NOISE_TURNS)
     }
 }
 
@@ -303,13 +406,18 @@ pub fn add_log_likelihood<L: MeasurementModel>(
     model: &L,
     plan: &Plan<L::Prepared>,
     degree: usize,
-    sigma_turns: f64,
-    noise_dof: f64,
+    noise: PhaseNoise,
     pos: [&[f64]; 3],
     track: Option<([&[f64]; 3], f64)>,
     past: &mut [f64],
     all: &mut [f64],
 ) {
+    if !noise.wander.is_none() {
+        return add_log_likelihood_wander(model, plan, degree, noise, pos, track, past, all);
+    }
+    let PhaseNoise {
+        sigma_turns, noise_dof, ..
+    } = noise;
     let n = past.len();
     let mut e1 = vec![0.0; n];
     let mut e2 = vec![0.0; n];
@@ -371,6 +479,89 @@ pub fn add_log_likelihood<L: MeasurementModel>(
     }
 }
 
+/// [`add_log_likelihood`] with the oscillators' wander marginalised too:
+/// each segment's residuals, unwrapped against the Kalman filter's
+/// one-step prediction (the polynomial extrapolation until the polynomial
+/// is determined), go through the Kalman
+/// filter of [`crate::filter::nuisance`] (the wander's state per particle,
+/// the polynomial's coefficients diffuse), whose generalised residual sum
+/// of squares sigma^2 Q takes the place of RSS in the same stage term. The
+/// rest of the Kalman marginal (ln det of the innovation variances and of
+/// the coefficients' information) depends on the sample times and the
+/// levels only, the same for every particle, and is left out as the plain
+/// form leaves out ln det(X'X). Without wander Q = RSS / sigma^2 (tested).
+/// A sample of the open tick enters `all` only: `past` runs its own filter
+/// over the completed ticks' samples.
+#[allow(clippy::too_many_arguments)]
+fn add_log_likelihood_wander<L: MeasurementModel>(
+    model: &L,
+    plan: &Plan<L::Prepared>,
+    degree: usize,
+    noise: PhaseNoise,
+    pos: [&[f64]; 3],
+    track: Option<([&[f64]; 3], f64)>,
+    past: &mut [f64],
+    all: &mut [f64],
+) {
+    use crate::filter::nuisance::{Chain, NuisanceModel, Track};
+    let n = past.len();
+    let nm = NuisanceModel {
+        degree,
+        sigma_turns: noise.sigma_turns,
+        phase_walk: noise.wander.phase_walk,
+        frequency_walk: noise.wander.frequency_walk,
+    };
+    let term = stage_term(noise.sigma_turns, noise.noise_dof);
+    let s2 = noise.sigma_turns * noise.sigma_turns;
+    let mut e1 = vec![0.0; n];
+    let mut e2 = vec![0.0; n];
+    let mut tracks = vec![(Track::default(), Track::default()); n];
+    for seg in &plan.segments {
+        if seg.len() < degree + 2 {
+            continue;
+        }
+        let t0 = seg[0].t_s;
+        let (mut chain_all, mut chain_past) = (Chain::new(nm), Chain::new(nm));
+        tracks.iter_mut().for_each(|t| *t = Default::default());
+        let (mut t1, mut t2) = (0.0, 0.0);
+        for (j, link) in seg.iter().enumerate() {
+            let t = link.t_s - t0;
+            let g_all = chain_all.step(link.t_s);
+            let g_past = (!link.pending).then(|| chain_past.step(link.t_s));
+            for i in 0..n {
+                let g = position_at(pos, track, i, link.t_s);
+                let r = model.phase_residual_turns(&link.sample, g);
+                let e = if j == 0 {
+                    r
+                } else {
+                    // against the filter's own prediction once the
+                    // polynomial is determined: it smooths the white noise
+                    let x = chain_all
+                        .predicted(&tracks[i].0, &g_all)
+                        .unwrap_or_else(|| extrapolate(degree, j, e1[i], e2[i], t, t1, t2));
+                    x + wrap(r - x)
+                };
+                e2[i] = e1[i];
+                e1[i] = e;
+                tracks[i].0.update(&g_all, e);
+                if let Some(gp) = &g_past {
+                    tracks[i].1.update(gp, e);
+                }
+            }
+            t2 = t1;
+            t1 = t;
+        }
+        for (i, (ta, tp)) in tracks.iter().enumerate() {
+            if let Some(q) = chain_all.form(ta) {
+                all[i] += term(s2 * q, chain_all.dof() as f64);
+            }
+            if let Some(q) = chain_past.form(tp) {
+                past[i] += term(s2 * q, chain_past.dof() as f64);
+            }
+        }
+    }
+}
+
 /// The phase noise the chains show at the point `g` (the cloud's mean)
 /// under degree `degree`: sqrt(sum RSS / sum (n - p - 1)) over the
 /// segments, turns, and that number of degrees of freedom.
@@ -378,6 +569,8 @@ pub fn noise_at<L: MeasurementModel>(
     model: &L,
     plan: &Plan<L::Prepared>,
     degree: usize,
+    wander: Wander,
+    sigma_turns: f64,
     g: [f64; 3],
     track: Option<([f64; 3], f64)>,
 ) -> (f64, f64) {
@@ -394,21 +587,17 @@ pub fn noise_at<L: MeasurementModel>(
         };
         let (mut past, mut all) = ([0.0], [0.0]);
         let tr = v.as_ref().map(|(a, b, c, t)| ([&a[..], &b[..], &c[..]], *t));
-        let unit = (0.5f64).sqrt();
-        add_log_likelihood(
-            model,
-            &one,
-            degree,
-            unit,
-            f64::INFINITY,
-            [&x, &y, &z],
-            tr,
-            &mut past,
-            &mut all,
-        );
+        // with wander, its generalised RSS at the nominal levels
+        // (add_log_likelihood_wander): the white-equivalent noise it shows
+        let unit = if wander.is_none() { (0.5f64).sqrt() } else { sigma_turns };
+        let noise = PhaseNoise {
+            wander,
+            ..PhaseNoise::known(unit)
+        };
+        add_log_likelihood(model, &one, degree, noise, [&x, &y, &z], tr, &mut past, &mut all);
         let n = (seg.len() - degree - 1) as f64;
         let ln_norm = (std::f64::consts::TAU.sqrt() * std::f64::consts::TAU * unit).ln();
-        rss_sum += -(all[0] + n * ln_norm);
+        rss_sum += -(all[0] + n * ln_norm) * 2.0 * unit * unit;
         nu += n;
     }
     if nu > 0.0 {
@@ -638,8 +827,10 @@ mod tests {
                 &model,
                 &plan,
                 1,
-                0.008,
-                10.0,
+                PhaseNoise {
+                    noise_dof: 10.0,
+                    ..PhaseNoise::known(0.008)
+                },
                 [&[x], &[g[1]], &[g[2]]],
                 None,
                 &mut p,
@@ -648,5 +839,89 @@ mod tests {
             p[0]
         };
         assert!(ll(g[0]) > ll(g[0] + 5.0) && ll(g[0]) > ll(g[0] - 5.0));
+    }
+
+    /// Paper receivers' chains over 60 ticks whose phase carries a Wiener
+    /// wander of `walk` turns per sqrt(s) and white noise of `white` turns
+    /// (seeded), the last tick pending.
+    fn wandering(
+        walk: f64,
+        white: f64,
+        seed: u64,
+    ) -> (EmitterModel, Vec<(crate::model::measurement::PreparedSample, bool)>) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let s = Scenario::paper();
+        let model = EmitterModel::from_scenario(&s);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut out = Vec::new();
+        for i in 0..s.receivers.len() {
+            let mut psi = 0.0;
+            for k in 1..=60 {
+                let mut o = obs(&s, i, f64::from(k));
+                let (a, b): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
+                psi += walk * a;
+                let turn = psi + white * b;
+                o.value *= num_complex::Complex64::from_polar(1.0, std::f64::consts::TAU * turn);
+                out.push((model.prepare(&o), k == 60));
+            }
+        }
+        (model, out)
+    }
+
+    /// The wander's Kalman form tends to the white-noise form as the walks
+    /// vanish (1e-9, both degrees, both noise forms, with an open tick),
+    /// and on data with a Wiener phase it reads the white noise the data
+    /// hold where the white form reads the walk as noise.
+    #[test]
+    fn the_wander_form_is_the_white_form_without_wander_and_reads_the_walk() {
+        let (model, samples) = wandering(0.0, 0.008, 3);
+        let plan = Plan::new(&model, samples.iter().copied(), 1.5, &[]);
+        let g0 = Scenario::paper().emitter.position_m;
+        let xs: Vec<f64> = (0..5).map(|k| g0[0] + 0.7 * k as f64).collect();
+        let ys = vec![g0[1] - 0.3; 5];
+        let zs = vec![g0[2]; 5];
+        for degree in [0, 1] {
+            for dof in [10.0, f64::INFINITY] {
+                let run = |w: Wander| {
+                    let (mut p, mut a) = (vec![0.0; 5], vec![0.0; 5]);
+                    let noise = PhaseNoise {
+                        sigma_turns: 0.008,
+                        noise_dof: dof,
+                        wander: w,
+                    };
+                    add_log_likelihood(&model, &plan, degree, noise, [&xs, &ys, &zs], None, &mut p, &mut a);
+                    (p, a)
+                };
+                let white = run(Wander::default());
+                let tiny = run(Wander {
+                    phase_walk: 1e-13,
+                    frequency_walk: 1e-14,
+                });
+                for (w, t) in white.0.iter().chain(&white.1).zip(tiny.0.iter().chain(&tiny.1)) {
+                    assert!(
+                        (w - t).abs() < 1e-9 * w.abs().max(1.0),
+                        "degree {degree} dof {dof}: {w} vs {t}"
+                    );
+                }
+                assert!(white.0 != white.1, "the open tick counts in all only");
+            }
+        }
+        let (model, samples) = wandering(0.02, 0.008, 4);
+        let plan = Plan::new(&model, samples.iter().copied(), 1.5, &[]);
+        let walk = Wander {
+            phase_walk: 0.02,
+            frequency_walk: 0.0,
+        };
+        for degree in [0, 1] {
+            let (plain, nu) = noise_at(&model, &plan, degree, Wander::default(), 0.008, g0, None);
+            let (kalman, _) = noise_at(&model, &plan, degree, walk, 0.008, g0, None);
+            assert!(nu > 200.0);
+            assert!(plain > 0.02, "degree {degree}: the white form reads {plain}");
+            assert!(
+                (kalman / 0.008 - 1.0).abs() < 0.15,
+                "degree {degree}: the Kalman form reads {kalman}"
+            );
+        }
     }
 }

@@ -182,8 +182,7 @@ impl Running {
         model: &L,
         plan: &Plan<L::Prepared>,
         degree: usize,
-        sigma_turns: f64,
-        noise_dof: f64,
+        noise: super::PhaseNoise,
         pos: [&[f64]; 3],
         past: &mut [f64],
         all: &mut [f64],
@@ -191,6 +190,14 @@ impl Running {
     where
         L::Prepared: Sync,
     {
+        if !noise.wander.is_none() {
+            // the wander's Kalman states are not kept from tick to tick yet
+            super::add_log_likelihood(model, plan, degree, noise, pos, None, past, all);
+            return None;
+        }
+        let super::PhaseNoise {
+            sigma_turns, noise_dof, ..
+        } = noise;
         let n = past.len();
         let prev = prev.filter(|p| p.degree == degree);
         let index: HashMap<(u64, u64), usize> = prev
@@ -207,7 +214,7 @@ impl Running {
         for seg in &plan.segments {
             let n_past = seg.iter().take_while(|l| !l.pending).count();
             if seg[n_past..].iter().any(|l| !l.pending) {
-                super::add_log_likelihood(model, plan, degree, sigma_turns, noise_dof, pos, None, past, all);
+                super::add_log_likelihood(model, plan, degree, noise, pos, None, past, all);
                 return None;
             }
             let t0 = seg[0].t_s;
@@ -332,7 +339,7 @@ const CHUNK: usize = crate::filter::CHUNK;
 
 #[cfg(test)]
 mod tests {
-    use super::super::{add_log_likelihood, Break, Plan};
+    use super::super::{add_log_likelihood, Break, PhaseNoise, Plan};
     use super::*;
     use crate::model::measurement::{EmitterModel, Observation};
     use crate::model::scenario::Scenario;
@@ -408,15 +415,18 @@ mod tests {
                     }
                     let cols = [&pos[0][..], &pos[1][..], &pos[2][..]];
                     let (mut p0, mut a0) = (vec![0.0; n], vec![0.0; n]);
-                    add_log_likelihood(&model, &plan, degree, 0.01, dof, cols, None, &mut p0, &mut a0);
+                    let noise = PhaseNoise {
+                        noise_dof: dof,
+                        ..PhaseNoise::known(0.01)
+                    };
+                    add_log_likelihood(&model, &plan, degree, noise, cols, None, &mut p0, &mut a0);
                     let (mut p1, mut a1) = (vec![0.0; n], vec![0.0; n]);
                     let next = Running::add_log_likelihood(
                         prev.as_ref(),
                         &model,
                         &plan,
                         degree,
-                        0.01,
-                        dof,
+                        noise,
                         cols,
                         &mut p1,
                         &mut a1,

@@ -79,9 +79,18 @@ where
             // the stage can unwrap (an error on the receiver positions, a
             // drifting oscillator) sends it back, and keeps it out for a
             // while (doubling at each repeat)
-            let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, mean, track_mean);
+            let (sd, nu) = phase::noise_at(
+                &self.model,
+                &plan_old,
+                deg,
+                cfg.wander,
+                cfg.sigma_turns,
+                mean,
+                track_mean,
+            );
             let diff_sd = sd * cfg.difference_noise_turns(deg) / cfg.sigma_turns;
-            if nu >= 20.0 && diff_sd > phase::MAX_DIFFERENCE_NOISE_TURNS {
+            let unwrap_sd = sd * cfg.unwrap_noise_turns(deg) / cfg.sigma_turns;
+            if nu >= 20.0 && unwrap_sd > phase::MAX_DIFFERENCE_NOISE_TURNS {
                 new = old - 1;
                 self.fell_back = true;
                 self.state.counters.stage_fallbacks += 1;
@@ -113,9 +122,16 @@ where
                 // stage whose noise is already watched; from its cloud the
                 // finer stage's noise at the mean would read high)
                 let quiet = ladder[old].degree().is_some() || {
-                    let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, mean, track_mean);
-                    nu < 20.0
-                        || sd * cfg.difference_noise_turns(deg) / cfg.sigma_turns <= phase::MAX_DIFFERENCE_NOISE_TURNS
+                    let (sd, nu) = phase::noise_at(
+                        &self.model,
+                        &plan_old,
+                        deg,
+                        cfg.wander,
+                        cfg.sigma_turns,
+                        mean,
+                        track_mean,
+                    );
+                    nu < 20.0 || sd * cfg.unwrap_noise_turns(deg) / cfg.sigma_turns <= phase::MAX_DIFFERENCE_NOISE_TURNS
                 };
                 let threshold = phase::slip_threshold(cfg.difference_noise_turns(deg));
                 let slips = phase::slips_at(&self.model, &plan_old, deg, mean, track_mean, threshold);
@@ -154,8 +170,7 @@ where
                 plan_to: plan_new.clone(),
                 same: false,
                 with_pending: false,
-                sigma_turns: cfg.sigma_turns,
-                noise_dof: cfg.noise_dof,
+                noise: cfg.noise(),
             };
             let mut inc = vec![0.0; n];
             self.phase_increment(&sw, &mut inc);
@@ -170,8 +185,7 @@ where
             plan_to: plan_new,
             same: true,
             with_pending: true,
-            sigma_turns: cfg.sigma_turns,
-            noise_dof: cfg.noise_dof,
+            noise: cfg.noise(),
         };
         (target, switched)
     }
@@ -240,8 +254,7 @@ where
                 &self.model,
                 &target.plan_from,
                 degree,
-                target.sigma_turns,
-                target.noise_dof,
+                target.noise,
                 [&p.pos[0][..], &p.pos[1][..], &p.pos[2][..]],
                 &mut past,
                 &mut all,
@@ -430,8 +443,7 @@ where
                     plan_to: plan,
                     same: true,
                     with_pending: true,
-                    sigma_turns: cfg.sigma_turns,
-                    noise_dof: cfg.noise_dof,
+                    noise: cfg.noise(),
                 }
             }
             _ => Target::amplitude(),
@@ -602,8 +614,7 @@ pub(in crate::filter) struct Target<P> {
     /// `from` and `to` are one stage over one plan: one pass serves both.
     same: bool,
     with_pending: bool,
-    sigma_turns: f64,
-    noise_dof: f64,
+    noise: phase::PhaseNoise,
 }
 
 impl<P: Copy + Sync> Target<P> {
@@ -621,8 +632,7 @@ impl<P: Copy + Sync> Target<P> {
             plan_to: phase::Plan::default(),
             same: true,
             with_pending: true,
-            sigma_turns: 1.0,
-            noise_dof: f64::INFINITY,
+            noise: phase::PhaseNoise::known(1.0),
         }
     }
 
@@ -643,17 +653,7 @@ impl<P: Copy + Sync> Target<P> {
         let eval = |degree: Option<usize>, plan: &phase::Plan<P>| {
             let (mut p, mut a) = (vec![0.0; n], vec![0.0; n]);
             if let Some(d) = degree {
-                phase::add_log_likelihood(
-                    model,
-                    plan,
-                    d,
-                    self.sigma_turns,
-                    self.noise_dof,
-                    pos,
-                    track,
-                    &mut p,
-                    &mut a,
-                );
+                phase::add_log_likelihood(model, plan, d, self.noise, pos, track, &mut p, &mut a);
             }
             (p, a)
         };

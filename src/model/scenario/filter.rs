@@ -178,6 +178,17 @@ pub struct FilterSpec {
     /// (their chains cannot be summarised); the oldest are dropped past it.
     #[serde(default = "default_phase_window")]
     pub phase_window: usize,
+    /// The receivers' oscillator phase noise (Wiener) that the phase stages
+    /// marginalise, rad per sqrt(s): a Kalman filter per particle and
+    /// receiver takes it with the stage's unknown offsets (docs/MODEL.md,
+    /// "Oscillator wander"). 0 (default): the stages' white-noise form.
+    #[serde(default)]
+    pub phase_noise_rad_per_sqrt_s: f64,
+    /// The same for a random walk of the receivers' frequency, Hz per
+    /// sqrt(s) (a drift or a slowly varying receiver position error can be
+    /// taken as one: docs/SCENARIO.md).
+    #[serde(default)]
+    pub frequency_random_walk_hz_per_sqrt_s: f64,
     /// A receiver's phase chain breaks (a new unknown offset starts) when
     /// two of its samples are further apart than this many `dt_s`.
     #[serde(default = "default_phase_max_gap_ticks")]

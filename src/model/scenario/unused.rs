@@ -135,6 +135,12 @@ impl Scenario {
             if f.phase_max_gap_ticks != default_phase_max_gap_ticks() {
                 add("filter.phase_max_gap_ticks", true, message());
             }
+            if f.phase_noise_rad_per_sqrt_s != 0.0 {
+                add("filter.phase_noise_rad_per_sqrt_s", true, message());
+            }
+            if f.frequency_random_walk_hz_per_sqrt_s != 0.0 {
+                add("filter.frequency_random_walk_hz_per_sqrt_s", true, message());
+            }
         }
         if f.amplitude_model != AmplitudeModel::Rice && self.likelihood_used() == LikelihoodKind::Complex {
             add(
