@@ -1144,6 +1144,7 @@ fn the_scenario_parsers_limits_hold_at_their_bounds() {
         (with_rate, "noise", "interference_strength", 1e6),
         (limits_base(), "filter", "phase_max_gap_ticks", 1e6),
         (limits_base(), "filter", "phase_noise_rad_per_sqrt_s", 1e3),
+        (limits_base(), "filter", "shadowing_db", 20.0),
         (limits_base(), "filter", "frequency_random_walk_hz_per_sqrt_s", 1e6),
     ] {
         let field: &'static str = Box::leak(format!("{table}.{key}").into_boxed_str());

@@ -353,7 +353,7 @@ fn keys_the_filter_in_force_would_ignore_are_errors() {
              prior_velocity_min_mps, prior_velocity_max_mps, ess_threshold, mcmc_moves, mcmc_mixed_correlation, \
              mcmc_delayed_acceptance, estimate_amplitude, \
              amplitude_prior, history_window, use_phase, amplitude_model, phase_nuisance, phase_window, \
-             phase_noise_rad_per_sqrt_s, frequency_random_walk_hz_per_sqrt_s, \
+             phase_noise_rad_per_sqrt_s, frequency_random_walk_hz_per_sqrt_s, shadowing_db, \
              phase_max_gap_ticks, consistency_window, silence_test",
         ),
     ];

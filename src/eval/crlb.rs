@@ -118,12 +118,22 @@ pub struct InformationWeights {
 /// The relative sigma of likelihood `kind` on the scenario: r for
 /// `complex`, the matched r' = sd / mean of the modulus for `amplitude`
 /// ([`crate::model::measurement::AmplitudeMoments`]; r' = r with
-/// `filter.amplitude_model = "gaussian"`).
+/// `filter.amplitude_model = "gaussian"`), widened in quadrature by the
+/// shadowing the filter allows for (`filter.shadowing_db`: its variance;
+/// a bound with its correlation too would be wider still).
 pub fn likelihood_sigma(s: &Scenario, kind: LikelihoodKind) -> f64 {
     match kind {
         LikelihoodKind::Complex => s.noise.relative_sigma,
         LikelihoodKind::Amplitude => {
-            crate::model::measurement::AmplitudeMoments::of(s.noise.relative_sigma, s.filter.amplitude_model).rel_sd
+            let r = crate::model::measurement::AmplitudeMoments::of(s.noise.relative_sigma, s.filter.amplitude_model)
+                .rel_sd;
+            // the shadowing the filter allows for, as its likelihood weighs it
+            let allowance = crate::model::measurement::shadowing_allowance(s.filter.shadowing_db);
+            if allowance > 0.0 {
+                r.hypot(allowance)
+            } else {
+                r
+            }
         }
     }
 }

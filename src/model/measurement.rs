@@ -192,6 +192,26 @@ pub struct EmitterModel {
     pub amplitude: f64,
     pub frequency_hz: f64,
     pub propagation: Propagation,
+    /// The relative sd the amplitude likelihood adds in quadrature for
+    /// the shadowing it allows for ([`shadowing_allowance`]); 0: none.
+    #[serde(default)]
+    pub amplitude_allowance: f64,
+}
+
+/// The relative sd that log-normal shadowing of `db` dB adds to each
+/// sample's modulus: its sd in nepers (ln 10 / 20 per dB), added in
+/// quadrature to the noise's. Only the variance: weighing the samples as
+/// independent, the likelihood does not see the shadowing's correlation in
+/// time, which the self-check's long-run variance reads in the residuals
+/// and adds to the published covariance ([`crate::filter::consistency`]).
+/// Widening each sample by the long-run factor instead ((1 + rho) / (1 -
+/// rho), 20 for 10 s at 1 s) spreads a 1000-particle cloud too thin for
+/// the phase to lock (3 of 6 paper_phase_shadowing seeds lost it, tried).
+pub fn shadowing_allowance(db: f64) -> f64 {
+    if db <= 0.0 {
+        return 0.0;
+    }
+    db * std::f64::consts::LN_10 / 20.0
 }
 
 /// A sample's modulus next to what the model predicts at one particle:
@@ -335,6 +355,7 @@ impl EmitterModel {
             amplitude: s.emitter.amplitude,
             frequency_hz: s.emitter.frequency_hz,
             propagation: s.propagation(),
+            amplitude_allowance: shadowing_allowance(s.filter.shadowing_db),
         }
     }
 
@@ -390,7 +411,11 @@ impl MeasurementModel for EmitterModel {
             // the likelihood's q = |d| / mu (module docs)
             modulus: obs.value.norm() / moments.mean,
             sigma,
-            rel_sd: moments.rel_sd,
+            rel_sd: if self.amplitude_allowance > 0.0 {
+                moments.rel_sd.hypot(self.amplitude_allowance)
+            } else {
+                moments.rel_sd
+            },
         }
     }
 
@@ -984,5 +1009,48 @@ mod tests {
         let p = m.prepare(&paper_obs(&m, 0, 1.0).0);
         assert!(m.taylor(&p, &[g[0], g[1], g[2], 0.0], false).is_none());
         assert!(m.taylor(&p, &[g[0], g[1], g[2], 0.0], true).is_none());
+    }
+
+    /// With 3 dB of (white) log-normal shadowing on the modulus, the
+    /// amplitude residuals standardised by the likelihood's relative sd
+    /// have a variance near 1 once the filter allows for those 3 dB, and
+    /// about 50 without: the allowance is the shadowing's sd in nepers.
+    #[test]
+    fn the_shadowing_allowance_matches_the_shadowing_it_allows_for() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        assert_eq!(shadowing_allowance(0.0), 0.0);
+        assert!((shadowing_allowance(3.0) - 3.0 * std::f64::consts::LN_10 / 20.0).abs() < 1e-15);
+        let mut s = Scenario::paper();
+        let plain = EmitterModel::from_scenario(&s);
+        s.filter.shadowing_db = 3.0;
+        let widened = EmitterModel::from_scenario(&s);
+        let sigma = shadowing_allowance(3.0);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+        let truth = s.truth();
+        let g = s.emitter.position_m;
+        let (mut sum_p, mut sum_w, mut n) = (0.0, 0.0, 0.0);
+        for k in 1..=400 {
+            let i = (k % 4) as usize;
+            let (mut o, _) = paper_obs(&plain, i, f64::from(k));
+            let (a, b, c): (f64, f64, f64) = (
+                StandardNormal.sample(&mut rng),
+                StandardNormal.sample(&mut rng),
+                StandardNormal.sample(&mut rng),
+            );
+            let amp = truth.received(i, f64::from(k)).1.amplitude;
+            let r = s.noise.relative_sigma * amp;
+            o.value = o.value * (sigma * a).exp() + num_complex::Complex64::new(r * b, r * c);
+            for (model, sum) in [(&plain, &mut sum_p), (&widened, &mut sum_w)] {
+                let p = model.prepare(&o);
+                let (pred, _) = model.predict(&p, g, None);
+                let z = (p.modulus - pred) / (p.rel_sd * pred);
+                *sum += z * z;
+            }
+            n += 1.0;
+        }
+        let (vp, vw) = (sum_p / n, sum_w / n);
+        assert!(vp > 20.0, "without the allowance: {vp}");
+        assert!((0.75..1.35).contains(&vw), "with it: {vw}");
     }
 }

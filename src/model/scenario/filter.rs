@@ -189,6 +189,14 @@ pub struct FilterSpec {
     /// taken as one: docs/SCENARIO.md).
     #[serde(default)]
     pub frequency_random_walk_hz_per_sqrt_s: f64,
+    /// The log-normal shadowing the amplitude likelihood allows for, dB
+    /// (as `noise.shadowing_db`): each sample's modulus is weighed with its
+    /// relative sd widened by the shadowing's, in quadrature (docs/MODEL.md,
+    /// "Shadowing allowance"). Its correlation in time is not weighed: the
+    /// self-check reads it in the residuals and widens the published
+    /// covariance. 0 (default): the model's noise only.
+    #[serde(default)]
+    pub shadowing_db: f64,
     /// A receiver's phase chain breaks (a new unknown offset starts) when
     /// two of its samples are further apart than this many `dt_s`.
     #[serde(default = "default_phase_max_gap_ticks")]

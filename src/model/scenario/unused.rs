@@ -142,6 +142,15 @@ impl Scenario {
                 add("filter.frequency_random_walk_hz_per_sqrt_s", true, message());
             }
         }
+        if f.shadowing_db > 0.0 && self.likelihood_used() == LikelihoodKind::Complex {
+            add(
+                "filter.shadowing_db",
+                true,
+                format!(
+                    "not used: {method_is} with the phase, which weighs the complex residual (Eq. 8), not the modulus"
+                ),
+            );
+        }
         if f.amplitude_model != AmplitudeModel::Rice && self.likelihood_used() == LikelihoodKind::Complex {
             add(
                 "filter.amplitude_model",

@@ -262,6 +262,7 @@ impl Scenario {
         }
         range(fl.phase_max_gap_ticks, 1.0, 1e6).map_err(|m| bad("filter.phase_max_gap_ticks", m))?;
         range(fl.phase_noise_rad_per_sqrt_s, 0.0, 1e3).map_err(|m| bad("filter.phase_noise_rad_per_sqrt_s", m))?;
+        range(fl.shadowing_db, 0.0, MAX_ERROR_DB).map_err(|m| bad("filter.shadowing_db", m))?;
         range(fl.frequency_random_walk_hz_per_sqrt_s, 0.0, 1e6)
             .map_err(|m| bad("filter.frequency_random_walk_hz_per_sqrt_s", m))?;
         let motion = self.motion();
