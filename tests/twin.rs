@@ -328,3 +328,27 @@ fn a_samples_measured_noise_sets_its_weight() {
         told.len() * 100
     );
 }
+
+/// Interference (2 % of samples with an added 2x signal of random phase,
+/// the typical level of docs/SCENARIO.md) on the paper geometry with the
+/// phase stages: the self-check holds the rare outliers out, and the runs
+/// keep the phase (6 seeds: median final error of metres; weighed as
+/// samples, the hits threw 3 of 6 runs kilometres off, 2.2 km median).
+#[test]
+fn rare_interference_is_held_out() {
+    let mut s = Scenario::from_file("config/scenarios/paper_phase.toml").unwrap();
+    s.noise.interference_rate = 0.02;
+    s.noise.interference_strength = 2.0;
+    let s = Scenario::from_toml_str(&s.to_toml_string(), "test").unwrap();
+    let runs: Vec<_> = (1..=6).map(|seed| twin::run_once(&s, seed)).collect();
+    assert!(runs
+        .iter()
+        .all(|r| r.counters.as_ref().is_some_and(|c| c.outlier_samples > 0)));
+    let mut errors: Vec<f64> = runs
+        .iter()
+        .map(|r| r.final_error_x_m.hypot(r.final_error_y_m))
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    let median = 0.5 * (errors[2] + errors[3]);
+    assert!(median < 50.0, "median final error {median} m: {errors:?}");
+}

@@ -65,6 +65,28 @@ where
                 }
                 prepared = kept;
             }
+            if cc.window > 0 {
+                // rare outliers (interference) are held out, not weighed
+                let mut kept = Vec::with_capacity(prepared.len());
+                for s in prepared {
+                    let chain = self.model.phase_chain(&s);
+                    let out = chain.is_some_and(|c| {
+                        self.state.monitor.may_hold_outlier(c)
+                            && self.outlier(&s)
+                            && self.state.monitor.last_sample(c).is_some_and(|prev| self.fits(&prev))
+                    });
+                    if let Some(c) = chain {
+                        self.state.monitor.note_outlier(c, out);
+                    }
+                    if out {
+                        self.state.counters.outlier_samples += 1;
+                        self.state.monitor.open_outliers += 1;
+                    } else {
+                        kept.push(s);
+                    }
+                }
+                prepared = kept;
+            }
             for s in &prepared {
                 if let Some(chain) = self.model.phase_chain(s) {
                     self.state.monitor.push(chain, *s, cc.window);
@@ -172,6 +194,30 @@ where
     /// [`consistency::SILENCE_PARTICLES`] evenly strided particles): its
     /// modulus when it does.
     pub(in crate::filter) fn silent(&self, s: &L::Prepared) -> Option<f64> {
+        let (parts, logw) = self.predictive_parts(s);
+        let m = parts.first()?.modulus_raw;
+        consistency::silence_test(&parts, &logw).then_some(m)
+    }
+
+    /// Whether sample `s`'s modulus is an outlier under the cloud's
+    /// predictive ([`consistency::outlier_test`], on the same particles
+    /// as [`Self::silent`]).
+    pub(in crate::filter) fn outlier(&self, s: &L::Prepared) -> bool {
+        let (parts, logw) = self.predictive_parts(s);
+        consistency::outlier_test(&parts, &logw)
+    }
+
+    /// Whether sample `s`'s modulus fits the cloud's predictive
+    /// ([`consistency::fits`]).
+    pub(in crate::filter) fn fits(&self, s: &L::Prepared) -> bool {
+        let (parts, logw) = self.predictive_parts(s);
+        consistency::fits(&parts, &logw)
+    }
+
+    /// Sample `s`'s amplitude parts at at most
+    /// [`consistency::SILENCE_PARTICLES`] evenly strided particles, and
+    /// their log-weights with the open tick's.
+    fn predictive_parts(&self, s: &L::Prepared) -> (Vec<crate::model::measurement::AmplitudeParts>, Vec<f64>) {
         let p = &self.state.particles;
         let mut parts = Vec::with_capacity(consistency::SILENCE_PARTICLES);
         let mut logw = Vec::with_capacity(consistency::SILENCE_PARTICLES);
@@ -181,7 +227,6 @@ where
                 logw.push(p.logw[i] + self.state.pending.get(i).copied().unwrap_or(0.0));
             }
         }
-        let m = parts.first()?.modulus_raw;
-        consistency::silence_test(&parts, &logw).then_some(m)
+        (parts, logw)
     }
 }

@@ -78,6 +78,26 @@ pub const STEADY_RUN: u32 = 6;
 /// |ln(m_k / m_(k-1))| of a steady modulus.
 pub const STEADY_LOG_RATIO: f64 = 0.15;
 
+/// A sample whose modulus lies this many of its likelihood's sd from the
+/// prediction at every plausible particle is an outlier
+/// ([`outlier_test`]): 6 sd of the model's noise happen once in 5e8
+/// samples of data the model fits.
+pub const OUTLIER_Z: f64 = 6.0;
+
+/// The predictive weight within [`OUTLIER_Z`] below which a sample is an
+/// outlier.
+pub const OUTLIER_MASS: f64 = 1e-3;
+
+/// Outliers are held out only while they are rare: fewer than one in
+/// this many of a receiver's last samples (at most 64, at least one
+/// allowed). More is the model failing (a fade, a wrong cloud), which the
+/// check must see, not a hold-out hide.
+pub const OUTLIER_RARITY: usize = 10;
+
+/// Fewest samples in a receiver's window before its outliers are held out
+/// (a young cloud's predictive is wide anyway).
+pub const OUTLIER_MIN_WINDOW: usize = 8;
+
 /// Particles besides the mean where the amplitude's fit is sought
 /// (`Filter::best_fit`).
 pub const FIT_CANDIDATES: usize = 64;
@@ -112,6 +132,10 @@ pub struct ChainWindow<P> {
     /// The [`Monitor::ticks`] count when its last sample came.
     #[serde(default)]
     pub last_tick: u64,
+    /// The receiver's last 64 samples, newest in bit 0: 1 where the
+    /// sample was held out as an outlier ([`outlier_test`]).
+    #[serde(default)]
+    pub outliers: u64,
 }
 
 /// The check's state: each receiver's last samples, and the open tick's.
@@ -136,6 +160,9 @@ pub struct Monitor<P> {
     /// leaves the cloud as it stands, and the misfit found stands too.
     #[serde(default)]
     pub carry: Carry,
+    /// Samples of the open tick held out as outliers.
+    #[serde(default)]
+    pub open_outliers: u32,
 }
 
 /// The inflation a tick without data carries over from the last check.
@@ -186,6 +213,7 @@ impl<P> Default for Monitor<P> {
             held: Vec::new(),
             open_pushed: Vec::new(),
             carry: Carry::default(),
+            open_outliers: 0,
         }
     }
 }
@@ -229,6 +257,7 @@ impl<P: Copy> Monitor<P> {
                         chain,
                         samples: VecDeque::with_capacity(window),
                         last_tick: self.ticks,
+                        outliers: 0,
                     },
                 );
                 i
@@ -275,6 +304,38 @@ impl<P: Copy> Monitor<P> {
                 });
                 false
             }
+        }
+    }
+
+    /// Whether receiver `chain` may have its next sample held out as an
+    /// outlier: its window is long enough ([`OUTLIER_MIN_WINDOW`]), its
+    /// previous sample was not held out, and few of its recent samples
+    /// were ([`OUTLIER_RARITY`]). So a change the model does not explain
+    /// (an emitter that moved, a receiver gone bad) hides one sample per
+    /// receiver at most before it is weighed and judged.
+    pub fn may_hold_outlier(&self, chain: u64) -> bool {
+        self.chains.binary_search_by_key(&chain, |c| c.chain).is_ok_and(|i| {
+            let c = &self.chains[i];
+            let recent = c.samples.len().min(64);
+            let mask = if recent == 64 { u64::MAX } else { (1u64 << recent) - 1 };
+            let allowed = (recent / OUTLIER_RARITY).max(1);
+            // never two in a row: a second misfit is the model's
+            recent >= OUTLIER_MIN_WINDOW && c.outliers & 1 == 0 && ((c.outliers & mask).count_ones() as usize) < allowed
+        })
+    }
+
+    /// Receiver `chain`'s last sample in its window.
+    pub fn last_sample(&self, chain: u64) -> Option<P> {
+        let i = self.chains.binary_search_by_key(&chain, |c| c.chain).ok()?;
+        self.chains[i].samples.back().copied()
+    }
+
+    /// Receiver `chain`'s newest sample was (`true`) or was not held out as
+    /// an outlier.
+    pub fn note_outlier(&mut self, chain: u64, held: bool) {
+        if let Ok(i) = self.chains.binary_search_by_key(&chain, |c| c.chain) {
+            let c = &mut self.chains[i];
+            c.outliers = (c.outliers << 1) | u64::from(held);
         }
     }
 
@@ -729,6 +790,49 @@ fn whitened_phase_dispersion(
     Some((phi, j, score))
 }
 
+/// A receiver's sample fits when at least half the predictive weight puts
+/// its modulus within this many sd: an outlier is held out only after a
+/// sample that fits (interference hits single samples; a fade, a ground
+/// null or a wrong cloud bend their neighbours too).
+pub const NEIGHBOUR_Z: f64 = 3.0;
+
+/// Whether at least half the predictive weight puts the sample's modulus
+/// within [`NEIGHBOUR_Z`] sd (`parts`, `logw` as in [`outlier_test`]).
+pub fn fits(parts: &[AmplitudeParts], logw: &[f64]) -> bool {
+    predictive_share_within(parts, logw, NEIGHBOUR_Z).is_some_and(|share| share >= 0.5)
+}
+
+/// The predictive weight's share that puts the modulus within `z` sd.
+fn predictive_share_within(parts: &[AmplitudeParts], logw: &[f64], z: f64) -> Option<f64> {
+    let max = logw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if parts.is_empty() || !max.is_finite() {
+        return None;
+    }
+    let (mut inside, mut total) = (0.0, 0.0);
+    for (a, &lw) in parts.iter().zip(logw) {
+        let r = a.residual();
+        if !r.is_finite() {
+            continue;
+        }
+        let w = (lw - max).exp();
+        total += w;
+        if r.abs() <= z {
+            inside += w;
+        }
+    }
+    (total > 0.0).then(|| inside / total)
+}
+
+/// Whether a sample's modulus is an outlier under the cloud's predictive:
+/// `parts` are its [`AmplitudeParts`] at some of the particles, `logw`
+/// their log-weights. An outlier when less than [`OUTLIER_MASS`] of the
+/// weight predicts it within [`OUTLIER_Z`] of the likelihood's sd
+/// (interference, a spike): the limit of a likelihood with a broad
+/// outlier component, which would weigh it as nearly uninformative.
+pub fn outlier_test(parts: &[AmplitudeParts], logw: &[f64]) -> bool {
+    predictive_share_within(parts, logw, OUTLIER_Z).is_some_and(|share| share < OUTLIER_MASS)
+}
+
 /// Whether a sample holds the receiver's noise alone, under the cloud's
 /// predictive: `parts` are the sample's [`AmplitudeParts`] at some of the
 /// particles, `logw` their log-weights. Silent when noise alone is the
@@ -960,6 +1064,31 @@ mod tests {
             rel_sd: r,
             grad_ln_amplitude: [0.0; 3],
         }
+    }
+
+    /// A modulus 20 sd from the prediction at every particle is an
+    /// outlier; one 3 sd off is not, nor one that half the cloud predicts;
+    /// `fits` takes the sample within 3 sd at half the weight.
+    #[test]
+    fn outliers_are_far_from_every_plausible_prediction() {
+        let r = 0.05;
+        let w = vec![0.0; 4];
+        let at = |m: f64| vec![parts(m, 1.0, r); 4];
+        assert!(outlier_test(&at(2.0), &w));
+        assert!(outlier_test(&at(0.5), &w));
+        assert!(!outlier_test(&at(1.15), &w));
+        let half = vec![
+            parts(2.0, 1.0, r),
+            parts(2.0, 1.0, r),
+            parts(2.0, 2.0, r),
+            parts(2.0, 2.0, r),
+        ];
+        assert!(!outlier_test(&half, &w));
+        // the weight counts: a light particle that predicts it does not save it
+        let light = vec![parts(2.0, 1.0, r), parts(2.0, 2.0, r)];
+        assert!(outlier_test(&light, &[0.0, -20.0]));
+        assert!(fits(&at(1.1), &w) && !fits(&at(1.2), &w) && fits(&half, &w));
+        assert!(!fits(&at(2.0), &w));
     }
 
     /// At 5 % noise: the signal, and a 6 dB fade of it, are not silence;

@@ -267,6 +267,9 @@ pub struct FilterCounters {
     /// stage can use.
     #[serde(default)]
     pub phase_noisy: u64,
+    /// Samples held out as outliers (the self-check's outlier test).
+    #[serde(default)]
+    pub outlier_samples: u64,
 }
 
 /// The filter's whole mutable state.
@@ -651,6 +654,7 @@ where
     pub fn end_tick(&mut self) -> Estimate {
         let mut e = self.close_tick();
         let silent = std::mem::take(&mut self.state.monitor.open_silent);
+        let outliers = std::mem::take(&mut self.state.monitor.open_outliers);
         let Some(cc) = self.config.consistency else {
             return e;
         };
@@ -701,6 +705,10 @@ where
             // nothing to judge: the cloud stands, and so does its misfit
             self.state.monitor.carry.apply(&mut e.cov_m2);
             check.inflation = self.state.monitor.carry.inflation;
+        }
+        // a sample held out as an outlier did not fit: the tick says so
+        if outliers > 0 && e.status == FilterStatus::Ok {
+            e.status = FilterStatus::Inconsistent;
         }
         self.state.monitor.close_tick();
         e.consistency = Some(check);

@@ -35,7 +35,9 @@ use crate::model::scenario::Scenario;
 /// The first eight bytes of every checkpoint.
 pub const MAGIC: [u8; 8] = *b"EMLOCCKP";
 
-/// The layout version this build writes and reads (8: each prepared
+/// The layout version this build writes and reads (9: the self-check
+/// keeps each receiver's recent outliers and the filter counts them; 8:
+/// each prepared
 /// sample carries its own noise sigma, from the receiver's measured noise
 /// when it sent one; 7: the self-check
 /// carries its last inflation over ticks without data; 6: the self-check
@@ -45,7 +47,7 @@ pub const MAGIC: [u8; 8] = *b"EMLOCCKP";
 /// counters count the MCMC proposals evaluated exactly; 3: the daemon counts
 /// merged ticks; 2: the filter state
 /// carries the phase stages and each prepared sample its phase and chain).
-pub const CHECKPOINT_VERSION: u16 = 8;
+pub const CHECKPOINT_VERSION: u16 = 9;
 
 /// Largest body the decoder accepts, bytes (a length beyond it is refused
 /// before anything is allocated).
@@ -299,7 +301,7 @@ mod tests {
         let s = Scenario::paper();
         let b = encode(&s, &body()).unwrap();
         assert_eq!(&b[..8], b"EMLOCCKP");
-        assert_eq!(&b[8..10], &8u16.to_le_bytes());
+        assert_eq!(&b[8..10], &9u16.to_le_bytes());
         assert_eq!(&b[10..18], &scenario_hash(&s).to_le_bytes());
         assert_eq!(&b[18..20], &5u16.to_le_bytes());
         assert_eq!(&b[20..25], b"paper");
@@ -317,8 +319,8 @@ mod tests {
         bad[0] = b'X';
         assert_eq!(msg(&bad, &s), "not an emloc checkpoint (bad magic)");
         let mut bad = good.clone();
-        bad[8] = 9;
-        assert!(msg(&bad, &s).contains("version 9"), "{}", msg(&bad, &s));
+        bad[8] = 8;
+        assert!(msg(&bad, &s).contains("version 8"), "{}", msg(&bad, &s));
         let mut bad = good.clone();
         let last = bad.len() - 3;
         bad[last] ^= 0xff;
