@@ -15,7 +15,7 @@ distance 2: 86.5 % when consistent), the final statuses, and how many steps over
 one row per geometry, error class and level (docs/SCENARIO.md, "Errors of
 real radios": low, typical, high), with complex data and unknown phase
 offsets, once with the filter told nothing and once told what it can
-model of that class. EMLOC names the
+model of that class; LEVELS (e.g. "typical,high") picks the levels. EMLOC names the
 binary (default target/release/emloc). A stopgap until `emloc report`
 regenerates this study (issue 21)."""
 import csv, subprocess, sys, tomllib, os, statistics, tempfile
@@ -25,9 +25,15 @@ def run(path, seed, d):
     subprocess.run([EMLOC, "twin", "--config", path, "--runs", "1", "--seed", str(seed), "--no-baselines", "--record", rec], check=True, capture_output=True)
     subprocess.run([EMLOC, "export", rec, "--format", "csv", "--out", out], check=True, capture_output=True)
     return list(csv.DictReader(open(out)))
-def metrics(rows, truth):
+def metrics(rows, emitter):
+    """Scored against the emitter's position at each estimate's time (a
+    moving emitter keeps its velocity from t = 0)."""
+    p0, v = emitter["position_m"], emitter.get("velocity_mps", [0.0, 0.0, 0.0])
+    truth = p0
     nees, inside, bad_ok = [], [], 0
     for i, r in enumerate(rows):
+        t = float(r["t_s"])
+        truth = [p0[0] + v[0] * t, p0[1] + v[1] * t]
         ex, ey = float(r["x_m"]) - truth[0], float(r["y_m"]) - truth[1]
         a, b, c = float(r["cov_xx_m2"]), float(r["cov_xy_m2"]), float(r["cov_yy_m2"])
         det = a * c - b * b
@@ -121,11 +127,13 @@ def levels(bases):
     for base in bases:
         text = open(base).read()
         sc = tomllib.loads(text)
-        truth = sc["emitter"]["position_m"]
+        truth = sc["emitter"]
         wavelength = 299792458.0 / sc["emitter"].get("frequency_hz", 100e6)
         geo = os.path.basename(base).removesuffix(".toml")
         for cls, rows in LEVELS.items():
             for name, noise in zip(["low", "typical", "high"], rows):
+                if name not in os.environ.get("LEVELS", "low,typical,high").split(","):
+                    continue
                 told = [None]
                 m = modelled(cls, noise, wavelength)
                 if m is not None:
@@ -144,7 +152,7 @@ if __name__ == "__main__":
         levels(args[1:])
     else:
         for path in args:
-            truth = tomllib.load(open(path, "rb"))["emitter"]["position_m"]
+            truth = tomllib.load(open(path, "rb"))["emitter"]
             with tempfile.TemporaryDirectory() as d:
                 m = [metrics(run(path, s, d), truth) for s in range(1, SEEDS + 1)]
             print(f"| {os.path.basename(path)} " + row(m))
