@@ -686,25 +686,7 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
     if !ph.wander.is_none() {
         return whitened_phase_dispersion(&t, &r, &g, &segments, free, ph, lags);
     }
-    let mut x = nalgebra::DMatrix::<f64>::zeros(n, k * segments.len());
-    for (g, &(a, b)) in segments.iter().enumerate() {
-        let t0 = t[a..b].iter().sum::<f64>() / (b - a) as f64;
-        let span = t[a..b].iter().map(|v| (v - t0).abs()).fold(0.0, f64::max).max(1e-12);
-        for i in a..b {
-            for p in 0..k.min(b - a) {
-                x[(i, g * k + p)] = ((t[i] - t0) / span).powi(p as i32);
-            }
-        }
-    }
-    // an orthonormal basis of the columns in use (a short segment's unused
-    // columns are zero): the thin SVD's left vectors of nonzero weight
-    let svd = x.svd(true, false);
-    let u = svd.u.expect("asked for u");
-    let top = svd.singular_values.max();
-    let keep: Vec<usize> = (0..svd.singular_values.len())
-        .filter(|&i| svd.singular_values[i] > 1e-9 * top)
-        .collect();
-    let q = u.select_columns(&keep);
+    let q = column_basis(segment_polynomials(&t, &segments, k));
     let project = |v: &nalgebra::DVector<f64>| v - &q * (q.transpose() * v);
     let e = project(&nalgebra::DVector::from_vec(r));
     let z: Vec<f64> = e.iter().map(|v| v / sigma).collect();
@@ -721,6 +703,35 @@ fn phase_dispersion<'a, P: 'a + Copy, L: MeasurementModel<Prepared = P>>(
     let zv = nalgebra::DVector::from_vec(z);
     let score = Vector3::from_fn(|a, _| cols[a].dot(&zv));
     Some((phi, j, score))
+}
+
+/// The polynomials of degree `k - 1` in time of each segment (a column
+/// each, zero outside it), scaled to the segment's span about its mean
+/// time; a segment of fewer than `k` samples takes as many columns.
+fn segment_polynomials(t: &[f64], segments: &[(usize, usize)], k: usize) -> nalgebra::DMatrix<f64> {
+    let mut x = nalgebra::DMatrix::<f64>::zeros(t.len(), k * segments.len());
+    for (g, &(a, b)) in segments.iter().enumerate() {
+        let t0 = t[a..b].iter().sum::<f64>() / (b - a) as f64;
+        let span = t[a..b].iter().map(|v| (v - t0).abs()).fold(0.0, f64::max).max(1e-12);
+        for i in a..b {
+            for p in 0..k.min(b - a) {
+                x[(i, g * k + p)] = ((t[i] - t0) / span).powi(p as i32);
+            }
+        }
+    }
+    x
+}
+
+/// An orthonormal basis of the columns of `x` in use (a short segment's
+/// unused columns are zero): the thin SVD's left vectors of nonzero weight.
+fn column_basis(x: nalgebra::DMatrix<f64>) -> nalgebra::DMatrix<f64> {
+    let svd = x.svd(true, false);
+    let u = svd.u.expect("asked for u");
+    let top = svd.singular_values.max();
+    let keep: Vec<usize> = (0..svd.singular_values.len())
+        .filter(|&i| svd.singular_values[i] > 1e-9 * top)
+        .collect();
+    u.select_columns(&keep)
 }
 
 /// [`phase_dispersion`] under a stage with wander: each segment's
@@ -756,28 +767,13 @@ fn whitened_phase_dispersion(
     }
     let chol = cov.cholesky()?;
     let white = |v: DVector<f64>| chol.l().solve_lower_triangular(&v).expect("a nonsingular factor");
-    let mut x = DMatrix::<f64>::zeros(n, k * segments.len());
-    for (s, &(a, b)) in segments.iter().enumerate() {
-        let t0 = t[a..b].iter().sum::<f64>() / (b - a) as f64;
-        let span = t[a..b].iter().map(|v| (v - t0).abs()).fold(0.0, f64::max).max(1e-12);
-        for i in a..b {
-            for p in 0..k.min(b - a) {
-                x[(i, s * k + p)] = ((t[i] - t0) / span).powi(p as i32);
-            }
-        }
-    }
+    let x = segment_polynomials(t, segments, k);
     let xw = DMatrix::from_columns(
         &(0..x.ncols())
             .map(|c| white(x.column(c).into_owned()))
             .collect::<Vec<_>>(),
     );
-    let svd = xw.svd(true, false);
-    let u = svd.u.expect("asked for u");
-    let top = svd.singular_values.max();
-    let keep: Vec<usize> = (0..svd.singular_values.len())
-        .filter(|&i| svd.singular_values[i] > 1e-9 * top)
-        .collect();
-    let q = u.select_columns(&keep);
+    let q = column_basis(xw);
     let project = |v: DVector<f64>| &v - &q * (q.transpose() * &v);
     let zv = project(white(DVector::from_column_slice(r)));
     let z: Vec<f64> = zv.iter().copied().collect();

@@ -569,8 +569,7 @@ pub fn noise_at<L: MeasurementModel>(
     model: &L,
     plan: &Plan<L::Prepared>,
     degree: usize,
-    wander: Wander,
-    sigma_turns: f64,
+    cfg: &PhaseConfig,
     g: [f64; 3],
     track: Option<([f64; 3], f64)>,
 ) -> (f64, f64) {
@@ -589,9 +588,13 @@ pub fn noise_at<L: MeasurementModel>(
         let tr = v.as_ref().map(|(a, b, c, t)| ([&a[..], &b[..], &c[..]], *t));
         // with wander, its generalised RSS at the nominal levels
         // (add_log_likelihood_wander): the white-equivalent noise it shows
-        let unit = if wander.is_none() { (0.5f64).sqrt() } else { sigma_turns };
+        let unit = if cfg.wander.is_none() {
+            (0.5f64).sqrt()
+        } else {
+            cfg.sigma_turns
+        };
         let noise = PhaseNoise {
-            wander,
+            wander: cfg.wander,
             ..PhaseNoise::known(unit)
         };
         add_log_likelihood(model, &one, degree, noise, [&x, &y, &z], tr, &mut past, &mut all);
@@ -914,8 +917,17 @@ mod tests {
             frequency_walk: 0.0,
         };
         for degree in [0, 1] {
-            let (plain, nu) = noise_at(&model, &plan, degree, Wander::default(), 0.008, g0, None);
-            let (kalman, _) = noise_at(&model, &plan, degree, walk, 0.008, g0, None);
+            let cfg = |wander| PhaseConfig {
+                ladder: vec![Stage::Amplitude],
+                sigma_turns: 0.008,
+                noise_dof: NOISE_PRIOR_DOF,
+                max_gap_s: 1.5,
+                window: 2048,
+                wander,
+                tick_s: 1.0,
+            };
+            let (plain, nu) = noise_at(&model, &plan, degree, &cfg(Wander::default()), g0, None);
+            let (kalman, _) = noise_at(&model, &plan, degree, &cfg(walk), g0, None);
             assert!(nu > 200.0);
             assert!(plain > 0.02, "degree {degree}: the white form reads {plain}");
             assert!(

@@ -79,15 +79,7 @@ where
             // the stage can unwrap (an error on the receiver positions, a
             // drifting oscillator) sends it back, and keeps it out for a
             // while (doubling at each repeat)
-            let (sd, nu) = phase::noise_at(
-                &self.model,
-                &plan_old,
-                deg,
-                cfg.wander,
-                cfg.sigma_turns,
-                mean,
-                track_mean,
-            );
+            let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, &cfg, mean, track_mean);
             let diff_sd = sd * cfg.difference_noise_turns(deg) / cfg.sigma_turns;
             let unwrap_sd = sd * cfg.unwrap_noise_turns(deg) / cfg.sigma_turns;
             if nu >= 20.0 && unwrap_sd > phase::MAX_DIFFERENCE_NOISE_TURNS {
@@ -122,15 +114,7 @@ where
                 // stage whose noise is already watched; from its cloud the
                 // finer stage's noise at the mean would read high)
                 let quiet = ladder[old].degree().is_some() || {
-                    let (sd, nu) = phase::noise_at(
-                        &self.model,
-                        &plan_old,
-                        deg,
-                        cfg.wander,
-                        cfg.sigma_turns,
-                        mean,
-                        track_mean,
-                    );
+                    let (sd, nu) = phase::noise_at(&self.model, &plan_old, deg, &cfg, mean, track_mean);
                     nu < 20.0 || sd * cfg.unwrap_noise_turns(deg) / cfg.sigma_turns <= phase::MAX_DIFFERENCE_NOISE_TURNS
                 };
                 let threshold = phase::slip_threshold(cfg.difference_noise_turns(deg));
